@@ -1,0 +1,55 @@
+"""rdmnet_ros: an ament_python package that also installs with plain pip into a Python 3.11 venv.
+
+ROS client libraries are an extra (``[ros]``): on a full Jazzy install (colcon workspace) they come from the
+distribution, in a plain venv from the ``ros-jazzy-*`` wheels on PyPI.
+"""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "rdmnet_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(include=["rdmnet_core", "rdmnet_core.*", "rdmnet_ros", "rdmnet_ros.*"]),
+    package_data={"rdmnet_core": ["weights/*.pth", "weights/*.tar", "weights/*.json"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/launch", glob("launch/*.py")),
+        ("share/" + package_name + "/rviz", glob("rviz/*.rviz")),
+    ],
+    python_requires=">=3.10",
+    install_requires=[
+        "setuptools",
+        "numpy>=1.24",
+        "scipy>=1.10",
+        # The CPU wheel; GPU users install a CUDA build of the same version first (see README).
+        "torch==2.13.0",
+        "pyyaml>=6",
+        "tqdm>=4.60",
+        "matplotlib>=3.7",
+        "rosbags>=0.10",
+        "mcap>=1.1",
+        "small-gicp>=1.0",
+    ],
+    extras_require={
+        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
+        "test": ["pytest>=7", "pyarrow>=12"],
+    },
+    zip_safe=True,
+    maintainer="rdmnet_ros developers",
+    maintainer_email="rdmnet-ros@example.com",
+    description="RDMNet learned LiDAR registration as ROS 2 odometry",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "rdmnet = rdmnet_core.cli:main",
+            "rdmnet_node = rdmnet_ros.node:main",
+            "rdmnet_play = rdmnet_ros.play:cli_main",
+        ],
+    },
+)

@@ -1,0 +1,32 @@
+"""Shared fixtures: the real recordings in ../shared/data (read-only; never copied into the repo)."""
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("RDMNET_SHARED", REPO.parent / "shared")).resolve()
+
+
+def _require(path: Path) -> Path:
+    if not path.exists():
+        # In CI the data must be there: a missing folder is a failure, not a skip.
+        if os.environ.get("CI"):
+            pytest.fail(f"required shared data missing: {path}")
+        pytest.skip(f"shared data not available: {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    return _require(SHARED / "data")
+
+
+@pytest.fixture(scope="session")
+def golden_dir() -> Path:
+    return _require(SHARED / "golden")
+
+
+@pytest.fixture(scope="session")
+def kitti09(shared_data) -> Path:
+    return _require(shared_data / "kitti_09_frames_0010-0014")
