@@ -316,6 +316,7 @@ def decode_pointcloud2_stats(msg, index: int = -1) -> Tuple[Scan, DecodeStats]:
 
 
 def _decode_values(msg, raw, specs, stamp_ns, intensity_name, time_name, ring_name, index):
+    """Raw field arrays -> (Scan, DecodeStats): casts, time conversion, one finite-mask for all fields."""
 
     def first(a: np.ndarray) -> np.ndarray:  # count > 1: the first element
         return a[:, 0] if a.ndim == 2 else a
