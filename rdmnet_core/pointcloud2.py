@@ -374,7 +374,10 @@ def decode_pointcloud2(msg, index: int = -1) -> Scan:
 # --------------------------------------------------------------------------------------------------------------
 def encode_pointcloud2(scan: Scan, *, with_intensity: bool = True, with_time: bool = True) -> PointCloud2Data:
     """Little-endian, packed, unorganized (height 1) cloud: x, y, z float32 [, intensity float32]
-    [, t float32 seconds relative to the stamp] [, ring uint16]; is_dense since Scan points are finite."""
+    [, time float32 seconds relative to the stamp] [, ring uint16]; is_dense since Scan points are finite.
+
+    ``time`` follows the Velodyne driver convention (float32 seconds), which deskewing tools such as LIO-SAM expect.
+    """
     n = len(scan)
     names: List[str] = ["x", "y", "z"]
     formats: List[str] = ["<f4", "<f4", "<f4"]
@@ -382,7 +385,7 @@ def encode_pointcloud2(scan: Scan, *, with_intensity: bool = True, with_time: bo
     if with_intensity and scan.intensity is not None:
         names.append("intensity"), formats.append("<f4"), columns.append(scan.intensity)
     if with_time and scan.time is not None:
-        names.append("t"), formats.append("<f4"), columns.append(scan.time)
+        names.append("time"), formats.append("<f4"), columns.append(scan.time)
     if scan.ring is not None:
         ring = np.asarray(scan.ring)
         if ring.size and (ring.min() < 0 or ring.max() > np.iinfo(np.uint16).max):

@@ -420,7 +420,7 @@ def test_encode_layout_and_round_trip(nuscenes_scan):
     scan = Scan(STAMP_NS, s["xyz"], intensity=s["intensity"], time=t, ring=s["ring"], frame_id="lidar_top")
     body = encode_pointcloud2(scan)
     assert [(f.name, f.offset, f.datatype) for f in body.fields] == [
-        ("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32), ("intensity", 12, FLOAT32), ("t", 16, FLOAT32),
+        ("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32), ("intensity", 12, FLOAT32), ("time", 16, FLOAT32),
         ("ring", 20, UINT16)]
     assert (body.height, body.width, body.point_step, body.row_step) == (1, len(scan), 22, 22 * len(scan))
     assert body.is_dense and not body.is_bigendian and len(body.data) == body.row_step

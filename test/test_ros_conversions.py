@@ -31,7 +31,7 @@ def test_scan_pointcloud2_round_trip_through_cdr(kitti_scan):
     msg = conv.scan_to_pointcloud2(kitti_scan)
     assert isinstance(msg, PointCloud2)
     assert conv.stamp_to_ns(msg.header.stamp) == STAMP_NS and msg.header.frame_id == "velodyne"
-    assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "t", "ring"]
+    assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "time", "ring"]
     assert msg.point_step * msg.width == msg.row_step == len(msg.data)
     back_msg = deserialize_message(serialize_message(msg), PointCloud2)
     scan, stats = conv.pointcloud2_to_scan_stats(back_msg, index=11)
