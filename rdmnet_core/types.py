@@ -67,6 +67,9 @@ class Registration:
     timings: Dict[str, float] = field(default_factory=dict)
     success: bool = True
     message: str = ""
+    # Set by refinement (rdmnet_core.registrars.RefinedRegistrar): the registrar's own transform before refinement,
+    # kept so that refined and unrefined accuracy can both be reported. None when no refinement ran.
+    seed_transform: Optional[np.ndarray] = None
 
     @property
     def num_correspondences(self) -> int:

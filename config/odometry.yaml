@@ -1,0 +1,51 @@
+# Odometry engine defaults (rdmnet_core.odometry.OdometryConfig and rdmnet_core.registrars.RegistrarConfig).
+# `rdmnet replay --config FILE` and the ROS node read the same two sections; unknown keys are rejected.
+odometry:
+  keyframe_distance: 10.0          # m: the ~10 m pair spacing RDMNet is trained on
+  keyframe_rotation_deg: 30.0      # also promote after this much rotation
+  keyframe_lookahead: true         # promote one scan early so no pair exceeds keyframe_distance (KITTI "minus one")
+  keyframe_buffer_size: 3          # keyframe clouds kept in memory
+  keyframe_history: 100000         # keyframe poses kept (4x4 each)
+  pose_history: 0                  # scan poses kept in the engine (0: sinks stream them)
+  voxel_size: 0.3                  # m: the KITTI preprocessing of RDMNet (0 = off)
+  min_range: 0.0                   # m (0 = off)
+  max_range: 0.0                   # m (0 = off)
+  min_points: 100                  # after preprocessing; fewer -> skipped "too_few_points"
+  prior_mode: auto                 # auto | pretransform | none
+  min_inliers: 10
+  min_confidence: 0.0
+  prior_translation_tolerance: 1.0       # m deviation from the constant-velocity prior ...
+  prior_translation_tolerance_rate: 5.0  # ... + m per s since the last good estimate
+  prior_rotation_tolerance_deg: 5.0
+  prior_rotation_tolerance_rate_deg: 30.0
+  max_speed: 60.0                  # m/s
+  max_angular_rate_deg: 180.0      # deg/s
+  degraded_keyframe_stretch: 1.5
+  sigma_translation: 0.05          # m, scan-to-keyframe registration at confidence 1
+  sigma_rotation_deg: 0.2
+  min_quality: 0.05
+  degraded_inflation: 100.0
+  extrinsic_base_lidar: []         # [] | [x,y,z,roll,pitch,yaw] | [x,y,z,qx,qy,qz,qw] | 16 row-major
+registrar:
+  kind: rdmnet                     # rdmnet (the product) | icp (small_gicp baseline)
+  checkpoint: ""                   # empty: the shipped default model
+  model_config: ""
+  device: auto
+  icp:
+    registration_type: GICP
+    downsampling_resolution: 0.3
+    max_correspondence_distance: 1.0
+    num_neighbors: 20
+    max_iterations: 50
+    num_threads: 1                 # 1 keeps results bit-identical run to run
+  refine:
+    enabled: false                 # off until measured to help the shipped model (replay reports both when on)
+    gicp:
+      registration_type: GICP
+      downsampling_resolution: 0.3
+      max_correspondence_distance: 0.5
+      num_neighbors: 20
+      max_iterations: 30
+      num_threads: 1
+    max_correction_m: 1.0
+    max_correction_deg: 5.0

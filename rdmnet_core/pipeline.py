@@ -1,0 +1,175 @@
+"""The one data path: source -> OdometryEngine -> sinks.
+
+``run`` feeds every scan of a source to the engine, hands every estimate to every sink (``write(estimate)``), and
+returns a :class:`RunSummary` with all counts and every skip with its reason (from the source's decoding and from
+the engine's input checks). Offline policy: no scan is dropped; the live node uses the same engine with its own
+queue policy. Sinks are closed when the run ends, also on error or Ctrl-C.
+"""
+from __future__ import annotations
+
+import csv
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional
+
+import numpy as np
+
+from .types import EstimateStatus, OdometryEstimate
+
+LOG = logging.getLogger(__name__)
+
+# A source full of bad scans must not grow the summary without bound: the first N skips are itemised, all counted.
+MAX_ITEMISED_SKIPS = 1000
+
+
+@dataclass
+class RunSummary:
+    source: str = ""
+    frame_id: str = ""  # of the first scan (the LiDAR frame the poses are computed in)
+    scans_in: int = 0  # scans the source yielded
+    registered: int = 0  # estimates written (initializing + ok + degraded)
+    ok: int = 0
+    degraded: int = 0
+    keyframes: int = 0
+    skipped_total: int = 0  # engine skips + source skips
+    skipped_by_reason: Dict[str, int] = field(default_factory=dict)
+    skipped: List[Dict[str, Any]] = field(default_factory=list)  # {index, stamp_ns, reason, stage}, capped
+    degraded_by_reason: Dict[str, int] = field(default_factory=dict)
+    source_errors: List[str] = field(default_factory=list)
+    seconds: float = 0.0
+    mean_ms_per_scan: float = 0.0
+    interrupted: bool = False
+
+    def to_dict(self) -> Dict[str, Any]:
+        return asdict(self)
+
+
+def _add_skip(summary: RunSummary, index: int, stamp_ns: int, reason: str, stage: str) -> None:
+    summary.skipped_total += 1
+    summary.skipped_by_reason[reason] = summary.skipped_by_reason.get(reason, 0) + 1
+    if len(summary.skipped) < MAX_ITEMISED_SKIPS:
+        summary.skipped.append({"index": int(index), "stamp_ns": int(stamp_ns), "reason": reason, "stage": stage})
+
+
+def run(source: Iterable, engine: Any, sinks: Iterable[Any] = (), progress: bool = True,
+        max_scans: Optional[int] = None) -> RunSummary:
+    """Process every scan of ``source`` (at most ``max_scans``) through ``engine`` into ``sinks``."""
+    sinks = list(sinks)
+    summary = RunSummary(source=str(getattr(source, "name", "")))
+    total = getattr(source, "num_scans", None)
+    if max_scans is not None and total is not None:
+        total = min(total, max_scans)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="scan", desc="odometry", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    try:
+        for scan in source:
+            if max_scans is not None and summary.scans_in >= max_scans:
+                break
+            summary.scans_in += 1
+            summary.frame_id = summary.frame_id or scan.frame_id
+            result = engine.process(scan)
+            est = result.estimate
+            if est is None:
+                _add_skip(summary, scan.index, scan.stamp_ns, result.skipped_reason or "unknown", "engine")
+            else:
+                summary.registered += 1
+                if est.status == EstimateStatus.DEGRADED:
+                    summary.degraded += 1
+                else:
+                    summary.ok += 1
+                for sink in sinks:
+                    sink.write(est)
+            if bar is not None:
+                bar.update(1)
+                if summary.scans_in % 20 == 0:
+                    bar.set_postfix(degraded=summary.degraded, skipped=summary.skipped_total, refresh=False)
+    except KeyboardInterrupt:
+        summary.interrupted = True
+        LOG.warning("interrupted after %d scans; results so far are kept", summary.scans_in)
+    finally:
+        if bar is not None:
+            bar.close()
+        for sink in sinks:
+            try:
+                sink.close()
+            except Exception:  # noqa: BLE001 - close every sink even if one fails
+                LOG.exception("closing sink %r failed", sink)
+    summary.seconds = time.perf_counter() - t0
+    summary.mean_ms_per_scan = 1e3 * summary.seconds / max(1, summary.scans_in)
+    for skip in getattr(source, "skipped", []) or []:
+        _add_skip(summary, skip.index, skip.stamp_ns, skip.reason, "source")
+    summary.source_errors = list(getattr(source, "errors", []) or [])
+    stats = engine.stats
+    summary.keyframes = int(stats.get("keyframes", 0))
+    summary.degraded_by_reason = dict(stats.get("degraded_reasons", {}))
+    return summary
+
+
+class RegistrationLogSink:
+    """Streams one CSV row per estimate: status, keyframe it was registered against, quality, timings and the
+    LiDAR-frame scan-to-keyframe transform (refined and, when refinement ran, the registrar's own seed).
+
+    The engine always registers against its newest keyframe, which is the latest estimate flagged ``is_keyframe``
+    before the scan; the sink tracks it, so pair metrics against ground truth can be computed afterwards.
+    """
+
+    COLUMNS = ["stamp_ns", "scan_index", "status", "is_keyframe", "keyframe_stamp_ns", "num_inliers", "confidence",
+               "registration_ms"] + [f"t{i}" for i in range(12)] + [f"seed{i}" for i in range(12)] + ["message"]
+
+    def __init__(self, path) -> None:
+        self.path = Path(path)
+        self._fh = open(self.path, "w", encoding="utf-8", newline="")
+        self._csv = csv.writer(self._fh)
+        self._csv.writerow(self.COLUMNS)
+        self._keyframe_stamp: Optional[int] = None
+
+    def write(self, est: OdometryEstimate) -> None:
+        reg = est.registration
+        row: List[Any] = [est.stamp_ns, est.scan_index, est.status.value, int(est.is_keyframe),
+                          self._keyframe_stamp if self._keyframe_stamp is not None else -1]
+        if reg is not None:
+            row += [reg.num_inliers, f"{reg.confidence:.6f}", f"{1e3 * sum(reg.timings.values()):.3f}"]
+            row += [f"{v:.9e}" for v in np.asarray(reg.transform)[:3, :4].ravel()]
+            seed = reg.seed_transform
+            row += [f"{v:.9e}" for v in np.asarray(seed)[:3, :4].ravel()] if seed is not None else [""] * 12
+        else:
+            row += ["", "", ""] + [""] * 24
+        row.append(est.message)
+        self._csv.writerow(row)
+        if est.is_keyframe:
+            self._keyframe_stamp = est.stamp_ns
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
+def read_registration_log(path) -> Dict[str, np.ndarray]:
+    """Columns of a :class:`RegistrationLogSink` file, one entry per estimate: stamps, keyframe stamps (-1 for the
+    first scan), status, (N,4,4) transforms and seeds (NaN where absent), ``has_registration`` mask."""
+    with open(path, "r", encoding="utf-8", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+
+    def mats(prefix: str) -> np.ndarray:
+        out = np.full((len(rows), 4, 4), np.nan)
+        for k, r in enumerate(rows):
+            if r[f"{prefix}0"] != "":
+                out[k, :3, :4] = np.array([float(r[f"{prefix}{i}"]) for i in range(12)]).reshape(3, 4)
+                out[k, 3] = [0, 0, 0, 1]
+        return out
+
+    return {
+        "stamp_ns": np.array([int(r["stamp_ns"]) for r in rows], np.int64),
+        "keyframe_stamp_ns": np.array([int(r["keyframe_stamp_ns"]) for r in rows], np.int64),
+        "status": np.array([r["status"] for r in rows], dtype=str),
+        "is_keyframe": np.array([r["is_keyframe"] == "1" for r in rows], bool),
+        "has_registration": np.array([r["t0"] != "" for r in rows], bool),
+        "transform": mats("t"),
+        "seed": mats("seed"),
+    }
