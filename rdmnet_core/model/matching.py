@@ -1,0 +1,132 @@
+"""Coarse level of RDMNet: patches around superpoints, superpoint matching and ground-truth node pairs.
+
+A *patch* is a superpoint (kept voted node) plus up to `point_limit` of the nearest stage-2 points that have it as
+their nearest superpoint. Patch indices are local to one cloud; the sentinel (padding) index is the number of that
+cloud's points, so gathering from points padded with one extra (zero) row gives the patch points.
+"""
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["pairwise_sq_distance", "point_to_node_partition", "gather_patches", "SuperPointMatching",
+           "get_node_correspondences"]
+
+
+def pairwise_sq_distance(x: Tensor, y: Tensor, normalized: bool = False) -> Tensor:
+    """Squared distances as the official helper: x^2 - 2xy + y^2 (or 2 - 2xy for unit vectors), clamped at 1e-12
+    (RDMNet's clamp keeps sqrt differentiable). x (..., N, C), y (..., M, C) -> (..., N, M)."""
+    xy = torch.matmul(x, y.transpose(-1, -2))
+    if normalized:
+        sq = 2.0 - 2.0 * xy
+    else:
+        x2 = torch.sum(x ** 2, dim=-1).unsqueeze(-1)
+        y2 = torch.sum(y ** 2, dim=-1).unsqueeze(-2)
+        sq = x2 - 2 * xy + y2
+    return sq.clamp(min=1e-12)
+
+
+def point_to_node_partition(points: Tensor, nodes: Tensor, point_limit: int
+                            ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Assign each point to its nearest node and collect, per node, its `point_limit` nearest own points.
+
+    points (N, 3), nodes (M, 3) of ONE cloud -> (point_to_node (N,) int64, node_masks (M,) bool (node owns >= 1
+    point), node_knn_indices (M, point_limit) int64 local indices in ascending distance, sentinel N,
+    node_knn_masks (M, point_limit) bool)."""
+    if points.ndim != 2 or nodes.ndim != 2 or points.shape[1] != 3 or nodes.shape[1] != 3:
+        raise ValueError(f"points/nodes must be (N, 3)/(M, 3), got {tuple(points.shape)}/{tuple(nodes.shape)}")
+    n, m = points.shape[0], nodes.shape[0]
+    device = points.device
+    if m == 0 or n == 0:
+        return (torch.zeros(n, dtype=torch.long, device=device), torch.zeros(m, dtype=torch.bool, device=device),
+                torch.full((m, point_limit), n, dtype=torch.long, device=device),
+                torch.zeros((m, point_limit), dtype=torch.bool, device=device))
+    sq = pairwise_sq_distance(nodes, points)  # (M, N)
+    point_to_node = sq.min(dim=0)[1]
+    node_masks = torch.zeros(m, dtype=torch.bool, device=device)
+    node_masks[point_to_node] = True
+    own = torch.zeros_like(sq, dtype=torch.bool)
+    own[point_to_node, torch.arange(n, device=device)] = True
+    sq = sq.masked_fill(~own, 1e12)
+    k = min(point_limit, n)
+    knn = sq.topk(k=k, dim=1, largest=False)[1]  # (M, k)
+    knn_masks = point_to_node[knn] == torch.arange(m, device=device)[:, None]
+    knn = knn.masked_fill(~knn_masks, n)
+    if k < point_limit:  # tiny cloud: pad to the fixed patch width
+        pad = point_limit - k
+        knn = torch.cat([knn, torch.full((m, pad), n, dtype=torch.long, device=device)], 1)
+        knn_masks = torch.cat([knn_masks, torch.zeros((m, pad), dtype=torch.bool, device=device)], 1)
+    return point_to_node, node_masks, knn, knn_masks
+
+
+def gather_patches(values: Tensor, knn_indices: Tensor) -> Tensor:
+    """values (N, C) of one cloud, knn_indices (..., K) with sentinel N -> (..., K, C), sentinel rows zero."""
+    padded = torch.cat([values, torch.zeros_like(values[:1])], dim=0)
+    return padded[knn_indices]
+
+
+class SuperPointMatching(nn.Module):
+    """Global top-k superpoint pairs by s_ij = exp(-(2 - 2 cos)) on L2-normalised features, optionally dual-normalised
+    s * s / (row_sum * col_sum); only nodes with masks True take part. Returns (ref_idx, src_idx, scores) in
+    `torch.topk` order (descending score); indices refer to the full node lists."""
+
+    def __init__(self, num_correspondences: int, dual_normalization: bool = True):
+        super().__init__()
+        self.num_correspondences = int(num_correspondences)
+        self.dual_normalization = bool(dual_normalization)
+
+    def forward(self, ref_feats: Tensor, src_feats: Tensor, ref_masks: Optional[Tensor] = None,
+                src_masks: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
+        if ref_masks is None:
+            ref_masks = torch.ones(ref_feats.shape[0], dtype=torch.bool, device=ref_feats.device)
+        if src_masks is None:
+            src_masks = torch.ones(src_feats.shape[0], dtype=torch.bool, device=src_feats.device)
+        ref_indices = torch.nonzero(ref_masks, as_tuple=True)[0]
+        src_indices = torch.nonzero(src_masks, as_tuple=True)[0]
+        scores = torch.exp(-pairwise_sq_distance(ref_feats[ref_indices], src_feats[src_indices], normalized=True))
+        if self.dual_normalization:
+            scores = (scores / scores.sum(dim=1, keepdim=True)) * (scores / scores.sum(dim=0, keepdim=True))
+        k = min(self.num_correspondences, scores.numel())
+        corr_scores, flat = scores.reshape(-1).topk(k=k, largest=True)
+        ncol = scores.shape[1]
+        return ref_indices[flat // ncol], src_indices[flat % ncol], corr_scores
+
+
+def _apply_transform(points: Tensor, transform: Tensor) -> Tensor:
+    return torch.matmul(points, transform[:3, :3].transpose(-1, -2)) + transform[:3, 3]
+
+
+@torch.no_grad()
+def get_node_correspondences(ref_nodes: Tensor, src_nodes: Tensor, ref_knn_points: Tensor, src_knn_points: Tensor,
+                             transform: Tensor, pos_radius: float, ref_masks: Tensor, src_masks: Tensor,
+                             ref_knn_masks: Tensor, src_knn_masks: Tensor, chunk_size: int = 4096
+                             ) -> Tuple[Tensor, Tensor]:
+    """Ground-truth superpoint pairs (training targets / coarse-precision metric).
+
+    src is moved by `transform` (src -> ref). Candidate pairs are node pairs (both non-empty) whose enclosing
+    spheres, grown by `pos_radius`, intersect. Overlap = mean of the fractions of ref-patch and src-patch points with
+    a partner closer than `pos_radius`. Returns (corr_indices (G, 2) [ref, src] in row-major order, overlaps (G,))
+    for pairs with overlap > 0. Candidates are processed in chunks to bound the (chunk, K, K) distance memory."""
+    src_nodes = _apply_transform(src_nodes, transform)
+    src_knn_points = _apply_transform(src_knn_points, transform)
+    node_mask_mat = ref_masks[:, None] & src_masks[None, :]
+    ref_max = torch.linalg.norm(ref_knn_points - ref_nodes[:, None], dim=-1).masked_fill(~ref_knn_masks, 0.0).max(1)[0]
+    src_max = torch.linalg.norm(src_knn_points - src_nodes[:, None], dim=-1).masked_fill(~src_knn_masks, 0.0).max(1)[0]
+    dist_mat = torch.sqrt(pairwise_sq_distance(ref_nodes, src_nodes))
+    intersect = ((ref_max[:, None] + src_max[None, :] + pos_radius - dist_mat) > 0) & node_mask_mat
+    sel_ref, sel_src = torch.nonzero(intersect, as_tuple=True)
+    overlaps = []
+    for s in range(0, sel_ref.shape[0], chunk_size):
+        r_i, s_i = sel_ref[s:s + chunk_size], sel_src[s:s + chunk_size]
+        rm, sm = ref_knn_masks[r_i], src_knn_masks[s_i]
+        d = pairwise_sq_distance(ref_knn_points[r_i], src_knn_points[s_i])
+        d = d.masked_fill(~(rm[:, :, None] & sm[:, None, :]), 1e12)
+        close = d < pos_radius ** 2
+        ref_ov = torch.count_nonzero(close.sum(-1), dim=-1).float() / rm.sum(-1).float()
+        src_ov = torch.count_nonzero(close.sum(-2), dim=-1).float() / sm.sum(-1).float()
+        overlaps.append((ref_ov + src_ov) / 2)
+    overlaps = torch.cat(overlaps) if overlaps else torch.zeros(0, device=ref_nodes.device)
+    keep = overlaps > 0
+    return torch.stack([sel_ref[keep], sel_src[keep]], dim=1), overlaps[keep]
