@@ -175,7 +175,15 @@ def write_pointcloud_bag(path, scans: Iterable[Scan], topic: str = "/points", st
     BagSource automatically): a GroundTruth, or a (stamps_ns, poses) pair, with one pose per stamp; the child frame
     is the first scan's frame id. Returns the bag directory.
     """
+    if gt is not None:  # checked before anything is written
+        stamps, poses = (gt.stamps_ns, gt.poses) if hasattr(gt, "poses") else gt
+        stamps = np.asarray(stamps, dtype=np.int64).reshape(-1)
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        if len(stamps) != len(poses):
+            raise ValueError(f"ground truth: {len(stamps)} stamps for {len(poses)} poses")
     if storage == "ros1":
+        if gt is not None:
+            raise ValueError("ground truth is written to rosbag2 outputs only (storage 'mcap' or 'sqlite3')")
         return _write_ros1_pointcloud_bag(Path(path), scans, topic)
     with OdometryBagWriter(path, storage=storage) as writer:
         child = ""
@@ -183,11 +191,6 @@ def write_pointcloud_bag(path, scans: Iterable[Scan], topic: str = "/points", st
             child = child or scan.frame_id
             writer.write_pointcloud(topic, scan)
         if gt is not None:
-            stamps, poses = (gt.stamps_ns, gt.poses) if hasattr(gt, "poses") else gt
-            stamps = np.asarray(stamps, dtype=np.int64).reshape(-1)
-            poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-            if len(stamps) != len(poses):
-                raise ValueError(f"ground truth: {len(stamps)} stamps for {len(poses)} poses")
             for s, T in zip(stamps, poses):
                 writer.write_ground_truth(gt_topic, int(s), T, gt_frame, child or "lidar")
     return Path(path)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional, Tuple
+from typing import Dict, Iterator, List, Optional
 
 import numpy as np
 
@@ -46,10 +46,10 @@ def read_kitti_calib(path) -> Dict[str, np.ndarray]:
 
 def read_velodyne_bin(path) -> np.ndarray:
     """(N, 4) float32 x, y, z, reflectance; ValueError when the size is not a whole number of points."""
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 4:
-        raise ValueError(f"{path}: {raw.size * 4} bytes is not a whole number of 16-byte points")
-    return raw.reshape(-1, 4)
+    size = Path(path).stat().st_size
+    if size % 16:
+        raise ValueError(f"{path}: {size} bytes is not a whole number of 16-byte points")
+    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
 
 
 class KittiSource(ScanSource):
