@@ -1,0 +1,329 @@
+"""Property tests of the RDMNet heads on synthetic data (no checkpoint): rotary attention geometry, NMS guarantees,
+Sinkhorn marginals, LGR / RANSAC pose recovery under outliers, partition invariants, device-following."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from rdmnet_core.model import roformer as roformer_mod
+from rdmnet_core.model.lgr import LocalGlobalRegistration, apply_transform, weighted_procrustes
+from rdmnet_core.model.matching import SuperPointMatching, point_to_node_partition
+from rdmnet_core.model.ransac import ransac_registration, ransac_transform
+from rdmnet_core.model.roformer import RoFormer, rotate_pairs
+from rdmnet_core.model.sinkhorn import LearnableLogOptimalTransport
+from rdmnet_core.model.vote import VoteLayer, greedy_nms, nms_mask, radius_neighbors_dense
+
+
+def _random_transform(rng: np.random.Generator, max_deg: float = 40.0, max_t: float = 5.0) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) / math.sqrt(3) * math.radians(max_deg)).as_matrix()
+    t[:3, 3] = rng.uniform(-max_t, max_t, 3)
+    return t
+
+
+def _pose_error(est: np.ndarray, gt: np.ndarray):
+    rel = np.linalg.inv(gt) @ est
+    angle = math.degrees(np.linalg.norm(Rotation.from_matrix(rel[:3, :3]).as_rotvec()))
+    return angle, float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
+
+
+# ---------------------------------------------------------------- RoFormer
+def test_rotate_pairs_is_relative():
+    """<R(a) q, R(b) k> = <q, R(b - a) k> per channel pair: rotary attention only sees angle differences."""
+    g = torch.Generator().manual_seed(0)
+    q, k = torch.randn(5, 8, generator=g, dtype=torch.float64), torch.randn(5, 8, generator=g, dtype=torch.float64)
+    a = torch.rand(5, 4, generator=g, dtype=torch.float64).repeat_interleave(2, -1) * 6
+    b = torch.rand(5, 4, generator=g, dtype=torch.float64).repeat_interleave(2, -1) * 6
+    lhs = (rotate_pairs(q, a) * rotate_pairs(k, b)).sum(-1)
+    rhs = (q * rotate_pairs(k, b - a)).sum(-1)
+    torch.testing.assert_close(lhs, rhs)
+    # and the rotation is a proper rotation of each pair (norm preserving)
+    torch.testing.assert_close(rotate_pairs(q, a).norm(dim=-1), q.norm(dim=-1))
+
+
+def _roformer_outputs(model, ref_p, src_p, ref_f, src_f):
+    with torch.no_grad():
+        return model(ref_p, src_p, ref_f, src_f)
+
+
+def test_roformer_translation_invariance_with_linear_angles(monkeypatch):
+    """Why a *linear* angle map: the official angles are theta = 2*pi*sigmoid(W x + b). Rotary attention depends on
+    theta_j - theta_i only; with theta linear in x that difference is W (x_j - x_i), so translating BOTH clouds by the
+    same c leaves every self-attention score, hence the whole output, unchanged. The sigmoid breaks this (the
+    difference then depends on absolute position), so the property is tested with the sigmoid replaced by the
+    identity (theta = W x + b, same per-head split and x2 repetition), and the real model is checked to NOT be
+    invariant, which shows that the positions are actually used. This fails if q/k were rotated with different
+    channel pairings, if v were rotated, or if positions leaked into the cross-attention."""
+    torch.manual_seed(0)
+    model = RoFormer(input_dim=24, hidden_dim=32, output_dim=16, num_heads=4, blocks=2).double().eval()
+    gen = torch.Generator().manual_seed(1)
+    ref_p, src_p = torch.randn(30, 3, generator=gen, dtype=torch.float64) * 3, torch.randn(40, 3, generator=gen, dtype=torch.float64) * 3
+    ref_f, src_f = torch.randn(30, 24, generator=gen, dtype=torch.float64), torch.randn(40, 24, generator=gen, dtype=torch.float64)
+    shift = torch.tensor([7.0, -3.0, 1.5], dtype=torch.float64)
+
+    real_a = _roformer_outputs(model, ref_p, src_p, ref_f, src_f)
+    real_b = _roformer_outputs(model, ref_p + shift, src_p + shift, ref_f, src_f)
+    assert (real_a[0] - real_b[0]).abs().max() > 1e-3  # the sigmoid map is position dependent
+
+    def linear_angles(self, pos_emb):
+        n = pos_emb.shape[0]
+        return pos_emb.view(n, self.num_heads, self.head_dim // 2).transpose(0, 1).repeat_interleave(2, dim=-1)
+
+    monkeypatch.setattr(roformer_mod.RotaryMultiHeadAttention, "angles", linear_angles)
+    lin_a = _roformer_outputs(model, ref_p, src_p, ref_f, src_f)
+    lin_b = _roformer_outputs(model, ref_p + shift, src_p + shift, ref_f, src_f)
+    torch.testing.assert_close(lin_a[0], lin_b[0], atol=1e-9, rtol=0)
+    torch.testing.assert_close(lin_a[1], lin_b[1], atol=1e-9, rtol=0)
+    # Positions enter only the per-cloud self-attention, so even shifting ONE cloud is invariant ...
+    lin_d = _roformer_outputs(model, ref_p + shift, src_p, ref_f, src_f)
+    torch.testing.assert_close(lin_a[1], lin_d[1], atol=1e-9, rtol=0)
+    # ... while a non-rigid change of the positions (scaling) must change the output.
+    lin_c = _roformer_outputs(model, ref_p * 2, src_p, ref_f, src_f)
+    assert (lin_a[0] - lin_c[0]).abs().max() > 1e-3
+
+
+def test_roformer_state_dict_names_and_div_term():
+    """Key layout of the official checkpoint, incl. the unused div_term buffer (1, 1, 1, head_dim) in self layers."""
+    model = RoFormer(input_dim=512, hidden_dim=32, output_dim=64, num_heads=4, blocks=4)
+    keys = model.state_dict().keys()
+    assert "transformer.layers.0.attention.attention.pos_encoder.div_term" in keys
+    assert "transformer.layers.1.attention.attention.pos_encoder.div_term" not in keys  # cross layer
+    div = model.state_dict()["transformer.layers.6.attention.attention.pos_encoder.div_term"]
+    torch.testing.assert_close(div, torch.tensor([[[[1, 1, 0.1, 0.1, 0.01, 0.01, 0.001, 0.001]]]]))
+    assert len(keys) == 4 + 8 * 16 + 4 * 1 + 2  # embedding, in_proj, 8 layers x 16 params, 4 buffers, out_proj
+    with pytest.raises(ValueError):
+        RoFormer(8, 32, 8, 4, blocks=["self", "bogus"])
+
+
+# ---------------------------------------------------------------- NMS
+def _sequential_greedy(neighbors: np.ndarray) -> np.ndarray:
+    kept = np.zeros(neighbors.shape[0] + 1, dtype=bool)  # + sentinel slot, never kept
+    for i in range(neighbors.shape[0]):
+        kept[i] = not kept[neighbors[i]].any()
+    return kept[:-1]
+
+
+@pytest.mark.parametrize("limit", [80, 3])
+def test_radius_neighbors_match_kdtree(limit):
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 20, (500, 3)).astype(np.float32)
+    lengths = torch.tensor([230, 270])
+    nb = radius_neighbors_dense(torch.from_numpy(pts), lengths, 2.4, limit).numpy()
+    for lo, hi in ((0, 230), (230, 500)):
+        tree = cKDTree(pts[lo:hi].astype(np.float64))
+        for i in range(lo, hi, 37):
+            d, j = tree.query(pts[i].astype(np.float64), k=min(limit, hi - lo), distance_upper_bound=2.4)
+            expect = set((j[np.isfinite(d)] + lo).tolist())
+            got = set(nb[i][nb[i] < 500].tolist())
+            assert got == expect
+            assert got <= set(range(lo, hi))  # never crosses clouds
+
+
+def test_nms_keeps_no_two_nodes_within_radius_and_is_maximal():
+    rng = np.random.default_rng(4)
+    pts = torch.from_numpy(rng.uniform(0, 30, (700, 3)).astype(np.float32))
+    lengths = torch.tensor([300, 400])
+    keep = nms_mask(pts, lengths, 2.4, 1000).numpy()
+    assert 0 < keep.sum() < 700
+    p = pts.numpy().astype(np.float64)
+    for lo, hi in ((0, 300), (300, 700)):
+        k = np.flatnonzero(keep[lo:hi]) + lo
+        d = np.linalg.norm(p[k][:, None] - p[k][None], axis=-1) + np.eye(len(k)) * 1e9
+        assert d.min() >= 2.4 - 1e-5  # no two kept nodes of one cloud within the radius
+        # maximal: every dropped node has an earlier kept node within the radius
+        for i in np.flatnonzero(~keep[lo:hi]) + lo:
+            earlier_kept = k[k < i]
+            assert (np.linalg.norm(p[earlier_kept] - p[i], axis=1) < 2.4).any()
+
+
+def test_greedy_nms_equals_sequential_on_truncated_rows():
+    """Truncation to the neighbour limit makes the relation asymmetric; the round-based solver must still equal
+    the sequential greedy loop exactly."""
+    rng = np.random.default_rng(5)
+    for limit in (2, 4, 80):
+        pts = torch.from_numpy(rng.uniform(0, 10, (400, 3)).astype(np.float32))
+        nb = radius_neighbors_dense(pts, torch.tensor([150, 250]), 2.0, limit)
+        np.testing.assert_array_equal(greedy_nms(nb).numpy(), _sequential_greedy(nb.numpy()))
+    assert greedy_nms(torch.zeros((0, 1), dtype=torch.long)).shape == (0,)
+
+
+def test_vote_layer_clamps_offsets():
+    torch.manual_seed(0)
+    vote = VoteLayer(16, [32, 16], [3.0, 3.0, 3.0])
+    with torch.no_grad():
+        vote.ctr_reg.bias[:3] = torch.tensor([100.0, -100.0, 0.0])
+        pts = torch.zeros(10, 3)
+        voted, feats, raw = vote(pts, torch.randn(10, 16))
+    assert torch.all(voted[:, 0] == 3.0) and torch.all(voted[:, 1] == -3.0)
+    assert feats.shape == (10, 16) and raw.shape == (10, 19)
+    with pytest.raises(ValueError):
+        VoteLayer(16, [8], [3.0, 3.0])
+
+
+# ---------------------------------------------------------------- partition / coarse matching
+def test_point_to_node_partition_invariants():
+    rng = np.random.default_rng(6)
+    pts = torch.from_numpy(rng.uniform(0, 10, (2000, 3)).astype(np.float32))
+    nodes = torch.from_numpy(rng.uniform(0, 10, (40, 3)).astype(np.float32))
+    nodes[-1] = 1e3  # far node: owns nothing
+    p2n, masks, knn, knn_masks = point_to_node_partition(pts, nodes, 32)
+    d = torch.cdist(pts.double(), nodes.double())
+    assert torch.equal(p2n, d.argmin(1))
+    assert not masks[-1] and masks[:-1].all()
+    assert torch.equal(knn_masks, knn < 2000)
+    for m in range(40):
+        own = torch.nonzero(p2n == m).view(-1)
+        sel = knn[m][knn_masks[m]]
+        assert sel.numel() == min(32, own.numel())
+        assert set(sel.tolist()) <= set(own.tolist())
+        dist = d[sel, m]
+        assert torch.all(dist[1:] >= dist[:-1])  # ascending
+        if own.numel() > 32:  # the nearest ones are kept
+            assert dist.max() <= d[own, m].sort().values[31] + 1e-6
+    # tiny cloud: fewer points than the patch width -> padded with the sentinel
+    _, _, knn_small, m_small = point_to_node_partition(pts[:5], nodes[:2], 32)
+    assert knn_small.shape == (2, 32) and int(m_small.sum()) == 5 and torch.all(knn_small[~m_small] == 5)
+
+
+def test_superpoint_matching_finds_identical_features():
+    g = torch.Generator().manual_seed(7)
+    f = torch.nn.functional.normalize(torch.randn(30, 16, generator=g), dim=1)
+    perm = torch.randperm(30, generator=g)
+    masks = torch.ones(30, dtype=torch.bool)
+    masks[perm[0]] = False  # a src node without points must never be matched
+    ref_idx, src_idx, scores = SuperPointMatching(29, True)(f, f[perm], torch.ones(30, dtype=torch.bool), masks)
+    assert torch.all(scores[:-1] >= scores[1:])
+    assert torch.equal(perm[src_idx], ref_idx)  # every match is the true one
+    assert perm[0].item() not in src_idx.tolist()
+
+
+# ---------------------------------------------------------------- Sinkhorn
+def test_sinkhorn_marginals():
+    g = torch.Generator().manual_seed(8)
+    b, m, n = 3, 20, 25
+    scores = torch.randn(b, m, n, generator=g, dtype=torch.float64)  # the scale of feats.feats/sqrt(d)
+    row_masks = torch.rand(b, m, generator=g) > 0.3
+    col_masks = torch.rand(b, n, generator=g) > 0.3
+    ot = LearnableLogOptimalTransport(100).double()
+    with torch.no_grad():
+        out = ot(scores, row_masks, col_masks)
+    assert out.shape == (b, m + 1, n + 1)
+    for i in range(b):
+        mv, nv = int(row_masks[i].sum()), int(col_masks[i].sum())
+        plan = torch.exp(out[i]) / (mv + nv)  # output = log plan + log(M' + N')
+        rows, cols = plan.sum(1), plan.sum(0)
+        torch.testing.assert_close(rows[:m][row_masks[i]], torch.full((mv,), 1.0 / (mv + nv), dtype=torch.float64), atol=1e-6, rtol=1e-4)
+        torch.testing.assert_close(rows[m], torch.tensor(nv / (mv + nv), dtype=torch.float64), atol=1e-6, rtol=1e-4)
+        torch.testing.assert_close(cols[:n][col_masks[i]], torch.full((nv,), 1.0 / (mv + nv), dtype=torch.float64), atol=1e-9, rtol=1e-7)
+        torch.testing.assert_close(cols[n], torch.tensor(mv / (mv + nv), dtype=torch.float64), atol=1e-9, rtol=1e-7)
+        assert torch.all(out[i, :m][~row_masks[i]] < -1e11) and torch.all(out[i, :, :n][:, ~col_masks[i]] < -1e11)
+
+
+# ---------------------------------------------------------------- LGR and RANSAC pose recovery
+def _synthetic_patches(rng, gt, num_patches=24, k=32, noise=0.02):
+    """Patch pairs around random centres; even patches are true pairs, odd patches pair unrelated places (wrong
+    coarse matches), so half the fine correspondences are outliers. Log scores favour the diagonal of each pair
+    (own index), dustbin scores are low; a few points per patch are padding."""
+    ref_pts = np.zeros((num_patches, k, 3))
+    src_pts = np.zeros((num_patches, k, 3))
+    for p in range(num_patches):
+        centre = rng.uniform(-30, 30, 3)
+        src = centre + rng.normal(0, 1.5, (k, 3))
+        src_pts[p] = src
+        if p % 2 == 0:
+            ref_pts[p] = src @ gt[:3, :3].T + gt[:3, 3] + rng.normal(0, noise, (k, 3))
+        else:
+            ref_pts[p] = rng.uniform(-30, 30, 3) + rng.normal(0, 1.5, (k, 3))
+    masks = np.ones((num_patches, k), dtype=bool)
+    masks[:, -3:] = False
+    log_scores = np.full((num_patches, k + 1, k + 1), -8.0)
+    idx = np.arange(k)
+    log_scores[:, idx, idx] = -0.1 + rng.normal(0, 0.01, (num_patches, k))
+    log_scores[:, -1, :] = log_scores[:, :, -1] = -5.0
+    return (torch.tensor(ref_pts, dtype=torch.float32), torch.tensor(src_pts, dtype=torch.float32),
+            torch.from_numpy(masks), torch.from_numpy(masks.copy()), torch.tensor(log_scores, dtype=torch.float32))
+
+
+def test_lgr_recovers_transform_with_half_outliers():
+    rng = np.random.default_rng(9)
+    gt = _random_transform(rng)
+    ref_pts, src_pts, ref_m, src_m, log_scores = _synthetic_patches(rng, gt)
+    lgr = LocalGlobalRegistration(topk=1, acceptance_radius=0.6, mutual=False, confidence_threshold=0.0,
+                                  use_dustbin=True, correspondence_threshold=3, num_refinement_steps=5)
+    ref_c, src_c, scores, est = lgr(ref_pts, src_pts, ref_m, src_m, log_scores, torch.ones(24))
+    assert ref_c.shape[0] == 24 * 29  # the diagonal of every valid point, nothing from padding or dustbins
+    truth = np.linalg.norm(ref_c.numpy() - (src_c.numpy() @ gt[:3, :3].T + gt[:3, 3]), axis=1) < 0.2
+    assert 0.45 < truth.mean() < 0.55  # really half outliers
+    ang, trans = _pose_error(est.double().numpy(), gt)
+    assert ang < 0.05 and trans < 0.02, (ang, trans)
+    # A dustbin that beats every match kills every correspondence; the pose is then the identity, not NaN.
+    log_scores[:, :, -1] = 0.0
+    log_scores[:, -1, :] = 0.0
+    ref_c, _, _, est = lgr(ref_pts, src_pts, ref_m, src_m, log_scores, torch.ones(24))
+    assert ref_c.shape[0] == 0 and torch.equal(est, torch.eye(4))
+
+
+def test_weighted_procrustes_exact_and_reflection_safe():
+    rng = np.random.default_rng(10)
+    gt = _random_transform(rng, 170.0)
+    src = torch.tensor(rng.normal(size=(50, 3)))
+    ref = apply_transform(src, torch.tensor(gt))
+    est = weighted_procrustes(src, ref, torch.rand(50, dtype=torch.float64) + 0.1)
+    # eps = 1e-5 in the weight normalisation (official) shrinks the centroids by ~1e-5: translation ~1e-6 off.
+    torch.testing.assert_close(est[:3, :3], torch.tensor(gt[:3, :3]), atol=1e-9, rtol=0)
+    torch.testing.assert_close(est[:3, 3], torch.tensor(gt[:3, 3]), atol=1e-5, rtol=0)
+    assert torch.det(est[:3, :3]) > 0
+
+
+def test_ransac_recovers_transform_with_half_outliers():
+    rng = np.random.default_rng(11)
+    gt = _random_transform(rng)
+    n = 600
+    src = rng.uniform(-25, 25, (n, 3))
+    ref = src @ gt[:3, :3].T + gt[:3, 3] + rng.normal(0, 0.03, (n, 3))
+    outliers = rng.random(n) < 0.5
+    ref[outliers] = rng.uniform(-25, 25, (int(outliers.sum()), 3))
+    res = ransac_registration(ref, src, distance_threshold=0.3, seed=0)
+    assert res.success
+    ang, trans = _pose_error(res.transform, gt)
+    assert ang < 0.1 and trans < 0.05, (ang, trans)
+    assert np.array_equal(res.inlier_mask[~outliers], np.ones((~outliers).sum(), bool)) or \
+        res.inlier_mask[~outliers].mean() > 0.99
+    assert res.inlier_mask[outliers].mean() < 0.01
+    assert res.num_iterations < 50000  # the confidence bound stopped it early
+    # seeded -> reproducible
+    np.testing.assert_array_equal(ransac_transform(ref, src, seed=0), res.transform)
+
+
+def test_ransac_degenerate_and_bad_input():
+    res = ransac_registration(np.zeros((3, 3)), np.zeros((3, 3)))
+    assert not res.success and np.array_equal(res.transform, np.eye(4))
+    with pytest.raises(ValueError):
+        ransac_registration(np.zeros((5, 3)), np.zeros((4, 3)))
+    bad = np.zeros((10, 3))
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError):
+        ransac_registration(bad, np.zeros((10, 3)))
+
+
+# ---------------------------------------------------------------- no hard-coded device
+def test_modules_follow_input_device_meta():
+    """Run the data-independent modules on the 'meta' device: any tensor created on a fixed device (e.g. CPU or
+    a hard-coded .cuda()) would fail to combine with meta tensors."""
+    meta = torch.device("meta")
+    rof = RoFormer(16, 32, 8, 4, 1).to(meta)
+    r, s = rof(torch.empty(7, 3, device=meta), torch.empty(9, 3, device=meta),
+               torch.empty(7, 16, device=meta), torch.empty(9, 16, device=meta))
+    assert r.device == meta and r.shape == (7, 8) and s.shape == (9, 8)
+    vote = VoteLayer(8, [16, 8], [3, 3, 3]).to(meta)
+    vp, vf, raw = vote(torch.empty(5, 3, device=meta), torch.empty(5, 8, device=meta))
+    assert vp.device == meta and vf.shape == (5, 8)
+    ot = LearnableLogOptimalTransport(3).to(meta)
+    out = ot(torch.empty(2, 4, 5, device=meta), torch.ones(2, 4, dtype=torch.bool, device=meta),
+             torch.ones(2, 5, dtype=torch.bool, device=meta))
+    assert out.device == meta and out.shape == (2, 5, 6)
