@@ -143,8 +143,10 @@ class BagSource(ScanSource):
                     scan = dataclasses.replace(scan, stamp_ns=log_ns)
                 yield scan
         if self.num_scans is not None and index + 1 != self.num_scans and not self.errors:
-            self.warnings.append(f"{self.topic}: read {index + 1} messages, the index announced {self.num_scans}")
-            LOG.warning(self.warnings[-1])
+            note = f"{self.topic}: read {index + 1} messages, the index announced {self.num_scans}"
+            if note not in self.warnings:
+                self.warnings.append(note)
+            LOG.warning(note)
 
 
 def read_odometry_topic(bag_path, topic: str, *, errors: Optional[List[str]] = None) -> GroundTruth:

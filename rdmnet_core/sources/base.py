@@ -10,7 +10,7 @@ damaged bag still produces its results, and the caller decides whether ``errors`
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterator, List, Optional
 
 import numpy as np
