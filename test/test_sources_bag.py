@@ -225,6 +225,15 @@ def test_truncated_bag_yields_readable_prefix_then_error(tmp_path, storage, keep
             next(it)
 
 
+def test_truncated_ros1_bag_asks_for_reindex(tmp_path):
+    """ROS 1 bags are read through their index only; a damaged one is refused with the standard remedy."""
+    bag = write_pointcloud_bag(tmp_path / "run.bag", make_scans(6, num_points=15000), storage="ros1")
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(bag.read_bytes()[: bag.stat().st_size // 2])
+    with pytest.raises(BagOpenError, match="rosbag reindex"):
+        open_source(cut)
+
+
 @pytest.mark.parametrize("suffix", [".mcap", ".db3", ".bag"])
 def test_garbage_files_raise_clear_errors(tmp_path, suffix):
     f = tmp_path / f"garbage{suffix}"
