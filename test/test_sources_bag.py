@@ -309,3 +309,21 @@ def test_read_odometry_and_pose_topics(tmp_path):
     with pytest.raises(TopicSelectionError, match="expected one of"):
         write_pointcloud_bag(tmp_path / "pc", make_scans(1))
         read_odometry_topic(tmp_path / "pc", "/points")
+
+
+def test_ground_truth_interpolation():
+    from rdmnet_core.geometry import rotation_angle
+    from rdmnet_core.sources import GroundTruth
+
+    stamps = T0 + np.array([0, 100, 200, 500], dtype=np.int64) * 1_000_000
+    P = np.stack([exp_se3_vector(np.array([2.0 * k, 0, 0, 0, 0, 0.4 * k])) for k in range(4)])
+    gt = GroundTruth.from_absolute(stamps, P)
+    query = T0 + np.array([0, 50, 100, 150, 350, -1, 600], dtype=np.int64) * 1_000_000
+    out, valid = gt.interpolate(query, max_gap_ns=150_000_000)
+    assert valid.tolist() == [True, True, True, True, False, False, False]  # 200->500 gap too long; outside
+    np.testing.assert_allclose(out[0], gt.poses[0], atol=1e-12)
+    np.testing.assert_allclose(out[2], gt.poses[1], atol=1e-12)  # exact at a stamp
+    np.testing.assert_allclose(out[1][:3, 3], [1.0, 0, 0], atol=1e-12)
+    assert np.degrees(rotation_angle(out[1][:3, :3])) == pytest.approx(np.degrees(0.2))
+    np.testing.assert_allclose(out[3], exp_se3_vector(np.array([3.0, 0, 0, 0, 0, 0.6])), atol=1e-12)
+    np.testing.assert_array_equal(out[~valid], np.tile(np.eye(4), (3, 1, 1)))

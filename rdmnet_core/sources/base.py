@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Iterator, List, Optional
+from typing import Iterator, List, Optional, Tuple
 
 import numpy as np
 
@@ -71,6 +71,33 @@ class GroundTruth:
         """Poses of a sensor rigidly mounted at T_body_sensor: inv(X) T_i X, still relative to the first."""
         X = np.asarray(T_body_sensor, dtype=np.float64)
         return GroundTruth(self.stamps_ns.copy(), inverse(X)[None] @ self.poses @ X[None], frame)
+
+    def interpolate(self, stamps_ns, max_gap_ns: int = 200_000_000) -> Tuple[np.ndarray, np.ndarray]:
+        """Poses at arbitrary stamps (e.g. 10 Hz scans against 100 Hz INS ground truth).
+
+        Translation is linear and rotation geodesic (slerp) between the two bracketing poses. Returns
+        (poses (M, 4, 4), valid (M,) bool); invalid where a stamp lies outside the ground-truth span or its
+        bracketing poses are more than ``max_gap_ns`` apart (such poses are identity, never extrapolated).
+        """
+        from scipy.spatial.transform import Rotation
+
+        q = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        out = np.tile(np.eye(4), (len(q), 1, 1))
+        n = len(self.stamps_ns)
+        if n == 0 or len(q) == 0:
+            return out, np.zeros(len(q), bool)
+        hi = np.clip(np.searchsorted(self.stamps_ns, q, side="left"), 0, n - 1)
+        lo = np.where(self.stamps_ns[hi] == q, hi, np.clip(hi - 1, 0, n - 1))
+        t_lo, t_hi = self.stamps_ns[lo], self.stamps_ns[hi]
+        valid = (q >= self.stamps_ns[0]) & (q <= self.stamps_ns[-1]) & ((t_hi - t_lo) <= max_gap_ns)
+        span = np.maximum(t_hi - t_lo, 1).astype(np.float64)
+        alpha = np.where(hi == lo, 0.0, (q - t_lo) / span)[:, None]
+        A, B = self.poses[lo], self.poses[hi]
+        delta = Rotation.from_matrix(np.transpose(A[:, :3, :3], (0, 2, 1)) @ B[:, :3, :3]).as_rotvec()
+        out[:, :3, :3] = A[:, :3, :3] @ Rotation.from_rotvec(alpha * delta).as_matrix()
+        out[:, :3, 3] = (1.0 - alpha) * A[:, :3, 3] + alpha * B[:, :3, 3]
+        out[~valid] = np.eye(4)
+        return out, valid
 
     def index_of(self, stamp_ns: int, tolerance_ns: int = 1_000_000) -> Optional[int]:
         """Index of the pose whose stamp is nearest to ``stamp_ns``, or None if none is within the tolerance."""
