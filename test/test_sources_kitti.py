@@ -134,3 +134,12 @@ def test_not_a_kitti_folder_and_bag_options(tmp_path, kitti09):
         KittiSource(tmp_path)
     with pytest.raises(SourceError, match="KITTI folder"):
         open_source(kitti09, topic="/points")
+
+
+def test_folder_without_ground_truth(shared_data):
+    """kitti_unknown_6scans has only chained-ICP poses (poses_icp_lidar.txt): they must not pass for ground truth."""
+    src = open_source(shared_data / "kitti_unknown_6scans")
+    scans = list(src)
+    assert len(scans) == 6 and all(120_000 < len(s) < 128_000 for s in scans)
+    assert src.ground_truth is None
+    np.testing.assert_array_equal([s.stamp_ns for s in scans], np.arange(6) * KITTI_PERIOD_NS)
