@@ -66,6 +66,7 @@ def test_rosbag2_roundtrip_directory_and_bare_file(tmp_path, storage):
         np.testing.assert_allclose(gt.poses, inverse(poses[0])[None] @ poses, atol=1e-9)
         # re-iterable: a second pass gives the same scans
         assert [s.stamp_ns for s in src] == [s.stamp_ns for s in scans]
+    assert open_source(bag / "metadata.yaml").num_scans == 6
 
 
 def test_ros1_bag_roundtrip(tmp_path):

@@ -316,6 +316,8 @@ def open_recording(path) -> Recording:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"bag not found: {path}")
+    if path.name == "metadata.yaml":  # a common way to point at a rosbag2 directory
+        path = path.parent
     if path.is_dir():
         files = _storage_files(path)
         if (path / "metadata.yaml").exists():
