@@ -257,7 +257,10 @@ class _Sqlite3Recovery(Recording):
 
     def __init__(self, path: Path, reason: str) -> None:
         super().__init__(path)
-        import apsw
+        try:
+            import apsw  # a dependency of rosbags >= 0.11; the stdlib sqlite3 module cannot host a VFS
+        except ImportError as exc:
+            raise BagOpenError(f"{path}: sqlite3 bag is damaged ({reason}); recovery needs the apsw package") from exc
 
         self.kind = "rosbag2 (sqlite3, recovery)"
         self.open_errors.append(f"{path}: sqlite3 bag is damaged ({reason}); read in storage order in recovery mode")
