@@ -1,0 +1,161 @@
+"""``rdmnet simulate``: LiDAR sequences with exact ground truth (KITTI folder + rosbag2), benchmark, real-vs-sim plot.
+
+Examples::
+
+    rdmnet simulate --output sim/kitti00 --scans 500 --sensor hdl64 --trajectory kitti-00 --seed 1
+    rdmnet simulate --benchmark --scans 10                       # HDL-64E scans per second on this machine
+    rdmnet simulate --compare-real ../shared/data/kitti_09_frames_0010-0014 --plot docs/img/sim_vs_real.png
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+LOG = logging.getLogger("rdmnet.simulate")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..sim.sensors import SENSORS
+    from ..sim.trajectory import GENERATED, KITTI_SEQUENCES
+
+    parser.add_argument("--output", type=Path, help="output folder (KITTI layout + bag/)")
+    parser.add_argument("--scans", type=int, default=100, help="number of scans to simulate (default 100)")
+    parser.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64", help="sensor preset (default hdl64)")
+    parser.add_argument("--seed", type=int, default=0, help="scene / noise seed: same seed, same output")
+    parser.add_argument("--trajectory", default="kitti-00",
+                        help=f"{', '.join(KITTI_SEQUENCES[:2])} .. {KITTI_SEQUENCES[-1]}, {', '.join(GENERATED)} "
+                             "or a KITTI pose file (default kitti-00)")
+    parser.add_argument("--trajectory-dir", type=Path, default=None,
+                        help="folder of the KITTI GT pose files (default: ../shared/data/kitti_odometry_gt_poses)")
+    parser.add_argument("--start-index", type=int, default=0, help="first trajectory sample (default 0)")
+    parser.add_argument("--stride", type=int, default=1, help="trajectory samples per scan (default 1 = 10 Hz)")
+    parser.add_argument("--speed", type=float, default=None, help="speed of generated trajectories [m/s]")
+    parser.add_argument("--motion-distortion", action="store_true",
+                        help="fire each column from its own pose; adds per-point time to the PointCloud2")
+    parser.add_argument("--no-bag", action="store_true", help="write only the KITTI layout")
+    parser.add_argument("--frame-id", default="lidar", help="frame_id of the clouds (default lidar)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    parser.add_argument("--benchmark", action="store_true",
+                        help="time --scans sweeps (ray casting + returns, no writing) and print scans/s")
+    parser.add_argument("--compare-real", type=Path, default=None, metavar="KITTI_DIR",
+                        help="simulate the same trajectory stretch as a real KITTI folder and plot statistics")
+    parser.add_argument("--plot", type=Path, default=Path("sim_vs_real.png"), help="output of --compare-real")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def scene_span(traj, first: int, last: int, margin: float):
+    """Trajectory samples whose arc length lies within ``margin`` of the simulated stretch."""
+    seg = np.linalg.norm(np.diff(traj.poses[:, :2, 3], axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    a = int(np.searchsorted(s, s[first] - margin, side="left"))
+    b = int(np.searchsorted(s, s[last] + margin, side="right")) - 1
+    return max(0, a), min(len(s) - 1, max(b, last))
+
+
+def build(args, num_scans: int):
+    """(simulator, scan indices into its trajectory) from the parsed options."""
+    from ..sim.scene import SceneConfig
+    from ..sim.sensors import get_sensor
+    from ..sim.simulator import Simulator
+    from ..sim.trajectory import make_trajectory
+
+    if num_scans < 1 or args.stride < 1 or args.start_index < 0:
+        raise ValueError("--scans and --stride must be >= 1, --start-index >= 0")
+    sensor = get_sensor(args.sensor)
+    need = args.start_index + (num_scans - 1) * args.stride + 1
+    traj = make_trajectory(args.trajectory, need, seed=args.seed, gt_dir=args.trajectory_dir, speed=args.speed)
+    indices = traj.subset(args.start_index, num_scans, args.stride)
+    traj = traj.rebased(int(indices[0]))  # world = LiDAR frame of the first scan
+    span = scene_span(traj, int(indices[0]), int(indices[-1]), sensor.max_range + 30.0)
+    sim = Simulator(traj, sensor, seed=args.seed, scene_config=SceneConfig(),
+                    motion_distortion=args.motion_distortion, frame_id=args.frame_id, scene_span=span)
+    return sim, indices
+
+
+def _progress(iterable, total, enabled, desc):
+    if not enabled:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, unit="scan")
+
+
+def run_benchmark(args) -> int:
+    n = max(args.scans if args.scans != 100 else 10, 2)
+    t0 = time.perf_counter()
+    sim, indices = build(args, n)
+    t_scene = time.perf_counter() - t0
+    sim.scan_at(float(sim.trajectory.times[indices[0]]), 0)  # warm-up (imports, caches)
+    t0 = time.perf_counter()
+    points = pairs = 0
+    for s in sim.run(indices):
+        points += len(s.scan)
+        pairs += s.num_pairs
+    dt = time.perf_counter() - t0
+    print(f"sensor {sim.sensor.name}: {sim.sensor.num_rays} rays/scan, scene {sim.scene.num_primitives} primitives "
+          f"built in {t_scene:.2f} s")
+    print(f"{n} scans in {dt:.2f} s: {n / dt:.2f} scans/s, {dt / n * 1e3:.0f} ms/scan, "
+          f"{points / n:.0f} points/scan, {pairs / n:.0f} ray-primitive tests/scan")
+    return 0
+
+
+def run_compare(args) -> int:
+    from ..sim.compare import plot_comparison
+    from ..sim.sensors import get_sensor
+    from ..sources.kitti import KittiSource
+
+    src = KittiSource(args.compare_real)
+    real = [np.column_stack([s.points, s.intensity]) for s in src]
+    frames = src.frame_ids or [0]
+    if args.trajectory == "kitti-00" and "kitti_09" in str(args.compare_real):
+        args.trajectory = "kitti-09"  # same drive as the real frames unless told otherwise
+    if args.start_index == 0:
+        args.start_index = int(frames[0])
+    sim, indices = build(args, len(real))
+    simulated = [np.column_stack([s.scan.points, s.scan.intensity]) for s in sim.run(indices)]
+    args.plot.parent.mkdir(parents=True, exist_ok=True)
+    stats = plot_comparison([r[:, :3] for r in real], [s[:, :3] for s in simulated], get_sensor(args.sensor),
+                            args.plot, real_label=f"real {src.name}",
+                            sim_label=f"sim {args.trajectory}@{args.start_index} seed {args.seed}")
+    for name, st in stats.items():
+        print(f"{name}: {st.num_points:.0f} points/scan, median range {st.median_range:.1f} m")
+    print(f"wrote {args.plot}")
+    return 0
+
+
+def main(args) -> int:
+    from ..sim.trajectory import TrajectoryError
+    from ..sim.writer import SequenceWriter
+
+    try:
+        if args.benchmark:
+            return run_benchmark(args)
+        if args.compare_real is not None:
+            return run_compare(args)
+        if args.output is None:
+            LOG.error("--output is required (or use --benchmark / --compare-real)")
+            return 2
+        sim, indices = build(args, args.scans)
+    except (TrajectoryError, ValueError, FileNotFoundError) as exc:
+        LOG.error("%s", exc)
+        return 2
+    meta = {"sensor": args.sensor, "seed": args.seed, "trajectory": args.trajectory, "start_index": args.start_index,
+            "stride": args.stride, "motion_distortion": bool(args.motion_distortion), "frame_id": args.frame_id,
+            "scene_primitives": sim.scene.num_primitives}
+    try:
+        writer = SequenceWriter(args.output, bag=not args.no_bag, overwrite=args.overwrite, metadata=meta)
+    except FileExistsError as exc:
+        LOG.error("%s", exc)
+        return 2
+    t0 = time.perf_counter()
+    with writer:
+        for s in _progress(sim.run(indices), len(indices), not args.no_progress, "simulate"):
+            writer.write(s)
+    dt = time.perf_counter() - t0
+    LOG.info("%d scans in %.1f s (%.2f scans/s) -> %s%s", len(indices), dt, len(indices) / dt, args.output,
+             f" and {writer.bag_path}" if writer.bag_path else "")
+    return 0

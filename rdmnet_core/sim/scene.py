@@ -1,0 +1,301 @@
+"""Procedural street scenes along a driven path, fully determined by a seed.
+
+The path (LiDAR positions of the trajectory) becomes the road centre of the vehicle's lane. Along it, per side,
+the generator lays kerbs and sidewalks, then blocks of buildings (long facades with regular pilasters and floor
+bands: self-similar on purpose, it is what makes urban registration hard), parks with trees, fences, hedges or
+open land; street lights and trees repeat at regular spacing; cars park on the parking lane. Objects whose
+footprint would stand on the road of any part of the path (tight turns, self-crossing KITTI loops) are dropped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .ground import Ground, RoadPath
+from .primitives import (BUILDING, CAR, CROWN, CURB, FENCE, HEDGE, POLE, SIGN, TRUNK, Boxes, Cylinders,
+                         Ellipsoids, PrimitiveBuilder, select)
+
+
+@dataclass
+class SceneConfig:
+    sensor_height: float = 1.73  # LiDAR above the road (KITTI's Velodyne mount)
+    run_in: float = 150.0  # road generated before the first / after the last pose [m]
+    building_prob: float = 0.4  # block types per side: buildings, park, fence, hedge, open (rest)
+    park_prob: float = 0.25
+    fence_prob: float = 0.1
+    hedge_prob: float = 0.1
+    parking_prob: float = 0.5  # road segments with a parking lane (per side)
+    pole_spacing: tuple = (22.0, 35.0)  # street lights, regular per side
+    ground_resolution: float = 1.0
+
+
+@dataclass
+class Scene:
+    path: RoadPath
+    ground: Ground
+    boxes: Boxes
+    cylinders: Cylinders
+    ellipsoids: Ellipsoids
+    seed: int
+
+    @property
+    def num_primitives(self) -> int:
+        return len(self.boxes.yaw) + len(self.cylinders.z0) + len(self.ellipsoids.center)
+
+
+def build_path(positions: np.ndarray, sensor_height: float, run_in: float, rng: np.random.Generator,
+               step: float = 1.0) -> RoadPath:
+    """Resample LiDAR positions (N, 3) at ``step`` m of arc length, extended straight at both ends."""
+    p = np.asarray(positions, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-3])  # standing still adds no arc length
+    p = p[keep]
+    if len(p) < 2 or np.linalg.norm(p[-1, :2] - p[0, :2]) < 1.0 and len(p) < 3:
+        p = np.vstack([p[:1], p[:1] + [1.0, 0.0, 0.0]])  # parked vehicle: any direction will do
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))])
+    d0 = _unit(p[min(len(p) - 1, np.searchsorted(s, 3.0)), :2] - p[0, :2])
+    d1 = _unit(p[-1, :2] - p[max(0, np.searchsorted(s, s[-1] - 3.0) - 1), :2])
+    sg = np.arange(-run_in, s[-1] + run_in + step, step)
+    xy = np.column_stack([np.interp(sg, s, p[:, 0]), np.interp(sg, s, p[:, 1])])
+    before, after = sg < 0, sg > s[-1]
+    xy[before] = p[0, :2] + sg[before, None] * d0
+    xy[after] = p[-1, :2] + (sg[after, None] - s[-1]) * d1
+    z = np.interp(sg, s, p[:, 2]) - sensor_height
+    # Tangent smoothed over +-4 m so that GPS jitter of the GT path does not wiggle kerbs and facades.
+    tang = np.gradient(xy, axis=0)
+    k = np.ones(9) / 9.0
+    tang = np.column_stack([np.convolve(np.pad(tang[:, i], 4, mode="edge"), k, mode="valid") for i in range(2)])
+    heading = np.arctan2(tang[:, 1], tang[:, 0])
+    n = len(sg)
+    # Road cross-section, piecewise constant over segments of 80-250 m (lane counts change at junctions).
+    hw_l, hw_r, sw_l, sw_r, curb = (np.zeros(n) for _ in range(5))
+    park_l, park_r = np.zeros(n, bool), np.zeros(n, bool)
+    i = 0
+    while i < n:
+        j = min(n, i + int(rng.uniform(80, 250) / step))
+        hw_l[i:j] = rng.uniform(3.5, 8.0)
+        hw_r[i:j] = rng.uniform(2.4, 3.6)
+        park_l[i:j] = rng.random() < 0.5
+        park_r[i:j] = rng.random() < 0.5
+        sw_l[i:j], sw_r[i:j] = rng.uniform(1.5, 4.5, 2)
+        curb[i:j] = rng.uniform(0.10, 0.18)
+        i = j
+    hw_l += 2.3 * park_l
+    hw_r += 2.3 * park_r
+    return RoadPath(xy, z, heading, sg, hw_l, hw_r, sw_l, sw_r, curb, park_l, park_r)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-9 else np.array([1.0, 0.0])
+
+
+class _Placer:
+    """Places objects in the path frame (arc length s, signed lateral offset) on the ground."""
+
+    def __init__(self, path: RoadPath, ground: Ground, builder: PrimitiveBuilder):
+        self.path, self.ground, self.b = path, ground, builder
+
+    def frame(self, s: float):
+        i = int(np.clip(np.searchsorted(self.path.s, s), 0, len(self.path.s) - 1))
+        return self.path.xy[i], self.path.heading[i], i
+
+    def xy(self, s: float, lat: float):
+        p, h, _ = self.frame(s)
+        return p + lat * np.array([-np.sin(h), np.cos(h)]), h
+
+    def z(self, xy) -> float:
+        return float(self.ground.height_at(np.asarray(xy, dtype=np.float64))[0])
+
+    def box(self, s, lat, along_len, across_len, z0, height, refl, label, porosity=0.0, dyaw=0.0, ground_z=None):
+        """Box centred at (s, lat), ``along_len`` along the road, standing from z0 (above ground) to z0 + height."""
+        c, h = self.xy(s, lat)
+        gz = self.z(c) if ground_z is None else ground_z
+        self.b.box((c[0], c[1], gz + z0 + 0.5 * height), (0.5 * along_len, 0.5 * across_len, 0.5 * height),
+                   h + dyaw, refl, label, porosity)
+
+    def cylinder(self, s, lat, z0, z1, radius, refl, label):
+        c, _ = self.xy(s, lat)
+        gz = self.z(c)
+        self.b.cylinder(c[0], c[1], gz + z0, gz + z1, radius, refl, label)
+        return c, gz
+
+
+def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = SceneConfig()) -> Scene:
+    """Scene along LiDAR ``positions`` (N, 3) (world frame); same seed and positions -> same scene."""
+    rng = np.random.default_rng([int(seed), 2024])
+    path = build_path(positions, config.sensor_height, config.run_in, rng)
+    ground = Ground(path, seed, resolution=config.ground_resolution)
+    builder = PrimitiveBuilder()
+    pl = _Placer(path, ground, builder)
+    s0, s1 = path.s[0], path.s[-1]
+    for side in (1.0, -1.0):
+        hw = path.hw_left if side > 0 else path.hw_right
+        sw = path.sidewalk_left if side > 0 else path.sidewalk_right
+        parking = path.parking_left if side > 0 else path.parking_right
+
+        def at(arr, s):
+            return float(arr[int(np.clip(np.searchsorted(path.s, s), 0, len(path.s) - 1))])
+
+        # Kerb + sidewalk slabs, 4 m long (overlapping a little so curves leave no gaps).
+        for s in np.arange(s0, s1, 4.0):
+            w = at(sw, s)
+            lat = side * (at(hw, s) + 0.5 * w)
+            c, _ = pl.xy(s, lat)
+            gz = pl.z(pl.xy(s, side * at(hw, s))[0])
+            pl.box(s, lat, 4.3, w, -0.6, 0.6 + at(path.curb_height, s), 0.33, CURB, ground_z=gz)
+        # Blocks of buildings / park / fence / hedge / open land.
+        s = s0
+        probs = np.array([config.building_prob, config.park_prob, config.fence_prob, config.hedge_prob])
+        probs = np.append(probs, max(0.0, 1.0 - probs.sum()))
+        while s < s1:
+            length = rng.uniform(25.0, 100.0)
+            kind = rng.choice(5, p=probs / probs.sum())
+            edge = lambda q: at(hw, q) + at(sw, q)  # noqa: E731 - back of the sidewalk at arc length q
+            if kind == 0:
+                _buildings(pl, rng, side, s, min(s + length, s1), edge)
+            elif kind == 1:
+                _park(pl, rng, side, s, min(s + length, s1), edge)
+            elif kind in (2, 3):
+                _fence_or_hedge(pl, rng, side, s, min(s + length, s1), edge, hedge=kind == 3)
+            s += length
+        # Background: second-row buildings and tree groups seen through gaps (long ranges, occlusion).
+        for q in np.arange(s0, s1, 30.0):
+            if rng.random() < 0.5:
+                lat = side * (at(hw, q) + at(sw, q) + rng.uniform(22.0, 60.0))
+                pl.box(q + rng.uniform(0, 30), lat, rng.uniform(10, 40), rng.uniform(8, 20), -1.0,
+                       rng.uniform(6, 25), rng.uniform(0.25, 0.5), BUILDING, dyaw=rng.normal(0, 0.3))
+            if rng.random() < 0.4:
+                for _ in range(int(rng.integers(2, 7))):
+                    _tree(pl, rng, q + rng.uniform(0, 30), side * (at(hw, q) + at(sw, q) + rng.uniform(15, 50)))
+        # Street lights at regular spacing on the kerb side of the sidewalk (repeated structure).
+        spacing = rng.uniform(*config.pole_spacing)
+        pole_h = rng.uniform(6.0, 9.0)
+        for s in np.arange(s0 + rng.uniform(0, spacing), s1, spacing):
+            if rng.random() < 0.1:
+                continue
+            s_j = s + rng.normal(0, 0.3)
+            lat = side * (at(hw, s_j) + 0.5)
+            c, gz = pl.cylinder(s_j, lat, -0.5, pole_h, rng.uniform(0.08, 0.13), 0.45, POLE)
+            pl.box(s_j, lat - side * 0.9, 0.25, 1.8, pole_h - 0.25, 0.2, 0.5, POLE, ground_z=gz)  # lamp arm
+        # Avenue trees between the lights on some stretches, signs now and then.
+        for s in np.arange(s0, s1, 120.0):
+            if rng.random() < 0.4:
+                step = rng.uniform(7.0, 12.0)
+                for q in np.arange(s, min(s + 120.0, s1), step):
+                    _tree(pl, rng, q + rng.normal(0, 0.3), side * (at(hw, q) + 0.6 * at(sw, q)))
+            if rng.random() < 0.6:
+                q = s + rng.uniform(0, 120.0)
+                lat = side * (at(hw, q) + 0.3)
+                c, gz = pl.cylinder(q, lat, -0.3, 2.6, 0.035, 0.45, POLE)
+                pl.box(q, lat, 0.05, 0.7, 2.0, 0.7, 0.95, SIGN, dyaw=np.pi / 2 + rng.normal(0, 0.2), ground_z=gz)
+        # Parked cars on the parking lane.
+        s = s0
+        while s < s1:
+            car_len = rng.uniform(3.9, 4.9)
+            if at(parking, s) and rng.random() < 0.7:
+                _car(pl, rng, s + 0.5 * car_len, side * (at(hw, s) - 1.15), car_len)
+            s += car_len + rng.uniform(0.6, 3.0) + (rng.random() < 0.15) * rng.uniform(5, 20)
+    boxes, cyl, ell = builder.build()
+    boxes, cyl, ell = _clear_roads(path, boxes, cyl, ell)
+    return Scene(path, ground, boxes, cyl, ell, int(seed))
+
+
+def _buildings(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
+    base_setback = rng.uniform(0.0, 4.0) + (rng.random() < 0.4) * rng.uniform(3.0, 10.0)  # front yards
+    s = s_start
+    while s < s_end - 6.0:
+        length = min(rng.uniform(8.0, 32.0), s_end - s)
+        mid = s + 0.5 * length
+        setback = base_setback + (rng.random() < 0.3) * rng.uniform(0.5, 4.0)
+        depth, height = rng.uniform(8.0, 16.0), rng.uniform(5.0, 22.0)
+        near = edge(mid) + setback
+        refl = rng.uniform(0.25, 0.55)
+        recess = rng.uniform(0.15, 0.35)  # window plane behind pilasters and floor bands
+        gz = pl.z(pl.xy(mid, side * near)[0])
+        pl.box(mid, side * (near + recess + 0.5 * depth), length, depth, -1.0, height + 1.0, refl, BUILDING,
+               ground_z=gz)
+        pitch = rng.uniform(2.8, 5.0)  # pilaster spacing: identical along the facade
+        for q in np.arange(s + 0.3, s + length - 0.2, pitch):
+            pl.box(q, side * (near + 0.5 * recess + 0.02), 0.5, recess + 0.04, -1.0, height + 1.0, refl, BUILDING,
+                   ground_z=gz)
+        floor_h = rng.uniform(2.8, 3.6)
+        for zf in np.arange(floor_h, height - 0.5, floor_h):
+            pl.box(mid, side * (near + 0.5 * recess + 0.02), length, recess + 0.04, zf - 0.2, 0.4, refl, BUILDING,
+                   ground_z=gz)
+        s += length + (rng.random() < 0.25) * rng.uniform(2.0, 10.0)  # alleys between buildings
+
+
+def _park(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
+    for _ in range(int((s_end - s_start) / 6.0)):
+        q = rng.uniform(s_start, s_end)
+        _tree(pl, rng, q, side * (edge(q) + rng.uniform(1.5, 18.0)))
+    if rng.random() < 0.5:
+        _fence_or_hedge(pl, rng, side, s_start, s_end, edge, hedge=True)
+
+
+def _fence_or_hedge(pl: _Placer, rng, side, s_start, s_end, edge, hedge: bool) -> None:
+    offset = rng.uniform(0.2, 1.5)
+    height = rng.uniform(0.8, 2.0)
+    thick = rng.uniform(0.8, 1.5) if hedge else rng.uniform(0.04, 0.1)
+    for q in np.arange(s_start, s_end, 5.0):  # 5 m panels follow curves
+        pl.box(q + 2.5, side * (edge(q) + offset + 0.5 * thick), 5.05, thick, -0.2, height + 0.2,
+               0.22 if hedge else 0.4, HEDGE if hedge else FENCE, porosity=0.3 if hedge else 0.0)
+
+
+def _tree(pl: _Placer, rng, s, lat) -> None:
+    trunk_h = rng.uniform(1.8, 3.5)
+    c, gz = pl.cylinder(s, lat, -0.3, trunk_h + 0.5, rng.uniform(0.12, 0.3), 0.3, TRUNK)
+    rxy, rz = rng.uniform(1.2, 3.5), rng.uniform(1.5, 4.0)
+    pl.b.ellipsoid((c[0], c[1], gz + trunk_h + 0.8 * rz), (rxy, rxy * rng.uniform(0.8, 1.2), rz),
+                   rng.uniform(0.15, 0.3), CROWN, porosity=0.35)
+
+
+def _car(pl: _Placer, rng, s, lat, length) -> None:
+    width, refl = rng.uniform(1.7, 1.95), rng.uniform(0.12, 0.7)
+    dyaw = rng.normal(0, 0.03)
+    pl.box(s, lat, length, width, 0.25, rng.uniform(0.65, 0.9), refl, CAR, dyaw=dyaw)
+    pl.box(s - 0.05 * length, lat, 0.55 * length, 0.9 * width, 0.95, rng.uniform(0.45, 0.6), refl * 0.7, CAR,
+           dyaw=dyaw)
+
+
+def _footprint_samples(center_xy: np.ndarray, half_xy: np.ndarray, yaw: np.ndarray, spacing: float = 1.5):
+    """Points covering each box footprint (owner index, (P, 2) points) on a grid of at most ``spacing``."""
+    nu = np.maximum(2, np.ceil(2 * half_xy[:, 0] / spacing).astype(int) + 1)
+    nv = np.maximum(2, np.ceil(2 * half_xy[:, 1] / spacing).astype(int) + 1)
+    counts = nu * nv
+    owner = np.repeat(np.arange(len(yaw)), counts)
+    k = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    u = (k % nu[owner]) / (nu[owner] - 1) * 2 - 1
+    v = (k // nu[owner]) / (nv[owner] - 1) * 2 - 1
+    a, b = u * half_xy[owner, 0], v * half_xy[owner, 1]
+    c, s = np.cos(yaw[owner]), np.sin(yaw[owner])
+    return owner, center_xy[owner] + np.column_stack([c * a - s * b, s * a + c * b])
+
+
+def _clear_roads(path: RoadPath, boxes: Boxes, cyl: Cylinders, ell: Ellipsoids, tol: float = 0.25):
+    """Drop primitives standing on the carriageway of any part of the path (cars: on the driving lane)."""
+    tree = path.tree()
+
+    def on_road(owner, pts, n, is_car):
+        j, lat, _ = path.lateral(pts, tree)
+        hw = np.where(lat > 0, path.hw_left[j], path.hw_right[j])
+        limit = np.where(is_car[owner], 1.3, hw - tol)
+        bad = np.zeros(n, bool)
+        np.logical_or.at(bad, owner, np.abs(lat) < limit)
+        return bad
+
+    owner, pts = _footprint_samples(boxes.center[:, :2], boxes.half[:, :2], boxes.yaw)
+    bad_b = on_road(owner, pts, len(boxes.yaw), boxes.label == CAR)
+    # Round things: test the circle's centre and 4 rim points.
+    def rim(c, r):
+        offs = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])  # centre + 4 rim points
+        pts = (c[None] + offs[:, None, :] * r[None, :, None]).reshape(-1, 2)
+        return np.tile(np.arange(len(c)), 5), pts
+
+    o, p = rim(cyl.center, cyl.radius)
+    bad_c = on_road(o, p, len(cyl.z0), np.zeros(len(cyl.z0), bool))
+    o, p = rim(ell.center[:, :2], ell.radii[:, :2].max(axis=1) * 0.5)  # crowns may overhang the kerb
+    bad_e = on_road(o, p, len(ell.center), np.zeros(len(ell.center), bool))
+    return select(boxes, ~bad_b), select(cyl, ~bad_c), select(ell, ~bad_e)

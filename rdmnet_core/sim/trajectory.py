@@ -1,0 +1,199 @@
+"""Sensor trajectories for the simulator: real KITTI ground-truth paths or generated ones.
+
+A :class:`Trajectory` holds LiDAR poses T_world_lidar at sample times and interpolates between them (linear
+translation, geodesic rotation), which motion distortion needs. The world frame is the LiDAR frame of the first
+sample, z up; the road surface lies ``sensor_height`` below the LiDAR along the path.
+
+KITTI ground truth is given in the cam0 frame: T_lidar = inv(Tr) * P_cam * Tr, with Tr = T_cam0_velodyne.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Union
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..geometry import inverse
+
+# Velodyne -> cam0 extrinsic of KITTI odometry sequences 04-21 (calib.txt "Tr", identical to the one shipped with
+# ../shared/data/kitti_09_frames_0010-0014). Used both to read the GT paths and to write poses.txt / calib.txt.
+KITTI_TR = np.array([
+    [-1.857739385241e-03, -9.999659513510e-01, -8.039975204516e-03, -4.784029760483e-03],
+    [-6.481465826011e-03, 8.051860151134e-03, -9.999466081774e-01, -7.337429464231e-02],
+    [9.999773098287e-01, -1.805528627661e-03, -6.496203536139e-03, -3.339968064433e-01],
+    [0.0, 0.0, 0.0, 1.0],
+])
+
+KITTI_SEQUENCES = tuple(f"kitti-{i:02d}" for i in range(11))
+GENERATED = ("straight", "loop")
+
+
+class TrajectoryError(ValueError):
+    pass
+
+
+@dataclass
+class Trajectory:
+    times: np.ndarray  # (N,) seconds, strictly increasing
+    poses: np.ndarray  # (N, 4, 4) T_world_lidar
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        self.times = np.asarray(self.times, dtype=np.float64)
+        self.poses = np.asarray(self.poses, dtype=np.float64)
+        if self.poses.ndim != 3 or self.poses.shape[1:] != (4, 4) or len(self.poses) != len(self.times):
+            raise TrajectoryError("Trajectory needs (N,) times and (N,4,4) poses")
+        if len(self.times) < 2 or np.any(np.diff(self.times) <= 0):
+            raise TrajectoryError(f"{self.name}: need >= 2 samples with strictly increasing times")
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    def interpolate(self, t: np.ndarray) -> np.ndarray:
+        """(M, 4, 4) poses at times ``t``; outside the samples the end segments are extrapolated."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        i = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
+        u = (t - self.times[i]) / (self.times[i + 1] - self.times[i])
+        P0, P1 = self.poses[i], self.poses[i + 1]
+        R0 = Rotation.from_matrix(P0[:, :3, :3])
+        dR = R0.inv() * Rotation.from_matrix(P1[:, :3, :3])
+        out = np.tile(np.eye(4), (len(t), 1, 1))
+        out[:, :3, :3] = (R0 * Rotation.from_rotvec(dR.as_rotvec() * u[:, None])).as_matrix()
+        out[:, :3, 3] = P0[:, :3, 3] + u[:, None] * (P1[:, :3, 3] - P0[:, :3, 3])
+        return out
+
+    def subset(self, start: int, count: int, stride: int = 1) -> np.ndarray:
+        """Sample indices start, start+stride, ... (count of them); raises when the path is too short."""
+        if start < 0 or stride < 1 or count < 1:
+            raise TrajectoryError("start must be >= 0, stride >= 1, count >= 1")
+        last = start + (count - 1) * stride
+        if last >= len(self):
+            raise TrajectoryError(f"trajectory {self.name!r} has {len(self)} samples; start {start} + "
+                                  f"{count} scans x stride {stride} needs {last + 1}")
+        return np.arange(start, last + 1, stride)
+
+    def rebased(self, index: int) -> "Trajectory":
+        """Same path expressed in the LiDAR frame of sample ``index`` (so that sample is the identity)."""
+        T0inv = inverse(self.poses[index])
+        return Trajectory(self.times - self.times[index], np.einsum("ij,njk->nik", T0inv, self.poses), self.name)
+
+
+def cam_to_lidar(poses_cam: np.ndarray, Tr: np.ndarray = KITTI_TR) -> np.ndarray:
+    return np.einsum("ij,njk,kl->nil", inverse(Tr), poses_cam, Tr)
+
+
+def lidar_to_cam(poses_lidar: np.ndarray, Tr: np.ndarray = KITTI_TR) -> np.ndarray:
+    return np.einsum("ij,njk,kl->nil", Tr, poses_lidar, inverse(Tr))
+
+
+def load_kitti_gt(path: Union[str, Path], Tr: np.ndarray = KITTI_TR, dt: float = 0.1) -> Trajectory:
+    """KITTI GT file with 13 columns (time + 3x4 row-major) or 12 (poses.txt; times assumed ``dt`` apart)."""
+    try:
+        data = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise TrajectoryError(f"cannot read trajectory {path}: {exc}") from exc
+    if data.shape[1] == 13:
+        times, flat = data[:, 0], data[:, 1:]
+    elif data.shape[1] == 12:
+        times, flat = np.arange(len(data)) * dt, data
+    else:
+        raise TrajectoryError(f"{path}: expected 12 or 13 columns, got {data.shape[1]}")
+    P = np.tile(np.eye(4), (len(flat), 1, 1))
+    P[:, :3, :4] = flat.reshape(-1, 3, 4)
+    return Trajectory(times, cam_to_lidar(P, Tr), name=Path(path).stem)
+
+
+def default_gt_dir() -> Path:
+    """Folder of the KITTI GT paths: $RDMNET_SHARED/data/... or ../shared/data/... next to the checkout."""
+    shared = os.environ.get("RDMNET_SHARED")
+    candidates = [Path(shared) / "data"] if shared else []
+    candidates += [Path.cwd().parent / "shared" / "data", Path(__file__).resolve().parents[3] / "shared" / "data"]
+    for c in candidates:
+        if (c / "kitti_odometry_gt_poses").is_dir():
+            return c / "kitti_odometry_gt_poses"
+    return candidates[0] / "kitti_odometry_gt_poses"
+
+
+def _slope_profile(s: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Road elevation along arc length: two gentle sinusoids, grade below ~3 %."""
+    z = np.zeros_like(s)
+    for _ in range(2):
+        wavelength = rng.uniform(150.0, 400.0)
+        amp = rng.uniform(0.2, 0.45) * 0.03 * wavelength / (2 * np.pi)
+        z += amp * np.sin(2 * np.pi * s / wavelength + rng.uniform(0, 2 * np.pi))
+    return z - z[0]
+
+
+def _poses_from_planar_path(xy: np.ndarray, heading: np.ndarray, z: np.ndarray, s: np.ndarray) -> np.ndarray:
+    pitch = -np.arctan(np.gradient(z, s, edge_order=1)) if len(s) > 1 else np.zeros_like(s)
+    poses = np.tile(np.eye(4), (len(s), 1, 1))
+    poses[:, :3, :3] = Rotation.from_euler("ZY", np.stack([heading, pitch], 1)).as_matrix()
+    poses[:, :2, 3] = xy
+    poses[:, 2, 3] = z
+    return poses
+
+
+def straight_trajectory(num: int, dt: float = 0.1, speed: float = 10.0, seed: int = 0) -> Trajectory:
+    rng = np.random.default_rng([seed, 11])
+    s = np.arange(num) * speed * dt
+    xy = np.stack([s, np.zeros_like(s)], 1)
+    poses = _poses_from_planar_path(xy, np.zeros_like(s), _slope_profile(s, rng), s)
+    return Trajectory(np.arange(num) * dt, poses, "straight").rebased(0)
+
+
+def loop_trajectory(num: int, dt: float = 0.1, speed: float = 8.0, seed: int = 0) -> Trajectory:
+    """Laps of a rounded rectangle (city block) so that the path revisits places (loop closures)."""
+    rng = np.random.default_rng([seed, 12])
+    a, b, rc = rng.uniform(60, 120), rng.uniform(40, 90), rng.uniform(10, 18)  # half sides, corner radius
+    lx, ly = a - rc, b - rc
+    # Perimeter pieces: straight along +x at y=-b, corner, +y at x=a, corner, ... (counter-clockwise).
+    pieces = [2 * lx, 0.5 * np.pi * rc, 2 * ly, 0.5 * np.pi * rc, 2 * lx, 0.5 * np.pi * rc, 2 * ly,
+              0.5 * np.pi * rc]
+    bounds = np.concatenate([[0.0], np.cumsum(pieces)])
+    perimeter = bounds[-1]
+    s = np.arange(num) * speed * dt
+    q = np.mod(s, perimeter)
+    k = np.clip(np.searchsorted(bounds, q, side="right") - 1, 0, 7)
+    u = q - bounds[k]
+    starts = [(-lx, -b), (lx, -ly), (a, -ly), (lx, ly), (lx, b), (-lx, ly), (-a, ly), (-lx, -ly)]
+    xy = np.zeros((num, 2))
+    heading = np.zeros(num)
+    for piece in range(8):  # 8 fixed pieces of the path, each vectorised over its samples
+        m = k == piece
+        h0 = (piece // 2) * 0.5 * np.pi
+        if piece % 2 == 0:
+            d = np.array([np.cos(h0), np.sin(h0)])
+            xy[m] = np.asarray(starts[piece]) + u[m, None] * d
+            heading[m] = h0
+        else:
+            c = np.asarray(starts[piece])  # corner centre
+            ang = h0 - 0.5 * np.pi + u[m] / rc
+            xy[m] = c + rc * np.stack([np.cos(ang), np.sin(ang)], 1)
+            heading[m] = h0 + u[m] / rc
+    # One elevation period per lap, so the road closes on itself; grade <= 3 %.
+    phase = rng.uniform(0, 2 * np.pi)
+    amp = min(2.0, rng.uniform(0.3, 1.0) * 0.03 * perimeter / (2 * np.pi))
+    z = amp * (np.sin(2 * np.pi * q / perimeter + phase) - np.sin(phase))
+    poses = _poses_from_planar_path(xy, heading, z, s)
+    return Trajectory(np.arange(num) * dt, poses, "loop").rebased(0)
+
+
+def make_trajectory(name: str, num_frames: int, seed: int = 0, gt_dir: Optional[Union[str, Path]] = None,
+                    speed: Optional[float] = None) -> Trajectory:
+    """``kitti-00`` .. ``kitti-10``, ``straight``, ``loop`` or a path to a KITTI pose file."""
+    if name in KITTI_SEQUENCES:
+        d = Path(gt_dir) if gt_dir is not None else default_gt_dir()
+        path = d / f"{name[-2:]}.txt"
+        if not path.is_file():
+            raise TrajectoryError(f"KITTI GT poses not found: {path} (set --trajectory-dir or RDMNET_SHARED)")
+        return load_kitti_gt(path)
+    if name == "straight":
+        return straight_trajectory(max(num_frames, 2), speed=speed or 10.0, seed=seed)
+    if name == "loop":
+        return loop_trajectory(max(num_frames, 2), speed=speed or 8.0, seed=seed)
+    if os.path.isfile(name):
+        return load_kitti_gt(name)
+    raise TrajectoryError(f"unknown trajectory {name!r}; use {', '.join(KITTI_SEQUENCES + GENERATED)} or a file")
