@@ -31,7 +31,7 @@ setup(
         "pyyaml>=6",
         "tqdm>=4.60",
         "matplotlib>=3.7",
-        "rosbags>=0.10",
+        "rosbags>=0.11",
         "mcap>=1.1",
         "small-gicp>=1.0",
     ],
