@@ -174,19 +174,33 @@ def _fine_inputs(golden_dir: str, pair: str):
                 coarse_scores=t(g["coarse_node_corr_scores"]))
 
 
-@pytest.mark.parametrize("pair", PAIR_IDS)
-def test_sinkhorn(golden_dir, pair):
-    g = load_golden(golden_dir, pair)
-    d = _fine_inputs(str(golden_dir), pair)
-    np.testing.assert_allclose(d["scores"][:4], g["ot_input_scores_first4"], atol=1e-5, rtol=0)
+def _check_sinkhorn(g, scores, log_scores):
+    np.testing.assert_allclose(scores[:4], g["ot_input_scores_first4"], atol=1e-5, rtol=0)
     golden = g["ot_output_log_scores_first4"]
     valid = golden > -1e6
-    out = d["log_scores"][:4].numpy()
+    out = log_scores[:4].numpy()
     np.testing.assert_array_equal(out > -1e6, valid)
     np.testing.assert_allclose(out[valid], golden[valid], atol=1e-4, rtol=1e-5)
-    all_out = d["log_scores"].double()
+    assert np.all(out[~valid] == -1e12)
+    all_out = log_scores.double()
     total = float(all_out[all_out > -1e6].sum())
     assert total == pytest.approx(float(g["ot_output_log_scores_sum"][0]), rel=1e-6)
+
+
+@pytest.mark.parametrize("pair", PAIR_IDS)
+def test_sinkhorn(golden_dir, pair):
+    """Default (cropped, bucketed) Sinkhorn: same values as the official full-size one up to summation order."""
+    d = _fine_inputs(str(golden_dir), pair)
+    _check_sinkhorn(load_golden(golden_dir, pair), d["scores"], d["log_scores"])
+
+
+def test_sinkhorn_full_size_path(golden_dir, state_dict):
+    """crop=False: the official 129x129 computation (pair A only: ~5 s)."""
+    d = _fine_inputs(str(golden_dir), "A")
+    ot = _strict(LearnableLogOptimalTransport(100, crop=False), state_dict, "optimal_transport")
+    with torch.no_grad():
+        full = ot(d["scores"], d["ref_masks"], d["src_masks"])
+    _check_sinkhorn(load_golden(golden_dir, "A"), d["scores"], full)
 
 
 def _rotation_angle(r_a: np.ndarray, r_b: np.ndarray) -> float:

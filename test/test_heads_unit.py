@@ -224,6 +224,26 @@ def test_sinkhorn_marginals():
         assert torch.all(out[i, :m][~row_masks[i]] < -1e11) and torch.all(out[i, :, :n][:, ~col_masks[i]] < -1e11)
 
 
+def test_sinkhorn_cropped_equals_full_on_prefix_masks():
+    """Patches from point_to_node_partition have valid-prefix masks: the bucketed/cropped solve must agree with the
+    full-size one on valid entries and give exactly -1e12 on masked ones."""
+    g = torch.Generator().manual_seed(12)
+    b, k = 12, 64
+    scores = torch.randn(b, k, k, generator=g)
+    counts_r = torch.randint(1, k + 1, (b,), generator=g)
+    counts_c = torch.randint(1, k + 1, (b,), generator=g)
+    counts_r[:4] = torch.randint(1, 12, (4,), generator=g)  # buckets 16/32/64, incl. tiny patches
+    rm = torch.arange(k) < counts_r[:, None]
+    cm = torch.arange(k) < counts_c[:, None]
+    with torch.no_grad():
+        full = LearnableLogOptimalTransport(100, crop=False)(scores, rm, cm)
+        crop = LearnableLogOptimalTransport(100, crop=True)(scores, rm, cm)
+    valid = full > -1e6
+    assert torch.equal(valid, crop > -1e6)
+    torch.testing.assert_close(crop[valid], full[valid], atol=1e-4, rtol=1e-5)
+    assert torch.all(crop[~valid] == -1e12)
+
+
 # ---------------------------------------------------------------- LGR and RANSAC pose recovery
 def _synthetic_patches(rng, gt, num_patches=24, k=32, noise=0.02):
     """Patch pairs around random centres; even patches are true pairs, odd patches pair unrelated places (wrong

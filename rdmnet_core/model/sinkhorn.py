@@ -4,6 +4,12 @@ The (B, M, N) patch score matrices get one extra row and column filled with the 
 padded (masked) rows/columns are set to -1e12. Marginals: every valid row/column has mass 1/(M'+N') (M', N' = valid
 counts), the dustbin row gets N'/(M'+N') and the dustbin column M'/(M'+N'). The result is the log transport plan
 scaled by (M'+N') so that a confident match scores about log(1) = 0.
+
+Speed: RDMNet patches are padded to 128 points but typically hold ~10-30 valid ones. With `crop=True` (default)
+patches whose masks are valid-prefixes (what `point_to_node_partition` produces) are grouped into power-of-two size
+buckets and each bucket is solved on its cropped matrix; padded entries are exactly exp(-1e12) = 0 in every
+logsumexp, so the valid entries agree with the uncropped computation up to float summation order (~1e-7), and the
+masked entries are -1e12 as in the official output. `crop=False` runs the official full-size computation.
 """
 from __future__ import annotations
 
@@ -16,8 +22,9 @@ __all__ = ["LearnableLogOptimalTransport"]
 
 
 class LearnableLogOptimalTransport(nn.Module):
-    def __init__(self, num_iterations: int, inf: float = 1e12):
+    def __init__(self, num_iterations: int, inf: float = 1e12, crop: bool = True):
         super().__init__()
+        self.crop = bool(crop)
         if num_iterations < 1:
             raise ValueError(f"num_iterations must be >= 1, got {num_iterations}")
         self.num_iterations = int(num_iterations)
@@ -42,6 +49,37 @@ class LearnableLogOptimalTransport(nn.Module):
             row_masks = torch.ones((b, m), dtype=torch.bool, device=device)
         if col_masks is None:
             col_masks = torch.ones((b, n), dtype=torch.bool, device=device)
+        if self.crop and b > 0 and max(m, n) > 16:
+            cropped = self._forward_cropped(scores, row_masks, col_masks)
+            if cropped is not None:
+                return cropped
+        return self._forward_full(scores, row_masks, col_masks)
+
+    def _forward_cropped(self, scores: Tensor, row_masks: Tensor, col_masks: Tensor) -> Optional[Tensor]:
+        """Bucketed solve on cropped patches; None when the masks are not valid-prefixes."""
+        b, m, n = scores.shape
+        rc, cc = row_masks.sum(1), col_masks.sum(1)
+        if not (torch.equal(row_masks, torch.arange(m, device=scores.device) < rc[:, None])
+                and torch.equal(col_masks, torch.arange(n, device=scores.device) < cc[:, None])):
+            return None
+        size = torch.clamp(torch.maximum(rc, cc), min=1)
+        bucket = torch.pow(2, torch.ceil(torch.log2(size.to(torch.float64)))).to(torch.long)
+        bucket = torch.clamp(bucket, min=16)
+        out = torch.full((b, m + 1, n + 1), -self.inf, dtype=scores.dtype, device=scores.device)
+        for k in torch.unique(bucket).tolist():
+            idx = torch.nonzero(bucket == k).view(-1)
+            km, kn = min(k, m), min(k, n)
+            sub = self._forward_full(scores[idx, :km, :kn], row_masks[idx, :km], col_masks[idx, :kn])
+            sub = sub.masked_fill(sub < -self.inf / 2, -self.inf)  # masked entries: exactly -inf as officially
+            out[idx, :km, :kn] = sub[:, :km, :kn]
+            out[idx, :km, n] = sub[:, :km, kn]
+            out[idx, m, :kn] = sub[:, km, :kn]
+            out[idx, m, n] = sub[:, km, kn]
+        return out
+
+    def _forward_full(self, scores: Tensor, row_masks: Tensor, col_masks: Tensor) -> Tensor:
+        b, m, n = scores.shape
+        device = scores.device
         pad_row_masks = torch.zeros((b, m + 1), dtype=torch.bool, device=device)
         pad_row_masks[:, :m] = ~row_masks
         pad_col_masks = torch.zeros((b, n + 1), dtype=torch.bool, device=device)
