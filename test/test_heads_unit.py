@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from rdmnet_core.model import roformer as roformer_mod
 from rdmnet_core.model.lgr import LocalGlobalRegistration, apply_transform, weighted_procrustes
-from rdmnet_core.model.matching import SuperPointMatching, point_to_node_partition
+from rdmnet_core.model.matching import SuperPointMatching, SuperPointTargetGenerator, point_to_node_partition
 from rdmnet_core.model.ransac import ransac_registration, ransac_transform
 from rdmnet_core.model.roformer import RoFormer, rotate_pairs
 from rdmnet_core.model.sinkhorn import LearnableLogOptimalTransport
@@ -200,6 +200,19 @@ def test_superpoint_matching_finds_identical_features():
     assert torch.all(scores[:-1] >= scores[1:])
     assert torch.equal(perm[src_idx], ref_idx)  # every match is the true one
     assert perm[0].item() not in src_idx.tolist()
+
+
+def test_superpoint_target_generator_filters_and_samples():
+    idx = torch.stack([torch.arange(300), torch.arange(300) + 1], 1)
+    ov = torch.linspace(0, 1, 300)
+    gen = SuperPointTargetGenerator(128, 0.1)
+    r, s, o = gen(idx, ov, torch.Generator().manual_seed(0))
+    assert r.shape == (128,) and torch.all(o > 0.1) and torch.equal(s, r + 1)
+    assert len(set(r.tolist())) == 128  # without replacement
+    r2, _, _ = gen(idx, ov, torch.Generator().manual_seed(0))
+    assert torch.equal(r, r2)
+    r3, _, o3 = SuperPointTargetGenerator(1000, 0.5)(idx, ov)  # fewer than num_targets: all of them, in order
+    assert torch.equal(o3, ov[ov > 0.5]) and torch.equal(r3, torch.arange(300)[ov > 0.5])
 
 
 # ---------------------------------------------------------------- Sinkhorn

@@ -12,7 +12,7 @@ import torch
 from torch import Tensor, nn
 
 __all__ = ["pairwise_sq_distance", "point_to_node_partition", "gather_patches", "SuperPointMatching",
-           "get_node_correspondences"]
+           "get_node_correspondences", "SuperPointTargetGenerator"]
 
 
 def pairwise_sq_distance(x: Tensor, y: Tensor, normalized: bool = False) -> Tensor:
@@ -130,3 +130,24 @@ def get_node_correspondences(ref_nodes: Tensor, src_nodes: Tensor, ref_knn_point
     overlaps = torch.cat(overlaps) if overlaps else torch.zeros(0, device=ref_nodes.device)
     keep = overlaps > 0
     return torch.stack([sel_ref[keep], sel_src[keep]], dim=1), overlaps[keep]
+
+
+class SuperPointTargetGenerator(nn.Module):
+    """Training targets for the coarse loss: the GT node pairs with overlap > `overlap_threshold`, of which at most
+    `num_targets` are drawn at random without replacement (a torch.Generator makes the draw reproducible)."""
+
+    def __init__(self, num_targets: int, overlap_threshold: float):
+        super().__init__()
+        self.num_targets = int(num_targets)
+        self.overlap_threshold = float(overlap_threshold)
+
+    def forward(self, gt_corr_indices: Tensor, gt_corr_overlaps: Tensor, generator: Optional[torch.Generator] = None
+                ) -> Tuple[Tensor, Tensor, Tensor]:
+        """(G, 2) pairs, (G,) overlaps -> (ref indices (T,), src indices (T,), overlaps (T,))."""
+        keep = gt_corr_overlaps > self.overlap_threshold
+        indices, overlaps = gt_corr_indices[keep], gt_corr_overlaps[keep]
+        if indices.shape[0] > self.num_targets:
+            sel = torch.randperm(indices.shape[0], generator=generator, device="cpu")[:self.num_targets]
+            sel = sel.to(indices.device)
+            indices, overlaps = indices[sel], overlaps[sel]
+        return indices[:, 0], indices[:, 1], overlaps
