@@ -1,0 +1,67 @@
+# Parameters of rdmnet_node, every one with its default (ros2 run rdmnet_ros rdmnet_node --ros-args
+# --params-file config/rdmnet_ros.yaml). Units: metres, radians unless a name says _deg, seconds (REP-103).
+# Nested groups are dotted ROS parameter names: odometry.keyframe_distance, icp.max_iterations, ...
+rdmnet_node:
+  ros__parameters:
+    # --- topics and frames (REP-105) ---
+    input_topic: /points          # sensor_msgs/PointCloud2, sensor-data QoS (best effort)
+    odom_frame: odom              # parent frame of rdmnet/odometry and of the TF
+    base_frame: base_link         # child frame: the robot body
+    # T_base_lidar: [x, y, z, roll, pitch, yaw] (fixed axes XYZ), [x, y, z, qx, qy, qz, qw] or 16 row-major numbers
+    base_to_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    publish_tf: true              # broadcast odom -> base_link (needs tf2_ros; logged when absent)
+    invert_tf: false              # broadcast base_link -> odom instead (base_link already has a parent)
+    # --- live behaviour ---
+    queue_depth: 1                # scans waiting for inference; when full the oldest is dropped and counted
+    path_max_poses: 10000         # rdmnet/path keeps the newest N poses
+    diagnostics_period: 1.0       # s between /diagnostics messages (steady clock, also under use_sim_time)
+    stale_timeout: 5.0            # s without a cloud before diagnostics report STALE
+    # --- registration ---
+    registrar: rdmnet             # rdmnet (learned network) | icp (small_gicp baseline, needs no weights)
+    checkpoint: ''                # RDMNet weights (.pth); empty = the shipped default model
+    model_config: ''              # RDMNet architecture YAML; empty = inferred from the checkpoint
+    device: auto                  # auto (CUDA when available) | cpu | cuda | cuda:N
+    icp:                          # the "icp" registrar
+      registration_type: GICP     # GICP | PLANE_ICP | ICP
+      downsampling_resolution: 0.3
+      max_correspondence_distance: 1.0
+      num_neighbors: 20
+      max_iterations: 50
+      num_threads: 1              # 1 = deterministic (fixed reduction order)
+    refine:                       # optional GICP refinement of each network registration
+      enabled: false
+      gicp:
+        registration_type: GICP
+        downsampling_resolution: 0.3
+        max_correspondence_distance: 0.5
+        num_neighbors: 20
+        max_iterations: 30
+        num_threads: 1
+      max_correction_m: 1.0       # a larger correction left the seed's basin: the seed is kept
+      max_correction_deg: 5.0
+    # --- odometry engine (rdmnet_core.odometry.OdometryConfig) ---
+    odometry:
+      keyframe_distance: 10.0     # m: a scan this far from the keyframe becomes the next keyframe (paper: 10 m pairs)
+      keyframe_rotation_deg: 30.0
+      keyframe_lookahead: true    # promote one scan early when the next would pass keyframe_distance
+      keyframe_buffer_size: 3
+      keyframe_history: 100000    # keyframe poses kept for rdmnet/keyframes
+      pose_history: 0
+      voxel_size: 0.3             # m, preprocessing of every scan; 0 = none
+      min_range: 0.0              # m; 0 = no near crop
+      max_range: 0.0              # m; 0 = no far crop
+      min_points: 100             # fewer after preprocessing -> skipped as too_few_points
+      prior_mode: auto            # auto | pretransform | none (constant-velocity motion prior)
+      min_inliers: 10
+      min_confidence: 0.0
+      prior_translation_tolerance: 1.0
+      prior_translation_tolerance_rate: 5.0
+      prior_rotation_tolerance_deg: 5.0
+      prior_rotation_tolerance_rate_deg: 30.0
+      max_speed: 60.0             # m/s
+      max_angular_rate_deg: 180.0
+      degraded_keyframe_stretch: 1.5
+      sigma_translation: 0.05     # m, covariance of a registration at confidence 1
+      sigma_rotation_deg: 0.2
+      min_quality: 0.05
+      degraded_inflation: 100.0

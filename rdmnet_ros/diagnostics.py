@@ -1,0 +1,191 @@
+"""Health of the live node: counters every scan passes through, and their /diagnostics message.
+
+``LiveHealth`` is plain Python (thread-safe, no ROS), so the accounting is testable without DDS: every received
+scan ends in exactly one of processed / dropped (queue policy) / skipped (with a reason), and each counter is
+reported. ``diagnostic_array`` turns a snapshot into a diagnostic_msgs/DiagnosticArray.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Deque, Dict, List, Optional
+
+OK, WARN, ERROR, STALE = 0, 1, 2, 3  # diagnostic_msgs/DiagnosticStatus levels (as bytes in the message)
+
+
+@dataclass
+class HealthSnapshot:
+    received: int
+    processed: int
+    dropped: int
+    skipped: Dict[str, int]
+    degraded: int
+    errors: int
+    keyframes: int
+    queue_size: int
+    queue_depth: int
+    input_rate_hz: float
+    output_rate_hz: float
+    latency_mean_ms: float
+    latency_max_ms: float
+    last_input_age_s: Optional[float]
+    level: int
+    message: str
+    last_error: str = ""
+    extra: Dict[str, str] = field(default_factory=dict)
+
+    @property
+    def skipped_total(self) -> int:
+        return int(sum(self.skipped.values()))
+
+
+class LiveHealth:
+    """Counters and rolling rates of the live node (monotonic wall clock, so it works under sim time too)."""
+
+    def __init__(self, queue_depth: int, window: int = 50, stale_after_s: float = 5.0) -> None:
+        self.queue_depth = int(queue_depth)
+        self.stale_after_s = float(stale_after_s)
+        self._lock = threading.Lock()
+        self.received = 0
+        self.processed = 0
+        self.dropped = 0
+        self.skipped: Dict[str, int] = collections.Counter()
+        self.degraded = 0
+        self.errors = 0
+        self.keyframes = 0
+        self.last_error = ""
+        self._arrivals: Deque[float] = collections.deque(maxlen=window)
+        self._outputs: Deque[float] = collections.deque(maxlen=window)
+        self._latencies: Deque[float] = collections.deque(maxlen=window)
+        # Counters at the previous report: the level reflects what happened since then, not since start.
+        self._reported = (0, 0, 0, 0)
+
+    # -- events ---------------------------------------------------------------------------------------------
+    def on_received(self, now: Optional[float] = None) -> None:
+        with self._lock:
+            self.received += 1
+            self._arrivals.append(time.monotonic() if now is None else now)
+
+    def on_dropped(self, count: int = 1) -> None:
+        with self._lock:
+            self.dropped += count
+
+    def on_skipped(self, reason: str) -> None:
+        with self._lock:
+            self.skipped[reason] += 1
+
+    def on_error(self, message: str) -> None:
+        """An exception while processing a scan (the scan is also counted as skipped by the caller)."""
+        with self._lock:
+            self.errors += 1
+            self.last_error = message
+
+    def on_processed(self, latency_s: float, degraded: bool, keyframes: int) -> None:
+        with self._lock:
+            self.processed += 1
+            self.degraded += int(degraded)
+            self.keyframes = int(keyframes)
+            self._latencies.append(float(latency_s))
+            self._outputs.append(time.monotonic())
+
+    def reset_counters(self) -> None:
+        """After the reset service: rates and counts start over."""
+        with self._lock:
+            self.received = self.processed = self.dropped = self.degraded = self.errors = self.keyframes = 0
+            self.skipped.clear()
+            self.last_error = ""
+            self._arrivals.clear()
+            self._outputs.clear()
+            self._latencies.clear()
+            self._reported = (0, 0, 0, 0)
+
+    # -- report ---------------------------------------------------------------------------------------------
+    @staticmethod
+    def _rate(stamps: Deque[float]) -> float:
+        if len(stamps) < 2 or stamps[-1] <= stamps[0]:
+            return 0.0
+        return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+    def snapshot(self, queue_size: int = 0, mark_reported: bool = True) -> HealthSnapshot:
+        with self._lock:
+            now = time.monotonic()
+            lat = list(self._latencies)
+            skipped_total = int(sum(self.skipped.values()))
+            current = (self.dropped, skipped_total, self.degraded, self.errors)
+            new_drops, new_skips, new_degraded, new_errors = (c - r for c, r in zip(current, self._reported))
+            if mark_reported:
+                self._reported = current
+            age = now - self._arrivals[-1] if self._arrivals else None
+            problems: List[str] = []
+            if new_errors:
+                problems.append(f"{new_errors} processing errors")
+            if new_drops:
+                problems.append(f"{new_drops} scans dropped (queue full)")
+            if new_skips:
+                problems.append(f"{new_skips} scans skipped")
+            if new_degraded:
+                problems.append(f"{new_degraded} degraded estimates")
+            if new_errors:
+                level = ERROR
+            elif problems:
+                level = WARN
+            elif age is None:
+                level, problems = STALE, ["waiting for point clouds"]
+            elif age > self.stale_after_s:
+                level, problems = STALE, [f"no point cloud for {age:.1f} s"]
+            else:
+                level = OK
+            return HealthSnapshot(
+                received=self.received, processed=self.processed, dropped=self.dropped,
+                skipped=dict(self.skipped), degraded=self.degraded, errors=self.errors, keyframes=self.keyframes,
+                queue_size=int(queue_size), queue_depth=self.queue_depth,
+                input_rate_hz=self._rate(self._arrivals), output_rate_hz=self._rate(self._outputs),
+                latency_mean_ms=1e3 * sum(lat) / len(lat) if lat else 0.0,
+                latency_max_ms=1e3 * max(lat) if lat else 0.0,
+                last_input_age_s=age, level=level, message="; ".join(problems) or "ok",
+                last_error=self.last_error,
+            )
+
+
+def snapshot_values(snap: HealthSnapshot) -> Dict[str, str]:
+    """Key/value pairs of the diagnostics status, in a stable order (keys are part of the interface)."""
+    values = {
+        "received": str(snap.received),
+        "processed": str(snap.processed),
+        "dropped": str(snap.dropped),
+        "skipped": str(snap.skipped_total),
+        "degraded": str(snap.degraded),
+        "errors": str(snap.errors),
+        "keyframes": str(snap.keyframes),
+        "queue_size": str(snap.queue_size),
+        "queue_depth": str(snap.queue_depth),
+        "input_rate_hz": f"{snap.input_rate_hz:.3f}",
+        "output_rate_hz": f"{snap.output_rate_hz:.3f}",
+        "latency_mean_ms": f"{snap.latency_mean_ms:.2f}",
+        "latency_max_ms": f"{snap.latency_max_ms:.2f}",
+        "last_input_age_s": "" if snap.last_input_age_s is None else f"{snap.last_input_age_s:.3f}",
+    }
+    for reason, count in sorted(snap.skipped.items()):
+        values[f"skipped.{reason}"] = str(count)
+    if snap.last_error:
+        values["last_error"] = snap.last_error
+    values.update(snap.extra)
+    return values
+
+
+def diagnostic_array(snap: HealthSnapshot, stamp, name: str, hardware_id: str):
+    """diagnostic_msgs/DiagnosticArray holding one status for the node."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    status = DiagnosticStatus()
+    status.level = bytes([snap.level])
+    status.name = name
+    status.message = snap.message
+    status.hardware_id = hardware_id
+    status.values = [KeyValue(key=k, value=v) for k, v in snapshot_values(snap).items()]
+    msg = DiagnosticArray()
+    msg.header.stamp = stamp
+    msg.status = [status]
+    return msg

@@ -1,0 +1,447 @@
+"""``rdmnet_node``: the live LiDAR odometry node, a thin rclpy shell around :class:`rdmnet_core.odometry.OdometryEngine`.
+
+Data path: PointCloud2 on ``input_topic`` (sensor-data QoS) -> bounded queue -> worker thread (decode, engine)
+-> rdmnet/odometry, rdmnet/pose, rdmnet/path, rdmnet/keyframes, TF ``odom -> base_link`` and /diagnostics.
+
+Inference runs on the worker thread, never on the executor: the subscription callback only appends the message
+to a queue of ``queue_depth`` entries. When the queue is full the oldest entry is dropped (newest first, so the
+node keeps up with the sensor instead of lagging behind it); every drop and every skipped scan (bad cloud, engine
+skip with its reason, processing error) is counted and reported on /diagnostics. Output stamps are the scan
+stamps, so the node works unchanged with ``use_sim_time`` and a /clock publisher (e.g. ``rdmnet play``).
+
+Parameters: see ``config/rdmnet_ros.yaml`` (every parameter with its default). Node-level parameters are the
+fields of :class:`NodeConfig`; the odometry engine's and registrar's settings are declared from their typed
+configs as ``odometry.<field>`` and ``registrar.<field>``.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import sys
+import threading
+import time
+import typing
+from dataclasses import dataclass
+from typing import Any, Deque, Dict, List, Optional, Tuple
+
+import numpy as np
+
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rcl_interfaces.msg import ParameterDescriptor
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray, PoseStamped
+from nav_msgs.msg import Odometry, Path
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+from rdmnet_core.config_io import from_dict
+from rdmnet_core.geometry import inverse
+from rdmnet_core.odometry import SKIP_NON_FINITE
+from rdmnet_core.pointcloud2 import PointCloud2Error
+from rdmnet_core.types import EstimateStatus, OdometryEstimate
+
+from . import conversions
+from .diagnostics import LiveHealth, diagnostic_array
+
+NODE_NAME = "rdmnet_node"
+# Output topics, relative to the node's namespace (rviz/rdmnet.rviz shows them).
+TOPIC_ODOMETRY = "rdmnet/odometry"
+TOPIC_POSE = "rdmnet/pose"
+TOPIC_PATH = "rdmnet/path"
+TOPIC_KEYFRAMES = "rdmnet/keyframes"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+SERVICE_RESET = "rdmnet/reset"
+# Parameters every rclpy node has, or that ROS tools set; not ours to validate.
+_ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+@dataclass
+class NodeConfig:
+    """Node-level parameters (ROS names = field names)."""
+
+    input_topic: str = "/points"  # sensor_msgs/PointCloud2, subscribed with sensor-data QoS
+    odom_frame: str = "odom"  # REP-105 parent of the published pose
+    base_frame: str = "base_link"  # REP-105 child: the robot body
+    # base_link -> LiDAR extrinsic T_base_lidar: [x, y, z, roll, pitch, yaw] (m, rad, fixed axes XYZ, REP-103),
+    # [x, y, z, qx, qy, qz, qw] or 16 row-major numbers.
+    base_to_lidar: Tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    publish_tf: bool = True  # broadcast odom -> base_link on /tf (needs tf2_ros)
+    invert_tf: bool = False  # broadcast base_link -> odom instead (when another node owns base_link's parent)
+    queue_depth: int = 1  # live queue bound; when full the oldest scan is dropped (and counted)
+    path_max_poses: int = 10000  # rdmnet/path keeps the latest N poses
+    diagnostics_period: float = 1.0  # s between /diagnostics messages (wall clock, also under sim time)
+    stale_timeout: float = 5.0  # s without input before diagnostics report STALE
+
+
+# ----------------------------------------------------------------------------------------------- parameters
+def _param_value(value: Any) -> Any:
+    """A dataclass default as a ROS parameter value (tuples -> lists; floats stay floats)."""
+    if isinstance(value, tuple):
+        return list(value)
+    return value
+
+
+def flatten_config(obj: Any, prefix: str = "") -> Dict[str, Any]:
+    """Dataclass instance -> {"prefix.field": value} for ROS parameters; nested dataclasses get dotted names.
+
+    Fields whose value cannot be a ROS parameter (None, empty lists, dicts) are left out: they keep their
+    dataclass default.
+    """
+    out: Dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            out.update(flatten_config(value, name + "."))
+        elif isinstance(value, (bool, int, float, str)):
+            out[name] = value
+        elif isinstance(value, (list, tuple)) and value and all(isinstance(v, (bool, int, float, str)) for v in value):
+            kinds = {type(v) for v in value}
+            if kinds == {int, float}:  # ROS arrays are homogeneous
+                value = [float(v) for v in value]
+            elif len(kinds) > 1:
+                continue
+            out[name] = list(value)
+    return out
+
+
+def unflatten(values: Dict[str, Any]) -> Dict[str, Any]:
+    """{"a.b": 1} -> {"a": {"b": 1}}, the shape :func:`rdmnet_core.config_io.from_dict` takes."""
+    out: Dict[str, Any] = {}
+    for key, value in values.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return out
+
+
+def _engine_configs():
+    """The engine's and the registrar's typed config classes (imported late: the ROS part stays importable)."""
+    from rdmnet_core.odometry import OdometryConfig
+    from rdmnet_core.registrars import RegistrarConfig
+
+    return OdometryConfig, RegistrarConfig
+
+
+# RegistrarConfig fields are top-level parameters (``registrar`` is its ``kind``: "rdmnet" | "icp"), so the
+# user-facing ones read as in the issue: registrar, checkpoint, model_config, device, icp.*, refine.*.
+_REGISTRAR_RENAMES = {"kind": "registrar"}
+
+
+def default_parameters() -> Dict[str, Any]:
+    """Every parameter of the node and its default (what config/rdmnet_ros.yaml lists)."""
+    OdometryConfig, RegistrarConfig = _engine_configs()
+    params = {k: _param_value(v) for k, v in dataclasses.asdict(NodeConfig()).items()}
+    for key, value in flatten_config(RegistrarConfig()).items():
+        params[_REGISTRAR_RENAMES.get(key, key)] = value
+    params.update(flatten_config(OdometryConfig(), "odometry."))
+    return params
+
+
+def _coerce(value: Any, default: Any) -> Any:
+    """ROS gives ints for integer-valued YAML floats etc.; bring values back to the dataclass default's type."""
+    if isinstance(default, bool):
+        return bool(value)
+    if isinstance(default, float) and isinstance(value, int):
+        return float(value)
+    if isinstance(default, (list, tuple)):
+        items = list(value)
+        if default and isinstance(default[0], float):
+            items = [float(v) for v in items]
+        return tuple(items) if isinstance(default, tuple) else items
+    return value
+
+
+# ----------------------------------------------------------------------------------------------- the node
+class RdmnetNode(Node):
+    """Live odometry node; see the module docstring. ``destroy_node()`` stops the worker thread."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs) -> None:
+        super().__init__(node_name, **kwargs)
+        self.config, odom_cfg, reg_cfg = self._declare_parameters()
+        cfg = self.config
+        if cfg.queue_depth < 1:
+            raise ValueError(f"queue_depth must be >= 1, got {cfg.queue_depth}")
+        if cfg.path_max_poses < 1:
+            raise ValueError(f"path_max_poses must be >= 1, got {cfg.path_max_poses}")
+        from rdmnet_core.odometry import OdometryEngine, parse_extrinsic
+
+        self.extrinsic = parse_extrinsic(cfg.base_to_lidar)
+        from rdmnet_core.registrars import make_registrar
+
+        self.get_logger().info(f"registrar {reg_cfg.kind!r} (device {reg_cfg.device!r})")
+        self.engine = OdometryEngine(odom_cfg, make_registrar(reg_cfg), self.extrinsic)
+        self._engine_lock = threading.Lock()
+
+        self.health = LiveHealth(cfg.queue_depth, stale_after_s=cfg.stale_timeout)
+        self._queue: Deque[Tuple[PointCloud2, float]] = collections.deque()
+        self._queue_cv = threading.Condition()
+        self._stop = threading.Event()
+        self._path: Deque[PoseStamped] = collections.deque(maxlen=cfg.path_max_poses)
+        self._last_keyframes = -1
+        self._skip_log: Dict[str, Tuple[float, int]] = {}  # reason -> (last logged, suppressed since)
+
+        latched = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+        self.odom_pub = self.create_publisher(Odometry, TOPIC_ODOMETRY, 50)
+        self.pose_pub = self.create_publisher(PoseStamped, TOPIC_POSE, 50)
+        self.path_pub = self.create_publisher(Path, TOPIC_PATH, latched)
+        self.keyframes_pub = self.create_publisher(PoseArray, TOPIC_KEYFRAMES, latched)
+        self.diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
+        self.tf_broadcaster = self._make_tf_broadcaster() if cfg.publish_tf else None
+
+        self.cloud_sub = self.create_subscription(PointCloud2, cfg.input_topic, self._on_cloud, qos_profile_sensor_data)
+        self.reset_srv = self.create_service(
+            Trigger, SERVICE_RESET, self._on_reset, callback_group=MutuallyExclusiveCallbackGroup()
+        )
+        # Steady clock: diagnostics keep coming when sim time stands still (paused bag, no /clock yet).
+        self.diag_timer = self.create_timer(
+            cfg.diagnostics_period, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+        self._worker = threading.Thread(target=self._work, name="rdmnet_worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"listening on {self.cloud_sub.topic_name} (queue depth {cfg.queue_depth}); publishing "
+            f"{cfg.odom_frame} -> {cfg.base_frame} on rdmnet/odometry"
+        )
+
+    # -- setup ----------------------------------------------------------------------------------------------
+    def _declare_parameters(self):
+        OdometryConfig, RegistrarConfig = _engine_configs()
+        defaults = default_parameters()
+        for name, default in defaults.items():
+            self.declare_parameter(name, default, ParameterDescriptor(name=name))
+        self._reject_unknown_overrides(set(defaults))
+        values = {name: self.get_parameter(name).value for name in defaults}
+        values = {k: _coerce(v, defaults[k]) for k, v in values.items()}
+        node_fields = {f.name for f in dataclasses.fields(NodeConfig)}
+        node_cfg = from_dict(NodeConfig, {k: v for k, v in values.items() if k in node_fields},
+                             where="node parameters")
+        odom_values = {k[len("odometry."):]: v for k, v in values.items() if k.startswith("odometry.")}
+        back = {v: k for k, v in _REGISTRAR_RENAMES.items()}
+        reg_values = {back.get(k, k): v for k, v in values.items()
+                      if k not in node_fields and not k.startswith("odometry.")}
+        odom_cfg = self._build(OdometryConfig, odom_values, "odometry")
+        reg_cfg = self._build(RegistrarConfig, reg_values, "registrar")
+        return node_cfg, odom_cfg, reg_cfg
+
+    def _reject_unknown_overrides(self, known) -> None:
+        """A misspelt parameter in a params file or on the command line is an error, never silently ignored."""
+        overrides = getattr(self, "_parameter_overrides", {}) or {}
+        unknown = sorted(n for n in overrides if n not in known and n not in _ROS_PARAMETERS
+                         and not n.startswith("qos_overrides."))
+        if unknown:
+            hints = []
+            for name in unknown:
+                close = [k for k in known if k.endswith("." + name) or k.split(".")[-1] == name.split(".")[-1]]
+                if close:
+                    hints.append(f"{name} -> {close[0]}?")
+            raise ValueError(f"unknown parameter(s) {unknown}" + (f" (did you mean: {', '.join(hints)})"
+                                                                  if hints else "")
+                             + "; see config/rdmnet_ros.yaml for every parameter")
+
+    @staticmethod
+    def _build(cls, flat: Dict[str, Any], where: str):
+        data = unflatten(flat)
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):  # from_dict keeps lists; restore tuples where the dataclass has them
+            if f.name in data and isinstance(data[f.name], list) and typing.get_origin(hints.get(f.name)) is tuple:
+                data[f.name] = tuple(data[f.name])
+        return from_dict(cls, data, where=where)
+
+    def _make_tf_broadcaster(self):
+        try:
+            from tf2_ros import TransformBroadcaster
+        except ImportError:
+            self.get_logger().warning(
+                "tf2_ros is not importable (not on PyPI): the odom -> base_link transform is NOT broadcast on /tf; "
+                "use rdmnet/odometry, or run on a full ROS install for TF"
+            )
+            return None
+        return TransformBroadcaster(self)
+
+    # -- executor side: never blocks -------------------------------------------------------------------------
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        now = time.monotonic()
+        self.health.on_received(now)
+        with self._queue_cv:
+            if len(self._queue) >= self.config.queue_depth:
+                self._queue.popleft()
+                self.health.on_dropped()
+            self._queue.append((msg, now))
+            self._queue_cv.notify()
+
+    def _on_reset(self, _request, response):
+        with self._queue_cv:
+            pending = len(self._queue)
+            self._queue.clear()
+        for _ in range(pending):
+            self.health.on_skipped("reset")
+        with self._engine_lock:
+            self.engine.reset()
+            self._path.clear()
+            self._last_keyframes = -1
+        self.get_logger().info(f"odometry reset ({pending} queued scans discarded)")
+        response.success = True
+        response.message = f"odometry reset; {pending} queued scans discarded"
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        with self._queue_cv:
+            queued = len(self._queue)
+        snap = self.health.snapshot(queue_size=queued)
+        self.diag_pub.publish(
+            diagnostic_array(snap, self.get_clock().now().to_msg(), f"{self.get_name()}: odometry",
+                             self.config.input_topic)
+        )
+
+    # -- worker side ----------------------------------------------------------------------------------------
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            with self._queue_cv:
+                while not self._queue and not self._stop.is_set():
+                    self._queue_cv.wait(timeout=0.5)
+                if self._stop.is_set():
+                    return
+                msg, received_at = self._queue.popleft()
+            try:
+                self._process(msg, received_at)
+            except Exception as err:  # noqa: BLE001 - last line of defence: the worker thread must survive
+                self.health.on_error(f"{type(err).__name__}: {err}")
+                self._skip("error", f"{type(err).__name__}: {err}", error=True)
+
+    def _process(self, msg: PointCloud2, received_at: float) -> None:
+        log = self.get_logger()
+        try:
+            scan, stats = conversions.pointcloud2_to_scan_stats(msg)
+        except PointCloud2Error as err:
+            self._skip(_decode_reason(err), str(err))
+            return
+        if len(scan) == 0 and stats.num_nonfinite > 0:
+            # Decoding removed every point: say why (the engine would only see an empty cloud).
+            self._skip(SKIP_NON_FINITE, f"stamp {scan.stamp_ns} ns: all {stats.num_raw} points non-finite")
+            return
+        try:
+            with self._engine_lock:
+                result = self.engine.process(scan)
+                est = result.estimate
+                if est is not None:
+                    self._publish(est)
+                keyframes = int(self.engine.stats.get("keyframes", 0))
+        except Exception as err:  # noqa: BLE001 - one bad scan must not take the node down
+            self.health.on_error(f"{type(err).__name__}: {err}")
+            self._skip("error", f"stamp {scan.stamp_ns} ns: {type(err).__name__}: {err}", error=True)
+            return
+        if est is None:
+            self._skip(result.skipped_reason or "unknown", f"stamp {scan.stamp_ns} ns, {len(scan)} points")
+            return
+        self.health.on_processed(time.monotonic() - received_at, est.status == EstimateStatus.DEGRADED, keyframes)
+        if est.status == EstimateStatus.DEGRADED:
+            log.warning(f"degraded estimate at {est.stamp_ns} ns: {est.message}", throttle_duration_sec=1.0)
+
+    def _skip(self, reason: str, detail: str, error: bool = False) -> None:
+        """Count a skipped scan; log the first of each reason at once, then one line per reason every 5 s."""
+        self.health.on_skipped(reason)
+        now = time.monotonic()
+        last, suppressed = self._skip_log.get(reason, (-1e9, 0))
+        if now - last < 5.0:
+            self._skip_log[reason] = (last, suppressed + 1)
+            return
+        self._skip_log[reason] = (now, 0)
+        more = f" (+{suppressed} more since the last report)" if suppressed else ""
+        text = f"skipped scan: {reason}: {detail}{more}"
+        (self.get_logger().error if error else self.get_logger().warning)(text)
+
+    def _publish(self, est: OdometryEstimate) -> None:
+        cfg = self.config
+        odom = conversions.odometry_to_msg(est, cfg.odom_frame, cfg.base_frame)
+        pose = conversions.pose_stamped_msg(est.stamp_ns, est.pose, cfg.odom_frame)
+        self.odom_pub.publish(odom)
+        self.pose_pub.publish(pose)
+        self._path.append(pose)
+        path = Path()
+        path.header = pose.header
+        path.poses = list(self._path)
+        self.path_pub.publish(path)
+        keyframes = self.engine.keyframe_poses()
+        if est.is_keyframe or len(keyframes) != self._last_keyframes:
+            self._last_keyframes = len(keyframes)
+            arr = PoseArray()
+            arr.header = pose.header
+            arr.poses = [conversions.pose_to_msg(T) for T in keyframes]
+            self.keyframes_pub.publish(arr)
+        if self.tf_broadcaster is not None:
+            self.tf_broadcaster.sendTransform(self._transform(est))
+
+    def _transform(self, est: OdometryEstimate):
+        from geometry_msgs.msg import TransformStamped
+
+        cfg = self.config
+        parent, child, T = cfg.odom_frame, cfg.base_frame, est.pose
+        if cfg.invert_tf:
+            parent, child, T = child, parent, inverse(est.pose)
+        p = conversions.pose_to_msg(T)
+        tf = TransformStamped()
+        tf.header.stamp = conversions.ns_to_stamp(est.stamp_ns)
+        tf.header.frame_id = parent
+        tf.child_frame_id = child
+        tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = (
+            p.position.x, p.position.y, p.position.z)
+        tf.transform.rotation = p.orientation
+        return tf
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        with self._queue_cv:
+            self._queue_cv.notify_all()
+        if self._worker.is_alive():
+            self._worker.join(timeout=10.0)
+        super().destroy_node()
+
+
+def _decode_reason(err: PointCloud2Error) -> str:
+    """Short, stable reason key of a decode failure (diagnostics key ``skipped.<reason>``)."""
+    from rdmnet_core import pointcloud2 as pc2
+
+    for cls, key in ((pc2.MissingFieldError, "missing_field"), (pc2.LayoutError, "bad_layout"),
+                     (pc2.UnsupportedDatatypeError, "unsupported_datatype")):
+        if isinstance(err, cls):
+            return key
+    return "bad_cloud"
+
+
+def main(args: Optional[List[str]] = None) -> int:
+    """Entry point of ``rdmnet_node`` / ``ros2 run rdmnet_ros rdmnet_node`` / ``python -m rdmnet_ros.node``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = RdmnetNode()
+    except Exception as err:  # noqa: BLE001 - bad parameters or missing weights: one clear line, exit code 1
+        rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {type(err).__name__}: {err}")
+        rclpy.try_shutdown()
+        return 1
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
