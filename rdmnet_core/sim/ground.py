@@ -64,7 +64,7 @@ class Ground:
     """Bilinear heightfield (world frame) with per-cell road attributes for intensity (markings, asphalt)."""
 
     def __init__(self, path: RoadPath, seed: int, margin: float = 140.0, resolution: float = 1.0,
-                 terrain_amplitude: float = 1.5, roughness: float = 0.015) -> None:
+                 terrain_amplitude: float = 1.5, roughness: float = 0.015, crown: float = 0.02) -> None:
         self.seed = int(seed)
         self.res = float(resolution)
         self.roughness = float(roughness)
@@ -79,7 +79,7 @@ class Ground:
         left = lat > 0
         hw = np.where(left, path.hw_left[j], path.hw_right[j])
         sw = np.where(left, path.sidewalk_left[j], path.sidewalk_right[j])
-        h = path.z_road[j] + along * grade[j] - 0.02 * np.minimum(np.abs(lat), hw)  # crowned road
+        h = path.z_road[j] + along * grade[j] - crown * np.minimum(np.abs(lat), hw)  # crowned road
         # Beyond the sidewalks: gentle undulation growing with distance from the road (embankments, hills).
         ramp = np.clip((np.abs(lat) - hw - sw - 4.0) / 40.0, 0.0, 1.0)
         hills = 0.6 * value_noise(cells, 45.0, self.seed + 1) + 0.4 * value_noise(cells, 17.0, self.seed + 2)

@@ -20,12 +20,24 @@ from ..geometry import inverse
 
 # Velodyne -> cam0 extrinsic of KITTI odometry sequences 04-21 (calib.txt "Tr", identical to the one shipped with
 # ../shared/data/kitti_09_frames_0010-0014). Used both to read the GT paths and to write poses.txt / calib.txt.
-KITTI_TR = np.array([
+_KITTI_TR_RAW = np.array([
     [-1.857739385241e-03, -9.999659513510e-01, -8.039975204516e-03, -4.784029760483e-03],
     [-6.481465826011e-03, 8.051860151134e-03, -9.999466081774e-01, -7.337429464231e-02],
     [9.999773098287e-01, -1.805528627661e-03, -6.496203536139e-03, -3.339968064433e-01],
     [0.0, 0.0, 0.0, 1.0],
 ])
+
+
+def _orthonormalised(T: np.ndarray) -> np.ndarray:
+    # The published rotation is orthonormal only to ~1e-6; snapping it to SO(3) (a 1e-6 change) makes
+    # inv(Tr) * (Tr * T * inv(Tr)) * Tr exact whichever inverse a KITTI reader uses (transpose or general).
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ Vt
+    return out
+
+
+KITTI_TR = _orthonormalised(_KITTI_TR_RAW)
 
 KITTI_SEQUENCES = tuple(f"kitti-{i:02d}" for i in range(11))
 GENERATED = ("straight", "loop")

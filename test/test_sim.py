@@ -1,0 +1,274 @@
+"""LiDAR simulator: sensor geometry, exactness of the culled ray casting, ground truth, outputs, realism vs KITTI."""
+import argparse
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from rdmnet_core import cli
+from rdmnet_core.commands.simulate import build
+from rdmnet_core.geometry import inverse, relative_errors, transform_points
+from rdmnet_core.sim.compare import estimate_rings, scan_stats
+from rdmnet_core.sim.ground import Ground
+from rdmnet_core.sim.primitives import BUILDING, GROUND, Boxes, Cylinders, Ellipsoids, PrimitiveBuilder
+from rdmnet_core.sim.scene import Scene, build_path
+from rdmnet_core.sim.sensors import SENSORS, get_sensor
+from rdmnet_core.sim.simulator import Simulator
+from rdmnet_core.sim.trajectory import (KITTI_TR, Trajectory, TrajectoryError, load_kitti_gt, make_trajectory,
+                                        straight_trajectory)
+
+
+def _args(**kw):
+    base = dict(sensor="hdl64", trajectory="kitti-09", trajectory_dir=None, start_index=10, stride=1, seed=0,
+                speed=None, motion_distortion=False, frame_id="lidar")
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+def _ideal(sensor):
+    """The sensor without noise, bias, dropout or weak-return loss: geometry only."""
+    return replace(sensor, range_noise_std=0.0, range_bias_std=0.0, dropout=0.0, detect_threshold=1e-9)
+
+
+def _flat_scene(wall_x=None):
+    """Flat road at z = -1.73 under a straight path along x, optionally a wall facing the sensor at x = wall_x."""
+    pos = np.column_stack([np.linspace(0, 100, 101), np.zeros(101), np.zeros(101)])
+    path = build_path(pos, 1.73, 150.0, np.random.default_rng(0))
+    ground = Ground(path, seed=0, terrain_amplitude=0.0, roughness=0.0, crown=0.0)
+    b = PrimitiveBuilder()
+    if wall_x is not None:
+        b.box((wall_x + 0.5, 0.0, 5.0), (0.5, 30.0, 8.0), 0.0, 0.4, BUILDING)
+    boxes, cyl, ell = b.build()
+    return Scene(path, ground, boxes, cyl, ell, 0)
+
+
+def _static(n=3):
+    return Trajectory(np.arange(n) * 0.1, np.tile(np.eye(4), (n, 1, 1)), "static")
+
+
+# -- sensor models -------------------------------------------------------------------------------------------------
+def test_sensor_presets_match_datasheets():
+    hdl = get_sensor("hdl64")
+    el = np.asarray(hdl.elevations_deg)
+    assert hdl.num_beams == 64 and el[0] == pytest.approx(2.0) and el[-1] == pytest.approx(-24.8)
+    assert np.degrees(hdl.azimuth_step) == pytest.approx(0.1728, abs=2e-3) and hdl.max_range == 120.0
+    assert 125_000 < hdl.num_rays < 140_000
+    vlp = get_sensor("vlp16")
+    assert vlp.num_beams == 16 and np.allclose(np.diff(vlp.elevations_deg), -2.0)
+    os1 = get_sensor("os1-64")
+    assert os1.num_beams == 64 and os1.elevations_deg[0] == pytest.approx(16.6)
+    for s in SENSORS.values():
+        d = s.directions()
+        assert np.allclose(np.linalg.norm(d, axis=-1), 1.0)
+        assert np.allclose(np.degrees(np.arcsin(d[:, 0, 2])), s.elevations_deg)
+        t = s.column_times()
+        assert np.all(np.diff(t) > 0) and -s.period / 2 <= t[0] and t[-1] < s.period / 2
+        assert np.all(np.diff(s.azimuths()) < 0)  # clockwise spin
+    with pytest.raises(ValueError):
+        get_sensor("hdl32")
+
+
+# -- geometry against the sensor model ----------------------------------------------------------------------------
+def test_flat_ground_and_wall_points_follow_the_beam_model():
+    sensor = _ideal(get_sensor("hdl64").reduced(2, 4))
+    sim = Simulator(_static(), sensor, scene=_flat_scene(wall_x=20.0))
+    s = sim.scan_at(0.0, 0)
+    pts, ring = s.scan.points.astype(np.float64), s.scan.ring.astype(int)
+    z_beam = pts[:, 2] - sensor.z_offsets()[ring]  # relative to each beam's own origin
+    el = np.arctan2(z_beam, np.hypot(pts[:, 0], pts[:, 1]))
+    assert np.abs(el - sensor.elevations()[ring]).max() < 1e-5  # every point lies on its beam
+    ground = s.label == GROUND
+    wall = s.label == BUILDING
+    assert ground.sum() > 1000 and wall.sum() > 1000 and set(np.unique(s.label)) <= {GROUND, BUILDING}
+    assert np.abs(pts[ground, 2] + 1.73).max() < 1e-4
+    assert np.abs(pts[wall, 0] - 20.0).max() < 1e-4
+    # Range of ground returns: (1.73 + beam offset) / sin(-elevation); beams above the horizon never hit it.
+    r = np.linalg.norm(pts[ground] - np.column_stack([0 * ring[ground], 0 * ring[ground],
+                                                     sensor.z_offsets()[ring[ground]]]), axis=1)
+    expect = (1.73 + sensor.z_offsets()[ring[ground]]) / np.sin(-sensor.elevations()[ring[ground]])
+    assert np.abs(r - expect).max() < 1e-4
+    assert np.all(sensor.elevations()[ring[ground]] < 0)
+    # The wall (x = 20, |y| < 30) shadows the ground behind it; nothing comes back past max range.
+    g = pts[ground]
+    behind = g[:, 0] > 20.0
+    assert behind.sum() > 100 and np.all(np.abs(g[behind, 1]) / g[behind, 0] > 30.0 / 20.0 - 1e-3)
+    assert np.linalg.norm(pts, axis=1).max() <= sensor.max_range
+
+
+def test_range_noise_matches_the_sensor_model():
+    sensor = replace(get_sensor("hdl64").reduced(2, 2), dropout=0.0, detect_threshold=1e-9)
+    sim = Simulator(_static(), sensor, scene=_flat_scene())
+    s = sim.scan_at(0.0, 0)
+    pts, ring = s.scan.points.astype(np.float64), s.scan.ring.astype(int)
+    z0 = sensor.z_offsets()[ring]
+    r = np.linalg.norm(pts - np.column_stack([0 * z0, 0 * z0, z0]), axis=1)
+    expect = (1.73 + z0) / np.sin(-sensor.elevations()[ring])
+    err = r - expect
+    assert abs(err.mean()) < 0.003 and err.std() == pytest.approx(sensor.range_noise_std, rel=0.1)
+
+
+def test_culled_casting_equals_brute_force():
+    """Angular culling must never lose a hit: same ranges and labels as testing every (primitive, ray) pair."""
+    for distortion in (False, True):
+        sim, idx = build(_args(trajectory="kitti-00", start_index=120, motion_distortion=distortion), 3)
+        sim.sensor = get_sensor("hdl64").reduced(4, 8)
+        from rdmnet_core.sim.raycast import RayCaster
+
+        sim.caster = RayCaster(sim.scene, sim.sensor)
+        poses = sim.sweep_poses(float(sim.trajectory.times[idx[1]]))
+        a = sim.caster.cast(poses[:, :3, 3], poses[:, :3, :3], np.random.default_rng(1))
+        b = sim.caster.cast(poses[:, :3, 3], poses[:, :3, :3], np.random.default_rng(1), brute_force=True)
+        assert b.num_pairs > 20 * a.num_pairs  # the culling does prune
+        assert np.array_equal(np.isfinite(a.t), np.isfinite(b.t))
+        assert np.array_equal(a.t, b.t) and np.array_equal(a.label, b.label)
+        assert np.isfinite(a.t).mean() > 0.8
+
+
+# -- ground truth ---------------------------------------------------------------------------------------------------
+def test_kitti_gt_conversion_matches_the_real_folder(kitti09, shared_data):
+    """13-column GT file -> LiDAR poses equals the official per-frame poses.txt of the real KITTI 09 frames."""
+    traj = load_kitti_gt(shared_data / "kitti_odometry_gt_poses" / "09.txt")
+    P = np.loadtxt(kitti09 / "poses.txt").reshape(-1, 3, 4)
+    P = np.concatenate([P, np.tile([[[0, 0, 0, 1.0]]], (len(P), 1, 1))], axis=1)
+    for i in range(1, len(P)):
+        rel_real = inverse(KITTI_TR) @ inverse(P[0]) @ P[i] @ KITTI_TR
+        rel_sim = inverse(traj.poses[10]) @ traj.poses[10 + i]
+        assert np.abs(rel_sim - rel_real).max() < 2e-5  # both files carry 7 significant digits
+    times = np.loadtxt(kitti09 / "times.txt")
+    assert np.allclose(traj.times[10:15], times, atol=1e-5)
+
+
+def _point_to_plane(ref, src_in_ref):
+    tree = cKDTree(ref)
+    d, nn = tree.query(src_in_ref, k=10, distance_upper_bound=1.0)
+    ok = np.isfinite(d).all(1)
+    nb = ref[nn[ok]]
+    c = nb.mean(1)
+    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", nb - c[:, None], nb - c[:, None]))
+    return np.abs(((src_in_ref[ok] - c) * vec[:, :, 0]).sum(1))
+
+
+def test_ground_truth_aligns_consecutive_scans_to_noise_level():
+    import small_gicp
+
+    sim, idx = build(_args(stride=5), 2)  # full HDL-64E, ~2 m apart on KITTI 09
+    a, b = list(sim.run(idx))
+    T_ab = inverse(a.pose) @ b.pose
+    assert np.linalg.norm(T_ab[:3, 3]) > 1.0
+    res = _point_to_plane(a.scan.points.astype(np.float64), transform_points(T_ab, b.scan.points.astype(np.float64)))
+    assert np.median(res) < 0.03  # 2 cm range noise, 1.5 cm road roughness, vegetation scatter
+    shifted = T_ab.copy()
+    shifted[1:3, 3] += 0.1  # across the street and up: along-street shifts are what corridors hide
+    res_bad = _point_to_plane(a.scan.points.astype(np.float64),
+                              transform_points(shifted, b.scan.points.astype(np.float64)))
+    assert np.median(res_bad) > 2 * np.median(res)
+    # GICP started at the ground truth stays there.
+    ref, ref_tree = small_gicp.preprocess_points(a.scan.points.astype(np.float64), downsampling_resolution=0.3)
+    src, _ = small_gicp.preprocess_points(b.scan.points.astype(np.float64), downsampling_resolution=0.3)
+    result = small_gicp.align(ref, src, ref_tree, init_T_target_source=T_ab, registration_type="GICP",
+                              max_correspondence_distance=1.0)
+    rre, rte = relative_errors(np.asarray(result.T_target_source), T_ab)
+    assert rte < 0.03 and rre < 0.1
+
+
+def test_motion_distortion_times_and_deskew():
+    """Distorted sweep in a turn: per-point times are the firing times; deskewing with the GT undoes it."""
+    traj = make_trajectory("loop", 400, seed=2, speed=12.0)
+    yaw = np.unwrap(np.arctan2(traj.poses[:, 1, 0], traj.poses[:, 0, 0]))
+    i = int(np.argmax(np.abs(np.gradient(yaw))))  # in a corner: 12 m/s and ~0.8 rad/s
+    sensor = get_sensor("hdl64").reduced(1, 2)
+    still = Simulator(traj, sensor, seed=2, scene_span=(i - 20, i + 20))
+    moving = Simulator(traj, sensor, seed=2, motion_distortion=True, scene=still.scene)
+    a = still.scan_at(traj.times[i], 0)  # same stamp, every column fired from the stamp pose
+    b = moving.scan_at(traj.times[i], 1)
+    assert a.scan.time is None
+    tau = b.scan.time
+    assert tau.min() >= -sensor.period / 2 and tau.max() < sensor.period / 2
+    for ring in range(sensor.num_beams):  # firing order within each ring
+        assert np.all(np.diff(tau[b.scan.ring == ring]) > 0)
+    ref = a.scan.points.astype(np.float64)
+    raw = _point_to_plane(ref, b.scan.points.astype(np.float64))
+    # Deskew with the ground truth: each point from the pose at its own time to the pose at the stamp.
+    poses_t = traj.interpolate(traj.times[i] + tau)
+    world = np.einsum("nij,nj->ni", poses_t[:, :3, :3], b.scan.points.astype(np.float64)) + poses_t[:, :3, 3]
+    fixed = _point_to_plane(ref, transform_points(inverse(a.pose), world))
+    assert np.median(fixed) < 0.02
+    assert np.percentile(raw, 90) > 3 * np.percentile(fixed, 90)
+
+
+# -- determinism, outputs, CLI ------------------------------------------------------------------------------------
+def test_same_seed_same_scans_other_seed_other_scene():
+    sensor = get_sensor("os1-64").reduced(2, 2)
+    runs = []
+    for seed in (4, 4, 5):
+        sim = Simulator(make_trajectory("loop", 40, seed=seed), sensor, seed=seed, scene_span=(0, 39))
+        runs.append(sim.scan_at(0.3, 3))
+    assert np.array_equal(runs[0].scan.points, runs[1].scan.points)
+    assert np.array_equal(runs[0].scan.intensity, runs[1].scan.intensity)
+    assert len(runs[0].scan) != len(runs[2].scan) or not np.array_equal(runs[0].scan.points, runs[2].scan.points)
+
+
+def test_cli_writes_kitti_layout_and_bag(tmp_path):
+    from rdmnet_core.sources import open_source
+    from rdmnet_core.sources.kitti import KittiSource
+
+    out = tmp_path / "seq"
+    rc = cli.main(["simulate", "--output", str(out), "--scans", "3", "--sensor", "vlp16", "--trajectory",
+                   "straight", "--seed", "1", "--stride", "2", "--motion-distortion", "--no-progress"])
+    assert rc == 0
+    bins = sorted((out / "velodyne").glob("*.bin"))
+    assert [p.name for p in bins] == ["000000.bin", "000001.bin", "000002.bin"]
+    kitti = KittiSource(out)
+    lidar = np.loadtxt(out / "poses_lidar.txt").reshape(-1, 3, 4)
+    assert np.allclose(kitti.ground_truth.poses[:, :3, :4], lidar, atol=1e-9)
+    assert np.allclose(lidar[1, :3, 3], [2.0, 0.0, 0.0], atol=0.05)  # 10 m/s, stride 2 = 0.2 s
+    assert np.allclose(np.loadtxt(out / "times.txt"), [0.0, 0.2, 0.4], atol=1e-6)
+    kscans = list(kitti)
+    bag = open_source(out / "bag")
+    bscans = list(bag)
+    assert len(bscans) == 3 and bag.ground_truth is not None and len(bag.ground_truth) == 3
+    assert np.allclose(bag.ground_truth.poses, kitti.ground_truth.poses, atol=1e-6)
+    for k, b in zip(kscans, bscans):
+        assert np.array_equal(k.points, b.points) and b.time is not None and b.ring is not None
+        assert np.abs(b.time).max() <= 0.05
+    # Existing output is refused unless --overwrite.
+    assert cli.main(["simulate", "--output", str(out), "--scans", "1", "--sensor", "vlp16", "--trajectory",
+                     "straight", "--no-progress"]) == 2
+
+
+def test_bad_requests_fail_with_clear_errors(tmp_path):
+    with pytest.raises(TrajectoryError, match="needs"):
+        make_trajectory("straight", 5).subset(0, 10, 1)
+    with pytest.raises(TrajectoryError, match="unknown trajectory"):
+        make_trajectory("mars-01", 5)
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 2 3\n")
+    with pytest.raises(TrajectoryError, match="columns"):
+        load_kitti_gt(bad)
+    assert cli.main(["simulate", "--output", str(tmp_path / "x"), "--scans", "5000", "--trajectory", "kitti-04",
+                     "--no-progress"]) == 2  # seq 04 has 271 poses
+
+
+# -- realism against real KITTI scans -----------------------------------------------------------------------------
+def test_simulated_hdl64_resembles_real_kitti_scans(kitti09):
+    from rdmnet_core.sources.kitti import KittiSource
+
+    real = [s.points for s in KittiSource(kitti09)][:2]
+    sim, idx = build(_args(), 2)
+    fake = [s.scan.points for s in sim.run(idx)]
+    sensor = get_sensor("hdl64")
+    a, b = scan_stats(real, sensor), scan_stats(fake, sensor)
+    assert 0.85 < b.num_points / a.num_points < 1.15
+    assert 0.7 < b.median_range / a.median_range < 1.4
+    # Ring structure: points per (estimated) ring agree within 30 % on the median ring.
+    ratio = b.ring_counts[1:-2] / np.maximum(a.ring_counts[1:-2], 1)
+    assert 0.7 < np.median(ratio) < 1.3
+    # Range histograms overlap (total variation distance over the range bins).
+    widths = np.diff(np.asarray(__import__("rdmnet_core.sim.compare", fromlist=["RANGE_BINS"]).RANGE_BINS))
+    tv = 0.5 * np.sum(np.abs(a.range_hist - b.range_hist) * widths)
+    assert tv < 0.25
+    # Both scans have ground and walls: horizontal and vertical normals in similar shares.
+    assert abs(a.nz_hist[-2:].sum() - b.nz_hist[-2:].sum()) / a.nz_hist[-2:].sum() < 0.5
+    rings = estimate_rings(fake[0].astype(np.float64), sensor)
+    assert rings.min() >= 0 and rings.max() <= 63
