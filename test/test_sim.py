@@ -35,7 +35,7 @@ def _flat_scene(wall_x=None):
     """Flat road at z = -1.73 under a straight path along x, optionally a wall facing the sensor at x = wall_x."""
     pos = np.column_stack([np.linspace(0, 100, 101), np.zeros(101), np.zeros(101)])
     path = build_path(pos, 1.73, 150.0, np.random.default_rng(0))
-    ground = Ground(path, seed=0, terrain_amplitude=0.0, roughness=0.0, crown=0.0)
+    ground = Ground(path, seed=0, terrain_amplitude=0.0, roughness=0.0, crown=0.0, offroad_roughness=0.0)
     b = PrimitiveBuilder()
     if wall_x is not None:
         b.box((wall_x + 0.5, 0.0, 5.0), (0.5, 30.0, 8.0), 0.0, 0.4, BUILDING)
@@ -195,6 +195,29 @@ def test_motion_distortion_times_and_deskew():
     fixed = _point_to_plane(ref, transform_points(inverse(a.pose), world))
     assert np.median(fixed) < 0.02
     assert np.percentile(raw, 90) > 3 * np.percentile(fixed, 90)
+
+
+def test_moving_cars_move_between_scans():
+    from rdmnet_core.sim.primitives import MOVING_CAR
+
+    sim, idx = build(_args(trajectory="straight", start_index=0, stride=10, moving_cars=60.0, seed=3,
+                           sensor="vlp16"), 2)
+    movers = sim.scene.movers
+    assert len(movers.s0) > 5 and np.all(movers.speed < 0)
+    path = sim.scene.path
+    for t in (0.0, 1.0):
+        boxes = sim.scene.at_time(t).boxes
+        moving = boxes.label == MOVING_CAR
+        assert len(sim.scene.boxes.yaw) == (~moving).sum()  # the static world is untouched
+        body = boxes.center[moving][: moving.sum() // 2]  # bodies first, then cabins
+        j, lat, along = path.lateral(body[:, :2])
+        expect = movers.s0 + movers.speed * t
+        expect = np.sort(expect[(expect > path.s[0]) & (expect < path.s[-1])])
+        assert len(expect) > 3
+        assert np.allclose(np.sort(path.s[j] + along), expect, atol=0.02)
+        assert np.all(lat > 2.0)  # oncoming lane, left of ours
+    scans = list(sim.run(idx))
+    assert sum((s.label == MOVING_CAR).sum() for s in scans) > 0
 
 
 # -- determinism, outputs, CLI ------------------------------------------------------------------------------------

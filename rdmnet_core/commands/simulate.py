@@ -36,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed", type=float, default=None, help="speed of generated trajectories [m/s]")
     parser.add_argument("--motion-distortion", action="store_true",
                         help="fire each column from its own pose; adds per-point time to the PointCloud2")
+    parser.add_argument("--moving-cars", type=float, default=0.0, metavar="PER_KM",
+                        help="oncoming traffic density in cars per km of road (default 0: static world)")
     parser.add_argument("--no-bag", action="store_true", help="write only the KITTI layout")
     parser.add_argument("--frame-id", default="lidar", help="frame_id of the clouds (default lidar)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output")
@@ -71,7 +73,8 @@ def build(args, num_scans: int):
     indices = traj.subset(args.start_index, num_scans, args.stride)
     traj = traj.rebased(int(indices[0]))  # world = LiDAR frame of the first scan
     span = scene_span(traj, int(indices[0]), int(indices[-1]), sensor.max_range + 30.0)
-    sim = Simulator(traj, sensor, seed=args.seed, scene_config=SceneConfig(),
+    config = SceneConfig(moving_cars_per_km=float(getattr(args, "moving_cars", 0.0)))
+    sim = Simulator(traj, sensor, seed=args.seed, scene_config=config,
                     motion_distortion=args.motion_distortion, frame_id=args.frame_id, scene_span=span)
     return sim, indices
 
@@ -145,6 +148,7 @@ def main(args) -> int:
         return 2
     meta = {"sensor": args.sensor, "seed": args.seed, "trajectory": args.trajectory, "start_index": args.start_index,
             "stride": args.stride, "motion_distortion": bool(args.motion_distortion), "frame_id": args.frame_id,
+            "moving_cars_per_km": float(args.moving_cars),
             "scene_primitives": sim.scene.num_primitives}
     try:
         writer = SequenceWriter(args.output, bag=not args.no_bag, overwrite=args.overwrite, metadata=meta)

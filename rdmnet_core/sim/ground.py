@@ -64,10 +64,12 @@ class Ground:
     """Bilinear heightfield (world frame) with per-cell road attributes for intensity (markings, asphalt)."""
 
     def __init__(self, path: RoadPath, seed: int, margin: float = 140.0, resolution: float = 1.0,
-                 terrain_amplitude: float = 1.5, roughness: float = 0.015, crown: float = 0.02) -> None:
+                 terrain_amplitude: float = 1.5, roughness: float = 0.015, crown: float = 0.02,
+                 offroad_roughness: float = 0.05) -> None:
         self.seed = int(seed)
         self.res = float(resolution)
         self.roughness = float(roughness)
+        self.offroad_roughness = float(offroad_roughness)
         lo = path.xy.min(axis=0) - margin
         hi = path.xy.max(axis=0) + margin
         self.origin = lo
@@ -140,7 +142,10 @@ class Ground:
         fprime = dirs[live, 2] - gx * dirs[live, 0] - gy * dirs[live, 1]
         converged = (np.abs(p[:, 2] - hh) < 0.02) & (fprime < -1e-6)
         # Surface roughness: move the hit along the ray to where the rough surface is (bounded at grazing angles).
-        dh = self.roughness * value_noise(p[:, :2], 0.35, self.seed + 7)
+        # Asphalt is smooth; verges, grass and gravel are not.
+        on_road = np.abs(self._nearest(self.lat, p[:, :2])) < np.abs(self._nearest(self.hw, p[:, :2]))
+        dh = np.where(on_road, self.roughness * value_noise(p[:, :2], 0.35, self.seed + 7),
+                      self.offroad_roughness * value_noise(p[:, :2], 0.2, self.seed + 8))
         tl = tl + np.clip(dh / np.where(fprime < -1e-6, fprime, -1.0), -0.2, 0.2)
         good = converged & (tl > 0) & (tl <= max_range)
         t[:] = np.inf

@@ -13,8 +13,8 @@ from typing import List
 import numpy as np
 
 # Object classes (for statistics, tests and per-class intensity); ground is class 0.
-GROUND, CURB, BUILDING, POLE, SIGN, TRUNK, CROWN, CAR, FENCE, HEDGE = range(10)
-CLASS_NAMES = ("ground", "curb", "building", "pole", "sign", "trunk", "crown", "car", "fence", "hedge")
+GROUND, CURB, BUILDING, POLE, SIGN, TRUNK, CROWN, CAR, FENCE, HEDGE, MOVING_CAR = range(11)
+CLASS_NAMES = ("ground", "curb", "building", "pole", "sign", "trunk", "crown", "car", "fence", "hedge", "moving_car")
 
 
 @dataclass
@@ -85,6 +85,11 @@ class PrimitiveBuilder:
                         c[:, 6].astype(np.int16))
         ell = Ellipsoids(e[:, 0:3].copy(), e[:, 3:6].copy(), e[:, 6].copy(), e[:, 7].copy(), e[:, 8].astype(np.int16))
         return boxes, cyl, ell
+
+
+def concat(a, b):
+    """Union of two primitive sets of the same type."""
+    return type(a)(**{f.name: np.concatenate([getattr(a, f.name), getattr(b, f.name)]) for f in fields(a)})
 
 
 def select(prims, mask: np.ndarray):

@@ -53,7 +53,7 @@ def _wrap(a):
 class RayCaster:
     def __init__(self, scene: Scene, sensor: SensorModel, max_pairs_per_chunk: int = 1_500_000) -> None:
         self.scene, self.sensor = scene, sensor
-        self.local_dirs = sensor.directions()  # (B, C, 3)
+        self.local_dirs = sensor.directions(actual=True)  # (B, C, 3) as really fired
         self.el = sensor.elevations()
         self.z_off = sensor.z_offsets()
         self.chunk = int(max_pairs_per_chunk)

@@ -9,12 +9,13 @@ footprint would stand on the road of any part of the path (tight turns, self-cro
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
 from .ground import Ground, RoadPath
-from .primitives import (BUILDING, CAR, CROWN, CURB, FENCE, HEDGE, POLE, SIGN, TRUNK, Boxes, Cylinders,
-                         Ellipsoids, PrimitiveBuilder, select)
+from .primitives import (BUILDING, CAR, CROWN, CURB, FENCE, HEDGE, MOVING_CAR, POLE, SIGN, TRUNK, Boxes, Cylinders,
+                         Ellipsoids, PrimitiveBuilder, concat, select)
 
 
 @dataclass
@@ -27,6 +28,7 @@ class SceneConfig:
     hedge_prob: float = 0.1
     parking_prob: float = 0.5  # road segments with a parking lane (per side)
     pole_spacing: tuple = (22.0, 35.0)  # street lights, regular per side
+    moving_cars_per_km: float = 0.0  # oncoming traffic (outliers for registration); 0 = static world
     ground_resolution: float = 1.0
 
 
@@ -38,10 +40,59 @@ class Scene:
     cylinders: Cylinders
     ellipsoids: Ellipsoids
     seed: int
+    movers: Optional["Movers"] = None
+
+    def at_time(self, time_s: float) -> "Scene":
+        """The scene with the moving cars placed where they are at ``time_s`` (static within one sweep)."""
+        if self.movers is None or len(self.movers.s0) == 0:
+            return self
+        return Scene(self.path, self.ground, concat(self.boxes, self.movers.boxes_at(self.path, self.ground, time_s)),
+                     self.cylinders, self.ellipsoids, self.seed, None)
 
     @property
-    def num_primitives(self) -> int:
+    def num_primitives(self) -> int:  # static ones
         return len(self.boxes.yaw) + len(self.cylinders.z0) + len(self.ellipsoids.center)
+
+
+@dataclass
+class Movers:
+    """Cars driving along the path at constant speed on the oncoming lane (lateral offset ``lat``)."""
+
+    s0: np.ndarray  # arc length at time 0
+    speed: np.ndarray  # along the path [m/s], negative = oncoming
+    lat: np.ndarray
+    size: np.ndarray  # (M, 3) length, width, body height
+    reflectivity: np.ndarray
+
+    def boxes_at(self, path: RoadPath, ground: Ground, time_s: float) -> Boxes:
+        s = self.s0 + self.speed * time_s
+        on = (s > path.s[0]) & (s < path.s[-1])
+        s, lat, size, refl = s[on], self.lat[on], self.size[on], self.reflectivity[on]
+        i = np.clip(np.searchsorted(path.s, s) - 1, 0, len(path.s) - 2)
+        u = ((s - path.s[i]) / (path.s[i + 1] - path.s[i]))[:, None]  # smooth motion, not 1 m jumps
+        h = path.heading[i] + u[:, 0] * _wrap(path.heading[i + 1] - path.heading[i])
+        xy = (1 - u) * path.xy[i] + u * path.xy[i + 1] + lat[:, None] * np.column_stack([-np.sin(h), np.cos(h)])
+        gz = ground.height_at(xy)
+        n = len(s)
+        body = np.column_stack([xy, gz + 0.25 + 0.5 * size[:, 2]])
+        cabin = np.column_stack([xy, gz + 0.25 + size[:, 2] + 0.25])
+        half_body = 0.5 * size
+        half_cabin = np.column_stack([0.275 * size[:, 0], 0.45 * size[:, 1], np.full(n, 0.25)])
+        return Boxes(np.vstack([body, cabin]), np.vstack([half_body, half_cabin]), np.concatenate([h, h]),
+                     np.concatenate([refl, 0.7 * refl]), np.zeros(2 * n), np.full(2 * n, MOVING_CAR, np.int16))
+
+
+def _movers(path: RoadPath, rng: np.random.Generator, per_km: float) -> Movers:
+    """Oncoming cars where the road is wide enough for a lane left of ours (lane centre ~3.5 m left)."""
+    length = path.s[-1] - path.s[0]
+    n = int(rng.poisson(per_km * length / 1000.0)) if per_km > 0 else 0
+    s0 = rng.uniform(path.s[0], path.s[-1], n)
+    i = np.clip(np.searchsorted(path.s, s0), 0, len(path.s) - 1)
+    room = path.hw_left[i] - 2.3 * path.parking_left[i]
+    keep = room >= 5.0
+    lat = np.minimum(3.5, room - 1.3)
+    size = np.column_stack([rng.uniform(3.9, 4.9, n), rng.uniform(1.7, 1.95, n), rng.uniform(0.65, 0.9, n)])
+    return Movers(s0[keep], -rng.uniform(7.0, 14.0, n)[keep], lat[keep], size[keep], rng.uniform(0.12, 0.7, n)[keep])
 
 
 def build_path(positions: np.ndarray, sensor_height: float, run_in: float, rng: np.random.Generator,
@@ -84,6 +135,10 @@ def build_path(positions: np.ndarray, sensor_height: float, run_in: float, rng: 
     hw_l += 2.3 * park_l
     hw_r += 2.3 * park_r
     return RoadPath(xy, z, heading, sg, hw_l, hw_r, sw_l, sw_r, curb, park_l, park_r)
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -199,7 +254,8 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
             s += car_len + rng.uniform(0.6, 3.0) + (rng.random() < 0.15) * rng.uniform(5, 20)
     boxes, cyl, ell = builder.build()
     boxes, cyl, ell = _clear_roads(path, boxes, cyl, ell)
-    return Scene(path, ground, boxes, cyl, ell, int(seed))
+    movers = _movers(path, np.random.default_rng([int(seed), 2025]), config.moving_cars_per_km)
+    return Scene(path, ground, boxes, cyl, ell, int(seed), movers)
 
 
 def _buildings(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
@@ -224,6 +280,10 @@ def _buildings(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
         for zf in np.arange(floor_h, height - 0.5, floor_h):
             pl.box(mid, side * (near + 0.5 * recess + 0.02), length, recess + 0.04, zf - 0.2, 0.4, refl, BUILDING,
                    ground_z=gz)
+        if setback > 2.0:  # front yard: shrubs
+            for _ in range(int(rng.integers(0, 4))):
+                q = s + rng.uniform(0, length)
+                _bush(pl, rng, q, side * (edge(q) + rng.uniform(0.6, setback - 0.5)))
         s += length + (rng.random() < 0.25) * rng.uniform(2.0, 10.0)  # alleys between buildings
 
 
@@ -231,6 +291,9 @@ def _park(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
     for _ in range(int((s_end - s_start) / 6.0)):
         q = rng.uniform(s_start, s_end)
         _tree(pl, rng, q, side * (edge(q) + rng.uniform(1.5, 18.0)))
+    for _ in range(int((s_end - s_start) / 4.0)):
+        q = rng.uniform(s_start, s_end)
+        _bush(pl, rng, q, side * (edge(q) + rng.uniform(0.8, 20.0)))
     if rng.random() < 0.5:
         _fence_or_hedge(pl, rng, side, s_start, s_end, edge, hedge=True)
 
@@ -250,6 +313,13 @@ def _tree(pl: _Placer, rng, s, lat) -> None:
     rxy, rz = rng.uniform(1.2, 3.5), rng.uniform(1.5, 4.0)
     pl.b.ellipsoid((c[0], c[1], gz + trunk_h + 0.8 * rz), (rxy, rxy * rng.uniform(0.8, 1.2), rz),
                    rng.uniform(0.15, 0.3), CROWN, porosity=0.35)
+
+
+def _bush(pl: _Placer, rng, s, lat) -> None:
+    c, _ = pl.xy(s, lat)
+    r = rng.uniform(0.4, 1.3)
+    pl.b.ellipsoid((c[0], c[1], pl.z(c) + 0.6 * r), (r, r * rng.uniform(0.7, 1.3), 0.8 * r), rng.uniform(0.15, 0.3),
+                   CROWN, porosity=0.3)
 
 
 def _car(pl: _Placer, rng, s, lat, length) -> None:

@@ -33,6 +33,9 @@ class SensorModel:
     # centre; that is why real KITTI elevations smear between rings): (first ring of block, z offset [m]) pairs.
     beam_z_offsets: tuple = ()
     range_bias_std: float = 0.0  # per-beam residual range calibration error [m], fixed per sensor
+    # Per-beam elevation calibration error [deg]: the beam really fires this much off its nominal angle, while
+    # points are computed with the nominal one (as a driver with an imperfect calibration file does).
+    elevation_bias_std_deg: float = 0.0
 
     def __post_init__(self) -> None:
         el = np.asarray(self.elevations_deg, dtype=np.float64)
@@ -69,9 +72,9 @@ class SensorModel:
         """(C,) firing time of each column relative to the scan stamp (head facing forward) [s]."""
         return (np.arange(self.num_columns) + 0.5) / self.num_columns * self.period - 0.5 * self.period
 
-    def directions(self) -> np.ndarray:
-        """(B, C, 3) unit ray directions in the sensor frame."""
-        el = self.elevations()[:, None]
+    def directions(self, actual: bool = False) -> np.ndarray:
+        """(B, C, 3) unit ray directions in the sensor frame: nominal, or as really fired (``actual``)."""
+        el = (self.elevations() + (self.elevation_biases() if actual else 0.0))[:, None]
         az = self.azimuths()[None, :]
         ce = np.cos(el)
         return np.stack(np.broadcast_arrays(ce * np.cos(az), ce * np.sin(az), np.sin(el)), axis=-1)
@@ -89,13 +92,21 @@ class SensorModel:
             return np.zeros(self.num_beams)
         return np.random.default_rng(zlib.crc32(self.name.encode())).normal(0.0, self.range_bias_std, self.num_beams)
 
+    def elevation_biases(self) -> np.ndarray:
+        """(B,) per-beam elevation error [rad], deterministic for the sensor name."""
+        if self.elevation_bias_std_deg <= 0:
+            return np.zeros(self.num_beams)
+        rng = np.random.default_rng(zlib.crc32(self.name.encode()) + 1)
+        return np.radians(rng.normal(0.0, self.elevation_bias_std_deg, self.num_beams))
+
     def reduced(self, beam_step: int = 1, column_step: int = 1) -> "SensorModel":
         """Same sensor with every ``beam_step``-th ring and every ``column_step``-th column (fast tests)."""
         el = tuple(self.elevations_deg[::beam_step])
         z = self.z_offsets()[::beam_step]
         blocks = tuple((i, float(v)) for i, v in enumerate(z) if i == 0 or v != z[i - 1])
         return replace(self, name=f"{self.name}/{beam_step}x{column_step}", elevations_deg=el,
-                       num_columns=self.num_columns // column_step, beam_z_offsets=blocks, range_bias_std=0.0)
+                       num_columns=self.num_columns // column_step, beam_z_offsets=blocks, range_bias_std=0.0,
+                       elevation_bias_std_deg=0.0)
 
 
 def _hdl64_elevations() -> tuple:
@@ -108,8 +119,11 @@ def _hdl64_elevations() -> tuple:
 
 SENSORS: Dict[str, SensorModel] = {
     # ~0.17 deg azimuth at 10 Hz -> 2083 columns, ~130k rays per sweep; KITTI scans hold ~120-130k points.
+    # Noise: datasheet < 2 cm; 2.5 cm, 1.5 cm per-beam range bias and 0.04 deg
+    # per-beam elevation error reproduce the GT point-to-plane residuals of KITTI 09.
     "hdl64": SensorModel("hdl64", _hdl64_elevations(), num_columns=2083, max_range=120.0, min_range=0.9,
-                         range_noise_std=0.02, beam_z_offsets=((0, 0.20), (32, 0.15)), range_bias_std=0.01),
+                         range_noise_std=0.025, beam_z_offsets=((0, 0.20), (32, 0.15)), range_bias_std=0.015,
+                         elevation_bias_std_deg=0.04),
     # Velodyne VLP-16: +-15 deg in 2 deg steps, 0.2 deg at 10 Hz, 100 m, +-3 cm.
     "vlp16": SensorModel("vlp16", tuple(float(v) for v in np.linspace(15.0, -15.0, 16)), num_columns=1800,
                          max_range=100.0, min_range=0.5, range_noise_std=0.03, reference_range=55.0),

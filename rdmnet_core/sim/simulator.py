@@ -54,7 +54,10 @@ class Simulator:
         sensor = self.sensor
         rng = np.random.default_rng([self.seed, max(index, 0), 7])  # per scan: order-independent
         poses = self.sweep_poses(time_s)
-        hits = self.caster.cast(poses[:, :3, 3], poses[:, :3, :3], rng, brute_force=brute_force)
+        caster = self.caster
+        if self.scene.movers is not None and len(self.scene.movers.s0):
+            caster = RayCaster(self.scene.at_time(time_s), sensor)  # traffic moves between sweeps
+        hits = caster.cast(poses[:, :3, 3], poses[:, :3, :3], rng, brute_force=brute_force)
         return self._returns(hits, poses, time_s, index, rng)
 
     def _returns(self, hits: Hits, poses: np.ndarray, time_s: float, index: int, rng) -> SimScan:
