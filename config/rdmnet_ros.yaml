@@ -16,6 +16,7 @@ rdmnet_node:
     path_max_poses: 10000         # rdmnet/path keeps the newest N poses
     diagnostics_period: 1.0       # s between /diagnostics messages (steady clock, also under use_sim_time)
     stale_timeout: 5.0            # s without a cloud before diagnostics report STALE
+    reset_on_time_jump: true      # use_sim_time: /clock jumping back (bag played again) resets the odometry
     # --- registration ---
     registrar: rdmnet             # rdmnet (learned network) | icp (small_gicp baseline, needs no weights)
     checkpoint: ''                # RDMNet weights (.pth); empty = the shipped default model
@@ -54,10 +55,11 @@ rdmnet_node:
       prior_mode: auto            # auto | pretransform | none (constant-velocity motion prior)
       min_inliers: 10
       min_confidence: 0.0
-      prior_translation_tolerance: 1.0
-      prior_translation_tolerance_rate: 5.0
-      prior_rotation_tolerance_deg: 5.0
-      prior_rotation_tolerance_rate_deg: 30.0
+      prior_translation_tolerance: 0.5  # m deviation from the constant-velocity prior ...
+      prior_rotation_tolerance_deg: 2.0
+      max_acceleration: 10.0      # ... plus a t^2 / 2 since the last good estimate (m/s^2)
+      max_angular_acceleration_deg: 180.0  # deg/s^2
+      velocity_smoothing: 0.5     # prior velocity = s * previous + (1 - s) * latest; 0 = latest only
       max_speed: 60.0             # m/s
       max_angular_rate_deg: 180.0
       degraded_keyframe_stretch: 1.5

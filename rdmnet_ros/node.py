@@ -1,4 +1,4 @@
-"""``rdmnet_node``: the live LiDAR odometry node, a thin rclpy shell around :class:`rdmnet_core.odometry.OdometryEngine`.
+"""``rdmnet_node``: live LiDAR odometry, a thin rclpy shell around :class:`rdmnet_core.odometry.OdometryEngine`.
 
 Data path: PointCloud2 on ``input_topic`` (sensor-data QoS) -> bounded queue -> worker thread (decode, engine)
 -> rdmnet/odometry, rdmnet/pose, rdmnet/path, rdmnet/keyframes, TF ``odom -> base_link`` and /diagnostics.
@@ -28,7 +28,8 @@ import numpy as np
 
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.clock import Clock, ClockType
+from rclpy.clock import Clock, ClockType, JumpThreshold
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -77,6 +78,9 @@ class NodeConfig:
     path_max_poses: int = 10000  # rdmnet/path keeps the latest N poses
     diagnostics_period: float = 1.0  # s between /diagnostics messages (wall clock, also under sim time)
     stale_timeout: float = 5.0  # s without input before diagnostics report STALE
+    # With use_sim_time: a /clock jump backwards (the bag is played again) resets the odometry, instead of every
+    # following scan being skipped as "stamp_not_increasing".
+    reset_on_time_jump: bool = True
 
 
 # ----------------------------------------------------------------------------------------------- parameters
@@ -146,18 +150,25 @@ def default_parameters() -> Dict[str, Any]:
     return params
 
 
-def _coerce(value: Any, default: Any) -> Any:
-    """ROS gives ints for integer-valued YAML floats etc.; bring values back to the dataclass default's type."""
-    if isinstance(default, bool):
-        return bool(value)
-    if isinstance(default, float) and isinstance(value, int):
-        return float(value)
-    if isinstance(default, (list, tuple)):
-        items = list(value)
-        if default and isinstance(default[0], float):
-            items = [float(v) for v in items]
-        return tuple(items) if isinstance(default, tuple) else items
-    return value
+def _is_float_param(default: Any) -> bool:
+    return isinstance(default, float) or (isinstance(default, list) and bool(default)
+                                          and all(isinstance(v, float) for v in default))
+
+
+def _coerce(name: str, value: Any, default: Any) -> Any:
+    """Value of a float (or float-array) parameter as floats: ``:=5`` and YAML ``5`` arrive as integers.
+
+    Those parameters are declared with dynamic typing so that ROS accepts the integer; anything that is not a
+    number is rejected here, naming the parameter. Other parameters are type-checked by ROS itself.
+    """
+    if not _is_float_param(default):
+        return value
+    items = value if isinstance(value, (list, tuple)) else [value]
+    if isinstance(value, (list, tuple)) != isinstance(default, list) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in items):
+        raise ValueError(f"parameter {name} must be {'a list of numbers' if isinstance(default, list) else 'a number'}"
+                         f", got {value!r}")
+    return [float(v) for v in items] if isinstance(default, list) else float(value)
 
 
 # ----------------------------------------------------------------------------------------------- the node
@@ -178,7 +189,13 @@ class RdmnetNode(Node):
         from rdmnet_core.registrars import make_registrar
 
         self.get_logger().info(f"registrar {reg_cfg.kind!r} (device {reg_cfg.device!r})")
-        self.engine = OdometryEngine(odom_cfg, make_registrar(reg_cfg), self.extrinsic)
+        try:
+            registrar = make_registrar(reg_cfg)
+        except Exception as err:
+            hint = " (set -p checkpoint:=<weights.pth>, or -p registrar:=icp to run without weights)" \
+                if reg_cfg.kind == "rdmnet" else ""
+            raise RuntimeError(f"cannot create the {reg_cfg.kind!r} registrar: {err}{hint}") from err
+        self.engine = OdometryEngine(odom_cfg, registrar, self.extrinsic)
         self._engine_lock = threading.Lock()
 
         self.health = LiveHealth(cfg.queue_depth, stale_after_s=cfg.stale_timeout)
@@ -208,6 +225,13 @@ class RdmnetNode(Node):
         self.diag_timer = self.create_timer(
             cfg.diagnostics_period, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME)
         )
+        self._reset_pending = threading.Event()
+        self._jump_handle = None
+        if cfg.reset_on_time_jump:
+            self._jump_handle = self.get_clock().create_jump_callback(
+                JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1_000_000), on_clock_change=False),
+                post_callback=self._on_time_jump,
+            )
         self._worker = threading.Thread(target=self._work, name="rdmnet_worker", daemon=True)
         self._worker.start()
         self.get_logger().info(
@@ -220,10 +244,11 @@ class RdmnetNode(Node):
         OdometryConfig, RegistrarConfig = _engine_configs()
         defaults = default_parameters()
         for name, default in defaults.items():
-            self.declare_parameter(name, default, ParameterDescriptor(name=name))
+            descriptor = ParameterDescriptor(name=name, dynamic_typing=_is_float_param(default))
+            self.declare_parameter(name, default, descriptor)
         self._reject_unknown_overrides(set(defaults))
         values = {name: self.get_parameter(name).value for name in defaults}
-        values = {k: _coerce(v, defaults[k]) for k, v in values.items()}
+        values = {k: _coerce(k, v, defaults[k]) for k, v in values.items()}
         node_fields = {f.name for f in dataclasses.fields(NodeConfig)}
         node_cfg = from_dict(NodeConfig, {k: v for k, v in values.items() if k in node_fields},
                              where="node parameters")
@@ -287,14 +312,22 @@ class RdmnetNode(Node):
             self._queue.clear()
         for _ in range(pending):
             self.health.on_skipped("reset")
-        with self._engine_lock:
-            self.engine.reset()
-            self._path.clear()
-            self._last_keyframes = -1
+        self._reset_engine()
         self.get_logger().info(f"odometry reset ({pending} queued scans discarded)")
         response.success = True
         response.message = f"odometry reset; {pending} queued scans discarded"
         return response
+
+    def _on_time_jump(self, jump) -> None:
+        # Runs inside the /clock callback and must not block: the worker performs the reset before its next scan.
+        self.get_logger().info(f"time jumped back by {-jump.delta.nanoseconds * 1e-9:.3f} s: resetting odometry")
+        self._reset_pending.set()
+
+    def _reset_engine(self) -> None:
+        with self._engine_lock:
+            self.engine.reset()
+            self._path.clear()
+            self._last_keyframes = -1
 
     def _publish_diagnostics(self) -> None:
         with self._queue_cv:
@@ -314,6 +347,9 @@ class RdmnetNode(Node):
                 if self._stop.is_set():
                     return
                 msg, received_at = self._queue.popleft()
+            if self._reset_pending.is_set():
+                self._reset_pending.clear()
+                self._reset_engine()
             try:
                 self._process(msg, received_at)
             except Exception as err:  # noqa: BLE001 - last line of defence: the worker thread must survive
@@ -381,24 +417,7 @@ class RdmnetNode(Node):
             arr.poses = [conversions.pose_to_msg(T) for T in keyframes]
             self.keyframes_pub.publish(arr)
         if self.tf_broadcaster is not None:
-            self.tf_broadcaster.sendTransform(self._transform(est))
-
-    def _transform(self, est: OdometryEstimate):
-        from geometry_msgs.msg import TransformStamped
-
-        cfg = self.config
-        parent, child, T = cfg.odom_frame, cfg.base_frame, est.pose
-        if cfg.invert_tf:
-            parent, child, T = child, parent, inverse(est.pose)
-        p = conversions.pose_to_msg(T)
-        tf = TransformStamped()
-        tf.header.stamp = conversions.ns_to_stamp(est.stamp_ns)
-        tf.header.frame_id = parent
-        tf.child_frame_id = child
-        tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = (
-            p.position.x, p.position.y, p.position.z)
-        tf.transform.rotation = p.orientation
-        return tf
+            self.tf_broadcaster.sendTransform(transform_msg(est, cfg.odom_frame, cfg.base_frame, cfg.invert_tf))
 
     def destroy_node(self) -> None:
         self._stop.set()
@@ -407,6 +426,24 @@ class RdmnetNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=10.0)
         super().destroy_node()
+
+
+def transform_msg(est: OdometryEstimate, odom_frame: str, base_frame: str, invert: bool = False):
+    """geometry_msgs/TransformStamped of the estimate: odom -> base, or base -> odom (inverse pose) if ``invert``."""
+    from geometry_msgs.msg import TransformStamped
+
+    parent, child, T = odom_frame, base_frame, est.pose
+    if invert:
+        parent, child, T = base_frame, odom_frame, inverse(est.pose)
+    p = conversions.pose_to_msg(T)
+    tf = TransformStamped()
+    tf.header = conversions.make_header(est.stamp_ns, parent)
+    tf.child_frame_id = child
+    tf.transform.translation.x = p.position.x
+    tf.transform.translation.y = p.position.y
+    tf.transform.translation.z = p.position.z
+    tf.transform.rotation = p.orientation
+    return tf
 
 
 def _decode_reason(err: PointCloud2Error) -> str:

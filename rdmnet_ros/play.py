@@ -22,6 +22,7 @@ from typing import Iterator, List, Optional, Sequence, Tuple
 
 LOG = logging.getLogger("rdmnet.play")
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+CLOCK_LEAD_S = 0.2  # /clock is published this long before the first message
 
 
 class PlayError(RuntimeError):
@@ -238,6 +239,11 @@ class Player:
                 if stop.is_set():
                     break
                 if clock is None:
+                    if self.clock_period:
+                        # /clock first: nodes on sim time (e.g. one resetting on a jump back) see the new time
+                        # before the first message, which travels on another topic and may otherwise overtake it.
+                        self._publish_clock(raw.log_ns)
+                        stop.wait(CLOCK_LEAD_S)
                     clock = BagClock(raw.log_ns, self.rate)
                 self._sleep_until(clock, raw.log_ns, stop)
                 self._publish_clock(raw.log_ns)

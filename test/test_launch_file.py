@@ -50,7 +50,8 @@ def test_params_file_lists_every_parameter_with_its_default():
     listed = _flatten(data["rdmnet_node"]["ros__parameters"])
     declared = rdmnet_node.default_parameters()
     assert sorted(listed) == sorted(declared), (
-        f"missing in yaml: {sorted(set(declared) - set(listed))}; unknown in yaml: {sorted(set(listed) - set(declared))}")
+        f"missing in yaml: {sorted(set(declared) - set(listed))}; "
+        f"unknown in yaml: {sorted(set(listed) - set(declared))}")
     for name, default in declared.items():
         assert listed[name] == default and type(listed[name]) is type(default), (name, listed[name], default)
     # The parameters, by name and default.

@@ -105,6 +105,7 @@ class Observer:
         self.paths: List[PathMsg] = []
         self.diagnostics: List[Dict[str, str]] = []
         self.diag_levels: List[int] = []
+        self.diag_stamps: List[int] = []
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.node.create_subscription(Odometry, "/rdmnet/odometry", self._append(self.odometry), 100)
@@ -129,6 +130,7 @@ class Observer:
             with self.lock:
                 self.diagnostics.append(values)
                 self.diag_levels.append(msg.status[0].level[0])
+                self.diag_stamps.append(stamp_to_ns(msg.header.stamp))
 
     def wait_for(self, predicate, timeout: float, proc: Optional[subprocess.Popen] = None, what: str = "") -> None:
         deadline = time.monotonic() + timeout
@@ -182,7 +184,8 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     bag, stamps, gt = kitti_bag
     domain = unique_domain_id()
     env = ros_env(domain)
-    node = start_node(env, tmp_path / "node.log")
+    # On sim time, driven by the player's /clock, as with any recorded data.
+    node = start_node(env, tmp_path / "node.log", "use_sim_time:=true")
     obs = Observer(domain)
     try:
         obs.wait_for_node(node)
@@ -194,12 +197,21 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
         obs.wait_for(lambda: len(obs.odometry) >= 5, 20, node, "5 odometry messages")
         obs.wait_for(lambda: obs.diagnostics and obs.diagnostics[-1].get("processed") == "5", 10, node,
                      "diagnostics counting 5 processed scans")
+        # Diagnostics are stamped with the node's clock: sim time, i.e. bag time from /clock.
+        with obs.lock:
+            diag_stamp = obs.diag_stamps[-1]
+        assert stamps[0] <= diag_stamp <= stamps[-1]
+        # Playing the bag again makes /clock jump back: the node resets and produces the same trajectory again.
+        replayed = _play(env, bag, "--step-on", "/rdmnet/odometry", "--step-timeout", "20")
+        assert replayed.returncode == 0 and "0 lockstep timeouts" in replayed.stderr, replayed.stderr
+        obs.wait_for(lambda: len(obs.odometry) >= 10, 20, node, "5 more odometry messages")
         assert node.poll() is None, "node died"
     finally:
         rc = stop_process(node)
         obs.close()
     assert rc == 0, f"node did not shut down cleanly on SIGINT (rc={rc}):\n{(tmp_path / 'node.log').read_text()}"
 
+    second = np.stack([msg_to_pose(m.pose.pose) for m in obs.odometry[5:10]])
     odom = obs.odometry[:5]
     assert [stamp_to_ns(m.header.stamp) for m in odom] == stamps  # output stamp = scan stamp
     assert all(m.header.frame_id == "odom" and m.child_frame_id == "base_link" for m in odom)
@@ -218,8 +230,11 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     assert len(path.poses) == 5 and path.header.frame_id == "odom"
     np.testing.assert_allclose(np.stack([msg_to_pose(p.pose) for p in path.poses]), poses, atol=1e-9)
 
+    np.testing.assert_allclose(second, poses, atol=1e-12)
+    assert "time jumped back" in (tmp_path / "node.log").read_text()
+
     diag = obs.latest_diag()
-    assert (diag["received"], diag["processed"], diag["dropped"], diag["skipped"]) == ("5", "5", "0", "0")
+    assert (diag["received"], diag["processed"], diag["dropped"], diag["skipped"]) == ("10", "10", "0", "0")
     assert float(diag["latency_max_ms"]) > 0 and float(diag["input_rate_hz"]) > 0
 
     # The same bag through the offline pipeline (`rdmnet replay`): identical poses.
@@ -369,3 +384,69 @@ def test_live_health_accounting_and_levels():
     h.on_skipped("error")
     snap = h.snapshot()
     assert snap.level == ERROR and snapshot_values(snap)["last_error"] == "RuntimeError: boom"
+
+
+# ---------------------------------------------------------------------------------------------------- parameters
+def test_parameters_reach_engine_and_registrar():
+    """In-process node: typed parameters end up in the engine's and registrar's configs, extrinsic included."""
+    from rclpy.parameter import Parameter
+
+    from rdmnet_core.odometry import parse_extrinsic
+    from rdmnet_ros.node import RdmnetNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=unique_domain_id())
+    xyzrpy = [1.2, 0.0, 1.73, 0.0, 0.02, -0.01]
+    try:
+        node = RdmnetNode(context=context, parameter_overrides=[
+            Parameter("registrar", value="icp"),
+            Parameter("base_to_lidar", value=xyzrpy),
+            Parameter("odometry.keyframe_distance", value=5),  # an int where a float is declared: coerced
+            Parameter("icp.max_iterations", value=7),
+            Parameter("queue_depth", value=3),
+            Parameter("input_topic", value="/velodyne_points"),
+        ])
+        try:
+            np.testing.assert_allclose(node.engine.extrinsic_base_lidar, parse_extrinsic(xyzrpy))
+            assert node.engine.config.keyframe_distance == 5.0
+            assert isinstance(node.engine.config.keyframe_distance, float)
+            assert node.engine.registrar.config.max_iterations == 7
+            assert node.config.queue_depth == 3 and node.health.queue_depth == 3
+            assert node.cloud_sub.topic_name == "/velodyne_points"
+            assert node.tf_broadcaster is None  # tf2_ros is not on PyPI; the node says so and goes on
+            from rdmnet_ros.node import _coerce
+
+            with pytest.raises(ValueError, match="odometry.voxel_size must be a number"):
+                _coerce("odometry.voxel_size", "0.3m", 0.3)
+            with pytest.raises(ValueError, match="base_to_lidar must be a list of numbers"):
+                _coerce("base_to_lidar", 1.0, [0.0] * 6)
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def test_transform_message_and_inversion():
+    from rdmnet_core.geometry import exp_se3_vector
+    from rdmnet_core.types import OdometryEstimate
+    from rdmnet_ros.node import transform_msg
+
+    T = exp_se3_vector(np.array([3.0, -1.0, 0.2, 0.01, -0.02, 0.3]))
+    est = OdometryEstimate(stamp_ns=1_500_000_123, pose=T)
+
+    def as_matrix(tf):
+        from geometry_msgs.msg import Pose
+
+        p = Pose()
+        p.position.x, p.position.y, p.position.z = (tf.transform.translation.x, tf.transform.translation.y,
+                                                    tf.transform.translation.z)
+        p.orientation = tf.transform.rotation
+        return msg_to_pose(p)
+
+    tf = transform_msg(est, "odom", "base_link")
+    assert (tf.header.frame_id, tf.child_frame_id, stamp_to_ns(tf.header.stamp)) == ("odom", "base_link",
+                                                                                      1_500_000_123)
+    np.testing.assert_allclose(as_matrix(tf), T, atol=1e-12)
+    inv = transform_msg(est, "odom", "base_link", invert=True)
+    assert (inv.header.frame_id, inv.child_frame_id) == ("base_link", "odom")
+    np.testing.assert_allclose(as_matrix(inv), inverse(T), atol=1e-12)
