@@ -14,13 +14,16 @@ odometry:
   prior_mode: auto                 # auto | pretransform | none
   min_inliers: 10
   min_confidence: 0.0
-  prior_translation_tolerance: 1.0       # m deviation from the constant-velocity prior ...
-  prior_translation_tolerance_rate: 5.0  # ... + m per s since the last good estimate
-  prior_rotation_tolerance_deg: 5.0
-  prior_rotation_tolerance_rate_deg: 30.0
+  # allowed deviation from the constant-velocity prior: tolerance + a t^2 / 2, t = time since the last good estimate
+  prior_translation_tolerance: 0.5 # m
+  prior_rotation_tolerance_deg: 2.0
+  max_acceleration: 10.0           # m/s^2
+  max_angular_acceleration_deg: 180.0  # deg/s^2
+  velocity_smoothing: 0.5          # prior velocity = s * previous + (1 - s) * latest
   max_speed: 60.0                  # m/s
   max_angular_rate_deg: 180.0      # deg/s
-  degraded_keyframe_stretch: 1.5
+  degraded_reanchor_after: 3        # consecutive degraded scans before the keyframe is re-anchored on the prior
+  degraded_keyframe_stretch: 1.5   # ... or once the prior is this x keyframe_distance from the keyframe
   sigma_translation: 0.05          # m, scan-to-keyframe registration at confidence 1
   sigma_rotation_deg: 0.2
   min_quality: 0.05

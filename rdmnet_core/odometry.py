@@ -77,13 +77,21 @@ class OdometryConfig:
     # Failure detection
     min_inliers: int = 10
     min_confidence: float = 0.0  # in [0, 1]
-    prior_translation_tolerance: float = 1.0  # m, deviation from the prior allowed at dt = 0 ...
-    prior_translation_tolerance_rate: float = 5.0  # ... plus m per second since the last good estimate
-    prior_rotation_tolerance_deg: float = 5.0
-    prior_rotation_tolerance_rate_deg: float = 30.0  # deg per second since the last good estimate
+    # Deviation from the prior allowed: tolerance (registration noise + velocity noise) plus what the vehicle can
+    # do on its own over the time t since the last good estimate, a t^2 / 2 (so recovery after a long degraded
+    # stretch, when the prior has drifted, is not itself rejected).
+    prior_translation_tolerance: float = 0.5  # m
+    prior_rotation_tolerance_deg: float = 2.0
+    max_acceleration: float = 10.0  # m/s^2 (~1 g)
+    max_angular_acceleration_deg: float = 180.0  # deg/s^2
+    velocity_smoothing: float = 0.5  # prior velocity = s * previous + (1 - s) * latest pose delta; 0 = latest only
     max_speed: float = 60.0  # m/s, physical plausibility check applied even before the prior is established
     max_angular_rate_deg: float = 180.0  # deg/s
-    degraded_keyframe_stretch: float = 1.5  # re-anchor the keyframe when degraded and this x keyframe_distance away
+    # While degraded, re-anchor the keyframe on the prior's pose after this many consecutive degraded scans, or
+    # once the prior is this x keyframe_distance from the keyframe: registration then resumes against a recent
+    # cloud, over a short step that also re-measures the velocity the prior runs on.
+    degraded_reanchor_after: int = 3
+    degraded_keyframe_stretch: float = 1.5
     # Covariance model (registration of a scan against its keyframe at confidence 1)
     sigma_translation: float = 0.05  # m
     sigma_rotation_deg: float = 0.2
@@ -97,6 +105,8 @@ class OdometryConfig:
             raise ValueError(f"prior_mode {self.prior_mode!r} not in {PRIOR_MODES}")
         if self.keyframe_distance <= 0 or self.keyframe_rotation_deg <= 0:
             raise ValueError("keyframe_distance and keyframe_rotation_deg must be > 0")
+        if not 0.0 <= self.velocity_smoothing < 1.0:
+            raise ValueError("velocity_smoothing must be in [0, 1)")
         if self.keyframe_buffer_size < 1:
             raise ValueError("keyframe_buffer_size must be >= 1")
         parse_extrinsic(self.extrinsic_base_lidar)  # validate early
@@ -162,6 +172,21 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return Ad
 
 
+def rigid(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected onto SO(3) (SVD).
+
+    Registrars hand back rotations that are orthonormal only to ~1e-6 (small_gicp also keeps whatever error its
+    initial guess had); chained through keyframes and exact-inverse formulas, such errors double at every keyframe.
+    Every transform entering the chain is therefore re-projected.
+    """
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    return make_transform(R, T[:3, 3])
+
+
 # ---------------------------------------------------------------------------------------------------- preprocessing
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Barycentre of the points in each occupied ``voxel`` cell, cells in lexicographic (ix, iy, iz) order."""
@@ -185,7 +210,7 @@ class Keyframe:
     stamp_ns: int
     pose: np.ndarray  # T_lidar0_lidar (LiDAR chain)
     covariance: np.ndarray  # 6x6, LiDAR chain, odom-frame perturbation
-    points: np.ndarray  # preprocessed cloud, read-only
+    points: np.ndarray  # preprocessed cloud (never modified)
 
 
 @dataclass
@@ -317,7 +342,6 @@ class OdometryEngine:
         pts = voxel_downsample(pts, c.voxel_size)
         if len(pts) < c.min_points:
             return None, SKIP_TOO_FEW
-        pts.setflags(write=False)
         return pts, ""
 
     def _initialize(self, scan: Scan, points: np.ndarray) -> OdometryEstimate:
@@ -338,16 +362,16 @@ class OdometryEngine:
         c = self.config
         kf = self._keyframes[-1]
         dt = (scan.stamp_ns - m.stamp_ns) * 1e-9
-        T_pred = m.pose @ se3_exp(m.velocity * dt)  # constant body velocity
-        guess = inverse(kf.pose) @ T_pred if self._use_prior else np.eye(4)
+        T_pred = rigid(m.pose @ se3_exp(m.velocity * dt))  # constant body velocity
+        guess = rigid(inverse(kf.pose) @ T_pred) if self._use_prior else np.eye(4)
         reg, error = self._register(points, kf.points, guess)
         reason = error or self._reject_reason(reg, kf, T_pred, m, dt)
 
         if reason:
             return self._degraded(scan, points, m, kf, T_pred, dt, reason, reg)
 
-        T_rel = reg.transform
-        pose = kf.pose @ T_rel
+        T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
+        pose = rigid(kf.pose @ T_rel)
         # Variance grows as 1 / confidence (RDMNet: its score; ICP: the inlier ratio), floored at min_quality.
         quality = float(np.clip(reg.confidence, c.min_quality, 1.0))
         rel_cov = self._nominal_cov / quality
@@ -355,6 +379,8 @@ class OdometryEngine:
         self._stats["registered"] += 1
         self._consecutive_degraded = 0
         velocity = se3_log(inverse(m.pose) @ pose) / dt
+        if m.velocity_known:  # average out registration noise; a lag of ~dt at the smoothing 0.5 default
+            velocity = c.velocity_smoothing * m.velocity + (1.0 - c.velocity_smoothing) * velocity
         is_kf = self._should_promote(T_rel, velocity, dt)
         if is_kf:
             self._push_keyframe(scan, pose, cov, points)
@@ -391,18 +417,16 @@ class OdometryEngine:
             return DEG_INLIERS
         if reg.confidence < c.min_confidence:
             return DEG_CONFIDENCE
-        pose = kf.pose @ T
+        pose = kf.pose @ rigid(T)
         step = inverse(m.pose) @ pose
         if (np.linalg.norm(step[:3, 3]) > c.max_speed * dt
                 or np.degrees(rotation_angle(step)) > c.max_angular_rate_deg * dt):
             return DEG_SPEED
         if m.velocity_known:
-            # The tolerance widens with the time since the last good estimate, so recovery after a long
-            # degraded stretch (when the prior has drifted) is not itself rejected.
             since_good = (m.stamp_ns - m.last_good_stamp_ns) * 1e-9 + dt
             dev = inverse(T_pred) @ pose
-            tol_t = c.prior_translation_tolerance + c.prior_translation_tolerance_rate * since_good
-            tol_r = c.prior_rotation_tolerance_deg + c.prior_rotation_tolerance_rate_deg * since_good
+            tol_t = c.prior_translation_tolerance + 0.5 * c.max_acceleration * since_good**2
+            tol_r = c.prior_rotation_tolerance_deg + 0.5 * c.max_angular_acceleration_deg * since_good**2
             if np.linalg.norm(dev[:3, 3]) > tol_t or np.degrees(rotation_angle(dev)) > tol_r:
                 return DEG_PRIOR
         return ""
@@ -432,9 +456,9 @@ class OdometryEngine:
             message += f"; registrar: {reg.message}"
         LOG.warning("scan %d degraded: %s", scan.index, message)
         T_rel = inverse(kf.pose) @ T_pred
-        is_kf = bool(np.linalg.norm(T_rel[:3, 3]) > c.keyframe_distance * c.degraded_keyframe_stretch)
+        is_kf = bool(np.linalg.norm(T_rel[:3, 3]) > c.keyframe_distance * c.degraded_keyframe_stretch
+                     or 0 < c.degraded_reanchor_after <= self._consecutive_degraded)
         if is_kf:
-            # Registration against a keyframe this far back cannot succeed: re-anchor on the prior's pose.
             self._stats["keyframe_resets"] += 1
             self._push_keyframe(scan, T_pred, cov, points)
             message += "; keyframe re-anchored on the prior"

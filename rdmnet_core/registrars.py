@@ -146,9 +146,11 @@ class GicpRegistrar:
         t2 = time.perf_counter()
         transform = np.array(result.T_target_source, dtype=np.float64)
         finite = bool(np.isfinite(transform).all())
-        success = bool(result.converged) and finite
-        message = "" if success else ("non-finite transform" if not finite else
-                                      f"not converged after {result.iterations} iterations")
+        # Hitting max_iterations on sparse clouds usually still leaves a good estimate (the step size just stays
+        # above the epsilon); the engine's inlier and motion checks judge it, so only a non-finite result fails.
+        success = finite
+        message = "non-finite transform" if not finite else \
+            ("" if result.converged else f"not converged after {result.iterations} iterations")
         return Registration(
             transform=transform if finite else guess.copy(),
             num_inliers=int(result.num_inliers),
