@@ -93,15 +93,16 @@ def run_benchmark(args) -> int:
     sim, indices = build(args, n)
     t_scene = time.perf_counter() - t0
     sim.scan_at(float(sim.trajectory.times[indices[0]]), 0)  # warm-up (imports, caches)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     points = pairs = 0
     for s in sim.run(indices):
         points += len(s.scan)
         pairs += s.num_pairs
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     print(f"sensor {sim.sensor.name}: {sim.sensor.num_rays} rays/scan, scene {sim.scene.num_primitives} primitives "
           f"built in {t_scene:.2f} s")
-    print(f"{n} scans in {dt:.2f} s: {n / dt:.2f} scans/s, {dt / n * 1e3:.0f} ms/scan, "
+    print(f"{n} scans in {dt:.2f} s wall: {n / dt:.2f} scans/s, {dt / n * 1e3:.0f} ms/scan "
+          f"(CPU {cpu / n * 1e3:.0f} ms/scan: {n / max(cpu, 1e-9):.2f} scans/s per core), "
           f"{points / n:.0f} points/scan, {pairs / n:.0f} ray-primitive tests/scan")
     return 0
 

@@ -208,11 +208,11 @@ class RayCaster:
         B, C = self.sensor.num_beams, self.sensor.num_columns
         ref = C // 2
         o_ref, R_ref = origins[ref], rotations[ref]
-        if np.array_equal(rotations[0], rotations[-1]) and np.array_equal(origins[0], origins[-1]):
-            D = self.local_dirs.reshape(-1, 3) @ R_ref.T  # one pose for the whole sweep
-        else:  # each column fires from its own pose: batched (C, B, 3) x (C, 3, 3)
-            D = np.matmul(self.local_dirs.transpose(1, 0, 2), rotations.transpose(0, 2, 1)).transpose(1, 0, 2)
-            D = D.reshape(-1, 3)
+        # World ray directions R_c d_bc, spelled out: BLAS matmul on (130k, 3) x (3, 3) costs ~15x more CPU
+        # (thread start-up and spinning) than three fused multiply-adds.
+        L = self.local_dirs
+        D = (L[..., 0:1] * rotations[None, :, :, 0] + L[..., 1:2] * rotations[None, :, :, 1]
+             + L[..., 2:3] * rotations[None, :, :, 2]).reshape(-1, 3)
         # Beam origins: column origin + the beam's offset along the sensor's z axis.
         ray_origins = (origins[None] + self.z_off[:, None, None] * rotations[None, :, :, 2]).reshape(-1, 3)
         O = (ray_origins - o_ref).astype(np.float32)  # local frame: world axes, origin at the reference position
