@@ -33,9 +33,14 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R: np.ndarray) -> float:
-    """Geodesic angle of a rotation matrix in radians, robust to round-off."""
-    c = (np.trace(R[:3, :3]) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    """Geodesic angle of a rotation matrix in radians.
+
+    atan2(sin, cos) rather than arccos(cos): a float32 rotation is orthonormal only to ~3e-7, and arccos turns
+    that round-off into a false angle of ~7e-4 rad near the identity.
+    """
+    R = np.asarray(R[:3, :3], dtype=np.float64)
+    vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.arctan2(np.linalg.norm(vee) / 2.0, (np.trace(R) - 1.0) / 2.0))
 
 
 def relative_errors(T_est: np.ndarray, T_gt: np.ndarray) -> Tuple[float, float]:
