@@ -112,16 +112,14 @@ def ate(est: np.ndarray, gt: np.ndarray) -> Dict[str, float]:
 
 
 def _relative_pair_errors(est: np.ndarray, gt: np.ndarray, i: np.ndarray, j: np.ndarray) -> Tuple[np.ndarray, ...]:
-    E = inverse_batch(inverse_batch(gt[i]) @ gt[j]) @ (inverse_batch(est[i]) @ est[j])
+    """(translation m, rotation deg) of inv(est_i^-1 est_j) (gt_i^-1 gt_j), the devkit's pose error.
+
+    General matrix inverses, as the devkit: text ground truth is orthonormal to ~1e-7 only, and at the hundreds of
+    metres of a KITTI pose a transpose-based inverse would differ from the devkit's by ~0.1 mm.
+    """
+    inv = np.linalg.inv
+    E = inv(inv(est[i]) @ est[j]) @ (inv(gt[i]) @ gt[j])
     return np.linalg.norm(E[:, :3, 3], axis=1), _rot_angles_deg(E[:, :3, :3])
-
-
-def inverse_batch(T: np.ndarray) -> np.ndarray:
-    R = T[:, :3, :3]
-    out = np.tile(np.eye(4), (len(T), 1, 1))
-    out[:, :3, :3] = np.transpose(R, (0, 2, 1))
-    out[:, :3, 3] = -np.einsum("nji,nj->ni", R, T[:, :3, 3])
-    return out
 
 
 def rpe_per_frame(est: np.ndarray, gt: np.ndarray) -> Optional[Dict[str, float]]:
