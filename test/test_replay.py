@@ -1,0 +1,187 @@
+"""``rdmnet replay`` end to end on the real KITTI seq 09 frames: from the KITTI folder and from a rosbag2 / ROS 1
+bag made of the same scans (with bad messages injected), checking every output file."""
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from rdmnet_core.cli import main as cli_main
+from rdmnet_core.evaluation import pose_error
+from rdmnet_core.odometry import load_engine_config
+from rdmnet_core.pipeline import read_registration_log
+from rdmnet_core.sinks import read_kitti_poses, read_tum_poses, write_pointcloud_bag
+from rdmnet_core.sources import open_source
+from rdmnet_core.types import Scan
+
+OUTPUTS = {"poses_kitti.txt", "poses_tum.txt", "odometry.mcap", "registrations.csv", "config.yaml",
+           "summary.json", "metrics.json", "trajectory.png"}
+
+
+def replay(*args):
+    return cli_main(["replay", *map(str, args), "--no-progress"])
+
+
+@pytest.fixture(scope="module")
+def kitti_run(kitti09, tmp_path_factory):
+    out = tmp_path_factory.mktemp("replay") / "kitti"
+    assert replay(kitti09, "--output", out, "--registrar", "icp") == 0
+    return out
+
+
+def read_odometry_mcap(path):
+    """(stamps, poses, frame ids) of the nav_msgs/Odometry messages of a bare .mcap, via rosbags' CDR decoder."""
+    from mcap.reader import make_reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from rdmnet_core.geometry import from_quaternion_xyzw
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    stamps, poses, frames = [], [], set()
+    with open(path, "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages():
+            assert schema.name == "nav_msgs/msg/Odometry" and channel.topic == "/rdmnet/odometry"
+            msg = store.deserialize_cdr(message.data, "nav_msgs/msg/Odometry")
+            stamps.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            poses.append(from_quaternion_xyzw([q.x, q.y, q.z, q.w], [p.x, p.y, p.z]))
+            frames.add((msg.header.frame_id, msg.child_frame_id))
+    return np.array(stamps), np.stack(poses), frames
+
+
+def test_kitti_folder_every_output(kitti_run, kitti09):
+    out = kitti_run
+    assert {p.name for p in out.iterdir()} == OUTPUTS
+    src = open_source(kitti09)
+    gt = src.ground_truth
+
+    kitti = read_kitti_poses(out / "poses_kitti.txt")
+    stamps, tum = read_tum_poses(out / "poses_tum.txt")
+    assert len(kitti) == 5 and np.array_equal(stamps, gt.stamps_ns)  # one line per scan, the scan stamps
+    np.testing.assert_allclose(kitti[0], np.eye(4), atol=1e-9)  # relative to the first scan
+    np.testing.assert_allclose(kitti[:, :3, :3], tum[:, :3, :3], atol=1e-7)
+    np.testing.assert_allclose(kitti[:, :3, 3], tum[:, :3, 3], atol=1e-8)
+    rre, rte = pose_error(kitti[-1], gt.poses[-1])
+    assert rte < 0.05 and rre < 0.2
+
+    o_stamps, o_poses, frames = read_odometry_mcap(out / "odometry.mcap")
+    assert np.array_equal(o_stamps, stamps) and frames == {("odom", "base_link")}
+    np.testing.assert_allclose(o_poses, kitti, atol=1e-7)
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scans_in"] == 5 and summary["registered"] == 5 and summary["skipped_total"] == 0
+    assert summary["registrar"] == "icp" and summary["keyframes"] == 1
+    assert set(summary["outputs"]) == OUTPUTS
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    traj = metrics["trajectory"]
+    assert metrics["frame"] == "lidar" and traj["matched_poses"] == 5
+    assert np.isclose(traj["end_pose_error"]["trans_m"], rte) and traj["ate"]["rmse_m"] < 0.03
+    assert traj["rpe_per_frame"]["pairs"] == 4 and traj["kitti_drift"] is None and "kitti_drift_note" in traj
+    reg = metrics["registration"]["final"]
+    assert reg["pairs"] == 4 and reg["rr"] == 1.0 and reg["rte_max_m"] < 0.05
+
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["registrar"]["kind"] == "icp" and cfg["odometry"]["keyframe_distance"] == 10.0
+    odom_cfg, reg_cfg = load_engine_config(str(_strip_replay(out / "config.yaml", out.parent / "cfg.yaml")))
+    assert reg_cfg.kind == "icp"  # the effective config is a valid --config for the next run
+
+    log = read_registration_log(out / "registrations.csv")
+    assert log["status"].tolist() == ["initializing"] + ["ok"] * 4 and log["has_registration"].sum() == 4
+
+    png = (out / "trajectory.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+
+
+def _strip_replay(src, dst):
+    data = yaml.safe_load(src.read_text())
+    data.pop("replay")
+    dst.write_text(yaml.safe_dump(data))
+    return dst
+
+
+def test_bag_with_bad_messages_gives_the_same_poses(kitti_run, kitti09, tmp_path):
+    """The same scans through a rosbag2 mcap, with an empty cloud, an all-NaN cloud and a repeated old stamp
+    injected: the good scans give bit-identical poses, every bad one is a counted skip with its reason.
+
+    (The bag writer logs each message at its header stamp and bags are read in log-time order, so the old stamp
+    arrives right after the first scan as a duplicate; stamps going backwards mid-stream are covered by
+    test_odometry.test_skip_reasons.)"""
+    src = open_source(kitti09)
+    scans = list(src)
+    bad_empty = Scan(scans[1].stamp_ns + 10_000_000, np.zeros((0, 3), np.float32), frame_id="velodyne")
+    bad_nan = Scan(scans[2].stamp_ns + 10_000_000, np.full((500, 3), np.nan, np.float32), frame_id="velodyne")
+    backwards = Scan(scans[0].stamp_ns, scans[0].points, frame_id="velodyne")
+    stream = [scans[0], scans[1], bad_empty, scans[2], bad_nan, scans[3], backwards, scans[4]]
+    bag = write_pointcloud_bag(tmp_path / "bag", stream, topic="/velodyne_points", gt=src.ground_truth)
+    out = tmp_path / "out"
+    assert replay(bag, "--output", out, "--registrar", "icp", "--gt-topic", "/ground_truth") == 0
+    assert {p.name for p in out.iterdir()} == OUTPUTS
+    np.testing.assert_array_equal(read_kitti_poses(out / "poses_kitti.txt"),
+                                  read_kitti_poses(kitti_run / "poses_kitti.txt"))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scans_in"] + sum(1 for s in summary["skipped"] if s["stage"] == "source") == 8
+    assert summary["registered"] == 5 and summary["skipped_total"] == 3
+    reasons = summary["skipped_by_reason"]
+    assert reasons.get("stamp_not_increasing") == 1
+    assert sum(reasons.values()) == 3  # empty and all-NaN: skipped at decoding or by the engine, never lost
+    assert {s["index"] for s in summary["skipped"]} == {1, 3, 5}  # message indices in log-time order
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["trajectory"]["matched_poses"] == 5 and metrics["trajectory"]["end_pose_error"]["trans_m"] < 0.05
+
+
+def test_ros1_bag(kitti09, tmp_path):
+    scans = list(open_source(kitti09))[:3]
+    bag = write_pointcloud_bag(tmp_path / "scans.bag", scans, topic="/points", storage="ros1")
+    out = tmp_path / "out"
+    assert replay(bag, "--output", out, "--registrar", "icp") == 0
+    assert len(read_kitti_poses(out / "poses_kitti.txt")) == 3
+    assert not (out / "metrics.json").exists()  # no ground truth in this bag
+    assert json.loads((out / "summary.json").read_text())["registered"] == 3
+
+
+def test_extrinsic(kitti_run, kitti09, tmp_path):
+    """--extrinsic conjugates the poses; metrics (in the LiDAR frame of the ground truth) are unchanged."""
+    out = tmp_path / "ext"
+    ext = "1.2 0.0 1.7 0.0 0.0 0.7071067811865476 0.7071067811865476"  # x y z qx qy qz qw: yaw 90 deg
+    assert replay(kitti09, "--output", out, "--registrar", "icp", "--extrinsic", ext) == 0
+    from rdmnet_core.odometry import parse_extrinsic
+
+    T = parse_extrinsic([float(v) for v in ext.split()])
+    base = read_kitti_poses(out / "poses_kitti.txt")
+    lidar = read_kitti_poses(kitti_run / "poses_kitti.txt")
+    np.testing.assert_allclose(base, T[None] @ lidar @ np.linalg.inv(T)[None], atol=1e-7)
+    assert not np.allclose(base[-1][:3, 3], lidar[-1][:3, 3], atol=0.1)  # the base frame really moved differently
+    ref = json.loads((kitti_run / "metrics.json").read_text())["trajectory"]
+    got = json.loads((out / "metrics.json").read_text())["trajectory"]
+    assert np.isclose(got["end_pose_error"]["trans_m"], ref["end_pose_error"]["trans_m"], atol=1e-6)
+
+
+def test_refinement_reports_both(kitti09, tmp_path):
+    out = tmp_path / "refine"
+    assert replay(kitti09, "--output", out, "--registrar", "icp", "--refine") == 0
+    reg = json.loads((out / "metrics.json").read_text())["registration"]
+    assert reg["unrefined"]["pairs"] == 4 and reg["refined"]["pairs"] == 4
+    assert reg["refined"]["rte_max_m"] < 0.05
+    assert yaml.safe_load((out / "config.yaml").read_text())["registrar"]["refine"]["enabled"] is True
+    log = read_registration_log(out / "registrations.csv")
+    assert np.isfinite(log["seed"][log["has_registration"]]).all()
+
+
+def test_bad_invocations(kitti09, tmp_path):
+    assert replay(tmp_path / "missing", "--output", tmp_path / "a", "--registrar", "icp") == 2
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "x").write_text("x")
+    assert replay(kitti09, "--output", full, "--registrar", "icp") == 2
+    assert replay(kitti09, "--output", tmp_path / "b", "--checkpoint", tmp_path / "none.pth") == 2
+    assert replay(kitti09, "--output", tmp_path / "c", "--registrar", "icp", "--extrinsic", "1 2") == 2
+    assert replay(kitti09, "--output", tmp_path / "d", "--topic", "/points", "--registrar", "icp") == 2
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+
+
+def test_max_scans(kitti09, tmp_path):
+    out = tmp_path / "m"
+    assert replay(kitti09, "--output", out, "--registrar", "icp", "--max-scans", "2") == 0
+    assert len(read_kitti_poses(out / "poses_kitti.txt")) == 2
+    assert json.loads((out / "metrics.json").read_text())["trajectory"]["matched_poses"] == 2
