@@ -9,14 +9,13 @@ from scipy.spatial import cKDTree
 from rdmnet_core import cli
 from rdmnet_core.commands.simulate import build
 from rdmnet_core.geometry import inverse, relative_errors, transform_points
-from rdmnet_core.sim.compare import estimate_rings, scan_stats
+from rdmnet_core.sim.compare import RANGE_BINS, estimate_rings, scan_stats
 from rdmnet_core.sim.ground import Ground
-from rdmnet_core.sim.primitives import BUILDING, GROUND, Boxes, Cylinders, Ellipsoids, PrimitiveBuilder
+from rdmnet_core.sim.primitives import BUILDING, GROUND, PrimitiveBuilder
 from rdmnet_core.sim.scene import Scene, build_path
 from rdmnet_core.sim.sensors import SENSORS, get_sensor
 from rdmnet_core.sim.simulator import Simulator
-from rdmnet_core.sim.trajectory import (KITTI_TR, Trajectory, TrajectoryError, load_kitti_gt, make_trajectory,
-                                        straight_trajectory)
+from rdmnet_core.sim.trajectory import KITTI_TR, Trajectory, TrajectoryError, load_kitti_gt, make_trajectory
 
 
 def _args(**kw):
@@ -288,7 +287,7 @@ def test_simulated_hdl64_resembles_real_kitti_scans(kitti09):
     ratio = b.ring_counts[1:-2] / np.maximum(a.ring_counts[1:-2], 1)
     assert 0.7 < np.median(ratio) < 1.3
     # Range histograms overlap (total variation distance over the range bins).
-    widths = np.diff(np.asarray(__import__("rdmnet_core.sim.compare", fromlist=["RANGE_BINS"]).RANGE_BINS))
+    widths = np.diff(RANGE_BINS)
     tv = 0.5 * np.sum(np.abs(a.range_hist - b.range_hist) * widths)
     assert tv < 0.25
     # Both scans have ground and walls: horizontal and vertical normals in similar shares.

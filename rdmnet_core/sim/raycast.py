@@ -9,7 +9,7 @@ result is exact: ``brute_force=True`` tests every pair and the tests check that 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional
+from typing import List
 
 import numpy as np
 
