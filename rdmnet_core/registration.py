@@ -1,0 +1,262 @@
+"""``Registrar``: numpy scans in, a ``Registration`` (src -> ref transform) out.
+
+It owns the device, the input preparation (initial voxelization, neighbourhood pyramid), the RDMNet model and the
+pose estimator (the network's LGR, or RANSAC over the same fine correspondences)::
+
+    from rdmnet_core import Registrar
+    reg = Registrar.from_checkpoint("rdmnet.pth.tar")          # architecture read from the checkpoint
+    result = reg.register(src_scan_xyz, ref_scan_xyz)           # raw scans, (N, 3+) arrays
+    result.transform                                            # 4x4 float64, p_ref = R p_src + t
+
+Input problems split in two kinds: arrays that are not point clouds at all (wrong rank, fewer than 3 columns, not
+numeric) raise :class:`RegistrationInputError`; data that is valid but unusable (too few points after removing
+non-finite rows and voxelization, collinear clouds, too few coarse nodes) return a result with ``success=False``, an
+identity transform and a message saying why. Nothing reaches the network that it cannot handle.
+
+Confidence, in [0, 1]: with the final transform T, a fine correspondence (p_ref, p_src) is an inlier if
+||T p_src - p_ref|| < ``inference.inlier_radius`` (0.6 m, the RDMNet acceptance radius). With n inliers out of C
+correspondences, confidence = (n / C) * (1 - exp(-n / confidence_count_scale)): the inlier ratio, discounted when it
+rests on few correspondences (n = 30 gives 63 % of the ratio, n = 100 gives 96 %). ``success`` additionally needs
+``n >= inference.min_inliers`` and a finite transform.
+"""
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Dict, Iterator, Optional, Tuple, Union
+
+import numpy as np
+import torch
+
+from .model.config import RDMNetConfig, load_rdmnet_config
+from .types import Registration
+
+__all__ = ["Registrar", "RegistrationInputError", "resolve_device", "compute_confidence"]
+
+log = logging.getLogger(__name__)
+
+
+class RegistrationInputError(ValueError):
+    """An input array is not a point cloud (shape / dtype)."""
+
+
+def resolve_device(device: Union[str, torch.device, None] = "auto") -> torch.device:
+    """``"auto"`` (or None) = the first CUDA device when one is usable, else the CPU."""
+    if device is None or (isinstance(device, str) and device == "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device!r} requested but CUDA is not available (torch {torch.__version__})")
+    return dev
+
+
+def compute_confidence(ref_corr: np.ndarray, src_corr: np.ndarray, transform: np.ndarray, inlier_radius: float,
+                       count_scale: float) -> Tuple[int, float]:
+    """(number of inliers, confidence in [0, 1]); see the module docstring."""
+    if len(ref_corr) == 0 or not np.all(np.isfinite(transform)):
+        return 0, 0.0
+    residual = np.linalg.norm(src_corr.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
+                              - ref_corr.astype(np.float64), axis=1)
+    n = int(np.count_nonzero(residual < inlier_radius))
+    ratio = n / len(ref_corr)
+    return n, float(np.clip(ratio * (1.0 - np.exp(-n / count_scale)), 0.0, 1.0))
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """Set torch intra-op threads for one call and restore them (a global setting: never changed at import)."""
+    if n <= 0:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _as_cloud(name: str, points) -> Tuple[np.ndarray, int]:
+    """(N, 3) float32 finite xyz and the number of rows dropped as non-finite."""
+    if isinstance(points, torch.Tensor):
+        points = points.detach().cpu().numpy()
+    try:
+        arr = np.asarray(points)
+    except Exception as exc:  # noqa: BLE001 - ragged lists etc.
+        raise RegistrationInputError(f"{name}: cannot be read as an array: {exc}") from exc
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise RegistrationInputError(f"{name}: expected an (N, 3+) array of points, got shape {arr.shape}")
+    if arr.dtype.kind not in "fiu":
+        raise RegistrationInputError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
+    xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
+    finite = np.isfinite(xyz).all(axis=1)
+    dropped = int(xyz.shape[0] - np.count_nonzero(finite))
+    if dropped:
+        xyz = xyz[finite]
+    return xyz, dropped
+
+
+def _degeneracy(points: np.ndarray) -> Optional[str]:
+    """Why a cloud cannot constrain a rigid transform, or None. Collinear (or single-point) clouds leave the rotation
+    about their axis free; planar clouds are accepted (the network decides)."""
+    if len(points) < 3:
+        return f"only {len(points)} points"
+    centred = points.astype(np.float64) - points.mean(axis=0)
+    eig = np.linalg.eigvalsh(centred.T @ centred / len(points))  # ascending
+    if eig[1] < 1e-4:  # second principal std < 1 cm
+        return f"points are (nearly) collinear (principal std {np.sqrt(np.maximum(eig[::-1], 0)).round(4).tolist()} m)"
+    return None
+
+
+class Registrar:
+    """RDMNet pair registration on one device. Thread-compatible, not thread-safe (one call at a time)."""
+
+    def __init__(self, model, config: RDMNetConfig, device: Union[str, torch.device] = "auto") -> None:
+        self.config = config.validate()
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.checkpoint: Optional[Path] = None
+
+    # -- construction ------------------------------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, path: Union[None, str, Path] = None, config: Union[None, str, Path, RDMNetConfig] = None,
+                        device: Union[str, torch.device] = "auto") -> "Registrar":
+        """Load weights (``path=None``: the shipped default model). Without ``config`` the architecture comes from
+        the checkpoint itself (its stored config, a side-car file, or its tensor shapes); ``config`` is an
+        ``RDMNetConfig`` or a YAML name/path. Raises ``CheckpointError`` with the reason and the fix."""
+        from .checkpoints import default_checkpoint_path, load_model
+
+        path = default_checkpoint_path() if path is None else Path(path)
+        dev = resolve_device(device)
+        model, cfg, meta = load_model(path, config=config, device=dev)
+        reg = cls(model, cfg, dev)
+        reg.checkpoint = Path(path)
+        log.info("RDMNet loaded from %s (init_dim %d, %s, %s)", path, cfg.model.backbone.init_dim, dev,
+                 ", ".join(f"{k} {v}" for k, v in meta.items()) or "no epoch info")
+        return reg
+
+    @classmethod
+    def from_config(cls, config: Union[str, Path, RDMNetConfig] = "rdmnet_kitti.yaml",
+                    device: Union[str, torch.device] = "auto", seed: int = 0) -> "Registrar":
+        """Randomly initialised network of a given architecture (benchmarks, tests; NOT for real registration)."""
+        from .model.rdmnet import RDMNet
+
+        cfg = config if isinstance(config, RDMNetConfig) else load_rdmnet_config(config)
+        cfg.validate()
+        # Local generators: the model's initial weights are reproducible without touching the global RNG state.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            state = np.random.get_state()
+            np.random.seed(seed)  # KPConv kernel points are drawn with numpy, as in the reference
+            try:
+                model = RDMNet(cfg.model)
+            finally:
+                np.random.set_state(state)
+        return cls(model, cfg, device)
+
+    def with_estimator(self, estimator: str) -> "Registrar":
+        """Same model, another pose estimator ("lgr" or "ransac")."""
+        cfg = replace(self.config, inference=replace(self.config.inference, estimator=estimator)).validate()
+        other = Registrar(self.model, cfg, self.device)
+        other.checkpoint = self.checkpoint
+        return other
+
+    # -- inference ---------------------------------------------------------------------------------------------
+    def register(self, src, ref, voxelize: bool = True) -> Registration:
+        """Register ``src`` onto ``ref`` (both (N, 3+) arrays in their own sensor frames; columns beyond xyz are
+        ignored). ``voxelize=True`` applies the initial voxelization (``config.input_voxel_size``, 0.3 m for KITTI)
+        that the network was trained on; ``voxelize=False`` feeds the points to the first stage as given."""
+        return self.register_with_outputs(src, ref, voxelize)[0]
+
+    def register_with_outputs(self, src, ref, voxelize: bool = True) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+        """As :meth:`register`, also returning the network's named intermediate outputs (empty if it did not run)."""
+        with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
+            return self._register(src, ref, voxelize)
+
+    def _failed(self, message: str, timings: Dict[str, float]) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+        log.warning("registration failed: %s", message)
+        return Registration(transform=np.eye(4), timings=timings, success=False, message=message), {}
+
+    def _register(self, src, ref, voxelize: bool) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+        from .model.rdmnet import StageTimer
+        from .ops import build_pyramid, grid_subsample
+
+        inf = self.config.inference
+        bb = self.config.model.backbone
+        t_start = time.perf_counter()
+        timer = StageTimer(self.device)
+        src_xyz, src_dropped = _as_cloud("src", src)
+        ref_xyz, ref_dropped = _as_cloud("ref", ref)
+        notes = []
+        if src_dropped or ref_dropped:
+            notes.append(f"dropped non-finite points: src {src_dropped}, ref {ref_dropped}")
+
+        with timer("voxelize"):
+            ref_t = torch.from_numpy(ref_xyz).to(self.device)
+            src_t = torch.from_numpy(src_xyz).to(self.device)
+            if voxelize:
+                for name, cloud in (("ref", ref_t), ("src", src_t)):
+                    if cloud.shape[0] == 0:
+                        return self._failed(f"{name} has no finite points", dict(timer.times))
+                lengths = torch.tensor([ref_t.shape[0], src_t.shape[0]], dtype=torch.int64, device=self.device)
+                pts, lens = grid_subsample(torch.cat([ref_t, src_t], 0), lengths, self.config.input_voxel_size)
+                n_ref = int(lens[0])
+                ref_t, src_t = pts[:n_ref], pts[n_ref:]
+        for name, cloud in (("ref", ref_t), ("src", src_t)):
+            if cloud.shape[0] < inf.min_points:
+                return self._failed(f"{name} has {cloud.shape[0]} points after voxelization, fewer than "
+                                    f"inference.min_points={inf.min_points}", dict(timer.times))
+            why = _degeneracy(cloud.cpu().numpy())
+            if why:
+                return self._failed(f"{name} is degenerate: {why}", dict(timer.times))
+
+        with timer("pyramid"):
+            pyramid = build_pyramid(ref_t, src_t, bb.num_stages, bb.init_voxel_size, bb.init_radius,
+                                    list(bb.neighbor_limits))
+        nodes = [int(x) for x in pyramid.lengths[-1].tolist()]
+        if min(nodes) < inf.min_nodes:
+            return self._failed(f"too few coarse nodes (ref {nodes[0]}, src {nodes[1]}; need "
+                                f"inference.min_nodes={inf.min_nodes}): the clouds are too small in extent",
+                                dict(timer.times))
+
+        feats = torch.ones((pyramid.points[0].shape[0], bb.input_dim), dtype=torch.float32, device=self.device)
+        outputs = self.model(pyramid, feats, timer=timer)
+        for i, lengths in enumerate(pyramid.lengths):
+            outputs[f"lengths_s{i + 1}"] = lengths
+        ref_corr = outputs["fine_ref_corr_points"].detach().cpu().numpy()
+        src_corr = outputs["fine_src_corr_points"].detach().cpu().numpy()
+        scores = outputs["fine_corr_scores"].detach().cpu().numpy()
+
+        if inf.estimator == "ransac":
+            from .model.ransac import ransac_transform
+
+            with timer("ransac"):
+                if len(ref_corr) >= inf.ransac.num_points:
+                    transform = np.asarray(ransac_transform(
+                        ref_corr, src_corr, distance_threshold=inf.ransac.distance_threshold,
+                        num_samples=inf.ransac.num_points, max_iterations=inf.ransac.num_iterations,
+                        seed=inf.ransac.seed), dtype=np.float64)
+                else:
+                    transform = np.eye(4)
+        else:
+            transform = outputs["estimated_transform"].detach().cpu().numpy().astype(np.float64)
+        timer.times["total"] = time.perf_counter() - t_start
+
+        num_inliers, confidence = compute_confidence(ref_corr, src_corr, transform, inf.inlier_radius,
+                                                     inf.confidence_count_scale)
+        success = True
+        if not np.all(np.isfinite(transform)):
+            success = False
+            notes.append("the estimated transform is not finite")
+            transform = np.eye(4)
+        elif num_inliers < inf.min_inliers:
+            success = False
+            notes.append(f"{num_inliers} inlier correspondences of {len(ref_corr)} (< inference.min_inliers="
+                         f"{inf.min_inliers})")
+        result = Registration(transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr,
+                              corr_scores=scores, num_inliers=num_inliers, confidence=confidence,
+                              timings=dict(timer.times), success=success, message="; ".join(notes))
+        return result, outputs
