@@ -14,6 +14,7 @@ rdmnet_node:
     # --- live behaviour ---
     queue_depth: 1                # scans waiting for inference; when full the oldest is dropped and counted
     path_max_poses: 10000         # rdmnet/path keeps the newest N poses
+    path_period: 0.5              # s between rdmnet/path messages (when it changed; steady clock)
     diagnostics_period: 1.0       # s between /diagnostics messages (steady clock, also under use_sim_time)
     stale_timeout: 5.0            # s without a cloud before diagnostics report STALE
     reset_on_time_jump: true      # use_sim_time: /clock jumping back (bag played again) resets the odometry
@@ -62,6 +63,7 @@ rdmnet_node:
       velocity_smoothing: 0.5     # prior velocity = s * previous + (1 - s) * latest; 0 = latest only
       max_speed: 60.0             # m/s
       max_angular_rate_deg: 180.0
+      degraded_reanchor_after: 3  # consecutive degraded scans before the keyframe is re-anchored on the prior
       degraded_keyframe_stretch: 1.5
       sigma_translation: 0.05     # m, covariance of a registration at confidence 1
       sigma_rotation_deg: 0.2

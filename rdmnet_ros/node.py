@@ -9,9 +9,12 @@ node keeps up with the sensor instead of lagging behind it); every drop and ever
 skip with its reason, processing error) is counted and reported on /diagnostics. Output stamps are the scan
 stamps, so the node works unchanged with ``use_sim_time`` and a /clock publisher (e.g. ``rdmnet play``).
 
-Parameters: see ``config/rdmnet_ros.yaml`` (every parameter with its default). Node-level parameters are the
-fields of :class:`NodeConfig`; the odometry engine's and registrar's settings are declared from their typed
-configs as ``odometry.<field>`` and ``registrar.<field>``.
+Parameters: see ``config/rdmnet_ros.yaml`` (every parameter with its default). They are declared from typed
+configs, so the node, ``rdmnet replay`` and the YAML cannot disagree on names or defaults: node-level parameters
+are the fields of :class:`NodeConfig`; the registrar's (:class:`rdmnet_core.registrars.RegistrarConfig`) are
+top-level (``registrar`` = its kind, ``checkpoint``, ``device``, ``icp.*``, ``refine.*``); the engine's
+(:class:`rdmnet_core.odometry.OdometryConfig`) are ``odometry.*``, except its extrinsic, which is the node's
+``base_to_lidar``. Unknown parameter names stop the node with a hint instead of being ignored.
 """
 from __future__ import annotations
 
@@ -43,8 +46,9 @@ from std_srvs.srv import Trigger
 
 from rdmnet_core.config_io import from_dict
 from rdmnet_core.geometry import inverse
-from rdmnet_core.odometry import SKIP_NON_FINITE
+from rdmnet_core.odometry import SKIP_NON_FINITE, OdometryConfig, OdometryEngine, parse_extrinsic
 from rdmnet_core.pointcloud2 import PointCloud2Error
+from rdmnet_core.registrars import RegistrarConfig, make_registrar
 from rdmnet_core.types import EstimateStatus, OdometryEstimate
 
 from . import conversions
@@ -76,6 +80,9 @@ class NodeConfig:
     invert_tf: bool = False  # broadcast base_link -> odom instead (when another node owns base_link's parent)
     queue_depth: int = 1  # live queue bound; when full the oldest scan is dropped (and counted)
     path_max_poses: int = 10000  # rdmnet/path keeps the latest N poses
+    # s between rdmnet/path messages (steady clock; only when the path changed). A 10000-pose Path costs ~75 ms to
+    # build and serialize in Python, too much to repeat for every scan.
+    path_period: float = 0.5
     diagnostics_period: float = 1.0  # s between /diagnostics messages (wall clock, also under sim time)
     stale_timeout: float = 5.0  # s without input before diagnostics report STALE
     # With use_sim_time: a /clock jump backwards (the bag is played again) resets the odometry, instead of every
@@ -127,14 +134,6 @@ def unflatten(values: Dict[str, Any]) -> Dict[str, Any]:
     return out
 
 
-def _engine_configs():
-    """The engine's and the registrar's typed config classes (imported late: the ROS part stays importable)."""
-    from rdmnet_core.odometry import OdometryConfig
-    from rdmnet_core.registrars import RegistrarConfig
-
-    return OdometryConfig, RegistrarConfig
-
-
 # RegistrarConfig fields are top-level parameters (``registrar`` is its ``kind``: "rdmnet" | "icp"), so the
 # user-facing ones read as in the issue: registrar, checkpoint, model_config, device, icp.*, refine.*.
 _REGISTRAR_RENAMES = {"kind": "registrar"}
@@ -142,7 +141,6 @@ _REGISTRAR_RENAMES = {"kind": "registrar"}
 
 def default_parameters() -> Dict[str, Any]:
     """Every parameter of the node and its default (what config/rdmnet_ros.yaml lists)."""
-    OdometryConfig, RegistrarConfig = _engine_configs()
     params = {k: _param_value(v) for k, v in dataclasses.asdict(NodeConfig()).items()}
     for key, value in flatten_config(RegistrarConfig()).items():
         params[_REGISTRAR_RENAMES.get(key, key)] = value
@@ -183,11 +181,10 @@ class RdmnetNode(Node):
             raise ValueError(f"queue_depth must be >= 1, got {cfg.queue_depth}")
         if cfg.path_max_poses < 1:
             raise ValueError(f"path_max_poses must be >= 1, got {cfg.path_max_poses}")
-        from rdmnet_core.odometry import OdometryEngine, parse_extrinsic
-
+        for name in ("path_period", "diagnostics_period", "stale_timeout"):
+            if not getattr(cfg, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(cfg, name)}")
         self.extrinsic = parse_extrinsic(cfg.base_to_lidar)
-        from rdmnet_core.registrars import make_registrar
-
         self.get_logger().info(f"registrar {reg_cfg.kind!r} (device {reg_cfg.device!r})")
         try:
             registrar = make_registrar(reg_cfg)
@@ -203,6 +200,8 @@ class RdmnetNode(Node):
         self._queue_cv = threading.Condition()
         self._stop = threading.Event()
         self._path: Deque[PoseStamped] = collections.deque(maxlen=cfg.path_max_poses)
+        self._path_lock = threading.Lock()
+        self._path_dirty = False
         self._last_keyframes = -1
         self._skip_log: Dict[str, Tuple[float, int]] = {}  # reason -> (last logged, suppressed since)
 
@@ -221,10 +220,12 @@ class RdmnetNode(Node):
         self.reset_srv = self.create_service(
             Trigger, SERVICE_RESET, self._on_reset, callback_group=MutuallyExclusiveCallbackGroup()
         )
-        # Steady clock: diagnostics keep coming when sim time stands still (paused bag, no /clock yet).
-        self.diag_timer = self.create_timer(
-            cfg.diagnostics_period, self._publish_diagnostics, clock=Clock(clock_type=ClockType.STEADY_TIME)
-        )
+        # Steady clock: diagnostics keep coming when sim time stands still (paused bag, no /clock yet). Own
+        # callback group: a long path message never delays the cloud callback.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        timers = MutuallyExclusiveCallbackGroup()
+        self.diag_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, timers, clock=steady)
+        self.path_timer = self.create_timer(cfg.path_period, self._publish_path, timers, clock=steady)
         self._reset_pending = threading.Event()
         self._jump_handle = None
         if cfg.reset_on_time_jump:
@@ -241,7 +242,6 @@ class RdmnetNode(Node):
 
     # -- setup ----------------------------------------------------------------------------------------------
     def _declare_parameters(self):
-        OdometryConfig, RegistrarConfig = _engine_configs()
         defaults = default_parameters()
         for name, default in defaults.items():
             descriptor = ParameterDescriptor(name=name, dynamic_typing=_is_float_param(default))
@@ -326,8 +326,23 @@ class RdmnetNode(Node):
     def _reset_engine(self) -> None:
         with self._engine_lock:
             self.engine.reset()
-            self._path.clear()
             self._last_keyframes = -1
+        with self._path_lock:
+            self._path.clear()
+            self._path_dirty = True
+
+    def _publish_path(self) -> None:
+        with self._path_lock:
+            if not self._path_dirty:
+                return
+            self._path_dirty = False
+            poses = list(self._path)
+        path = Path()
+        path.header.frame_id = self.config.odom_frame
+        if poses:
+            path.header.stamp = poses[-1].header.stamp  # the newest scan's stamp, like every other output
+        path.poses = poses
+        self.path_pub.publish(path)
 
     def _publish_diagnostics(self) -> None:
         with self._queue_cv:
@@ -404,11 +419,9 @@ class RdmnetNode(Node):
         pose = conversions.pose_stamped_msg(est.stamp_ns, est.pose, cfg.odom_frame)
         self.odom_pub.publish(odom)
         self.pose_pub.publish(pose)
-        self._path.append(pose)
-        path = Path()
-        path.header = pose.header
-        path.poses = list(self._path)
-        self.path_pub.publish(path)
+        with self._path_lock:
+            self._path.append(pose)
+            self._path_dirty = True
         keyframes = self.engine.keyframe_poses()
         if est.is_keyframe or len(keyframes) != self._last_keyframes:
             self._last_keyframes = len(keyframes)

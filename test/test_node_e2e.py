@@ -205,6 +205,9 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
         replayed = _play(env, bag, "--step-on", "/rdmnet/odometry", "--step-timeout", "20")
         assert replayed.returncode == 0 and "0 lockstep timeouts" in replayed.stderr, replayed.stderr
         obs.wait_for(lambda: len(obs.odometry) >= 10, 20, node, "5 more odometry messages")
+        # rdmnet/path follows within path_period (0.5 s): the restarted trajectory, 5 poses up to the last scan.
+        obs.wait_for(lambda: obs.paths and len(obs.paths[-1].poses) == 5
+                     and stamp_to_ns(obs.paths[-1].header.stamp) == stamps[-1], 10, node, "the path of the replay")
         assert node.poll() is None, "node died"
     finally:
         rc = stop_process(node)
@@ -225,7 +228,7 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
         # The twist is the body-frame velocity: ~0.4 m per 0.1 s forward along the LiDAR x axis.
         assert 2.0 < odom[k].twist.twist.linear.x < 6.0
 
-    # Path: bounded history of the same poses, stamped like the last odometry.
+    # Path: history of the same poses (after the reset: those of the second playback), stamped like the last one.
     path = obs.paths[-1]
     assert len(path.poses) == 5 and path.header.frame_id == "odom"
     np.testing.assert_allclose(np.stack([msg_to_pose(p.pose) for p in path.poses]), poses, atol=1e-9)
