@@ -23,6 +23,7 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseArray, PoseStamped  # noqa: E402
 from nav_msgs.msg import Odometry, Path as PathMsg  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
@@ -103,6 +104,8 @@ class Observer:
         self.lock = threading.Lock()
         self.odometry: List[Odometry] = []
         self.paths: List[PathMsg] = []
+        self.poses: List[PoseStamped] = []
+        self.keyframes: List[PoseArray] = []
         self.diagnostics: List[Dict[str, str]] = []
         self.diag_levels: List[int] = []
         self.diag_stamps: List[int] = []
@@ -110,6 +113,8 @@ class Observer:
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.node.create_subscription(Odometry, "/rdmnet/odometry", self._append(self.odometry), 100)
         self.node.create_subscription(PathMsg, "/rdmnet/path", self._append(self.paths), latched)
+        self.node.create_subscription(PoseStamped, "/rdmnet/pose", self._append(self.poses), 100)
+        self.node.create_subscription(PoseArray, "/rdmnet/keyframes", self._append(self.keyframes), latched)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
         self.cloud_pub = self.node.create_publisher(PointCloud2, "/points", QoSProfile(depth=100))
         self.reset_client = self.node.create_client(Trigger, "/rdmnet/reset")
@@ -227,6 +232,12 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
         assert np.all(np.linalg.eigvalsh(0.5 * (cov + cov.T)) > 0), "pose covariance not positive definite"
         # The twist is the body-frame velocity: ~0.4 m per 0.1 s forward along the LiDAR x axis.
         assert 2.0 < odom[k].twist.twist.linear.x < 6.0
+
+    # rdmnet/pose carries the same poses; rdmnet/keyframes the keyframes (only the first scan: 1.6 m << 10 m).
+    assert [stamp_to_ns(p.header.stamp) for p in obs.poses[:5]] == stamps
+    np.testing.assert_allclose(np.stack([msg_to_pose(p.pose) for p in obs.poses[:5]]), poses, atol=1e-12)
+    assert len(obs.keyframes[-1].poses) == 1 and obs.keyframes[-1].header.frame_id == "odom"
+    np.testing.assert_allclose(msg_to_pose(obs.keyframes[-1].poses[0]), np.eye(4), atol=1e-12)
 
     # Path: history of the same poses (after the reset: those of the second playback), stamped like the last one.
     path = obs.paths[-1]
