@@ -165,3 +165,19 @@ def test_small_pyramid_backends_agree():
     for name in ("points", "lengths", "neighbors", "subsampling", "upsampling"):
         for x, y in zip(getattr(a, name), getattr(b, name)):
             assert torch.equal(x, y), name
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_far_from_origin_coordinates(backend):
+    """Map-frame style coordinates (km offsets, coarse float32 ulps): still the exact canonical result."""
+    rng = np.random.default_rng(7)
+    ref = (rng.uniform(-5, 5, (400, 3)) + [3000.0, -2000.0, 50.0]).astype(np.float32)
+    src = (rng.uniform(-5, 5, (300, 3)) + [3001.0, -2001.0, 50.0]).astype(np.float32)
+    pts = np.concatenate([ref, src])
+    lens = [400, 300]
+    expected = _naive_radius_search(pts, pts, lens, lens, 1.275, 25)
+    got = radius_search(_t(pts), _t(pts), _t(lens), _t(lens), 1.275, 25, backend=backend)
+    assert np.array_equal(got.numpy(), expected)
+    sub_np = grid_subsample(_t(pts), _t(lens), 0.6, backend="numpy")
+    sub = grid_subsample(_t(pts), _t(lens), 0.6, backend=backend)
+    assert torch.equal(sub[0], sub_np[0]) and torch.equal(sub[1], sub_np[1])

@@ -182,10 +182,10 @@ class ConvBlock(nn.Module):
 def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
     """Max over each row's neighbours; padding sees a zero row (so the max is >= 0 where a row is padded)."""
     x_p = torch.cat([x, torch.zeros_like(x[:1])], 0)
-    m_total, h = neighbor_indices.shape
-    step = _rows_per_chunk(h, x.shape[1])
-    outs = [_gather_rows(x_p, neighbor_indices[a:a + step]).max(dim=1).values for a in range(0, m_total, step)]
-    return torch.cat(outs, 0) if outs else x.new_zeros((0, x.shape[1]))
+    if neighbor_indices.shape[0] == 0:
+        return x.new_zeros((0, x.shape[1]))
+    # A bag-max reads the rows in place: no (M, H, C) gather (bit-identical to gather + max).
+    return F.embedding_bag(neighbor_indices, x_p, mode="max")
 
 
 def nearest_upsample(x: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:

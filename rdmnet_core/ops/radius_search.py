@@ -173,7 +173,8 @@ def radius_search_cloud_torch(
         return RadiusSearchResult(torch.full((n_q, 0), sentinel, dtype=torch.int64, device=dev),
                                   torch.zeros(n_q, dtype=torch.int64, device=dev))
     r2 = torch.tensor(_radius2_f32(radius), dtype=torch.float32, device=dev)
-    pad = float(np.float32(radius)) * (1.0 + _REL_GUARD) + 1e-6
+    # Bounding-box margin: beyond r by more than the float32 rounding of coordinates up to ~8 km.
+    pad = float(np.float32(radius)) * 1.001 + 1e-3
     invalid = torch.iinfo(torch.int64).max
     order = _morton_order(q, float(radius))
     width = min(limit, n_s)
