@@ -132,9 +132,11 @@ class _RssProbe:
         self.count = 0
         self.samples: List[List[float]] = []
         self.t0 = time.perf_counter()
+        self.last = None
 
     def write(self, estimate) -> None:
         self.count += 1
+        self.last = estimate
         if self.count % self.every == 0:
             self.samples.append([self.count, round(rss_mib(), 2), round(time.perf_counter() - self.t0, 2)])
 
@@ -158,14 +160,28 @@ def soak(num_scans: int = 5000, every: int = 250, output: Optional[Path] = None,
         from .sinks.pose_files import KittiPoseSink, TumPoseSink
 
         tmp = tempfile.TemporaryDirectory()
-        sinks += [KittiPoseSink(Path(tmp.name) / "poses_kitti.txt"), TumPoseSink(Path(tmp.name) / "poses_tum.txt")]
-    source = _ListSource(synthetic_scans(num_scans, scene=scene), num_scans)
+        from .pipeline import RegistrationLogSink
+        from .sinks.bag_writer import BagOdometrySink
+
+        d = Path(tmp.name)
+        sinks += [KittiPoseSink(d / "poses_kitti.txt"), TumPoseSink(d / "poses_tum.txt"),
+                  BagOdometrySink(d / "odometry"), RegistrationLogSink(d / "registrations.csv")]
+    speed, rate_hz = 10.0, 10.0  # 36 km/h, a 10 Hz LiDAR: 1 m per scan, a keyframe every ~10 scans
+    source = _ListSource(synthetic_scans(num_scans, speed=speed, rate_hz=rate_hz, scene=scene), num_scans)
     summary = run(source, engine, sinks, progress=progress)
     samples = np.array(probe.samples)
     warm = samples[samples[:, 0] >= min(1000, samples[-1, 0] / 2)]
     slope = float(np.polyfit(warm[:, 0], warm[:, 1], 1)[0] * 1000) if len(warm) >= 2 else float("nan")
+    from .evaluation import pose_error
+
+    distance = speed * (num_scans - 1) / rate_hz
+    true_end = inverse(scene.pose(0.0)) @ scene.pose(distance)
+    end_rre, end_rte = pose_error(probe.last.pose, true_end)
     result = {
         "scans": num_scans,
+        "distance_m": distance,
+        "end_pose_error_m": round(end_rte, 3),
+        "end_pose_error_deg": round(end_rre, 3),
         "registered": summary.registered,
         "degraded": summary.degraded,
         "keyframes": engine.stats["keyframes"],
