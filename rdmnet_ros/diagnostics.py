@@ -22,6 +22,7 @@ class HealthSnapshot:
     dropped: int
     skipped: Dict[str, int]
     degraded: int
+    degraded_reasons: Dict[str, int]
     errors: int
     keyframes: int
     queue_size: int
@@ -55,6 +56,7 @@ class LiveHealth:
         self.degraded = 0
         self.errors = 0
         self.keyframes = 0
+        self.degraded_reasons: Dict[str, int] = collections.Counter()
         self.last_error = ""
         self._arrivals: Deque[float] = collections.deque(maxlen=window)
         self._outputs: Deque[float] = collections.deque(maxlen=window)
@@ -82,24 +84,16 @@ class LiveHealth:
             self.errors += 1
             self.last_error = message
 
-    def on_processed(self, latency_s: float, degraded: bool, keyframes: int) -> None:
+    def on_processed(self, latency_s: float, degraded: bool, keyframes: int, degraded_reason: str = "") -> None:
+        """One estimate published; a degraded one (registration rejected) with the engine's reason."""
         with self._lock:
             self.processed += 1
-            self.degraded += int(degraded)
+            if degraded:
+                self.degraded += 1
+                self.degraded_reasons[degraded_reason or "unknown"] += 1
             self.keyframes = int(keyframes)
             self._latencies.append(float(latency_s))
             self._outputs.append(time.monotonic())
-
-    def reset_counters(self) -> None:
-        """After the reset service: rates and counts start over."""
-        with self._lock:
-            self.received = self.processed = self.dropped = self.degraded = self.errors = self.keyframes = 0
-            self.skipped.clear()
-            self.last_error = ""
-            self._arrivals.clear()
-            self._outputs.clear()
-            self._latencies.clear()
-            self._reported = (0, 0, 0, 0)
 
     # -- report ---------------------------------------------------------------------------------------------
     @staticmethod
@@ -139,7 +133,7 @@ class LiveHealth:
                 level = OK
             return HealthSnapshot(
                 received=self.received, processed=self.processed, dropped=self.dropped,
-                skipped=dict(self.skipped), degraded=self.degraded, errors=self.errors, keyframes=self.keyframes,
+                skipped=dict(self.skipped), degraded=self.degraded, degraded_reasons=dict(self.degraded_reasons), errors=self.errors, keyframes=self.keyframes,
                 queue_size=int(queue_size), queue_depth=self.queue_depth,
                 input_rate_hz=self._rate(self._arrivals), output_rate_hz=self._rate(self._outputs),
                 latency_mean_ms=1e3 * sum(lat) / len(lat) if lat else 0.0,
@@ -169,6 +163,8 @@ def snapshot_values(snap: HealthSnapshot) -> Dict[str, str]:
     }
     for reason, count in sorted(snap.skipped.items()):
         values[f"skipped.{reason}"] = str(count)
+    for reason, count in sorted(snap.degraded_reasons.items()):
+        values[f"degraded.{reason}"] = str(count)
     if snap.last_error:
         values["last_error"] = snap.last_error
     values.update(snap.extra)

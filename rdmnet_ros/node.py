@@ -36,6 +36,7 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from rcl_interfaces.msg import ParameterDescriptor
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -193,6 +194,7 @@ class RdmnetNode(Node):
                 if reg_cfg.kind == "rdmnet" else ""
             raise RuntimeError(f"cannot create the {reg_cfg.kind!r} registrar: {err}{hint}") from err
         self.engine = OdometryEngine(odom_cfg, registrar, self.extrinsic)
+        self._registrar_kind = reg_cfg.kind
         self._engine_lock = threading.Lock()
 
         self.health = LiveHealth(cfg.queue_depth, stale_after_s=cfg.stale_timeout)
@@ -216,7 +218,12 @@ class RdmnetNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
         self.tf_broadcaster = self._make_tf_broadcaster() if cfg.publish_tf else None
 
-        self.cloud_sub = self.create_subscription(PointCloud2, cfg.input_topic, self._on_cloud, qos_profile_sensor_data)
+        # Sensor-data QoS (best effort) matches both best-effort and reliable drivers; the standard ROS override
+        # (-p qos_overrides./points.subscription.reliability:=reliable) can change it without code.
+        self.cloud_sub = self.create_subscription(
+            PointCloud2, cfg.input_topic, self._on_cloud, qos_profile_sensor_data,
+            qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+        )
         self.reset_srv = self.create_service(
             Trigger, SERVICE_RESET, self._on_reset, callback_group=MutuallyExclusiveCallbackGroup()
         )
@@ -348,6 +355,7 @@ class RdmnetNode(Node):
         with self._queue_cv:
             queued = len(self._queue)
         snap = self.health.snapshot(queue_size=queued)
+        snap.extra["registrar"] = self._registrar_kind
         self.diag_pub.publish(
             diagnostic_array(snap, self.get_clock().now().to_msg(), f"{self.get_name()}: odometry",
                              self.config.input_topic)
@@ -384,11 +392,12 @@ class RdmnetNode(Node):
             return
         try:
             with self._engine_lock:
+                before = self.engine.stats["degraded_reasons"]
                 result = self.engine.process(scan)
                 est = result.estimate
                 if est is not None:
                     self._publish(est)
-                keyframes = int(self.engine.stats.get("keyframes", 0))
+                engine_stats = self.engine.stats
         except Exception as err:  # noqa: BLE001 - one bad scan must not take the node down
             self.health.on_error(f"{type(err).__name__}: {err}")
             self._skip("error", f"stamp {scan.stamp_ns} ns: {type(err).__name__}: {err}", error=True)
@@ -396,7 +405,10 @@ class RdmnetNode(Node):
         if est is None:
             self._skip(result.skipped_reason or "unknown", f"stamp {scan.stamp_ns} ns, {len(scan)} points")
             return
-        self.health.on_processed(time.monotonic() - received_at, est.status == EstimateStatus.DEGRADED, keyframes)
+        after = engine_stats["degraded_reasons"]
+        reason = next((r for r, n in after.items() if n > before.get(r, 0)), "")
+        self.health.on_processed(time.monotonic() - received_at, est.status == EstimateStatus.DEGRADED,
+                                 int(engine_stats["keyframes"]), degraded_reason=reason)
         if est.status == EstimateStatus.DEGRADED:
             log.warning(f"degraded estimate at {est.stamp_ns} ns: {est.message}", throttle_duration_sec=1.0)
 

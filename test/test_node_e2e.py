@@ -314,7 +314,7 @@ def test_node_survives_bad_input_and_reports_every_skip(tmp_path, kitti09):
         assert diag["skipped.missing_field"] == "1"
         assert diag["skipped.bad_layout"] == "1"
         assert diag["skipped.stamp_not_increasing"] == "1"
-        assert diag["errors"] == "0"
+        assert diag["errors"] == "0" and diag["registrar"] == "icp"
         obs.wait_for(lambda: len(obs.odometry) >= 3, 10, node, "odometry of the 3 good clouds")
         assert [stamp_to_ns(m.header.stamp) for m in obs.odometry] == t[:3]  # kept publishing through bad input
         assert WARN in obs.diag_levels  # the skips raised the diagnostics level
@@ -379,7 +379,7 @@ def test_live_health_accounting_and_levels():
     for k in range(5):
         h.on_received(now + 0.1 * k)
     h.on_processed(0.2, degraded=False, keyframes=1)
-    h.on_processed(0.4, degraded=True, keyframes=1)
+    h.on_processed(0.4, degraded=True, keyframes=1, degraded_reason="too_few_inliers")
     h.on_dropped()
     h.on_skipped("empty_cloud")
     h.on_skipped("empty_cloud")
@@ -390,6 +390,7 @@ def test_live_health_accounting_and_levels():
     assert abs(snap.latency_mean_ms - 300.0) < 1e-9 and abs(snap.latency_max_ms - 400.0) < 1e-9
     values = snapshot_values(snap)
     assert values["skipped.empty_cloud"] == "2" and values["dropped"] == "1" and values["degraded"] == "1"
+    assert values["degraded.too_few_inliers"] == "1"
     # The level says what happened since the previous report: nothing new -> OK again.
     h.on_received()
     h.on_processed(0.1, degraded=False, keyframes=1)
