@@ -177,6 +177,7 @@ class Player:
         self.cloud_pub = node.create_publisher(PointCloud2, topic, qos)
         self.clock_pub = node.create_publisher(Clock, "/clock", 10) if self.clock_period else None
         self._answers = 0
+        self._last_clock_ns = -(2**63)
         self._answer_cv = threading.Condition()
         self.stepping = bool(step_on)
         self.step_on = step_on
@@ -210,6 +211,9 @@ class Player:
             return
         from rosgraph_msgs.msg import Clock
 
+        # Never backwards, also when a bag's log times are not sorted: nodes treat a jump back as a restart.
+        stamp_ns = max(int(stamp_ns), self._last_clock_ns)
+        self._last_clock_ns = stamp_ns
         msg = Clock()
         msg.clock.sec, msg.clock.nanosec = divmod(int(stamp_ns), 1_000_000_000)
         self.clock_pub.publish(msg)
@@ -360,7 +364,18 @@ def main(args: argparse.Namespace) -> int:
     profile = None if args.no_dds_tuning else tune_dds_for_large_samples()
     if profile is not None:
         LOG.info("Fast DDS large-sample profile: %s", profile)
-    rclpy.init(args=getattr(args, "ros_args", None))
+    from rclpy.signals import SignalHandlerOptions
+
+    # Ctrl-C / SIGTERM end playback here, in the main thread (KeyboardInterrupt), not inside rclpy: the player then
+    # stops publishing before the context goes away.
+    import signal
+
+    def _interrupt(_signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
+    rclpy.init(args=getattr(args, "ros_args", None), signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("rdmnet_play")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
@@ -393,7 +408,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     except KeyboardInterrupt:
         stop.set()
-        LOG.info("interrupted")
+        LOG.info("interrupted: playback stopped")
     finally:
         # Stop spinning before the node goes away: a thread still inside rcl at exit aborts the process.
         executor.shutdown(timeout_sec=2.0)

@@ -185,3 +185,27 @@ def test_bag_clock_pause_and_rate():
     assert clock.wall_until(held + 2_000_000_000) < 1.0
     with pytest.raises(play.PlayError):
         play.Player(None, "/points", rate=0.0)
+
+
+def test_ctrl_c_stops_playback_cleanly(tmp_path, kitti_scans):
+    import signal
+
+    bag = _write_bag(tmp_path / "bag", kitti_scans[:2], "mcap")
+    # Rate 0.01: the second scan would come 10 s after the first; SIGINT after ~2 s ends playback at once.
+    cmd = [sys.executable, "-m", "rdmnet_core.cli", "play", str(bag), "--rate", "0.01", "--wait-subscribers", "0",
+           "--no-progress"]
+    proc = subprocess.Popen(cmd, env=_env(_domain_id(5)), cwd=str(REPO), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2.0)
+        assert proc.poll() is None
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=10)
+        assert time.monotonic() - t0 < 5
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "interrupted: playback stopped" in err and "Traceback" not in err
