@@ -280,6 +280,9 @@ class OdometryEngine:
 
     @property
     def stats(self) -> Dict[str, Any]:
+        """Counters since the last reset: ``processed`` (scans past the input checks), ``registered`` (accepted
+        registrations, status OK), ``degraded``, ``keyframes``, ``keyframe_resets`` (re-anchored while degraded),
+        ``skipped`` / ``degraded_reasons`` (reason -> count), ``skipped_total``. A copy: safe to keep."""
         s = dict(self._stats)
         s["skipped"] = dict(s["skipped"])
         s["degraded_reasons"] = dict(s["degraded_reasons"])
