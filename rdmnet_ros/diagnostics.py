@@ -133,7 +133,8 @@ class LiveHealth:
                 level = OK
             return HealthSnapshot(
                 received=self.received, processed=self.processed, dropped=self.dropped,
-                skipped=dict(self.skipped), degraded=self.degraded, degraded_reasons=dict(self.degraded_reasons), errors=self.errors, keyframes=self.keyframes,
+                skipped=dict(self.skipped), degraded=self.degraded, degraded_reasons=dict(self.degraded_reasons),
+                errors=self.errors, keyframes=self.keyframes,
                 queue_size=int(queue_size), queue_depth=self.queue_depth,
                 input_rate_hz=self._rate(self._arrivals), output_rate_hz=self._rate(self._outputs),
                 latency_mean_ms=1e3 * sum(lat) / len(lat) if lat else 0.0,

@@ -205,6 +205,7 @@ class RdmnetNode(Node):
         self._path_lock = threading.Lock()
         self._path_dirty = False
         self._last_keyframes = -1
+        self._seen_cloud = False
         self._skip_log: Dict[str, Tuple[float, int]] = {}  # reason -> (last logged, suppressed since)
 
         latched = QoSProfile(
@@ -386,6 +387,15 @@ class RdmnetNode(Node):
         except PointCloud2Error as err:
             self._skip(_decode_reason(err), str(err))
             return
+        if not self._seen_cloud and len(scan):
+            self._seen_cloud = True
+            t = self.extrinsic[:3, 3]
+            self.get_logger().info(
+                f"first cloud: frame {scan.frame_id!r}, {stats.num_raw} points ({stats.num_nonfinite} non-finite), "
+                f"fields intensity={stats.intensity_field} time={stats.time_field}; poses are of "
+                f"{self.config.base_frame!r}, {self.config.base_frame} -> LiDAR translation "
+                f"[{t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}] m"
+            )
         if len(scan) == 0 and stats.num_nonfinite > 0:
             # Decoding removed every point: say why (the engine would only see an empty cloud).
             self._skip(SKIP_NON_FINITE, f"stamp {scan.stamp_ns} ns: all {stats.num_raw} points non-finite")
