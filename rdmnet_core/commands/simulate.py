@@ -49,13 +49,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def scene_span(traj, first: int, last: int, margin: float):
-    """Trajectory samples whose arc length lies within ``margin`` of the simulated stretch."""
-    seg = np.linalg.norm(np.diff(traj.poses[:, :2, 3], axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    a = int(np.searchsorted(s, s[first] - margin, side="left"))
-    b = int(np.searchsorted(s, s[last] + margin, side="right")) - 1
-    return max(0, a), min(len(s) - 1, max(b, last))
+def scene_span(traj, indices, reach: float, margin: float = 30.0):
+    """(first, last) trajectory samples the scene must cover: every sample within ``reach`` (in the plane) of a
+    scan position, since a curving path comes back into view, plus ``margin`` of arc length either side.
+
+    Samples more than 1.5 m above or below the scan do not count: that is another level (a bridge) or, at the
+    loop closures of KITTI 09 and 00, ground-truth height drift; pulling them in would put a step into the road.
+    """
+    from scipy.spatial import cKDTree
+
+    xy, z = traj.poses[:, :2, 3], traj.poses[:, 2, 3]
+    idx = np.asarray(indices)
+    near = cKDTree(xy).query_ball_point(xy[idx], r=reach)
+    parts = [idx] + [np.asarray(n, dtype=np.int64)[np.abs(z[np.asarray(n, dtype=np.int64)] - z[i]) < 1.5]
+                     for i, n in zip(idx, near)]
+    hit = np.unique(np.concatenate(parts))
+    s = traj.arc_length()
+    a = int(np.searchsorted(s, s[hit[0]] - margin, side="left"))
+    b = int(np.searchsorted(s, s[hit[-1]] + margin, side="right")) - 1
+    return max(0, a), min(len(s) - 1, max(b, int(hit[-1])))
 
 
 def build(args, num_scans: int):
@@ -71,8 +83,9 @@ def build(args, num_scans: int):
     need = args.start_index + (num_scans - 1) * args.stride + 1
     traj = make_trajectory(args.trajectory, need, seed=args.seed, gt_dir=args.trajectory_dir, speed=args.speed)
     indices = traj.subset(args.start_index, num_scans, args.stride)
-    traj = traj.rebased(int(indices[0]))  # world = LiDAR frame of the first scan
-    span = scene_span(traj, int(indices[0]), int(indices[-1]), sensor.max_range + 30.0)
+    # The world stays the trajectory's frame (the same seed gives the same streets for any start or length);
+    # the writers express all poses relative to the first scan.
+    span = scene_span(traj, indices, sensor.max_range + 60.0)
     config = SceneConfig(moving_cars_per_km=float(getattr(args, "moving_cars", 0.0)))
     sim = Simulator(traj, sensor, seed=args.seed, scene_config=config,
                     motion_distortion=args.motion_distortion, frame_id=args.frame_id, scene_span=span)

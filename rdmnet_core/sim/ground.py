@@ -70,7 +70,8 @@ class Ground:
         self.res = float(resolution)
         self.roughness = float(roughness)
         self.offroad_roughness = float(offroad_roughness)
-        lo = path.xy.min(axis=0) - margin
+        # Grid nodes on multiples of the resolution: overlapping spans of a path get identical heights.
+        lo = np.floor((path.xy.min(axis=0) - margin) / self.res) * self.res
         hi = path.xy.max(axis=0) + margin
         self.origin = lo
         nx, ny = (np.ceil((hi - lo) / self.res).astype(int) + 1)

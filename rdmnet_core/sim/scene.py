@@ -82,35 +82,57 @@ class Movers:
                      np.concatenate([refl, 0.7 * refl]), np.zeros(2 * n), np.full(2 * n, MOVING_CAR, np.int16))
 
 
-def _movers(path: RoadPath, rng: np.random.Generator, per_km: float) -> Movers:
+def _chunk_rng(seed: int, stream: int, *key: int) -> np.random.Generator:
+    """Generator of one stretch of road: the world depends on (seed, arc length), never on which part of the
+    trajectory a run simulates, so --scans / --start-index / --stride only move the sensor through it."""
+    return np.random.default_rng([int(seed) & 0xFFFFFFFF, stream, *[int(k) % 2**32 for k in key]])
+
+
+def _chunks(s0: float, s1: float, size: float):
+    """Indices k of the fixed arc-length chunks [k size, (k+1) size) overlapping [s0, s1)."""
+    return range(int(np.floor(s0 / size)), int(np.ceil(s1 / size)))
+
+
+def _movers(path: RoadPath, seed: int, per_km: float, chunk: float = 200.0) -> Movers:
     """Oncoming cars where the road is wide enough for a lane left of ours (lane centre ~3.5 m left)."""
-    length = path.s[-1] - path.s[0]
-    n = int(rng.poisson(per_km * length / 1000.0)) if per_km > 0 else 0
-    s0 = rng.uniform(path.s[0], path.s[-1], n)
-    i = np.clip(np.searchsorted(path.s, s0), 0, len(path.s) - 1)
+    rows = []
+    for k in _chunks(path.s[0], path.s[-1], chunk) if per_km > 0 else ():
+        rng = _chunk_rng(seed, 8, k)
+        n = int(rng.poisson(per_km * chunk / 1000.0))
+        rows.append(np.column_stack([rng.uniform(k * chunk, (k + 1) * chunk, n), -rng.uniform(7.0, 14.0, n),
+                                     rng.uniform(3.9, 4.9, n), rng.uniform(1.7, 1.95, n), rng.uniform(0.65, 0.9, n),
+                                     rng.uniform(0.12, 0.7, n)]))
+    m = np.vstack(rows) if rows else np.zeros((0, 6))
+    m = m[(m[:, 0] >= path.s[0]) & (m[:, 0] <= path.s[-1])]
+    i = np.clip(np.searchsorted(path.s, m[:, 0]), 0, len(path.s) - 1)
     room = path.hw_left[i] - 2.3 * path.parking_left[i]
     keep = room >= 5.0
     lat = np.minimum(3.5, room - 1.3)
-    size = np.column_stack([rng.uniform(3.9, 4.9, n), rng.uniform(1.7, 1.95, n), rng.uniform(0.65, 0.9, n)])
-    return Movers(s0[keep], -rng.uniform(7.0, 14.0, n)[keep], lat[keep], size[keep], rng.uniform(0.12, 0.7, n)[keep])
+    return Movers(m[keep, 0], m[keep, 1], lat[keep], m[keep, 2:5], m[keep, 5])
 
 
-def build_path(positions: np.ndarray, sensor_height: float, run_in: float, rng: np.random.Generator,
-               step: float = 1.0) -> RoadPath:
-    """Resample LiDAR positions (N, 3) at ``step`` m of arc length, extended straight at both ends."""
+def build_path(positions: np.ndarray, sensor_height: float, run_in: float, seed: int, step: float = 1.0,
+               s_offset: float = 0.0, segment: float = 150.0) -> RoadPath:
+    """Resample LiDAR positions (N, 3) every ``step`` m of arc length, extended straight at both ends.
+
+    ``s_offset`` is the arc length of ``positions[0]`` along the whole trajectory: samples sit on a fixed grid
+    of absolute arc length and the road cross-section is drawn per fixed ``segment``, so every stretch of a
+    trajectory gets the same road whatever span is generated.
+    """
     p = np.asarray(positions, dtype=np.float64)
     seg = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)
+    s = s_offset + np.concatenate([[0.0], np.cumsum(seg)])
     keep = np.concatenate([[True], seg > 1e-3])  # standing still adds no arc length
-    p = p[keep]
-    if len(p) < 2 or np.linalg.norm(p[-1, :2] - p[0, :2]) < 1.0 and len(p) < 3:
+    p, s = p[keep], s[keep]
+    if len(p) < 2:
         p = np.vstack([p[:1], p[:1] + [1.0, 0.0, 0.0]])  # parked vehicle: any direction will do
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1))])
-    d0 = _unit(p[min(len(p) - 1, np.searchsorted(s, 3.0)), :2] - p[0, :2])
+        s = np.array([s[0], s[0] + 1.0])
+    d0 = _unit(p[min(len(p) - 1, np.searchsorted(s, s[0] + 3.0)), :2] - p[0, :2])
     d1 = _unit(p[-1, :2] - p[max(0, np.searchsorted(s, s[-1] - 3.0) - 1), :2])
-    sg = np.arange(-run_in, s[-1] + run_in + step, step)
+    sg = step * np.arange(np.floor((s[0] - run_in) / step), np.ceil((s[-1] + run_in) / step) + 1)
     xy = np.column_stack([np.interp(sg, s, p[:, 0]), np.interp(sg, s, p[:, 1])])
-    before, after = sg < 0, sg > s[-1]
-    xy[before] = p[0, :2] + sg[before, None] * d0
+    before, after = sg < s[0], sg > s[-1]
+    xy[before] = p[0, :2] + (sg[before, None] - s[0]) * d0
     xy[after] = p[-1, :2] + (sg[after, None] - s[-1]) * d1
     z = np.interp(sg, s, p[:, 2]) - sensor_height
     # Tangent smoothed over +-4 m so that GPS jitter of the GT path does not wiggle kerbs and facades.
@@ -118,23 +140,18 @@ def build_path(positions: np.ndarray, sensor_height: float, run_in: float, rng: 
     k = np.ones(9) / 9.0
     tang = np.column_stack([np.convolve(np.pad(tang[:, i], 4, mode="edge"), k, mode="valid") for i in range(2)])
     heading = np.arctan2(tang[:, 1], tang[:, 0])
-    n = len(sg)
-    # Road cross-section, piecewise constant over segments of 80-250 m (lane counts change at junctions).
-    hw_l, hw_r, sw_l, sw_r, curb = (np.zeros(n) for _ in range(5))
-    park_l, park_r = np.zeros(n, bool), np.zeros(n, bool)
-    i = 0
-    while i < n:
-        j = min(n, i + int(rng.uniform(80, 250) / step))
-        hw_l[i:j] = rng.uniform(3.5, 8.0)
-        hw_r[i:j] = rng.uniform(2.4, 3.6)
-        park_l[i:j] = rng.random() < 0.5
-        park_r[i:j] = rng.random() < 0.5
-        sw_l[i:j], sw_r[i:j] = rng.uniform(1.5, 4.5, 2)
-        curb[i:j] = rng.uniform(0.10, 0.18)
-        i = j
-    hw_l += 2.3 * park_l
-    hw_r += 2.3 * park_r
-    return RoadPath(xy, z, heading, sg, hw_l, hw_r, sw_l, sw_r, curb, park_l, park_r)
+    # Road cross-section, constant per 150 m segment (lane counts and sidewalks change at junctions).
+    seg_id = np.floor(sg / segment).astype(np.int64)
+    ids, inv = np.unique(seg_id, return_inverse=True)
+    table = np.zeros((len(ids), 8))
+    for row, k in enumerate(ids):
+        rng = _chunk_rng(seed, 1, k)
+        table[row] = [rng.uniform(3.5, 8.0), rng.uniform(2.4, 3.6), rng.random() < 0.5, rng.random() < 0.5,
+                      rng.uniform(1.5, 4.5), rng.uniform(1.5, 4.5), rng.uniform(0.10, 0.18), 0.0]
+    v = table[inv]
+    park_l, park_r = v[:, 2] > 0, v[:, 3] > 0
+    return RoadPath(xy, z, heading, sg, v[:, 0] + 2.3 * park_l, v[:, 1] + 2.3 * park_r, v[:, 4], v[:, 5], v[:, 6],
+                    park_l, park_r)
 
 
 def _wrap(a):
@@ -177,15 +194,21 @@ class _Placer:
         return c, gz
 
 
-def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = SceneConfig()) -> Scene:
-    """Scene along LiDAR ``positions`` (N, 3) (world frame); same seed and positions -> same scene."""
-    rng = np.random.default_rng([int(seed), 2024])
-    path = build_path(positions, config.sensor_height, config.run_in, rng)
+def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = SceneConfig(),
+                   s_offset: float = 0.0) -> Scene:
+    """Scene along LiDAR ``positions`` (N, 3) (world frame) whose first sample lies at arc length ``s_offset``
+    of the trajectory. Objects are drawn per fixed stretch of arc length: the same seed gives the same world on
+    any overlapping span."""
+    seed = int(seed)
+    path = build_path(positions, config.sensor_height, config.run_in, seed, s_offset=s_offset)
     ground = Ground(path, seed, resolution=config.ground_resolution)
     builder = PrimitiveBuilder()
     pl = _Placer(path, ground, builder)
     s0, s1 = path.s[0], path.s[-1]
-    for side in (1.0, -1.0):
+    probs = np.array([config.building_prob, config.park_prob, config.fence_prob, config.hedge_prob])
+    probs = np.append(probs, max(0.0, 1.0 - probs.sum()))
+    block = 50.0
+    for side_i, side in enumerate((1.0, -1.0)):
         hw = path.hw_left if side > 0 else path.hw_right
         sw = path.sidewalk_left if side > 0 else path.sidewalk_right
         parking = path.parking_left if side > 0 else path.parking_right
@@ -193,69 +216,71 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
         def at(arr, s):
             return float(arr[int(np.clip(np.searchsorted(path.s, s), 0, len(path.s) - 1))])
 
+        def edge(q):  # back of the sidewalk at arc length q
+            return at(hw, q) + at(sw, q)
+
         # Kerb + sidewalk slabs, 4 m long (overlapping a little so curves leave no gaps).
-        for s in np.arange(s0, s1, 4.0):
+        for s in 4.0 * np.arange(np.ceil(s0 / 4.0), np.floor(s1 / 4.0) + 1):
             w = at(sw, s)
-            lat = side * (at(hw, s) + 0.5 * w)
-            c, _ = pl.xy(s, lat)
             gz = pl.z(pl.xy(s, side * at(hw, s))[0])
-            pl.box(s, lat, 4.3, w, -0.6, 0.6 + at(path.curb_height, s), 0.33, CURB, ground_z=gz)
-        # Blocks of buildings / park / fence / hedge / open land.
-        s = s0
-        probs = np.array([config.building_prob, config.park_prob, config.fence_prob, config.hedge_prob])
-        probs = np.append(probs, max(0.0, 1.0 - probs.sum()))
-        while s < s1:
-            length = rng.uniform(25.0, 100.0)
+            pl.box(s, side * (at(hw, s) + 0.5 * w), 4.3, w, -0.6, 0.6 + at(path.curb_height, s), 0.33, CURB,
+                   ground_z=gz)
+        # 50 m blocks of buildings / park / fence / hedge / open land; neighbouring building blocks make streets.
+        for k in _chunks(s0, s1, block):
+            rng = _chunk_rng(seed, 2, side_i, k)
             kind = rng.choice(5, p=probs / probs.sum())
-            edge = lambda q: at(hw, q) + at(sw, q)  # noqa: E731 - back of the sidewalk at arc length q
+            a, b = k * block, (k + 1) * block
             if kind == 0:
-                _buildings(pl, rng, side, s, min(s + length, s1), edge)
+                _buildings(pl, rng, side, a, b, edge)
             elif kind == 1:
-                _park(pl, rng, side, s, min(s + length, s1), edge)
+                _park(pl, rng, side, a, b, edge)
             elif kind in (2, 3):
-                _fence_or_hedge(pl, rng, side, s, min(s + length, s1), edge, hedge=kind == 3)
-            s += length
+                _fence_or_hedge(pl, rng, side, a, b, edge, hedge=kind == 3)
+            # Parked cars on the parking lane.
+            q = a + rng.uniform(0.0, 3.0)
+            while q < b:
+                car_len = rng.uniform(3.9, 4.9)
+                if at(parking, q) and rng.random() < 0.7:
+                    _car(pl, rng, q + 0.5 * car_len, side * (at(hw, q) - 1.15), car_len)
+                q += car_len + rng.uniform(0.6, 3.0) + (rng.random() < 0.15) * rng.uniform(5, 20)
         # Background: second-row buildings and tree groups seen through gaps (long ranges, occlusion).
-        for q in np.arange(s0, s1, 30.0):
+        for k in _chunks(s0, s1, 30.0):
+            rng = _chunk_rng(seed, 3, side_i, k)
+            q = k * 30.0
             if rng.random() < 0.5:
-                lat = side * (at(hw, q) + at(sw, q) + rng.uniform(22.0, 60.0))
+                lat = side * (edge(q) + rng.uniform(22.0, 60.0))
                 pl.box(q + rng.uniform(0, 30), lat, rng.uniform(10, 40), rng.uniform(8, 20), -1.0,
                        rng.uniform(6, 25), rng.uniform(0.25, 0.5), BUILDING, dyaw=rng.normal(0, 0.3))
             if rng.random() < 0.4:
                 for _ in range(int(rng.integers(2, 7))):
-                    _tree(pl, rng, q + rng.uniform(0, 30), side * (at(hw, q) + at(sw, q) + rng.uniform(15, 50)))
-        # Street lights at regular spacing on the kerb side of the sidewalk (repeated structure).
-        spacing = rng.uniform(*config.pole_spacing)
-        pole_h = rng.uniform(6.0, 9.0)
-        for s in np.arange(s0 + rng.uniform(0, spacing), s1, spacing):
+                    _tree(pl, rng, q + rng.uniform(0, 30), side * (edge(q) + rng.uniform(15, 50)))
+        # Street lights at one regular spacing per side on the kerb side of the sidewalk (repeated structure).
+        rng = _chunk_rng(seed, 4, side_i)
+        spacing, pole_h, phase = rng.uniform(*config.pole_spacing), rng.uniform(6.0, 9.0), rng.uniform(0, 30)
+        for n in range(int(np.ceil((s0 - phase) / spacing)), int(np.floor((s1 - phase) / spacing)) + 1):
+            rng = _chunk_rng(seed, 5, side_i, n)
             if rng.random() < 0.1:
                 continue
-            s_j = s + rng.normal(0, 0.3)
+            s_j = phase + n * spacing + rng.normal(0, 0.3)
             lat = side * (at(hw, s_j) + 0.5)
             c, gz = pl.cylinder(s_j, lat, -0.5, pole_h, rng.uniform(0.08, 0.13), 0.45, POLE)
             pl.box(s_j, lat - side * 0.9, 0.25, 1.8, pole_h - 0.25, 0.2, 0.5, POLE, ground_z=gz)  # lamp arm
         # Avenue trees between the lights on some stretches, signs now and then.
-        for s in np.arange(s0, s1, 120.0):
+        for k in _chunks(s0, s1, 120.0):
+            rng = _chunk_rng(seed, 6, side_i, k)
+            s = k * 120.0
             if rng.random() < 0.4:
                 step = rng.uniform(7.0, 12.0)
-                for q in np.arange(s, min(s + 120.0, s1), step):
+                for q in np.arange(s, s + 120.0, step):
                     _tree(pl, rng, q + rng.normal(0, 0.3), side * (at(hw, q) + 0.6 * at(sw, q)))
             if rng.random() < 0.6:
                 q = s + rng.uniform(0, 120.0)
                 lat = side * (at(hw, q) + 0.3)
                 c, gz = pl.cylinder(q, lat, -0.3, 2.6, 0.035, 0.45, POLE)
                 pl.box(q, lat, 0.05, 0.7, 2.0, 0.7, 0.95, SIGN, dyaw=np.pi / 2 + rng.normal(0, 0.2), ground_z=gz)
-        # Parked cars on the parking lane.
-        s = s0
-        while s < s1:
-            car_len = rng.uniform(3.9, 4.9)
-            if at(parking, s) and rng.random() < 0.7:
-                _car(pl, rng, s + 0.5 * car_len, side * (at(hw, s) - 1.15), car_len)
-            s += car_len + rng.uniform(0.6, 3.0) + (rng.random() < 0.15) * rng.uniform(5, 20)
     boxes, cyl, ell = builder.build()
     boxes, cyl, ell = _clear_roads(path, boxes, cyl, ell)
-    movers = _movers(path, np.random.default_rng([int(seed), 2025]), config.moving_cars_per_km)
-    return Scene(path, ground, boxes, cyl, ell, int(seed), movers)
+    return Scene(path, ground, boxes, cyl, ell, seed, _movers(path, seed, config.moving_cars_per_km))
 
 
 def _buildings(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
@@ -302,9 +327,10 @@ def _fence_or_hedge(pl: _Placer, rng, side, s_start, s_end, edge, hedge: bool) -
     offset = rng.uniform(0.2, 1.5)
     height = rng.uniform(0.8, 2.0)
     thick = rng.uniform(0.8, 1.5) if hedge else rng.uniform(0.04, 0.1)
+    porosity = 0.3 if hedge else 0.4  # hedges scatter in depth; railings and mesh fences are see-through
     for q in np.arange(s_start, s_end, 5.0):  # 5 m panels follow curves
         pl.box(q + 2.5, side * (edge(q) + offset + 0.5 * thick), 5.05, thick, -0.2, height + 0.2,
-               0.22 if hedge else 0.4, HEDGE if hedge else FENCE, porosity=0.3 if hedge else 0.0)
+               0.22 if hedge else 0.4, HEDGE if hedge else FENCE, porosity=porosity)
 
 
 def _tree(pl: _Placer, rng, s, lat) -> None:

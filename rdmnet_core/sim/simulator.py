@@ -40,7 +40,8 @@ class Simulator:
         self.motion_distortion, self.frame_id, self.stamp0_ns = motion_distortion, frame_id, int(stamp0_ns)
         if scene is None:
             a, b = scene_span if scene_span is not None else (0, len(trajectory) - 1)
-            scene = generate_scene(trajectory.poses[a:b + 1, :3, 3], self.seed, scene_config)
+            scene = generate_scene(trajectory.poses[a:b + 1, :3, 3], self.seed, scene_config,
+                                   s_offset=float(trajectory.arc_length()[a]))
         self.scene = scene
         self.caster = RayCaster(scene, sensor)
 
@@ -52,7 +53,8 @@ class Simulator:
 
     def scan_at(self, time_s: float, index: int = -1, brute_force: bool = False) -> SimScan:
         sensor = self.sensor
-        rng = np.random.default_rng([self.seed, max(index, 0), 7])  # per scan: order-independent
+        # Noise keyed by the seed and the scan time: a scan is the same whichever run or order produces it.
+        rng = np.random.default_rng([self.seed & 0xFFFFFFFF, int(round(time_s * 1e6)) % 2**63, 7])
         poses = self.sweep_poses(time_s)
         caster = self.caster
         if self.scene.movers is not None and len(self.scene.movers.s0):
@@ -74,12 +76,14 @@ class Simulator:
         valid &= rng.random(B * C) < np.nan_to_num(p_detect)
         ray = np.flatnonzero(valid)  # ring-major, firing order within a ring (like KITTI .bin files)
         ring = ray // C
-        r = t[ray] + sensor.range_biases()[ring] + rng.normal(0.0, sensor.range_noise_std, len(ray))
+        # Noise drawn for every ray (not only returns), so one more or one less return elsewhere in the sweep
+        # leaves the other points untouched.
+        noise = rng.normal(0.0, 1.0, (2, B * C))
+        r = t[ray] + sensor.range_biases()[ring] + sensor.range_noise_std * noise[0, ray]
         points = r[:, None] * local[ray]
         points[:, 2] += sensor.z_offsets()[ring]
         points = points.astype(np.float32)
-        inten = hits.reflectivity[ray] * (0.6 + 0.4 * cos_inc[ray]) + rng.normal(0, sensor.intensity_noise_std,
-                                                                                  len(ray))
+        inten = hits.reflectivity[ray] * (0.6 + 0.4 * cos_inc[ray]) + sensor.intensity_noise_std * noise[1, ray]
         ring = ring.astype(np.uint16)
         col = ray % C
         times = sensor.column_times()[col] if self.motion_distortion else None
@@ -90,6 +94,6 @@ class Simulator:
         return SimScan(scan, pose, hits.label[ray], num_rays=B * C, num_pairs=hits.num_pairs)
 
     def run(self, indices: np.ndarray) -> Iterator[SimScan]:
-        """Scans at trajectory samples ``indices``, numbered 0, 1, ... in output order."""
+        """Scans at trajectory samples ``indices``, numbered (``Scan.index``) 0, 1, ... in output order."""
         for k, i in enumerate(indices):
             yield self.scan_at(float(self.trajectory.times[i]), index=k)

@@ -77,6 +77,11 @@ class Trajectory:
         out[:, :3, 3] = P0[:, :3, 3] + u[:, None] * (P1[:, :3, 3] - P0[:, :3, 3])
         return out
 
+    def arc_length(self) -> np.ndarray:
+        """(N,) distance travelled in the ground plane up to each sample [m]."""
+        seg = np.linalg.norm(np.diff(self.poses[:, :2, 3], axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(seg)])
+
     def subset(self, start: int, count: int, stride: int = 1) -> np.ndarray:
         """Sample indices start, start+stride, ... (count of them); raises when the path is too short."""
         if start < 0 or stride < 1 or count < 1:
