@@ -198,7 +198,7 @@ def trajectory_metrics(est_stamps: np.ndarray, est_poses: np.ndarray, gt_stamps:
     return out
 
 
-def pair_metrics(estimates: np.ndarray, ground_truth: np.ndarray) -> Dict[str, float]:
+def pair_metrics(estimates: np.ndarray, ground_truth: np.ndarray) -> Dict[str, Optional[float]]:
     """RRE / RTE statistics and registration recall of (N,4,4) estimated vs true src->ref transforms."""
     if len(estimates) == 0:
         return {"pairs": 0}
@@ -206,8 +206,9 @@ def pair_metrics(estimates: np.ndarray, ground_truth: np.ndarray) -> Dict[str, f
     rre, rte = errs[:, 0], errs[:, 1]
     ok = (rre < RR_MAX_RRE_DEG) & (rte < RR_MAX_RTE_M)
     res = {"pairs": int(len(errs)), "rr": float(ok.mean()),
-           "rre_mean_deg": float(rre[ok].mean()) if ok.any() else float("nan"),
-           "rte_mean_m": float(rte[ok].mean()) if ok.any() else float("nan"),
+           # Means over the successful pairs (the GeoTransformer / RDMNet convention); None (JSON null) if none.
+           "rre_mean_deg": float(rre[ok].mean()) if ok.any() else None,
+           "rte_mean_m": float(rte[ok].mean()) if ok.any() else None,
            "rre_median_deg": float(np.median(rre)), "rte_median_m": float(np.median(rte)),
            "rre_max_deg": float(rre.max()), "rte_max_m": float(rte.max())}
     return res

@@ -185,3 +185,17 @@ def test_max_scans(kitti09, tmp_path):
     assert replay(kitti09, "--output", out, "--registrar", "icp", "--max-scans", "2") == 0
     assert len(read_kitti_poses(out / "poses_kitti.txt")) == 2
     assert json.loads((out / "metrics.json").read_text())["trajectory"]["matched_poses"] == 2
+
+
+def test_json_outputs_are_strict():
+    """Failed pairs give undefined means: written as null, never as the invalid JSON token NaN."""
+    from rdmnet_core.commands.replay import _json_safe
+    from rdmnet_core.evaluation import pair_metrics
+
+    bad = np.tile(np.eye(4), (2, 1, 1))
+    bad[:, 0, 3] = 50.0
+    m = pair_metrics(bad, np.tile(np.eye(4), (2, 1, 1)))
+    assert m["rr"] == 0.0 and m["rte_mean_m"] is None
+    text = json.dumps(_json_safe({"a": float("nan"), "b": [np.float32(1.5), float("inf")], "c": np.int64(3)}),
+                      allow_nan=False)
+    assert json.loads(text) == {"a": None, "b": [1.5, None], "c": 3}

@@ -90,6 +90,19 @@ def _effective_config(args):
     return odom_cfg, reg_cfg
 
 
+def _json_safe(obj):
+    """NaN / inf -> None: strict JSON for every consumer (Python's default writes the invalid token NaN)."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def _move_bag_file(bag_dir: Path, target: Path) -> None:
     """A rosbag2 writer makes a directory; a single self-describing .mcap file is what the results folder holds."""
     files = sorted(bag_dir.glob("*.mcap"))
@@ -188,7 +201,7 @@ def main(args) -> int:
 
     metrics = _metrics(out, source, engine.extrinsic_base_lidar, summary.frame_id)
     if metrics is not None:
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+        (out / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=1, allow_nan=False))
         traj = metrics["trajectory"]
         if "ate" in traj:
             LOG.info("ATE %.3f m, end-pose error %.3f m / %.3f deg over %.1f m", traj["ate"]["rmse_m"],
@@ -217,7 +230,7 @@ def main(args) -> int:
     plot_trajectory(out / "trajectory.png", poses, gt_plot, degraded=degraded, keyframes=keyframes,
                     title=f"{Path(str(args.source)).name}: {reg_cfg.kind}{' + refine' if reg_cfg.refine.enabled else ''}")
     result["outputs"] = sorted(p.name for p in out.iterdir()) + ["summary.json"]
-    (out / "summary.json").write_text(json.dumps(result, indent=1, default=str))
+    (out / "summary.json").write_text(json.dumps(_json_safe(result), indent=1, default=str, allow_nan=False))
     LOG.info("%d scans in, %d registered (%d degraded), %d skipped; results in %s", summary.scans_in,
              summary.registered, summary.degraded, summary.skipped_total, out)
     return 0 if summary.registered > 0 else 1
