@@ -32,6 +32,7 @@ class HealthSnapshot:
     latency_mean_ms: float
     latency_max_ms: float
     last_input_age_s: Optional[float]
+    last_stamp_age_s: Optional[float]
     level: int
     message: str
     last_error: str = ""
@@ -58,6 +59,7 @@ class LiveHealth:
         self.keyframes = 0
         self.degraded_reasons: Dict[str, int] = collections.Counter()
         self.last_error = ""
+        self.last_stamp_age_s: Optional[float] = None
         self._arrivals: Deque[float] = collections.deque(maxlen=window)
         self._outputs: Deque[float] = collections.deque(maxlen=window)
         self._latencies: Deque[float] = collections.deque(maxlen=window)
@@ -84,10 +86,16 @@ class LiveHealth:
             self.errors += 1
             self.last_error = message
 
-    def on_processed(self, latency_s: float, degraded: bool, keyframes: int, degraded_reason: str = "") -> None:
-        """One estimate published; a degraded one (registration rejected) with the engine's reason."""
+    def on_processed(self, latency_s: float, degraded: bool, keyframes: int, degraded_reason: str = "",
+                     stamp_age_s: Optional[float] = None) -> None:
+        """One estimate published; a degraded one (registration rejected) with the engine's reason.
+
+        ``latency_s``: from the message's arrival to the publication of its estimate (queueing + inference).
+        ``stamp_age_s``: node clock minus scan stamp at publication (adds driver and transport delay).
+        """
         with self._lock:
             self.processed += 1
+            self.last_stamp_age_s = stamp_age_s
             if degraded:
                 self.degraded += 1
                 self.degraded_reasons[degraded_reason or "unknown"] += 1
@@ -139,7 +147,8 @@ class LiveHealth:
                 input_rate_hz=self._rate(self._arrivals), output_rate_hz=self._rate(self._outputs),
                 latency_mean_ms=1e3 * sum(lat) / len(lat) if lat else 0.0,
                 latency_max_ms=1e3 * max(lat) if lat else 0.0,
-                last_input_age_s=age, level=level, message="; ".join(problems) or "ok",
+                last_input_age_s=age, last_stamp_age_s=self.last_stamp_age_s,
+                level=level, message="; ".join(problems) or "ok",
                 last_error=self.last_error,
             )
 
@@ -161,6 +170,7 @@ def snapshot_values(snap: HealthSnapshot) -> Dict[str, str]:
         "latency_mean_ms": f"{snap.latency_mean_ms:.2f}",
         "latency_max_ms": f"{snap.latency_max_ms:.2f}",
         "last_input_age_s": "" if snap.last_input_age_s is None else f"{snap.last_input_age_s:.3f}",
+        "stamp_age_ms": "" if snap.last_stamp_age_s is None else f"{1e3 * snap.last_stamp_age_s:.2f}",
     }
     for reason, count in sorted(snap.skipped.items()):
         values[f"skipped.{reason}"] = str(count)

@@ -27,8 +27,6 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Deque, Dict, List, Optional, Tuple
 
-import numpy as np
-
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType, JumpThreshold
@@ -417,8 +415,10 @@ class RdmnetNode(Node):
             return
         after = engine_stats["degraded_reasons"]
         reason = next((r for r, n in after.items() if n > before.get(r, 0)), "")
+        now_ns = self.get_clock().now().nanoseconds
         self.health.on_processed(time.monotonic() - received_at, est.status == EstimateStatus.DEGRADED,
-                                 int(engine_stats["keyframes"]), degraded_reason=reason)
+                                 int(engine_stats["keyframes"]), degraded_reason=reason,
+                                 stamp_age_s=(now_ns - est.stamp_ns) * 1e-9 if now_ns > 0 else None)
         if est.status == EstimateStatus.DEGRADED:
             log.warning(f"degraded estimate at {est.stamp_ns} ns: {est.message}", throttle_duration_sec=1.0)
 

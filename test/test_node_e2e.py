@@ -250,6 +250,8 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     diag = obs.latest_diag()
     assert (diag["received"], diag["processed"], diag["dropped"], diag["skipped"]) == ("10", "10", "0", "0")
     assert float(diag["latency_max_ms"]) > 0 and float(diag["input_rate_hz"]) > 0
+    # On sim time the last scan's age is measured against /clock, which stands at that scan while lockstepping.
+    assert 0.0 <= float(diag["stamp_age_ms"]) < 100.0
 
     # The same bag through the offline pipeline (`rdmnet replay`): identical poses.
     out = tmp_path / "replay"
