@@ -130,9 +130,11 @@ def test_bag_with_bad_messages_gives_the_same_poses(kitti_run, kitti09, tmp_path
     assert metrics["trajectory"]["matched_poses"] == 5 and metrics["trajectory"]["end_pose_error"]["trans_m"] < 0.05
 
 
-def test_ros1_bag(kitti09, tmp_path):
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3"])
+def test_ros1_and_sqlite3_bags(kitti09, tmp_path, storage):
     scans = list(open_source(kitti09))[:3]
-    bag = write_pointcloud_bag(tmp_path / "scans.bag", scans, topic="/points", storage="ros1")
+    name = "scans.bag" if storage == "ros1" else "scans"
+    bag = write_pointcloud_bag(tmp_path / name, scans, topic="/points", storage=storage)
     out = tmp_path / "out"
     assert replay(bag, "--output", out, "--registrar", "icp") == 0
     assert len(read_kitti_poses(out / "poses_kitti.txt")) == 3
