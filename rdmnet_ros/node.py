@@ -202,7 +202,8 @@ class RdmnetNode(Node):
         self._path: Deque[PoseStamped] = collections.deque(maxlen=cfg.path_max_poses)
         self._path_lock = threading.Lock()
         self._path_dirty = False
-        self._last_keyframes = -1
+        # rdmnet/keyframes as Pose messages, built once per keyframe (re-converting 10^4 poses per scan is not free).
+        self._keyframe_msgs: Deque = collections.deque(maxlen=max(1, odom_cfg.keyframe_history))
         self._seen_cloud = False
         self._skip_log: Dict[str, Tuple[float, int]] = {}  # reason -> (last logged, suppressed since)
 
@@ -332,7 +333,8 @@ class RdmnetNode(Node):
     def _reset_engine(self) -> None:
         with self._engine_lock:
             self.engine.reset()
-            self._last_keyframes = -1
+            self._keyframe_msgs.clear()
+            self._publish_keyframes(self.get_clock().now().to_msg())
         with self._path_lock:
             self._path.clear()
             self._path_dirty = True
@@ -444,15 +446,18 @@ class RdmnetNode(Node):
         with self._path_lock:
             self._path.append(pose)
             self._path_dirty = True
-        keyframes = self.engine.keyframe_poses()
-        if est.is_keyframe or len(keyframes) != self._last_keyframes:
-            self._last_keyframes = len(keyframes)
-            arr = PoseArray()
-            arr.header = pose.header
-            arr.poses = [conversions.pose_to_msg(T) for T in keyframes]
-            self.keyframes_pub.publish(arr)
+        if est.is_keyframe:  # this scan became a keyframe: its pose is the newest keyframe pose
+            self._keyframe_msgs.append(pose.pose)
+            self._publish_keyframes(pose.header.stamp)
         if self.tf_broadcaster is not None:
             self.tf_broadcaster.sendTransform(transform_msg(est, cfg.odom_frame, cfg.base_frame, cfg.invert_tf))
+
+    def _publish_keyframes(self, stamp) -> None:
+        arr = PoseArray()
+        arr.header.stamp = stamp
+        arr.header.frame_id = self.config.odom_frame
+        arr.poses = list(self._keyframe_msgs)
+        self.keyframes_pub.publish(arr)
 
     def destroy_node(self) -> None:
         self._stop.set()

@@ -331,6 +331,10 @@ def test_node_survives_bad_input_and_reports_every_skip(tmp_path, kitti09):
         after = obs.odometry[3]
         assert stamp_to_ns(after.header.stamp) == t[0]
         np.testing.assert_allclose(msg_to_pose(after.pose.pose), np.eye(4), atol=1e-12)
+        # The reset cleared rdmnet/keyframes (an empty array), then the new origin became the only keyframe.
+        obs.wait_for(lambda: obs.keyframes and len(obs.keyframes[-1].poses) == 1 and stamp_to_ns(
+            obs.keyframes[-1].header.stamp) == t[0], 10, node, "the keyframes after reset")
+        assert any(len(k.poses) == 0 for k in obs.keyframes)
     finally:
         rc = stop_process(node)
         obs.close()
