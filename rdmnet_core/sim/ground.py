@@ -47,6 +47,7 @@ class RoadPath:
     curb_height: np.ndarray  # (S,)
     parking_left: np.ndarray  # (S,) bool: a parking lane (inside hw) on that side
     parking_right: np.ndarray
+    revisit: np.ndarray = None  # (S,) bool: driven before on this run (the first pass built the roadside)
 
     def tree(self) -> cKDTree:
         return cKDTree(self.xy)

@@ -100,13 +100,14 @@ class RayCaster:
 
     def _pairs(self, kind: int, idx: np.ndarray, o: np.ndarray, yaw_s: float, slack: float, delta: float,
                brute_force: bool):
-        """Index window per primitive: (column start, column count, beam start, beam count)."""
+        """Index window per primitive: (column start, column count, beam start, beam count, distance bound)."""
         B, C = self.sensor.num_beams, self.sensor.num_columns
         n = len(idx)
         if brute_force:
-            return np.zeros(n, np.int64), np.full(n, C), np.zeros(n, np.int64), np.full(n, B)
+            return np.zeros(n, np.int64), np.full(n, C), np.zeros(n, np.int64), np.full(n, B), np.zeros(n)
         az, half, rho_min, rho_max, z_lo, z_hi = self._windows(kind, idx, o, yaw_s)
         rho_min = rho_min - delta
+        dmin = np.maximum(rho_min, 0.0)  # no ray origin is closer to the primitive than this (horizontal bound)
         full = rho_min <= 0.05
         rho_min = np.maximum(rho_min, 0.05)
         half = half + np.arcsin(np.clip(delta / rho_min, 0.0, 1.0)) + slack * 1.6 + 1.5 * self.sensor.azimuth_step
@@ -124,7 +125,7 @@ class RayCaster:
         neg = -self.el  # ascending
         b0 = np.searchsorted(neg, -el_hi, side="left")
         b1 = np.searchsorted(neg, -el_lo, side="right")
-        return c0, ncol, b0, np.maximum(b1 - b0, 0)
+        return c0, ncol, b0, np.maximum(b1 - b0, 0), dmin
 
     # -- intersections (float32, local coordinates) --------------------------------------------------------------
     def _intersect(self, kind, prim, ray, o, d, local_shift, salt):
@@ -225,37 +226,49 @@ class RayCaster:
         slack = tilt + sweep_rot + 0.5 * np.radians(np.abs(np.diff(self.sensor.elevations_deg)).max(initial=0.0))
         max_r = self.sensor.max_range
         salt = int(rng.integers(0, 2**48))
-        t_best = np.full(B * C, np.inf, np.float32)
+        # Ground first: it occludes most of what lies beyond the near rings.
+        t_ground, n_ground = self.scene.ground.intersect(ray_origins, D, max_r)
+        t_best = np.full(B * C, np.inf, np.float32)  # nearest object hit per ray
+        t_occ = np.minimum(t_best, t_ground.astype(np.float32))  # nearest hit of anything found so far
         records: List[tuple] = []  # (kind, prim, ray, t) of finite hits
         num_pairs = 0
+        work = []
         for kind in (_BOX, _CYL, _ELL):
             dist = np.linalg.norm(self._centers[kind] - o_ref, axis=1)
             idx = np.flatnonzero(dist - self._radii[kind] < max_r + delta)
-            if len(idx) == 0:
-                continue
-            c0, ncol, b0, nb = self._pairs(kind, idx, o_ref, yaw_s, slack, delta, brute_force)
-            counts = ncol * nb
-            keep = counts > 0
-            idx, c0, ncol, b0, counts = idx[keep], c0[keep], ncol[keep], b0[keep], counts[keep]
-            # Chunks of whole primitives keep the temporary arrays bounded.
-            bounds = np.searchsorted(np.cumsum(counts), np.arange(1, 1 + int(counts.sum() // self.chunk)) * self.chunk)
-            for part in np.split(np.arange(len(idx)), np.unique(bounds)):
-                if len(part) == 0:
+            if len(idx):
+                c0, ncol, b0, nb, dmin = self._pairs(kind, idx, o_ref, yaw_s, slack, delta, brute_force)
+                keep = ncol * nb > 0
+                work.append((kind, idx[keep], c0[keep], ncol[keep], b0[keep], nb[keep], dmin[keep]))
+        # Near to far in distance bands: a pair is skipped when its ray already hit something nearer than any
+        # point of the primitive can be (exact occlusion culling; facades hide whole blocks behind them).
+        for lo, hi in ((0.0, 6.0), (6.0, 12.0), (12.0, 24.0), (24.0, 48.0), (48.0, np.inf)):
+            for kind, idx, c0, ncol, b0, nb, dmin in work:
+                band = np.flatnonzero((dmin >= lo) & (dmin < hi))
+                if len(band) == 0:
                     continue
-                cnt = counts[part]
-                owner = np.repeat(part, cnt)
-                k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-                col = (c0[owner] + k % ncol[owner]) % C
-                ray = (b0[owner] + k // ncol[owner]) * C + col
-                prim = idx[owner]
-                t = self._intersect(kind, prim, ray, O[ray], D32[ray], o_ref, salt)
-                num_pairs += len(t)
-                ok = np.flatnonzero(t < max_r)
-                if len(ok):
-                    np.minimum.at(t_best, ray[ok], t[ok])
-                    records.append((kind, prim[ok], ray[ok], t[ok]))
-        # Ground, then the winner per ray.
-        t_ground, n_ground = self.scene.ground.intersect(ray_origins, D, max_r)
+                counts = ncol[band] * nb[band]
+                # Chunks of whole primitives keep the temporary arrays bounded.
+                cuts = np.searchsorted(np.cumsum(counts), np.arange(1, 1 + int(counts.sum() // self.chunk)) * self.chunk)
+                for part in np.split(band, np.unique(cuts)):
+                    if len(part) == 0:
+                        continue
+                    cnt = ncol[part] * nb[part]
+                    owner = np.repeat(part, cnt)
+                    k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+                    nc = ncol[owner]
+                    ray = (b0[owner] + k // nc) * C + (c0[owner] + k % nc) % C
+                    visible = np.flatnonzero(dmin[owner] < t_occ[ray])
+                    owner, ray = owner[visible], ray[visible]
+                    prim = idx[owner]
+                    t = self._intersect(kind, prim, ray, O[ray], D32[ray], o_ref, salt)
+                    num_pairs += len(t)
+                    ok = np.flatnonzero(t < max_r)
+                    if len(ok):
+                        np.minimum.at(t_best, ray[ok], t[ok])
+                        records.append((kind, prim[ok], ray[ok], t[ok]))
+            np.minimum(t_occ, t_best, out=t_occ)
+        # The winner per ray.
         t = np.minimum(t_best.astype(np.float64), t_ground)
         normal = np.zeros((B * C, 3))
         refl = np.zeros(B * C)

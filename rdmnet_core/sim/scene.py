@@ -149,9 +149,33 @@ def build_path(positions: np.ndarray, sensor_height: float, run_in: float, seed:
         table[row] = [rng.uniform(3.5, 8.0), rng.uniform(2.4, 3.6), rng.random() < 0.5, rng.random() < 0.5,
                       rng.uniform(1.5, 4.5), rng.uniform(1.5, 4.5), rng.uniform(0.10, 0.18), 0.0]
     v = table[inv]
+    # Revisits (loops, KITTI's street grids): a stretch driven again keeps the street of the first pass, with its
+    # cross-section (sides swapped when driven the other way), and adds no second set of roadside objects.
+    first = _first_pass(xy, sg, heading)
+    revisit = first >= 0
+    src = first[revisit]
+    rows = v[src].copy()
+    flip = np.cos(heading[revisit] - heading[src]) < 0  # driven the other way: left is the first pass's right
+    rows[flip] = rows[flip][:, [1, 0, 3, 2, 5, 4, 6, 7]]
+    v[revisit] = rows
     park_l, park_r = v[:, 2] > 0, v[:, 3] > 0
     return RoadPath(xy, z, heading, sg, v[:, 0] + 2.3 * park_l, v[:, 1] + 2.3 * park_r, v[:, 4], v[:, 5], v[:, 6],
-                    park_l, park_r)
+                    park_l, park_r, revisit)
+
+
+def _first_pass(xy: np.ndarray, s: np.ndarray, heading: np.ndarray, radius: float = 6.0, gap: float = 60.0):
+    """Per sample, the index of a sample of an earlier pass over the same street (-1 if none): within
+    ``radius`` in the plane, at least ``gap`` metres of arc length earlier, and parallel (not a crossing)."""
+    from scipy.spatial import cKDTree
+
+    d, nn = cKDTree(xy).query(xy, k=64, distance_upper_bound=radius)
+    valid = np.isfinite(d)
+    nn = np.where(valid, nn, 0)
+    earlier = valid & (s[nn] < s[:, None] - gap) & (np.abs(np.cos(heading[nn] - heading[:, None])) > 0.9)
+    score = np.where(earlier, s[nn], np.inf)
+    k = np.argmin(score, axis=1)  # the earliest pass
+    found = np.isfinite(score[np.arange(len(s)), k])
+    return np.where(found, nn[np.arange(len(s)), k], -1)
 
 
 def _wrap(a):
@@ -219,8 +243,13 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
         def edge(q):  # back of the sidewalk at arc length q
             return at(hw, q) + at(sw, q)
 
+        def again(q):  # a stretch whose roadside the first pass has built already
+            return bool(path.revisit[int(np.clip(np.searchsorted(path.s, q), 0, len(path.s) - 1))])
+
         # Kerb + sidewalk slabs, 4 m long (overlapping a little so curves leave no gaps).
         for s in 4.0 * np.arange(np.ceil(s0 / 4.0), np.floor(s1 / 4.0) + 1):
+            if again(s):
+                continue
             w = at(sw, s)
             gz = pl.z(pl.xy(s, side * at(hw, s))[0])
             pl.box(s, side * (at(hw, s) + 0.5 * w), 4.3, w, -0.6, 0.6 + at(path.curb_height, s), 0.33, CURB,
@@ -230,6 +259,8 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
             rng = _chunk_rng(seed, 2, side_i, k)
             kind = rng.choice(5, p=probs / probs.sum())
             a, b = k * block, (k + 1) * block
+            if again(a + 0.5 * block):
+                continue
             if kind == 0:
                 _buildings(pl, rng, side, a, b, edge)
             elif kind == 1:
@@ -247,6 +278,8 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
         for k in _chunks(s0, s1, 30.0):
             rng = _chunk_rng(seed, 3, side_i, k)
             q = k * 30.0
+            if again(q + 15.0):
+                continue
             if rng.random() < 0.5:
                 lat = side * (edge(q) + rng.uniform(22.0, 60.0))
                 pl.box(q + rng.uniform(0, 30), lat, rng.uniform(10, 40), rng.uniform(8, 20), -1.0,
@@ -262,6 +295,8 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
             if rng.random() < 0.1:
                 continue
             s_j = phase + n * spacing + rng.normal(0, 0.3)
+            if again(s_j):
+                continue
             lat = side * (at(hw, s_j) + 0.5)
             c, gz = pl.cylinder(s_j, lat, -0.5, pole_h, rng.uniform(0.08, 0.13), 0.45, POLE)
             pl.box(s_j, lat - side * 0.9, 0.25, 1.8, pole_h - 0.25, 0.2, 0.5, POLE, ground_z=gz)  # lamp arm
@@ -269,6 +304,8 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
         for k in _chunks(s0, s1, 120.0):
             rng = _chunk_rng(seed, 6, side_i, k)
             s = k * 120.0
+            if again(s + 60.0):
+                continue
             if rng.random() < 0.4:
                 step = rng.uniform(7.0, 12.0)
                 for q in np.arange(s, s + 120.0, step):
