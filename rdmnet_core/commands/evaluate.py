@@ -1,0 +1,385 @@
+"""``rdmnet evaluate``: metrics against ground truth, for a results folder, a pose file or a registration set.
+
+Examples::
+
+    rdmnet evaluate results/seq09                         # a `rdmnet replay` folder: GT from its recorded source
+    rdmnet evaluate poses_tum.txt --gt /data/kitti/09     # a TUM / KITTI pose file against a KITTI folder or bag
+    rdmnet evaluate est_kitti.txt --gt 09.txt --gt-calib calib.txt   # against a bare KITTI cam0 pose file
+    rdmnet evaluate /data/kitti/08 --pairs --registrar rdmnet --checkpoint model.pth   # RR/RRE/RTE/IR/FMR
+
+Trajectory metrics (:mod:`rdmnet_core.evaluation`): ATE (RMSE after SE(3) Umeyama alignment), RPE per frame and per
+10 m, KITTI devkit drift (translation % and deg/100 m over 100..800 m segments), end-pose error. Estimates are
+matched to ground truth by stamp (interpolated); a KITTI pose file has no stamps, so its rows are taken to be the
+ground truth's first rows, in order.
+
+Registration sets (``--pairs``): scan pairs of the sequence chosen by the FCGF / RDMNet KITTI rule (``--pair-distance``
+10 m) or every ``--pair-gap`` frames, each registered by the chosen registrar with no initial guess (the paper's
+protocol), scored with :mod:`rdmnet_core.pair_metrics`: RR (RRE < 5 deg and RTE < 2 m), RRE / RTE over the
+successful pairs, IR at ``--ir-radius`` (0.6 m) and FMR (IR >= 5 %).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+
+import numpy as np
+
+LOG = logging.getLogger("rdmnet.evaluate")
+
+
+class EvaluationInputError(ValueError):
+    """The inputs cannot be evaluated (the message says why and what to pass)."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", type=Path, help="results folder of `rdmnet replay`, a TUM / KITTI pose file, or (with "
+                                            "--pairs) a sequence with ground truth")
+    p.add_argument("--gt", type=Path, help="ground truth: KITTI folder, bag (with --gt-topic), TUM file, or KITTI "
+                                           "pose file (default for a results folder: its recorded source)")
+    p.add_argument("--gt-topic", help="nav_msgs/Odometry ground-truth topic of a bag")
+    p.add_argument("--gt-calib", type=Path, help="KITTI calib.txt: moves a bare KITTI cam0 pose file to the LiDAR "
+                                                 "frame (Tr velodyne -> cam0)")
+    p.add_argument("--gt-times", type=Path, help="KITTI times.txt (seconds per row) giving a KITTI pose file stamps")
+    p.add_argument("--format", choices=("auto", "tum", "kitti"), default="auto", help="estimate file format")
+    p.add_argument("--rpe-delta", type=float, default=10.0, help="RPE distance (m, default 10)")
+    p.add_argument("--json", type=Path, help="write all metrics to this JSON file")
+    g = p.add_argument_group("registration sets (--pairs)")
+    g.add_argument("--pairs", action="store_true", help="register pairs of INPUT's scans and score them")
+    g.add_argument("--pair-distance", type=float, default=10.0, help="KITTI pair rule distance (m, default 10)")
+    g.add_argument("--pair-gap", type=int, help="instead: pair every frame i with i + GAP")
+    g.add_argument("--max-pairs", type=int, help="at most this many pairs")
+    g.add_argument("--registrar", choices=("rdmnet", "icp"), default="rdmnet", help="registrar (default rdmnet)")
+    g.add_argument("--checkpoint", help="RDMNet weights (default: the shipped model)")
+    g.add_argument("--device", default="auto", help="torch device for RDMNet")
+    g.add_argument("--ir-radius", type=float, default=0.6, help="inlier radius of IR (m, default 0.6 as RDMNet)")
+    g.add_argument("--topic", help="PointCloud2 topic of a bag INPUT")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+# --------------------------------------------------------------------------------------------- reading inputs
+def detect_pose_format(path: Path) -> str:
+    """'tum' (8 values per line) or 'kitti' (12, or 13 with a time column), from the first data line."""
+    for line in path.read_text().splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            n = len(line.replace(",", " ").split())
+            if n == 8:
+                return "tum"
+            if n in (12, 13):
+                return "kitti"
+            raise EvaluationInputError(f"{path}: first data line has {n} values; expected 8 (TUM) or 12 (KITTI)")
+    raise EvaluationInputError(f"{path}: no poses")
+
+
+def read_estimate(path: Path, fmt: str = "auto") -> Tuple[Optional[np.ndarray], np.ndarray]:
+    """(stamps_ns or None for a stamp-less KITTI file, (N,4,4) poses)."""
+    from ..sinks.pose_files import parse_kitti_pose_table, read_tum_poses
+
+    fmt = detect_pose_format(path) if fmt == "auto" else fmt
+    if fmt == "tum":
+        return read_tum_poses(path)
+    times, poses = parse_kitti_pose_table(path)
+    return (None if times is None else np.round(times * 1e9).astype(np.int64)), poses
+
+
+def load_ground_truth(gt: Path, gt_topic: Optional[str] = None, calib: Optional[Path] = None,
+                      times: Optional[Path] = None):
+    """(stamps_ns or None, (N,4,4) poses relative to the first, frame name) of any supported ground truth."""
+    from ..geometry import inverse
+
+    if not gt.exists():
+        raise EvaluationInputError(f"ground truth {gt} does not exist")
+    if gt.is_file() and gt.suffix in (".txt", ".csv", ".tum", ""):
+        stamps, poses = read_estimate(gt)
+        if times is not None:
+            seconds = np.loadtxt(times, dtype=np.float64, ndmin=1)
+            if len(seconds) != len(poses):
+                raise EvaluationInputError(f"{times}: {len(seconds)} stamps for {len(poses)} poses of {gt}")
+            stamps = np.round(seconds * 1e9).astype(np.int64)
+        if calib is not None:
+            from ..sources.kitti import read_kitti_calib
+
+            Tr = read_kitti_calib(calib).get("Tr")
+            if Tr is None:
+                raise EvaluationInputError(f"{calib}: no 'Tr:' entry")
+            poses = inverse(Tr)[None] @ poses @ Tr[None]
+        if len(poses):
+            poses = inverse(poses[0])[None] @ poses
+        return stamps, poses, "lidar" if calib is not None else "as given"
+    from ..sources import open_source
+
+    source = open_source(gt, gt_topic=gt_topic)
+    if source.ground_truth is None or len(source.ground_truth) == 0:
+        raise EvaluationInputError(f"{gt} has no ground truth" + ("" if gt_topic else
+                                   " (a bag needs --gt-topic, a KITTI folder poses.txt + calib.txt)"))
+    g = source.ground_truth
+    return g.stamps_ns, g.poses, g.frame
+
+
+def _match_by_index(est_stamps, est_poses, gt_stamps, gt_poses):
+    """Give stamp-less sides stamps by row index (KITTI files are one pose per scan, in order)."""
+    if est_stamps is None or gt_stamps is None:
+        if len(est_poses) > len(gt_poses):
+            raise EvaluationInputError(f"estimate has {len(est_poses)} poses but the ground truth {len(gt_poses)}; "
+                                       "without stamps the rows must correspond one to one")
+        if est_stamps is None and gt_stamps is not None:
+            est_stamps = gt_stamps[:len(est_poses)]
+        elif gt_stamps is None and est_stamps is not None:
+            raise EvaluationInputError("the ground truth has no stamps but the estimate has: pass --gt-times "
+                                       "times.txt, a TUM ground truth or a KITTI folder")
+        else:
+            est_stamps = np.arange(len(est_poses), dtype=np.int64) * 100_000_000
+            gt_stamps = np.arange(len(gt_poses), dtype=np.int64) * 100_000_000
+    return est_stamps, est_poses, gt_stamps, gt_poses
+
+
+def evaluate_pose_file(path: Path, gt: Path, gt_topic=None, calib=None, fmt="auto",
+                       rpe_delta: float = 10.0, times: Optional[Path] = None) -> Dict[str, Any]:
+    from ..evaluation import trajectory_metrics
+
+    est_stamps, est_poses = read_estimate(path, fmt)
+    if len(est_poses) == 0:
+        raise EvaluationInputError(f"{path}: no poses")
+    gt_stamps, gt_poses, frame = load_ground_truth(gt, gt_topic, calib, times)
+    est_stamps, est_poses, gt_stamps, gt_poses = _match_by_index(est_stamps, est_poses, gt_stamps, gt_poses)
+    out = {"estimate": str(path), "ground_truth": str(gt), "ground_truth_frame": frame}
+    out["trajectory"] = trajectory_metrics(est_stamps, est_poses, gt_stamps, gt_poses, rpe_delta=rpe_delta)
+    return out
+
+
+def evaluate_results_folder(folder: Path, gt: Optional[Path] = None, gt_topic=None,
+                            rpe_delta: float = 10.0) -> Dict[str, Any]:
+    """Metrics of a `rdmnet replay` folder: trajectory + its scan-to-keyframe registrations (RR, RRE, RTE)."""
+    import yaml
+
+    from ..odometry import parse_extrinsic
+    from ..sources import open_source
+    from .replay import _metrics
+
+    cfg_path = folder / "config.yaml"
+    if not (folder / "poses_tum.txt").is_file():
+        raise EvaluationInputError(f"{folder} is not a results folder of `rdmnet replay` (no poses_tum.txt)")
+    cfg = yaml.safe_load(cfg_path.read_text()) if cfg_path.is_file() else {}
+    replay = cfg.get("replay") or {}
+    if gt is None:
+        if not replay.get("source"):
+            raise EvaluationInputError(f"{folder}: no recorded source in config.yaml; pass --gt")
+        gt = Path(replay["source"])
+        gt_topic = gt_topic or replay.get("gt_topic")
+    if gt.is_file() and gt.suffix in (".txt", ".tum", ".csv"):
+        return evaluate_pose_file(folder / "poses_tum.txt", gt, gt_topic, None, "tum", rpe_delta)
+    source = open_source(gt, gt_topic=gt_topic)
+    if source.ground_truth is None:
+        raise EvaluationInputError(f"{gt} has no ground truth (a bag needs --gt-topic)")
+    extrinsic = parse_extrinsic(((cfg.get("odometry") or {}).get("extrinsic_base_lidar")) or None)
+    summary_path = folder / "summary.json"
+    frame_id = json.loads(summary_path.read_text()).get("frame_id", "") if summary_path.is_file() else ""
+    metrics = _metrics(folder, source, extrinsic, frame_id)
+    if metrics is None:
+        raise EvaluationInputError(f"{folder}: nothing to evaluate (no poses or empty ground truth)")
+    metrics.update({"estimate": str(folder), "ground_truth": str(gt)})
+    return metrics
+
+
+# --------------------------------------------------------------------------------------------- registration sets
+def choose_pairs(gt_poses: np.ndarray, distance: float = 10.0, gap: Optional[int] = None,
+                 max_pairs: Optional[int] = None) -> List[Tuple[int, int]]:
+    from ..pair_metrics import kitti_pair_indices
+
+    if gap is not None:
+        if gap < 1:
+            raise EvaluationInputError("--pair-gap must be >= 1")
+        pairs = [(i, i + gap) for i in range(0, len(gt_poses) - gap)]
+    else:
+        pairs = kitti_pair_indices(gt_poses, distance)
+    return pairs[:max_pairs] if max_pairs else pairs
+
+
+def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], ir_radius: float = 0.6,
+                              progress: bool = False) -> Dict[str, Any]:
+    """Register every (src, ref) pair of scan positions of ``source`` (no initial guess) and score the set.
+
+    Scans are streamed: only those of pending pairs are held (the KITTI chain holds at most two at a time).
+    """
+    from ..evaluation import interpolate_poses
+    from ..pair_metrics import registration_set_metrics
+
+    gt = source.ground_truth
+    need: Dict[int, List[int]] = {}
+    for k, (a, b) in enumerate(pairs):
+        need.setdefault(a, []).append(k)
+        need.setdefault(b, []).append(k)
+    held: Dict[int, Any] = {}
+    est = [None] * len(pairs)
+    gts = [None] * len(pairs)
+    corr: List[Any] = [None] * len(pairs)
+    seconds: List[float] = []
+    messages: Dict[str, int] = {}
+    remaining = {k: 2 for k in range(len(pairs))}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(pairs), unit="pair", desc="registration set")
+    position = -1
+    for scan in source:
+        position += 1
+        if position not in need:
+            continue
+        held[position] = scan
+        for k in need[position]:
+            remaining[k] -= 1
+            if remaining[k]:
+                continue
+            a, b = pairs[k]
+            src, ref = held[a], held[b]
+            ok, T = interpolate_poses(gt.stamps_ns, gt.poses, np.array([src.stamp_ns, ref.stamp_ns]))
+            if not ok.all():
+                messages["no ground truth at a scan stamp"] = messages.get("no ground truth at a scan stamp", 0) + 1
+            else:
+                t0 = time.perf_counter()
+                reg = registrar.register(src.points, ref.points)
+                seconds.append(time.perf_counter() - t0)
+                est[k] = np.asarray(reg.transform, np.float64)
+                gts[k] = np.linalg.inv(T[1]) @ T[0]  # src -> ref
+                corr[k] = (reg.ref_corr_points, reg.src_corr_points)
+                if not reg.success:
+                    key = f"registration failed: {reg.message}"
+                    messages[key] = messages.get(key, 0) + 1
+            if bar is not None:
+                bar.update(1)
+        for i in [i for i in held if all(remaining[k] == 0 for k in need[i])]:
+            del held[i]  # every pair of this scan is done
+    if bar is not None:
+        bar.close()
+    done = [k for k in range(len(pairs)) if est[k] is not None]
+    unseen = sum(1 for k in range(len(pairs)) if remaining[k] > 0)
+    if unseen:
+        messages["pairs not evaluated: a scan is missing from the source"] = unseen
+    # Registrars without correspondences (ICP) leave IR / FMR undefined; for the others an empty set is IR 0.
+    has_corr = any(len(corr[k][0]) for k in done)
+    metrics = registration_set_metrics(np.array([est[k] for k in done]).reshape(-1, 4, 4),
+                                       np.array([gts[k] for k in done]).reshape(-1, 4, 4),
+                                       [corr[k] for k in done] if has_corr else None, ir_radius=ir_radius)
+    metrics["pairs_requested"] = len(pairs)
+    metrics["notes"] = {m: v for m, v in messages.items() if v}
+    metrics["seconds_per_pair"] = float(np.median(seconds)) if seconds else float("nan")
+    metrics["pair_indices"] = [list(pairs[k]) for k in done]
+    return metrics
+
+
+def _run_pairs(args) -> Dict[str, Any]:
+    from ..registrars import RegistrarConfig, make_registrar
+    from ..sources import open_source
+
+    source = open_source(args.input, topic=args.topic, gt_topic=args.gt_topic)
+    if source.ground_truth is None:
+        raise EvaluationInputError(f"{args.input} has no ground truth (KITTI poses.txt + calib.txt, or --gt-topic)")
+    positions_gt = source.ground_truth
+    pairs = choose_pairs(positions_gt.poses, args.pair_distance, args.pair_gap, args.max_pairs)
+    if not pairs:
+        raise EvaluationInputError(f"{args.input}: no pair satisfies the rule (the KITTI rule needs > "
+                                   f"{args.pair_distance:g} m within 100 frames; use --pair-gap on short sequences)")
+    if len(positions_gt) != (source.num_scans or len(positions_gt)):
+        LOG.warning("ground truth has %d poses for %s scans: pairs index the scans", len(positions_gt),
+                    source.num_scans)
+    cfg = RegistrarConfig(kind=args.registrar, checkpoint=args.checkpoint or "", device=args.device)
+    registrar = make_registrar(cfg)
+    metrics = evaluate_registration_set(source, registrar, pairs, args.ir_radius, progress=not args.no_progress)
+    metrics.update({"sequence": str(args.input), "registrar": args.registrar,
+                    "checkpoint": args.checkpoint or ("(shipped default)" if args.registrar == "rdmnet" else None),
+                    "rule": f"every {args.pair_gap} frames" if args.pair_gap else
+                    f"KITTI pair rule, {args.pair_distance:g} m"})
+    return metrics
+
+
+# --------------------------------------------------------------------------------------------- report
+def _f(v, spec: str) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+
+
+def format_trajectory(m: Dict[str, Any]) -> str:
+    lines = [f"matched poses: {m['matched_poses']} of {m['estimated_poses']}"]
+    if "note" in m:
+        return "\n".join(lines + [m["note"]])
+    lines.append(f"path length: {m['path_length_m']:.1f} m")
+    a = m["ate"]
+    lines.append(f"ATE (SE(3)-aligned): RMSE {a['rmse_m']:.4f} m, mean {a['mean_m']:.4f}, max {a['max_m']:.4f}")
+    if m.get("rpe_per_frame"):
+        r = m["rpe_per_frame"]
+        lines.append(f"RPE per frame: {r['trans_rmse_m']:.4f} m, {r['rot_rmse_deg']:.4f} deg RMSE ({r['pairs']} pairs)")
+    if m.get("rpe_per_distance"):
+        r = m["rpe_per_distance"]
+        lines.append(f"RPE per {r['delta_m']:g} m: {r['trans_rmse_m']:.4f} m, {r['rot_rmse_deg']:.4f} deg RMSE, "
+                     f"{r['trans_percent']:.2f} % ({r['pairs']} pairs)")
+    d = m.get("kitti_drift")
+    if d:
+        lines.append(f"KITTI drift: {d['trans_percent']:.3f} % translation, {d['rot_deg_per_100m']:.4f} deg/100 m "
+                     f"({d['segments']} segments of 100..800 m)")
+    else:
+        lines.append(f"KITTI drift: n/a ({m.get('kitti_drift_note', '')})")
+    e = m["end_pose_error"]
+    lines.append(f"end-pose error: {e['trans_m']:.4f} m, {e['rot_deg']:.4f} deg")
+    return "\n".join(lines)
+
+
+def format_pairs(m: Dict[str, Any]) -> str:
+    if not m.get("pairs"):
+        return f"registration set: no pairs evaluated ({m.get('notes') or m.get('note', '')})"
+    s = (f"registration set: {m['pairs']} pairs, RR {100 * m['rr']:.2f} % ({m['criterion']}), "
+         f"RRE {_f(m['rre_deg'], '.3f')} deg, RTE {_f(m['rte_m'] * 100 if np.isfinite(m['rte_m']) else None, '.1f')} "
+         f"cm (successful pairs); all pairs: median RRE {m['rre_median_deg']:.3f} deg, median RTE "
+         f"{m['rte_median_m']:.3f} m")
+    if m.get("ir") is None:
+        s += f"\nIR / FMR: n/a ({m.get('ir_note')})"
+    else:
+        s += (f"\nIR@{m['ir_radius_m']:g} m {100 * m['ir']:.2f} %, FMR {100 * m['fmr']:.2f} % "
+              f"(IR >= {100 * m['fmr_min_ir']:g} %)")
+    return s
+
+
+def main(args) -> int:
+    try:
+        if args.pairs:
+            result = _run_pairs(args)
+            print(format_pairs(result))
+        elif args.input.is_dir() and (args.input / "poses_tum.txt").is_file():
+            result = evaluate_results_folder(args.input, args.gt, args.gt_topic, args.rpe_delta)
+            print(format_trajectory(result["trajectory"]))
+            reg = result.get("registration")
+            if reg:
+                for key in ("final", "unrefined", "refined"):
+                    if key in reg:
+                        p = reg[key]
+                        print(f"scan-to-keyframe registrations ({key}): {p['pairs']} pairs, RR "
+                              f"{100 * p.get('rr', float('nan')):.2f} %, RRE {_f(p.get('rre_mean_deg'), '.3f')} deg, "
+                              f"RTE {_f(p.get('rte_mean_m'), '.3f')} m")
+        else:
+            if args.input.is_dir():
+                raise EvaluationInputError(f"{args.input} is a folder without poses_tum.txt; pass a results folder, "
+                                           "a pose file, or --pairs for a sequence")
+            if not args.input.is_file():
+                raise EvaluationInputError(f"{args.input} does not exist")
+            if args.gt is None:
+                raise EvaluationInputError("a pose file needs --gt")
+            result = evaluate_pose_file(args.input, args.gt, args.gt_topic, args.gt_calib, args.format,
+                                        args.rpe_delta, args.gt_times)
+            print(format_trajectory(result["trajectory"]))
+    except (EvaluationInputError, ValueError, FileNotFoundError, RuntimeError, ImportError) as exc:
+        LOG.error("%s", exc)
+        return 2
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1, default=str))
+        print(f"metrics written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    parser = argparse.ArgumentParser(prog="rdmnet evaluate")
+    add_arguments(parser)
+    sys.exit(main(parser.parse_args()))
