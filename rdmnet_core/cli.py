@@ -20,6 +20,7 @@ COMMANDS = {
     "train": ("rdmnet_core.commands.train", "train RDMNet on KITTI-layout or simulated sequences"),
     "evaluate": ("rdmnet_core.commands.evaluate", "trajectory and registration metrics against ground truth"),
     "benchmark": ("rdmnet_core.commands.benchmark", "latency / memory benchmarks of the network"),
+    "compare": ("rdmnet_core.commands.compare", "benchmark against KISS-ICP on the same sequences; scaling sweeps"),
 }
 
 

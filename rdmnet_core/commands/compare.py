@@ -1,0 +1,366 @@
+"""``rdmnet compare``: this product against KISS-ICP on the same sequences, one table; and the scaling sweeps.
+
+Examples::
+
+    rdmnet compare                                   # default set: simulated HDL-64E and VLP-16 (500 scans each)
+                                                     # + the real KITTI seq 09 frames; methods rdmnet, icp, kiss-icp
+    rdmnet compare --methods icp kiss-icp --sim hdl64:kitti-00:100 --no-real
+    rdmnet compare --sequence mydrive=/data/kitti/08 --methods rdmnet kiss-icp --checkpoint model.pth --device cuda
+    rdmnet compare --scaling --plot-dir docs/img     # latency / memory vs points per scan and vs superpoints
+
+Every (sequence, method) runs in its own Python subprocess: the peak memory (``VmHWM``) of one method is not
+hidden by another's, and a crash of one method is a row with its error, not a lost table. Timing covers the
+odometry step of every scan (``OdometryEngine.process`` / ``KissICP.register_frame``), not reading the files, so
+both methods are timed on the same work. Metrics come from :mod:`rdmnet_core.evaluation` against the sequence's
+ground truth (LiDAR frame): KITTI drift over 100..800 m segments, ATE after SE(3) alignment, end-pose error.
+
+Methods: ``rdmnet`` (the product: RDMNet keyframe registration, needs a checkpoint; default the shipped model),
+``icp`` (the same odometry engine with the small_gicp GICP registrar, the classical baseline), ``kiss-icp``.
+Simulated sequences are written once into ``--work-dir`` with ``rdmnet simulate`` and reused when their
+parameters match.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+LOG = logging.getLogger("rdmnet.compare")
+
+METHODS = ("rdmnet", "icp", "kiss-icp")
+DEFAULT_SIMS = ("hdl64:kitti-00:500:1", "vlp16:kitti-05:500:2")
+_REPO = Path(__file__).resolve().parents[2]
+DEFAULT_REAL = _REPO.parent / "shared" / "data" / "kitti_09_frames_0010-0014"
+
+
+@dataclass
+class SimSpec:
+    """A simulated sequence: ``SENSOR:TRAJECTORY:SCANS[:SEED]`` (e.g. ``hdl64:kitti-00:500:1``)."""
+
+    sensor: str
+    trajectory: str
+    scans: int
+    seed: int = 0
+
+    @classmethod
+    def parse(cls, text: str) -> "SimSpec":
+        parts = text.split(":")
+        if len(parts) not in (3, 4):
+            raise ValueError(f"--sim {text!r}: expected SENSOR:TRAJECTORY:SCANS[:SEED], e.g. hdl64:kitti-00:500:1")
+        try:
+            return cls(parts[0], parts[1], int(parts[2]), int(parts[3]) if len(parts) == 4 else 0)
+        except ValueError as exc:
+            raise ValueError(f"--sim {text!r}: SCANS and SEED must be integers") from exc
+
+    @property
+    def name(self) -> str:
+        return f"sim-{self.sensor}-{self.trajectory}-{self.scans}-s{self.seed}"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
+                   help="methods to run (default: all)")
+    p.add_argument("--sim", action="append", default=None, metavar="SENSOR:TRAJECTORY:SCANS[:SEED]",
+                   help=f"simulated sequence (repeatable; default {' and '.join(DEFAULT_SIMS)})")
+    p.add_argument("--no-sim", action="store_true", help="no simulated sequences")
+    p.add_argument("--sequence", action="append", default=[], metavar="NAME=PATH",
+                   help="also a recorded sequence with ground truth (KITTI folder, or bag with --gt-topic)")
+    p.add_argument("--gt-topic", help="nav_msgs/Odometry ground-truth topic of bag sequences")
+    p.add_argument("--no-real", action="store_true", help=f"skip the real KITTI frames ({DEFAULT_REAL})")
+    p.add_argument("--work-dir", type=Path, default=Path("compare_work"),
+                   help="simulated sequences and per-run poses (default ./compare_work)")
+    p.add_argument("--max-scans", type=int, help="stop each run after this many scans")
+    p.add_argument("--checkpoint", help="RDMNet weights for the rdmnet method (default: the shipped model)")
+    p.add_argument("--config", help="engine YAML for rdmnet / icp (default config/odometry.yaml)")
+    p.add_argument("--device", default="auto", help="torch device of the rdmnet method: auto, cpu, cuda[:N]")
+    p.add_argument("--threads", type=int, default=0,
+                   help="threads per method (torch, GICP, KISS-ICP); 0 = each method's own default")
+    p.add_argument("--json", type=Path, help="write every row (with all metrics) to this JSON file")
+    p.add_argument("--markdown", type=Path, help="also write the table as Markdown to this file")
+    g = p.add_argument_group("scaling (--scaling): latency / memory of one registration")
+    g.add_argument("--scaling", action="store_true", help="run the scaling sweeps instead of the odometry table")
+    g.add_argument("--points", type=int, nargs="+", default=[10000, 30000, 60000, 120000],
+                   help="raw points per scan (default 10000 30000 60000 120000)")
+    g.add_argument("--superpoints", type=int, nargs="+", default=[250, 500, 1000, 2000],
+                   help="superpoints per scan (default 250 500 1000 2000)")
+    g.add_argument("--scaling-methods", nargs="+", choices=("rdmnet", "icp"), default=["rdmnet", "icp"],
+                   help="registrars of the points sweep (the superpoint sweep is RDMNet's)")
+    g.add_argument("--model-config", default="rdmnet_kitti.yaml",
+                   help="architecture timed with random weights when no --checkpoint is given")
+    g.add_argument("--runs", type=int, default=3, help="timed registrations per point (median; default 3)")
+    g.add_argument("--plot-dir", type=Path, default=Path("."), help="where the two PNG plots go")
+
+
+# ------------------------------------------------------------------------------------------------------- worker
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process since it was exec'd (MB).
+
+    Linux ``VmHWM`` (/proc/self/status) and not ``ru_maxrss``: the latter survives fork + exec, so a worker
+    started from a 300 MB parent would report at least 300 MB whatever it used itself.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB; macOS: bytes (rough)
+
+
+def _device_name(device: str) -> str:
+    if device.startswith("cuda"):
+        import torch
+
+        idx = torch.device(device).index or 0
+        return f"{device} ({torch.cuda.get_device_name(idx)})"
+    import platform
+
+    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
+def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
+    """Run one method over one sequence (in this process); write TUM poses to ``spec['poses']``; return timings."""
+    from ..sinks.pose_files import write_tum_poses
+    from ..sources import open_source
+
+    method = spec["method"]
+    threads = int(spec.get("threads") or 0)
+    source = open_source(spec["source"], gt_topic=spec.get("gt_topic"))
+    info: Dict[str, Any] = {"method": method, "threads": threads}
+    if method == "kiss-icp":
+        from ..peers import KissIcpConfig, KissIcpOdometry, kiss_icp_version
+
+        kiss = KissIcpOdometry(KissIcpConfig(max_num_threads=threads))
+        step = kiss.process
+        info["version"] = kiss_icp_version()
+        info["device"] = _device_name("cpu")
+        engine = None
+    else:
+        from ..odometry import OdometryEngine, load_engine_config
+        from ..registrars import make_registrar
+
+        odom_cfg, reg_cfg = load_engine_config(spec.get("config"))
+        reg_cfg.kind = method
+        if spec.get("checkpoint"):
+            reg_cfg.checkpoint = spec["checkpoint"]
+        reg_cfg.device = spec.get("device") or "auto"
+        if threads:
+            reg_cfg.icp.num_threads = threads
+            if method == "rdmnet":
+                import torch
+
+                torch.set_num_threads(threads)
+        registrar = make_registrar(reg_cfg)
+        engine = OdometryEngine(odom_cfg, registrar)
+        device = str(getattr(registrar, "device", "cpu"))
+        info["device"] = _device_name(device)
+        info["checkpoint"] = reg_cfg.checkpoint or ("(shipped default)" if method == "rdmnet" else None)
+
+        def step(scan):
+            res = engine.process(scan)
+            return None if res.estimate is None else res.estimate.pose
+
+    baseline = peak_rss_mb()
+    stamps: List[int] = []
+    poses: List[np.ndarray] = []
+    busy = 0.0
+    max_scans = spec.get("max_scans")
+    n_in = 0
+    for scan in source:
+        if max_scans and n_in >= max_scans:
+            break
+        n_in += 1
+        t0 = time.perf_counter()
+        pose = step(scan)
+        busy += time.perf_counter() - t0
+        if pose is not None:
+            stamps.append(scan.stamp_ns)
+            poses.append(pose)
+    write_tum_poses(spec["poses"], np.asarray(stamps, np.int64), np.asarray(poses).reshape(-1, 4, 4))
+    info.update({"scans_in": n_in, "estimates": len(poses), "seconds": busy,
+                 "ms_per_scan": 1e3 * busy / max(1, n_in), "scans_per_s": n_in / busy if busy > 0 else float("nan"),
+                 "peak_rss_mb": peak_rss_mb(), "baseline_rss_mb": baseline,
+                 "source_skipped": len(source.skipped)})
+    if engine is not None:
+        st = engine.stats
+        info.update({"degraded": int(st["degraded"]), "engine_skipped": int(st["skipped_total"]),
+                     "keyframes": int(st["keyframes"])})
+    return info
+
+
+def _run_subprocess(spec: Dict[str, Any]) -> Dict[str, Any]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(_REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.run([sys.executable, "-m", "rdmnet_core.commands.compare", json.dumps(spec)],
+                          capture_output=True, text=True, env=env)
+    lines = proc.stdout.strip().splitlines()
+    if proc.returncode != 0 or not lines:
+        err = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}, no output"])[-1]
+        return {"method": spec["method"], "error": err, "stderr_tail": proc.stderr[-2000:]}
+    return json.loads(lines[-1])
+
+
+# ----------------------------------------------------------------------------------------------------- sequences
+def ensure_simulated(spec: SimSpec, work_dir: Path, progress: bool = True) -> Path:
+    """The KITTI-layout folder of ``spec`` under ``work_dir``, simulated unless an identical one exists."""
+    import yaml
+
+    from . import simulate
+
+    out = work_dir / spec.name
+    meta_path = out / "simulation.yaml"
+    if meta_path.is_file():
+        meta = yaml.safe_load(meta_path.read_text()) or {}
+        if (meta.get("sensor"), meta.get("trajectory"), meta.get("num_scans"), meta.get("seed")) == \
+                (spec.sensor, spec.trajectory, spec.scans, spec.seed):
+            return out
+    parser = argparse.ArgumentParser()
+    simulate.add_arguments(parser)
+    argv = ["--output", str(out), "--scans", str(spec.scans), "--sensor", spec.sensor, "--trajectory",
+            spec.trajectory, "--seed", str(spec.seed), "--no-bag", "--overwrite"]
+    if not progress:
+        argv.append("--no-progress")
+    rc = simulate.main(parser.parse_args(argv))
+    if rc != 0 or not meta_path.is_file():
+        raise RuntimeError(f"simulating {spec.name} failed (rdmnet simulate {' '.join(argv)})")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------- evaluation
+def evaluate_run(poses_path: Path, source_path: str, gt_topic: Optional[str] = None) -> Dict[str, Any]:
+    from ..evaluation import trajectory_metrics
+    from ..sinks.pose_files import read_tum_poses
+    from ..sources import open_source
+
+    gt = open_source(source_path, gt_topic=gt_topic).ground_truth
+    if gt is None:
+        return {"note": "sequence has no ground truth"}
+    stamps, poses = read_tum_poses(poses_path)
+    return trajectory_metrics(stamps, poses, gt.stamps_ns, gt.poses)
+
+
+def _fmt(v: Optional[float], spec: str) -> str:
+    return "-" if v is None or not np.isfinite(v) else format(v, spec)
+
+
+def table_rows(rows: List[Dict[str, Any]]) -> List[List[str]]:
+    out = []
+    for r in rows:
+        if "error" in r:
+            err = r["error"].split(". ")[0]
+            err = err if len(err) <= 90 else err[:87] + "..."
+            out.append([r["sequence"], r["label"], "-", "-", "-", "-", "-", "-", "-", "-", "failed: " + err])
+            continue
+        m = r.get("metrics", {})
+        drift = m.get("kitti_drift") or {}
+        end = m.get("end_pose_error") or {}
+        out.append([
+            r["sequence"], r["label"], str(r["scans_in"]), _fmt(m.get("path_length_m"), ".0f"),
+            _fmt(drift.get("trans_percent"), ".2f"), _fmt(drift.get("rot_deg_per_100m"), ".3f"),
+            _fmt((m.get("ate") or {}).get("rmse_m"), ".3f"),
+            f"{_fmt(end.get('trans_m'), '.3f')} / {_fmt(end.get('rot_deg'), '.3f')}",
+            _fmt(r["scans_per_s"], ".1f"), _fmt(r["peak_rss_mb"], ".0f"), r.get("device", "")])
+    return out
+
+
+HEADER = ["sequence", "method", "scans", "path m", "drift %", "drift deg/100m", "ATE m", "end err m / deg",
+          "scans/s", "peak MB", "device"]
+
+
+def format_table(rows: List[Dict[str, Any]], markdown: bool = False) -> str:
+    body = table_rows(rows)
+    if markdown:
+        lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
+        return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in body]) + "\n"
+    widths = [max(len(h), *(len(r[i]) for r in body)) if body else len(h) for i, h in enumerate(HEADER)]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    return "\n".join([fmt.format(*HEADER)] + [fmt.format(*r) for r in body]) + "\n"
+
+
+def method_label(method: str, checkpoint: Optional[str]) -> str:
+    if method == "rdmnet":
+        return f"rdmnet ({Path(checkpoint).name})" if checkpoint else "rdmnet (shipped model)"
+    if method == "icp":
+        return "icp (this engine + GICP)"
+    from ..peers import kiss_icp_version
+
+    return f"kiss-icp {kiss_icp_version() or '(not installed)'}"
+
+
+def run_compare(args) -> List[Dict[str, Any]]:
+    """All (sequence, method) rows of the comparison table, metrics included."""
+    from tqdm import tqdm
+
+    work: Path = args.work_dir
+    work.mkdir(parents=True, exist_ok=True)
+    sequences: List[tuple] = []
+    if not args.no_sim:
+        for text in (args.sim or DEFAULT_SIMS):
+            spec = SimSpec.parse(text)
+            sequences.append((spec.name, str(ensure_simulated(spec, work))))
+    for text in args.sequence:
+        name, sep, path = text.partition("=")
+        if not sep or not path:
+            raise ValueError(f"--sequence {text!r}: expected NAME=PATH")
+        sequences.append((name, path))
+    if not args.no_real:
+        if DEFAULT_REAL.is_dir():
+            sequences.append(("kitti09-frames10-14 (real)", str(DEFAULT_REAL)))
+        else:
+            LOG.warning("real KITTI frames not found at %s: skipped", DEFAULT_REAL)
+    rows: List[Dict[str, Any]] = []
+    jobs = [(s, m) for s in sequences for m in args.methods]
+    for (name, path), method in tqdm(jobs, desc="compare", unit="run"):
+        poses = work / "runs" / f"{name.split()[0]}__{method}.tum"
+        poses.parent.mkdir(parents=True, exist_ok=True)
+        spec = {"method": method, "source": path, "poses": str(poses), "checkpoint": args.checkpoint,
+                "config": args.config, "device": args.device, "threads": args.threads,
+                "max_scans": args.max_scans, "gt_topic": args.gt_topic}
+        row = _run_subprocess(spec)
+        row.update({"sequence": name, "source": path, "label": method_label(method, args.checkpoint)})
+        if "error" not in row:
+            row["metrics"] = evaluate_run(poses, path, args.gt_topic)
+            row["poses"] = str(poses)
+        else:
+            LOG.error("%s on %s failed: %s", method, name, row["error"])
+        rows.append(row)
+    return rows
+
+
+def main(args) -> int:
+    if args.scaling:
+        from ..scaling import run_scaling
+
+        return run_scaling(args)
+    try:
+        rows = run_compare(args)
+    except (ValueError, RuntimeError, FileNotFoundError) as exc:
+        LOG.error("%s", exc)
+        return 2
+    print()
+    print(format_table(rows))
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(format_table(rows, markdown=True))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rows, indent=1, default=str))
+        print(f"rows written to {args.json}")
+    return 0 if any("error" not in r for r in rows) else 1
+
+
+if __name__ == "__main__":  # worker entry: python -m rdmnet_core.commands.compare '<spec json>'
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    print(json.dumps(run_method(json.loads(sys.argv[1]))))
