@@ -7,7 +7,7 @@ Trajectory (all poses 4x4, same body frame, matched by stamp):
 - KITTI drift, as the KITTI odometry devkit defines it: for every 10th first frame and each segment length
   100, 200, ..., 800 m of ground-truth path, the relative error of the last frame of the segment; translation error
   as % of the length, rotation error in deg per 100 m; averaged over all segments.
-Registration pairs: RRE (deg), RTE (m) as geometry.relative_errors; RR = fraction with RRE < 5 deg and RTE < 2 m
+Registration pairs: RRE (deg), RTE (m) as geometry.relative_errors (computed robustly, see pose_error); RR = fraction with RRE < 5 deg and RTE < 2 m
 (the KITTI criterion of GeoTransformer / RDMNet).
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from .geometry import inverse, make_transform, rotation_angle
+from .geometry import inverse, make_transform
 
 KITTI_LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)
 RR_MAX_RRE_DEG = 5.0
@@ -215,5 +215,4 @@ def pair_metrics(estimates: np.ndarray, ground_truth: np.ndarray) -> Dict[str, O
 
 
 __all__ = ["umeyama_alignment", "interpolate_poses", "match_trajectories", "ate", "rpe_per_frame",
-           "rpe_per_distance", "kitti_drift", "trajectory_metrics", "pair_metrics", "path_distances", "pose_error",
-           "rotation_angle"]
+           "rpe_per_distance", "kitti_drift", "trajectory_metrics", "pair_metrics", "path_distances", "pose_error"]

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import inspect
-import logging
 import time
 from dataclasses import dataclass, field
 from typing import Any, Optional, Tuple
@@ -26,7 +25,6 @@ import numpy as np
 from .geometry import inverse, rotation_angle
 from .types import Registration
 
-LOG = logging.getLogger(__name__)
 
 REGISTRAR_KINDS = ("rdmnet", "icp")
 GICP_TYPES = ("GICP", "PLANE_ICP", "ICP")

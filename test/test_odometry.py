@@ -16,7 +16,7 @@ from rdmnet_core.odometry import (DEG_CONFIDENCE, DEG_ERROR, DEG_FAILED, DEG_INL
                                   voxel_downsample)
 from rdmnet_core.registrars import GicpConfig, GicpRegistrar, RegistrarConfig, make_registrar
 from rdmnet_core.soak import RingScene, ring_ground_truth, synthetic_scans
-from rdmnet_core.types import EstimateStatus, Registration, Scan
+from rdmnet_core.types import EstimateStatus, Scan
 from scipy.spatial.transform import Rotation
 
 
