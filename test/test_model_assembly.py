@@ -116,7 +116,11 @@ def test_shipped_configs_build(name):
     except FileNotFoundError:
         pytest.skip(f"{name} not present")
     model = RDMNet(cfg.model)
-    assert isinstance(cfg, RDMNetConfig) and len(model.state_dict()) == 497
+    assert isinstance(cfg, RDMNetConfig)
+    # Widths and depths are recoverable from the state dict alone (the non-shape values come from `base`).
+    from rdmnet_core.checkpoints import infer_config_from_state_dict
+
+    assert infer_config_from_state_dict(model.state_dict(), base=cfg) == cfg
 
 
 def test_forward_without_vote_uses_nodes_as_superpoints(golden_dir):
