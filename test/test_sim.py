@@ -207,6 +207,25 @@ def test_motion_distortion_times_and_deskew():
     assert np.percentile(raw, 75) > 0.1  # up to 0.5 m of travel and 0.05 rad of turn either side of the stamp
 
 
+def test_driven_corridor_is_free_of_obstacles():
+    """No box, pole, trunk or low crown within 1.3 m of the driven path on a KITTI street grid with revisits."""
+    from rdmnet_core.sim.scene import _footprint_samples, generate_scene
+
+    traj = make_trajectory("kitti-00", 0)
+    scene = generate_scene(traj.poses[:1500, :3, 3], 2)
+    path, b, c, e = scene.path, scene.boxes, scene.cylinders, scene.ellipsoids
+    assert len(b.yaw) > 1000 and len(c.z0) > 50 and len(e.center) > 50 and path.revisit.any()
+    owner, pts = _footprint_samples(b.center[:, :2], b.half[:, :2], b.yaw, spacing=0.5)
+    j, lat, _ = path.lateral(pts)
+    low = b.center[owner, 2] - b.half[owner, 2] - path.z_road[j] < 4.0
+    assert not np.any(low & (np.abs(lat) < 1.3))
+    _, lat_c, _ = path.lateral(c.center)
+    assert np.all(np.abs(lat_c) - c.radius >= 1.3)
+    j, lat_e, _ = path.lateral(e.center[:, :2])
+    under = e.center[:, 2] - e.radii[:, 2] - path.z_road[j]
+    assert not np.any((np.abs(lat_e) - e.radii[:, :2].max(1) < 1.3) & (under < 4.0))
+
+
 def test_moving_cars_move_between_scans():
     from rdmnet_core.sim.primitives import MOVING_CAR
 

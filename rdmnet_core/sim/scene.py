@@ -309,7 +309,7 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
             if rng.random() < 0.4:
                 step = rng.uniform(7.0, 12.0)
                 for q in np.arange(s, s + 120.0, step):
-                    _tree(pl, rng, q + rng.normal(0, 0.3), side * (at(hw, q) + 0.6 * at(sw, q)))
+                    _tree(pl, rng, q + rng.normal(0, 0.3), side * (at(hw, q) + 0.6 * at(sw, q)), road_edge=at(hw, q))
             if rng.random() < 0.6:
                 q = s + rng.uniform(0, 120.0)
                 lat = side * (at(hw, q) + 0.3)
@@ -352,7 +352,7 @@ def _buildings(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
 def _park(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
     for _ in range(int((s_end - s_start) / 6.0)):
         q = rng.uniform(s_start, s_end)
-        _tree(pl, rng, q, side * (edge(q) + rng.uniform(1.5, 18.0)))
+        _tree(pl, rng, q, side * (edge(q) + rng.uniform(1.5, 18.0)), road_edge=edge(q) - 1.5)  # sidewalks >= 1.5 m
     for _ in range(int((s_end - s_start) / 4.0)):
         q = rng.uniform(s_start, s_end)
         _bush(pl, rng, q, side * (edge(q) + rng.uniform(0.8, 20.0)))
@@ -370,12 +370,19 @@ def _fence_or_hedge(pl: _Placer, rng, side, s_start, s_end, edge, hedge: bool) -
                0.22 if hedge else 0.4, HEDGE if hedge else FENCE, porosity=porosity)
 
 
-def _tree(pl: _Placer, rng, s, lat) -> None:
+def _tree(pl: _Placer, rng, s, lat, road_edge: float = None) -> None:
+    """Trunk + crown. Next to the road (``road_edge``: |lateral| of the kerb) a crown never reaches within 1.5 m of
+    the driven path, and where it overhangs the carriageway its underside is at least 4.2 m up (clearance)."""
     trunk_h = rng.uniform(1.8, 3.5)
-    c, gz = pl.cylinder(s, lat, -0.3, trunk_h + 0.5, rng.uniform(0.12, 0.3), 0.3, TRUNK)
     rxy, rz = rng.uniform(1.2, 3.5), rng.uniform(1.5, 4.0)
-    pl.b.ellipsoid((c[0], c[1], gz + trunk_h + 0.8 * rz), (rxy, rxy * rng.uniform(0.8, 1.2), rz),
-                   rng.uniform(0.15, 0.3), CROWN, porosity=0.35)
+    aspect = rng.uniform(0.8, 1.2)
+    if road_edge is not None:
+        rxy = min(rxy, max(0.8, (abs(lat) - 1.5) / max(aspect, 1.0)))
+        if abs(lat) - rxy * max(aspect, 1.0) < road_edge:
+            trunk_h = max(trunk_h, 4.2 + 0.2 * rz)
+    c, gz = pl.cylinder(s, lat, -0.3, trunk_h + 0.5, rng.uniform(0.12, 0.3), 0.3, TRUNK)
+    pl.b.ellipsoid((c[0], c[1], gz + trunk_h + 0.8 * rz), (rxy, rxy * aspect, rz), rng.uniform(0.15, 0.3), CROWN,
+                   porosity=0.35)
 
 
 def _bush(pl: _Placer, rng, s, lat) -> None:
