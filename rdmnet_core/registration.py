@@ -38,6 +38,10 @@ __all__ = ["Registrar", "RegistrationInputError", "resolve_device", "compute_con
 
 log = logging.getLogger(__name__)
 
+# Beyond this the float32 voxel arithmetic loses the 0.3 m resolution (and integer cell indices overflow): no LiDAR
+# scan in a sensor frame comes near it.
+MAX_COORDINATE = 1.0e5  # m
+
 
 class RegistrationInputError(ValueError):
     """An input array is not a point cloud (shape / dtype)."""
@@ -193,6 +197,12 @@ class Registrar:
         notes = []
         if src_dropped or ref_dropped:
             notes.append(f"dropped non-finite points: src {src_dropped}, ref {ref_dropped}")
+
+        for name, cloud in (("ref", ref_xyz), ("src", src_xyz)):
+            if cloud.size and float(np.abs(cloud).max()) > MAX_COORDINATE:
+                return self._failed(f"{name} has coordinates beyond {MAX_COORDINATE:g} m (max |x| "
+                                    f"{float(np.abs(cloud).max()):.3g}): not a LiDAR scan in metres",
+                                    dict(timer.times))
 
         with timer("voxelize"):
             ref_t = torch.from_numpy(ref_xyz).to(self.device)

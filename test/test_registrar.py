@@ -144,6 +144,7 @@ def test_unusable_clouds_give_a_failed_result(registrar, raw_pair):
         "collinear": (line, "collinear"),
         "one point repeated": (np.repeat(src[:1, :3], 5000, 0), "fewer than inference.min_points"),
         "small extent": (tiny, "too few coarse nodes"),
+        "not metres": (src[:, :3] * np.float32(1e6), "coordinates beyond"),
     }
     for name, (cloud, match) in cases.items():
         result = registrar.register(cloud, ref)
