@@ -135,7 +135,7 @@ def run_compare(args) -> int:
     sim, indices = build(args, len(real))
     simulated = [np.column_stack([s.scan.points, s.scan.intensity]) for s in sim.run(indices)]
     args.plot.parent.mkdir(parents=True, exist_ok=True)
-    stats = plot_comparison([r[:, :3] for r in real], [s[:, :3] for s in simulated], get_sensor(args.sensor),
+    stats = plot_comparison(real, simulated, get_sensor(args.sensor),
                             args.plot, real_label=f"real {src.name}",
                             sim_label=f"sim {args.trajectory}@{args.start_index} seed {args.seed}")
     for name, st in stats.items():

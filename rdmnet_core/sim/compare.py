@@ -61,14 +61,16 @@ def scan_stats(scans: Sequence[np.ndarray], sensor: SensorModel) -> ScanStats:
 
 def plot_comparison(real: List[np.ndarray], sim: List[np.ndarray], sensor: SensorModel, path,
                     real_label: str = "real", sim_label: str = "simulated") -> Dict[str, ScanStats]:
+    """Figure at ``path``; scans are (N, 3) points or (N, 4) with intensity (then an intensity histogram too)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     a, b = scan_stats(real, sensor), scan_stats(sim, sensor)
-    fig = plt.figure(figsize=(15, 8.4))
-    grid = fig.add_gridspec(2, 3)
+    with_intensity = real[0].shape[1] > 3 and sim[0].shape[1] > 3
+    fig = plt.figure(figsize=(20 if with_intensity else 15, 8.4))
+    grid = fig.add_gridspec(2, 4 if with_intensity else 3)
     rng = np.random.default_rng(0)
     for col, (scan, name) in enumerate(((real[0], real_label), (sim[0], sim_label))):
         ax = fig.add_subplot(grid[0, col])
@@ -100,6 +102,13 @@ def plot_comparison(real: List[np.ndarray], sim: List[np.ndarray], sensor: Senso
         ax.hist(el, bins=np.arange(-26, 4, 0.25), histtype="step", label=name)
     ax.set(title="elevation angle histogram", xlabel="elevation [deg]", ylabel="points")
     ax.legend()
+    if with_intensity:
+        ax = fig.add_subplot(grid[:, 3])
+        for scans, name in ((real, real_label), (sim, sim_label)):
+            ax.hist(np.concatenate([s[:, 3] for s in scans]), bins=np.linspace(0, 1, 51), histtype="step",
+                    density=True, label=name)
+        ax.set(title="intensity histogram", xlabel="intensity", ylabel="density")
+        ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=62)
     plt.close(fig)

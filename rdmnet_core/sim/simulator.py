@@ -83,7 +83,8 @@ class Simulator:
         points = r[:, None] * local[ray]
         points[:, 2] += sensor.z_offsets()[ring]
         points = points.astype(np.float32)
-        inten = hits.reflectivity[ray] * (0.6 + 0.4 * cos_inc[ray]) + sensor.intensity_noise_std * noise[1, ray]
+        # Scaled so that asphalt, facades and vegetation land where KITTI HDL-64E reflectances do (median ~0.3).
+        inten = 1.35 * hits.reflectivity[ray] * (0.7 + 0.3 * cos_inc[ray]) + sensor.intensity_noise_std * noise[1, ray]
         ring = ring.astype(np.uint16)
         col = ray % C
         times = sensor.column_times()[col] if self.motion_distortion else None
