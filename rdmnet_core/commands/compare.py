@@ -164,13 +164,17 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
                 torch.set_num_threads(threads)
         registrar = make_registrar(reg_cfg)
         engine = OdometryEngine(odom_cfg, registrar)
-        device = str(getattr(registrar, "device", "cpu"))
+        device = str(getattr(getattr(registrar, "base", registrar), "device", "cpu"))  # refinement wraps it
         info["device"] = _device_name(device)
         info["checkpoint"] = reg_cfg.checkpoint or ("(shipped default)" if method == "rdmnet" else None)
 
+        T_bl = engine.extrinsic_base_lidar
+        T_lb = np.linalg.inv(T_bl)
+
         def step(scan):
             res = engine.process(scan)
-            return None if res.estimate is None else res.estimate.pose
+            # Ground truth is the LiDAR's motion (as KISS-ICP's poses): undo a configured base_link extrinsic.
+            return None if res.estimate is None else T_lb @ res.estimate.pose @ T_bl
 
     baseline = peak_rss_mb()
     stamps: List[int] = []

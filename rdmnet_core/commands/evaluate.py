@@ -279,14 +279,21 @@ def _run_pairs(args) -> Dict[str, Any]:
     source = open_source(args.input, topic=args.topic, gt_topic=args.gt_topic)
     if source.ground_truth is None:
         raise EvaluationInputError(f"{args.input} has no ground truth (KITTI poses.txt + calib.txt, or --gt-topic)")
-    positions_gt = source.ground_truth
-    pairs = choose_pairs(positions_gt.poses, args.pair_distance, args.pair_gap, args.max_pairs)
+    # The pair rule runs on the ground truth at the scan stamps (a bag's ground truth may be 100 Hz): one pass
+    # over the source collects the stamps of the scans it actually yields, in the order the second pass sees them.
+    from ..evaluation import interpolate_poses
+
+    stamps = np.array([scan.stamp_ns for scan in source], np.int64)
+    valid, at_scans = interpolate_poses(source.ground_truth.stamps_ns, source.ground_truth.poses, stamps)
+    if not valid.any():
+        raise EvaluationInputError(f"{args.input}: no scan stamp is covered by the ground truth")
+    # Scans without ground truth keep their position but can never be picked (their pose is put out of reach).
+    at_scans[~valid, :3, 3] = np.nan
+    pairs = choose_pairs(at_scans, args.pair_distance, args.pair_gap, None)
+    pairs = [(a, b) for a, b in pairs if valid[a] and valid[b]][:args.max_pairs or None]
     if not pairs:
         raise EvaluationInputError(f"{args.input}: no pair satisfies the rule (the KITTI rule needs > "
                                    f"{args.pair_distance:g} m within 100 frames; use --pair-gap on short sequences)")
-    if len(positions_gt) != (source.num_scans or len(positions_gt)):
-        LOG.warning("ground truth has %d poses for %s scans: pairs index the scans", len(positions_gt),
-                    source.num_scans)
     cfg = RegistrarConfig(kind=args.registrar, checkpoint=args.checkpoint or "", device=args.device)
     registrar = make_registrar(cfg)
     metrics = evaluate_registration_set(source, registrar, pairs, args.ir_radius, progress=not args.no_progress)
