@@ -349,8 +349,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     try:
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
+        import rclpy  # noqa: F401
     except ImportError as err:
         print(f"rdmnet play needs rclpy (pip install 'rdmnet_ros[ros]' or source a ROS 2 install): {err}",
               file=sys.stderr)
@@ -364,28 +363,49 @@ def main(args: argparse.Namespace) -> int:
     profile = None if args.no_dds_tuning else tune_dds_for_large_samples()
     if profile is not None:
         LOG.info("Fast DDS large-sample profile: %s", profile)
-    from rclpy.signals import SignalHandlerOptions
-
     # Ctrl-C / SIGTERM end playback here, in the main thread (KeyboardInterrupt), not inside rclpy: the player then
-    # stops publishing before the context goes away.
+    # stops publishing before the context goes away, and the ROS objects are torn down in order.
     import signal
 
     def _interrupt(_signum, _frame):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGINT, _interrupt)
-    signal.signal(signal.SIGTERM, _interrupt)
-    rclpy.init(args=getattr(args, "ros_args", None), signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("rdmnet_play")
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, name="rdmnet_play_spin", daemon=True)
-    stop = threading.Event()
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        return _session(args, topic, total)
+    except KeyboardInterrupt:
+        LOG.info("interrupted: playback stopped")
+        return 0
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if profile is not None:
+            import shutil
+
+            shutil.rmtree(profile.parent, ignore_errors=True)
+
+
+def _session(args: argparse.Namespace, topic: str, total: Optional[int]) -> int:
+    """One playback: ROS context, node, spinner thread and player, torn down in reverse order whatever happens."""
+    import signal
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    context = rclpy.Context()
+    node = executor = spinner = None
+    try:
+        rclpy.init(args=getattr(args, "ros_args", None), context=context,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        node = rclpy.create_node("rdmnet_play", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
         player = Player(
             node, args.publish_topic or topic, rate=args.rate, publish_clock=not args.no_clock,
             clock_hz=args.clock_hz, step_on=args.step_on, step_timeout=args.step_timeout,
         )
+        spinner = threading.Thread(target=executor.spin, name="rdmnet_play_spin", daemon=True)
         spinner.start()
         if not player.wait_for_subscribers(args.wait_subscribers):
             LOG.warning("no subscriber on %s after %.1f s; playing anyway", player.cloud_pub.topic_name,
@@ -393,7 +413,7 @@ def main(args: argparse.Namespace) -> int:
         LOG.info("playing %s: %s messages on %s at rate %.3g%s", args.bag, total if total is not None else "?",
                  player.cloud_pub.topic_name, args.rate, f", lockstep on {args.step_on}" if args.step_on else "")
         read_errors: List[str] = []
-        stats = player.play(iter_raw_messages(args.bag, topic, read_errors), total=total, stop=stop,
+        stats = player.play(iter_raw_messages(args.bag, topic, read_errors), total=total,
                             progress=not args.no_progress)
         LOG.info("published %d clouds in %.2f s (%d lockstep timeouts)", stats.published, stats.wall_s,
                  stats.step_timeouts)
@@ -403,24 +423,21 @@ def main(args: argparse.Namespace) -> int:
             print(f"rdmnet play: recording ended early after {stats.published} messages: {read_errors[0]}",
                   file=sys.stderr)
             return 1
+        return 0
     except PlayError as err:
         print(f"rdmnet play: {err}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        stop.set()
-        LOG.info("interrupted: playback stopped")
     finally:
+        # A second Ctrl-C must not cut the teardown short; it is bounded by the timeouts below.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         # Stop spinning before the node goes away: a thread still inside rcl at exit aborts the process.
-        executor.shutdown(timeout_sec=2.0)
-        if spinner.is_alive():
+        if executor is not None:
+            executor.shutdown(timeout_sec=2.0)
+        if spinner is not None and spinner.is_alive():
             spinner.join(timeout=2.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
-        if profile is not None:
-            import shutil
-
-            shutil.rmtree(profile.parent, ignore_errors=True)
-    return 0
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
 
 
 def cli_main(argv: Optional[Sequence[str]] = None) -> int:

@@ -191,21 +191,34 @@ def test_ctrl_c_stops_playback_cleanly(tmp_path, kitti_scans):
     import signal
 
     bag = _write_bag(tmp_path / "bag", kitti_scans[:2], "mcap")
-    # Rate 0.01: the second scan would come 10 s after the first; SIGINT after ~2 s ends playback at once.
+    # Rate 0.01: the second scan would come 10 s after the first; SIGINT once playing ends playback at once.
     cmd = [sys.executable, "-m", "rdmnet_core.cli", "play", str(bag), "--rate", "0.01", "--wait-subscribers", "0",
            "--no-progress"]
-    proc = subprocess.Popen(cmd, env=_env(_domain_id(5)), cwd=str(REPO), stdout=subprocess.PIPE,
+    proc = subprocess.Popen(cmd, env=_env(_domain_id(5)), cwd=str(REPO), stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
+    lines = []
+    playing = threading.Event()
+
+    def read():
+        for line in proc.stderr:
+            lines.append(line)
+            if "playing" in line:
+                playing.set()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
     try:
-        time.sleep(2.0)
+        assert playing.wait(30), "".join(lines)
+        time.sleep(0.5)
         assert proc.poll() is None
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=10)
+        proc.wait(timeout=10)
         assert time.monotonic() - t0 < 5
+        reader.join(timeout=5)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    err = "".join(lines)
     assert proc.returncode == 0, err
     assert "interrupted: playback stopped" in err and "Traceback" not in err
