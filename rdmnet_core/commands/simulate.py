@@ -23,15 +23,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..sim.trajectory import GENERATED, KITTI_SEQUENCES
 
     parser.add_argument("--output", type=Path, help="output folder (KITTI layout + bag/)")
-    parser.add_argument("--scans", type=int, default=100, help="number of scans to simulate (default 100)")
+    parser.add_argument("--scans", type=int, default=None,
+                        help="number of scans (default 100; 10 with --benchmark; the real folder's with --compare-real)")
     parser.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64", help="sensor preset (default hdl64)")
     parser.add_argument("--seed", type=int, default=0, help="scene / noise seed: same seed, same output")
-    parser.add_argument("--trajectory", default="kitti-00",
+    parser.add_argument("--trajectory", default=None,
                         help=f"{', '.join(KITTI_SEQUENCES[:2])} .. {KITTI_SEQUENCES[-1]}, {', '.join(GENERATED)} "
-                             "or a KITTI pose file (default kitti-00)")
+                             "or a KITTI pose file (default kitti-00; kitti-09 for --compare-real on the KITTI 09 "
+                             "frames)")
     parser.add_argument("--trajectory-dir", type=Path, default=None,
                         help="folder of the KITTI GT pose files (default: ../shared/data/kitti_odometry_gt_poses)")
-    parser.add_argument("--start-index", type=int, default=0, help="first trajectory sample (default 0)")
+    parser.add_argument("--start-index", type=int, default=None,
+                        help="first trajectory sample (default 0; the real folder's first frame with --compare-real)")
     parser.add_argument("--stride", type=int, default=1, help="trajectory samples per scan (default 1 = 10 Hz)")
     parser.add_argument("--speed", type=float, default=None, help="speed of generated trajectories [m/s]")
     parser.add_argument("--motion-distortion", action="store_true",
@@ -101,7 +104,7 @@ def _progress(iterable, total, enabled, desc):
 
 
 def run_benchmark(args) -> int:
-    n = max(args.scans if args.scans != 100 else 10, 2)
+    n = max(args.scans or 10, 2)
     t0 = time.perf_counter()
     sim, indices = build(args, n)
     t_scene = time.perf_counter() - t0
@@ -127,12 +130,14 @@ def run_compare(args) -> int:
 
     src = KittiSource(args.compare_real)
     real = [np.column_stack([s.points, s.intensity]) for s in src]
-    frames = src.frame_ids or [0]
-    if args.trajectory == "kitti-00" and "kitti_09" in str(args.compare_real):
-        args.trajectory = "kitti-09"  # same drive as the real frames unless told otherwise
-    if args.start_index == 0:
-        args.start_index = int(frames[0])
-    sim, indices = build(args, len(real))
+    if args.trajectory is None:
+        if "kitti_09" not in src.root.resolve().name:
+            raise ValueError("--compare-real: name the drive of the real scans with --trajectory")
+        args.trajectory = "kitti-09"  # the shipped real frames come from KITTI 09
+    if args.start_index is None:
+        args.start_index = int((src.frame_ids or [0])[0])
+    sim, indices = build(args, min(args.scans or len(real), len(real)))
+    real = real[:len(indices)]
     simulated = [np.column_stack([s.scan.points, s.scan.intensity]) for s in sim.run(indices)]
     args.plot.parent.mkdir(parents=True, exist_ok=True)
     stats = plot_comparison(real, simulated, get_sensor(args.sensor),
@@ -147,7 +152,12 @@ def run_compare(args) -> int:
 def main(args) -> int:
     from ..sim.trajectory import TrajectoryError
     from ..sim.writer import SequenceWriter
+    from ..sources.base import SourceError
 
+    if args.compare_real is None:
+        args.trajectory = args.trajectory or "kitti-00"
+        args.start_index = args.start_index or 0
+        args.scans = args.scans if args.scans is not None else (10 if args.benchmark else 100)
     try:
         if args.benchmark:
             return run_benchmark(args)
@@ -157,7 +167,7 @@ def main(args) -> int:
             LOG.error("--output is required (or use --benchmark / --compare-real)")
             return 2
         sim, indices = build(args, args.scans)
-    except (TrajectoryError, ValueError, FileNotFoundError) as exc:
+    except (TrajectoryError, ValueError, FileNotFoundError, SourceError) as exc:
         LOG.error("%s", exc)
         return 2
     meta = {"sensor": args.sensor, "seed": args.seed, "trajectory": args.trajectory, "start_index": args.start_index,
