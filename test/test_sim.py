@@ -349,3 +349,9 @@ def test_simulated_hdl64_resembles_real_kitti_scans(kitti09, seed):
     assert abs(a.nz_hist[-2:].sum() - b.nz_hist[-2:].sum()) / a.nz_hist[-2:].sum() < 0.5
     rings = estimate_rings(fake[0].astype(np.float64), sensor)
     assert rings.min() >= 0 and rings.max() <= 63
+
+
+def test_compare_real_writes_the_plot(kitti09, tmp_path):
+    plot = tmp_path / "cmp.png"
+    assert cli.main(["simulate", "--compare-real", str(kitti09), "--scans", "1", "--plot", str(plot)]) == 0
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and 20_000 < plot.stat().st_size < 300_000
