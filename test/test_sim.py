@@ -109,12 +109,13 @@ def test_range_noise_matches_the_sensor_model():
 
 def test_culled_casting_equals_brute_force():
     """Angular culling must never lose a hit: same ranges and labels as testing every (primitive, ray) pair."""
-    for distortion in (False, True):
-        sim, idx = build(_args(trajectory="kitti-00", start_index=120, motion_distortion=distortion), 3)
-        sim.sensor = get_sensor("hdl64").reduced(4, 8)
-        from rdmnet_core.sim.raycast import RayCaster
+    from rdmnet_core.sim.raycast import RayCaster
 
-        sim.caster = RayCaster(sim.scene, sim.sensor)
+    sim, idx = build(_args(trajectory="kitti-00", start_index=120), 3)
+    sim.sensor = get_sensor("hdl64").reduced(4, 16)
+    sim.caster = RayCaster(sim.scene, sim.sensor)
+    for distortion in (False, True):
+        sim.motion_distortion = distortion
         poses = sim.sweep_poses(float(sim.trajectory.times[idx[1]]))
         a = sim.caster.cast(poses[:, :3, 3], poses[:, :3, :3], np.random.default_rng(1))
         b = sim.caster.cast(poses[:, :3, 3], poses[:, :3, :3], np.random.default_rng(1), brute_force=True)
