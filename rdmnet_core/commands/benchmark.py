@@ -30,7 +30,9 @@ from typing import Any, Dict, List, Optional
 STAGES = ["voxelize", "pyramid", "encoder", "roformer1", "decoder", "vote_nms", "roformer2", "point_to_node",
           "coarse_matching", "sinkhorn", "lgr", "ransac", "total"]
 DEFAULT_PAIR = ("000010", "000014")  # KITTI seq 09, 1.6 m apart
-_DEFAULT_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_09_frames_0010-0014"
+# The project's shared real-data folder (next to the source checkout, or $RDMNET_SHARED as for the tests).
+_DEFAULT_DATA = (Path(os.environ.get("RDMNET_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
+                 / "data" / "kitti_09_frames_0010-0014")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
