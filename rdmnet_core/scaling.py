@@ -10,9 +10,13 @@
 - superpoints (``scaling_superpoints.png``): RDMNet only, the sweep of ``rdmnet benchmark --sweep`` (the scene scale
   sets the stage-5 node count, NMS radius 1 mm so that every node is a superpoint).
 
-Every point is one fresh subprocess (peak memory of that configuration alone). The RDMNet points are measured by
-the worker of :mod:`rdmnet_core.commands.benchmark` (NET-ASSEMBLY's), which reports ``ru_maxrss``; the ICP worker
-here reports ``VmHWM``. Without ``--checkpoint`` RDMNet runs with random weights of ``--model-config`` (the official
+Every point is one fresh subprocess (peak memory of that configuration alone, ``VmHWM``). The RDMNet points run the
+worker of :mod:`rdmnet_core.commands.benchmark` inside that subprocess, with ``Registrar.register`` wrapped to also
+record the CPU time of each timed registration.
+
+Latency is reported twice: wall time (what a user waits on an otherwise idle machine) and CPU time of the process
+(all threads). On a shared machine wall time measures the neighbours as much as the method; with ``--threads 1``
+(the default of the sweeps) CPU time is the single-core latency and is robust to sharing, so the plots show it. Without ``--checkpoint`` RDMNet runs with random weights of ``--model-config`` (the official
 KITTI architecture): latency and memory depend on the architecture and the point counts, barely on the weights
 (except through the number of correspondences the pose estimator sees).
 """
@@ -53,6 +57,30 @@ def write_subsampled_pair(src: np.ndarray, ref: np.ndarray, n: int, folder: Path
 
 
 # ------------------------------------------------------------------------------------------------- ICP worker
+def rdmnet_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
+    """NET-ASSEMBLY's benchmark worker, plus the CPU time of each timed ``register`` call and ``VmHWM``."""
+    from .commands.benchmark import _worker
+    from .commands.compare import peak_rss_mb
+    from .registration import Registrar
+
+    cpu: List[float] = []
+    original = Registrar.register
+
+    def timed(self, *a, **k):
+        c0 = time.process_time()
+        try:
+            return original(self, *a, **k)
+        finally:
+            cpu.append(time.process_time() - c0)
+
+    Registrar.register = timed  # this subprocess exists only for this measurement
+    info = _worker(spec)
+    info["cpu_s_runs"] = cpu
+    info["cpu_s"] = statistics.median(cpu) if cpu else float("nan")
+    info["vmhwm_mb"] = peak_rss_mb()
+    return info
+
+
 def icp_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     from .commands.compare import peak_rss_mb
     from .registrars import GicpConfig, GicpRegistrar
@@ -62,24 +90,26 @@ def icp_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     cfg = GicpConfig(num_threads=int(spec.get("threads") or 1))
     baseline = peak_rss_mb()
     GicpRegistrar(cfg).register(src, ref)  # warm-up
-    times = []
+    times, cpu = [], []
     reg = None
     for _ in range(int(spec["runs"])):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         reg = GicpRegistrar(cfg).register(src, ref)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     return {"raw_points": [len(ref), len(src)], "total_s": statistics.median(times), "runs_s": times,
+            "cpu_s": statistics.median(cpu),
             "peak_rss_mb": peak_rss_mb(), "baseline_rss_mb": baseline, "device": "cpu",
             "threads": cfg.num_threads, "transform": np.asarray(reg.transform).tolist()}
 
 
-def _run_icp_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
+def _run_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(_REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     proc = subprocess.run([sys.executable, "-m", "rdmnet_core.scaling", json.dumps(spec)], capture_output=True,
                           text=True, env=env)
     if proc.returncode != 0:
-        raise RuntimeError(f"ICP scaling worker failed:\n{proc.stderr[-2000:]}")
+        raise RuntimeError(f"scaling worker failed ({spec.get('label', spec.get('kind'))}):\n{proc.stderr[-2000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -88,7 +118,6 @@ def points_sweep(counts: Sequence[int], methods: Sequence[str], *, runs: int = 3
                  threads: int = 0, checkpoint: str = "", model_config: str = "rdmnet_kitti.yaml",
                  pair_dir: Path = DEFAULT_PAIR_DIR, progress: bool = True) -> List[Dict[str, Any]]:
     """One row per (method, count): latency of one registration (median of ``runs``) and peak memory."""
-    from .commands.benchmark import _run_worker
     from .sources.kitti import read_velodyne_bin
 
     src = read_velodyne_bin(pair_dir / DEFAULT_PAIR[0])[:, :3]
@@ -103,19 +132,19 @@ def points_sweep(counts: Sequence[int], methods: Sequence[str], *, runs: int = 3
         for method, n in jobs:
             scans = write_subsampled_pair(src, ref, n, Path(tmp))
             if method == "icp":
-                info = _run_icp_worker({"scans": scans, "runs": runs, "threads": threads})
-                row = {"latency_ms": info["total_s"] * 1e3}
+                info = _run_worker({"kind": "icp", "scans": scans, "runs": runs, "threads": threads})
+                row = {"latency_ms": info["total_s"] * 1e3, "cpu_ms": info["cpu_s"] * 1e3}
             else:
-                spec = {"scans": scans, "runs": runs, "device": device, "threads": threads, "estimator": None,
-                        "profile": False, "label": f"points {n}"}
+                spec = {"kind": "rdmnet", "scans": scans, "runs": runs, "device": device, "threads": threads,
+                        "estimator": None, "profile": False, "label": f"points {n}"}
                 spec.update({"checkpoint": checkpoint} if checkpoint else {"config": model_config})
                 info = _run_worker(spec)
-                row = {"latency_ms": info["timings_median_s"]["total"] * 1e3,
+                row = {"latency_ms": info["timings_median_s"]["total"] * 1e3, "cpu_ms": info["cpu_s"] * 1e3,
                        "network_input_points": info["stage_points"][0], "superpoints": info["superpoints"],
                        "stages_ms": {k: v * 1e3 for k, v in info["timings_median_s"].items()}}
                 if "cuda_max_allocated_mb" in info:
                     row["cuda_max_allocated_mb"] = info["cuda_max_allocated_mb"]
-            row.update({"method": method, "raw_points": n, "peak_rss_mb": info["peak_rss_mb"],
+            row.update({"method": method, "raw_points": n, "peak_rss_mb": info.get("vmhwm_mb", info["peak_rss_mb"]),
                         "baseline_rss_mb": info["baseline_rss_mb"], "device": info["device"],
                         "threads": info["threads"]})
             rows.append(row)
@@ -125,8 +154,6 @@ def points_sweep(counts: Sequence[int], methods: Sequence[str], *, runs: int = 3
 def superpoint_sweep(targets: Sequence[int], *, runs: int = 3, device: str = "auto", threads: int = 0,
                      checkpoint: str = "", model_config: str = "rdmnet_kitti.yaml", pair_dir: Path = DEFAULT_PAIR_DIR,
                      progress: bool = True) -> List[Dict[str, Any]]:
-    from .commands.benchmark import _run_worker
-
     rows = []
     it = targets
     if progress:
@@ -134,14 +161,15 @@ def superpoint_sweep(targets: Sequence[int], *, runs: int = 3, device: str = "au
 
         it = tqdm(targets, desc="superpoint sweep", unit="point")
     for target in it:
-        spec = {"scans": [str(pair_dir / f) for f in DEFAULT_PAIR], "runs": runs, "device": device,
+        spec = {"kind": "rdmnet", "scans": [str(pair_dir / f) for f in DEFAULT_PAIR], "runs": runs, "device": device,
                 "threads": threads, "estimator": None, "profile": False, "label": f"superpoints {target}",
                 "target_nodes": int(target)}
         spec.update({"checkpoint": checkpoint} if checkpoint else {"config": model_config})
         info = _run_worker(spec)
         row = {"method": "rdmnet", "target": int(target), "superpoints": info["superpoints"],
                "superpoints_mean": float(np.mean(info["superpoints"])),
-               "latency_ms": info["timings_median_s"]["total"] * 1e3, "peak_rss_mb": info["peak_rss_mb"],
+               "latency_ms": info["timings_median_s"]["total"] * 1e3, "cpu_ms": info["cpu_s"] * 1e3,
+               "peak_rss_mb": info["vmhwm_mb"],
                "baseline_rss_mb": info["baseline_rss_mb"], "device": info["device"], "threads": info["threads"],
                "stages_ms": {k: v * 1e3 for k, v in info["timings_median_s"].items()}}
         if "cuda_max_allocated_mb" in info:
@@ -163,11 +191,11 @@ def plot_sweep(rows: List[Dict[str, Any]], x_key: str, xlabel: str, path: Path, 
         mine = sorted((r for r in rows if r["method"] == method), key=lambda r: r[x_key])
         x = [r[x_key] for r in mine]
         label = f"{method} ({mine[0]['device']})"
-        axes[0].plot(x, [r["latency_ms"] for r in mine], "o-", label=label)
+        axes[0].plot(x, [r["cpu_ms"] for r in mine], "o-", label=label + f", {mine[0]['threads']} thread(s)")
         axes[1].plot(x, [r["peak_rss_mb"] for r in mine], "o-", label=label + " peak RSS")
         if any("cuda_max_allocated_mb" in r for r in mine):
             axes[1].plot(x, [r.get("cuda_max_allocated_mb", np.nan) for r in mine], "s--", label=label + " CUDA")
-    axes[0].set_ylabel("latency of one registration [ms]")
+    axes[0].set_ylabel("CPU time of one registration [ms]")
     axes[1].set_ylabel("peak memory [MB]")
     for ax in axes:
         ax.set_xlabel(xlabel)
@@ -182,7 +210,7 @@ def plot_sweep(rows: List[Dict[str, Any]], x_key: str, xlabel: str, path: Path, 
 
 
 def format_rows(rows: List[Dict[str, Any]], x_key: str, x_name: str) -> str:
-    lines = [f"| method | {x_name} | latency ms | peak RSS MB | device |", "|---|---|---|---|---|"]
+    lines = [f"| method | {x_name} | CPU ms | wall ms | peak RSS MB | device, threads |", "|---|---|---|---|---|---|"]
     for r in rows:
         x = r[x_key]
         x = f"{x:.0f}" if isinstance(x, float) else str(x)
@@ -190,7 +218,8 @@ def format_rows(rows: List[Dict[str, Any]], x_key: str, x_name: str) -> str:
             x += f" (net input {r['network_input_points']}, superpoints {r['superpoints']})"
         if x_key == "superpoints_mean":
             x += f" (ref, src {r['superpoints']})"
-        lines.append(f"| {r['method']} | {x} | {r['latency_ms']:.0f} | {r['peak_rss_mb']:.0f} | {r['device']} |")
+        lines.append(f"| {r['method']} | {x} | {r['cpu_ms']:.0f} | {r['latency_ms']:.0f} | {r['peak_rss_mb']:.0f} | "
+                     f"{r['device']}, {r['threads']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -199,14 +228,15 @@ def run_scaling(args) -> int:
     plot_dir: Path = args.plot_dir
     ck = args.checkpoint or ""
     model = f"checkpoint {Path(ck).name}" if ck else f"{args.model_config}, random weights"
+    threads = args.threads or 1  # single-core CPU time: comparable across machines and robust to sharing
     pts = points_sweep(args.points, args.scaling_methods, runs=max(1, args.runs), device=args.device,
-                       threads=args.threads, checkpoint=ck, model_config=args.model_config)
+                       threads=threads, checkpoint=ck, model_config=args.model_config)
     p1 = plot_sweep(pts, "raw_points", "raw points per scan", plot_dir / "scaling_points.png",
                     f"one registration, KITTI 09 frames 10->14 subsampled; RDMNet: {model}")
     print(format_rows(pts, "raw_points", "raw points per scan"))
     result: Dict[str, Any] = {"points": pts}
     if "rdmnet" in args.scaling_methods and args.superpoints:
-        sps = superpoint_sweep(args.superpoints, runs=max(1, args.runs), device=args.device, threads=args.threads,
+        sps = superpoint_sweep(args.superpoints, runs=max(1, args.runs), device=args.device, threads=threads,
                                checkpoint=ck, model_config=args.model_config)
         p2 = plot_sweep(sps, "superpoints_mean", "superpoints per scan (mean of ref, src)",
                         plot_dir / "scaling_superpoints.png", f"RDMNet ({model}) vs superpoints")
@@ -227,5 +257,6 @@ def run_scaling(args) -> int:
     return 0
 
 
-if __name__ == "__main__":  # ICP worker entry: python -m rdmnet_core.scaling '<spec json>'
-    print(json.dumps(icp_worker(json.loads(sys.argv[1]))))
+if __name__ == "__main__":  # worker entry: python -m rdmnet_core.scaling '<spec json>'
+    _spec = json.loads(sys.argv[1])
+    print(json.dumps(rdmnet_worker(_spec) if _spec.get("kind") == "rdmnet" else icp_worker(_spec)))

@@ -134,3 +134,18 @@ def test_scaling_icp_points_sweep_and_plot(tmp_path, kitti09):
     assert len(np.unique(subsample(pts, 7), axis=0)) == 7
     with pytest.raises(ValueError):
         subsample(pts, 11)
+
+
+def test_scaling_rdmnet_point_runs_the_network_and_reports_cpu_time(kitti09, golden_dir):
+    """One RDMNet point of the sweep with the reduced golden checkpoint (random weights): the product path runs in
+    its subprocess, with CPU time, stage counts and memory."""
+    from rdmnet_core.scaling import points_sweep
+
+    (row,) = points_sweep([10000], ["rdmnet"], runs=1, threads=1, pair_dir=kitti09 / "velodyne", progress=False,
+                          checkpoint=str(golden_dir / "rdmnet_reduced_seed0.pth.tar"))
+    assert row["raw_points"] == 10000 and row["threads"] == 1 and row["device"] == "cpu"
+    assert all(1000 < n < 10000 for n in row["network_input_points"])  # after the 0.3 m voxelization
+    assert all(n > 10 for n in row["superpoints"])
+    assert 0 < row["cpu_ms"] and 0 < row["latency_ms"]
+    assert row["stages_ms"]["total"] == pytest.approx(row["latency_ms"])
+    assert 200 < row["peak_rss_mb"] < 3000  # torch + model + one registration
