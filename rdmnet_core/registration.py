@@ -175,23 +175,26 @@ class Registrar:
         that the network was trained on; ``voxelize=False`` feeds the points to the first stage as given."""
         return self.register_with_outputs(src, ref, voxelize)[0]
 
-    def register_with_outputs(self, src, ref, voxelize: bool = True) -> Tuple[Registration, Dict[str, torch.Tensor]]:
-        """As :meth:`register`, also returning the network's named intermediate outputs (empty if it did not run)."""
+    def register_with_outputs(self, src, ref, voxelize: bool = True, timer=None
+                              ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+        """As :meth:`register`, also returning the network's named intermediate outputs (empty if it did not run).
+        ``timer``: a ``StageTimer`` (or subclass, e.g. a memory sampler) that receives every stage."""
         with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
-            return self._register(src, ref, voxelize)
+            return self._register(src, ref, voxelize, timer)
 
     def _failed(self, message: str, timings: Dict[str, float]) -> Tuple[Registration, Dict[str, torch.Tensor]]:
         log.warning("registration failed: %s", message)
         return Registration(transform=np.eye(4), timings=timings, success=False, message=message), {}
 
-    def _register(self, src, ref, voxelize: bool) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+    def _register(self, src, ref, voxelize: bool, timer=None) -> Tuple[Registration, Dict[str, torch.Tensor]]:
         from .model.rdmnet import StageTimer
         from .ops import build_pyramid, grid_subsample
 
         inf = self.config.inference
         bb = self.config.model.backbone
         t_start = time.perf_counter()
-        timer = StageTimer(self.device)
+        timer = StageTimer(self.device) if timer is None else timer
+        timer.times.clear()
         src_xyz, src_dropped = _as_cloud("src", src)
         ref_xyz, ref_dropped = _as_cloud("ref", ref)
         notes = []

@@ -6,6 +6,10 @@ an earlier one (``ru_maxrss`` never decreases; ``tracemalloc`` does not see torc
     resident size after loading the model and the scans (= what the registration itself needs);
   * CUDA: ``torch.cuda.max_memory_allocated`` during the timed runs.
 
+Per-stage memory: one extra registration with a sampler thread reading /proc/self/statm every ~2 ms gives each
+stage's peak resident memory above its starting level ("+MB"; transient working memory of that stage; glibc's
+freed-but-cached heap is released with malloc_trim before each stage so that re-used memory is counted).
+
 Latency: one warm-up registration, then the median of ``--runs`` registrations, per stage (the Registrar's timings:
 voxelize, pyramid, encoder, roformer1, decoder, vote_nms, roformer2, point_to_node, coarse_matching, sinkhorn, lgr)
 and in total (raw scans in, transform out).
@@ -104,6 +108,76 @@ def _scale_for_nodes(ref, src, target: int, cfg) -> float:
     return hi
 
 
+def _libc():
+    try:
+        import ctypes
+
+        lib = ctypes.CDLL("libc.so.6")
+        lib.malloc_trim  # noqa: B018 - glibc only
+        return lib
+    except (OSError, AttributeError):
+        return None
+
+
+_LIBC = _libc() if sys.platform.startswith("linux") else None
+
+
+def _rss_sampling_timer(device):
+    """A StageTimer that also records, per stage, the peak resident memory above the level at the stage's start
+    (a background thread reads /proc/self/statm every ~2 ms; torch ops release the GIL, so it sees them)."""
+    import contextlib
+    import threading
+    import time
+
+    from ..model.rdmnet import StageTimer
+
+    page = os.sysconf("SC_PAGE_SIZE")
+
+    class RssTimer(StageTimer):
+        def __init__(self) -> None:
+            super().__init__(device)
+            self.peak_mb: Dict[str, float] = {}
+            self._stage: Optional[str] = None
+            self._start = 0
+            self._peak = 0
+            self._stop = threading.Event()
+            self._fh = open("/proc/self/statm", "rb")
+            self._thread = threading.Thread(target=self._sample, daemon=True)
+            self._thread.start()
+
+        def rss(self) -> int:
+            self._fh.seek(0)
+            return int(self._fh.read().split()[1]) * page
+
+        def _sample(self) -> None:
+            while not self._stop.is_set():
+                if self._stage is not None:
+                    self._peak = max(self._peak, self.rss())
+                time.sleep(0.002)
+
+        @contextlib.contextmanager
+        def __call__(self, name: str):
+            # Hand freed heap pages back first, otherwise a stage re-using memory an earlier stage freed shows +0.
+            if _LIBC is not None:
+                _LIBC.malloc_trim(0)
+            self._start = self._peak = self.rss()
+            self._stage = name
+            try:
+                with super().__call__(name):
+                    yield
+            finally:
+                self._peak = max(self._peak, self.rss())
+                self._stage = None
+                self.peak_mb[name] = max(self.peak_mb.get(name, 0.0), (self._peak - self._start) / 2**20)
+
+        def close(self) -> None:
+            self._stop.set()
+            self._thread.join()
+            self._fh.close()
+
+    return RssTimer()
+
+
 def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     import dataclasses
     import time
@@ -159,6 +233,14 @@ def _worker(spec: Dict[str, Any]) -> Dict[str, Any]:
     info["timings_runs_s"] = runs
     info["peak_rss_mb"] = _maxrss_mb()
     info["baseline_rss_mb"] = baseline
+    # One more registration with a memory sampler: the transient memory of every stage (after the peak figure, so
+    # the sampler thread cannot disturb the timings).
+    sampler = _rss_sampling_timer(device)
+    try:
+        reg.register_with_outputs(src, ref, voxelize=voxelize, timer=sampler)
+    finally:
+        sampler.close()
+    info["stage_memory_mb"] = dict(sampler.peak_mb)
     if device.type == "cuda":
         info["cuda_max_allocated_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
     info["device"] = str(device)
@@ -198,10 +280,12 @@ def _print_latency(label: str, info: Dict[str, Any]) -> None:
     print(f"   scans (ref, src): raw {info['raw_points']} points, network input {info['stage_points'][0]}; "
           f"coarse nodes {info['nodes']}, superpoints {info['superpoints']}, "
           f"{info['fine_correspondences']} fine correspondences")
-    print(f"   {'stage':<16}{'median ms':>12}")
+    mem_by_stage = info.get("stage_memory_mb", {})
+    print(f"   {'stage':<16}{'median ms':>12}{'+MB':>8}")
     for k in STAGES:
         if k in med:
-            print(f"   {k:<16}{med[k] * 1e3:>12.1f}")
+            extra = f"{mem_by_stage[k]:>8.0f}" if k in mem_by_stage and k != "total" else ""
+            print(f"   {k:<16}{med[k] * 1e3:>12.1f}{extra}")
     mem = (f"   peak RSS {info['peak_rss_mb']:.0f} MB (after loading {info['baseline_rss_mb']:.0f} MB; "
            f"registration +{info['peak_rss_mb'] - info['baseline_rss_mb']:.0f} MB)")
     if "cuda_max_allocated_mb" in info:
@@ -242,16 +326,17 @@ def main(args: argparse.Namespace) -> int:
                 rows.append(info)
             results["sweep"][label] = rows
             print(f"\n== superpoint sweep, {label} (scene scale sets the node count, NMS radius 1 mm)")
-            print(f"   {'target':>7} {'superpoints':>13} {'scale':>6} {'total ms':>9} {'peak MB':>8} "
-                  f"{'+MB':>6} {'sp-stages ms':>12}")
+            sp_stages = ("roformer2", "point_to_node", "coarse_matching", "sinkhorn", "lgr")
+            print(f"   {'target':>7} {'superpoints':>13} {'stage-2 pts':>13} {'scale':>6} {'total ms':>9} "
+                  f"{'peak MB':>8} {'+MB':>6} {'sp-stages ms':>12}  per-stage +MB ({', '.join(sp_stages)})")
             for r in rows:
                 med = r["timings_median_s"]
-                sp_ms = sum(med.get(k, 0.0) for k in ("roformer2", "point_to_node", "coarse_matching",
-                                                      "sinkhorn", "lgr")) * 1e3
+                sp_ms = sum(med.get(k, 0.0) for k in sp_stages) * 1e3
+                sp_mem = "/".join(f"{r['stage_memory_mb'].get(k, 0.0):.0f}" for k in sp_stages)
                 extra_mem = f" cuda {r['cuda_max_allocated_mb']:.0f} MB" if "cuda_max_allocated_mb" in r else ""
-                print(f"   {r['target']:>7} {str(r['superpoints']):>13} {r['scale']:>6.2f} "
-                      f"{med['total'] * 1e3:>9.0f} {r['peak_rss_mb']:>8.0f} "
-                      f"{r['peak_rss_mb'] - r['baseline_rss_mb']:>6.0f} {sp_ms:>12.0f}{extra_mem}")
+                print(f"   {r['target']:>7} {str(r['superpoints']):>13} {str(r['stage_points'][1]):>13} "
+                      f"{r['scale']:>6.2f} {med['total'] * 1e3:>9.0f} {r['peak_rss_mb']:>8.0f} "
+                      f"{r['peak_rss_mb'] - r['baseline_rss_mb']:>6.0f} {sp_ms:>12.0f}  {sp_mem}{extra_mem}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w", encoding="utf-8") as fh:
