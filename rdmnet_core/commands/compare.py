@@ -8,7 +8,8 @@ Examples::
     rdmnet compare --sequence mydrive=/data/kitti/08 --methods rdmnet kiss-icp --checkpoint model.pth --device cuda
     rdmnet compare --scaling --plot-dir docs/img     # latency / memory vs points per scan and vs superpoints
 
-Every (sequence, method) runs in its own Python subprocess: the peak memory (``VmHWM``) of one method is not
+*scans/s* is wall time; *CPU ms/scan* is the CPU time of the process per scan (all its threads), the figure that
+survives a shared machine. Every (sequence, method) runs in its own Python subprocess: the peak memory (``VmHWM``) of one method is not
 hidden by another's, and a crash of one method is a row with its error, not a lost table. Timing covers the
 odometry step of every scan (``OdometryEngine.process`` / ``KissICP.register_frame``), not reading the files, so
 both methods are timed on the same work. Metrics come from :mod:`rdmnet_core.evaluation` against the sequence's
@@ -179,22 +180,24 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
     baseline = peak_rss_mb()
     stamps: List[int] = []
     poses: List[np.ndarray] = []
-    busy = 0.0
+    busy = cpu = 0.0
     max_scans = spec.get("max_scans")
     n_in = 0
     for scan in source:
         if max_scans and n_in >= max_scans:
             break
         n_in += 1
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         pose = step(scan)
         busy += time.perf_counter() - t0
+        cpu += time.process_time() - c0
         if pose is not None:
             stamps.append(scan.stamp_ns)
             poses.append(pose)
     write_tum_poses(spec["poses"], np.asarray(stamps, np.int64), np.asarray(poses).reshape(-1, 4, 4))
     info.update({"scans_in": n_in, "estimates": len(poses), "seconds": busy,
-                 "ms_per_scan": 1e3 * busy / max(1, n_in), "scans_per_s": n_in / busy if busy > 0 else float("nan"),
+                 "ms_per_scan": 1e3 * busy / max(1, n_in), "cpu_ms_per_scan": 1e3 * cpu / max(1, n_in),
+                 "scans_per_s": n_in / busy if busy > 0 else float("nan"),
                  "peak_rss_mb": peak_rss_mb(), "baseline_rss_mb": baseline,
                  "source_skipped": len(source.skipped)})
     if engine is not None:
@@ -263,9 +266,13 @@ def table_rows(rows: List[Dict[str, Any]]) -> List[List[str]]:
     out = []
     for r in rows:
         if "error" in r:
-            err = r["error"].split(". ")[0]
+            err = r["error"]
+            head, sep, rest = err.partition(": ")
+            if sep and " " not in head:  # "package.module.SomeError: message" -> "SomeError: message"
+                err = f"{head.rsplit('.', 1)[-1]}: {rest}"
+            err = err.split(". ")[0]
             err = err if len(err) <= 90 else err[:87] + "..."
-            out.append([r["sequence"], r["label"], "-", "-", "-", "-", "-", "-", "-", "-", "failed: " + err])
+            out.append([r["sequence"], r["label"], "-", "-", "-", "-", "-", "-", "-", "-", "-", "failed: " + err])
             continue
         m = r.get("metrics", {})
         drift = m.get("kitti_drift") or {}
@@ -275,12 +282,13 @@ def table_rows(rows: List[Dict[str, Any]]) -> List[List[str]]:
             _fmt(drift.get("trans_percent"), ".2f"), _fmt(drift.get("rot_deg_per_100m"), ".3f"),
             _fmt((m.get("ate") or {}).get("rmse_m"), ".3f"),
             f"{_fmt(end.get('trans_m'), '.3f')} / {_fmt(end.get('rot_deg'), '.3f')}",
-            _fmt(r["scans_per_s"], ".1f"), _fmt(r["peak_rss_mb"], ".0f"), r.get("device", "")])
+            _fmt(r["scans_per_s"], ".1f"), _fmt(r.get("cpu_ms_per_scan"), ".0f"), _fmt(r["peak_rss_mb"], ".0f"),
+            f"{r.get('device', '')}, {r.get('threads') or 'default'} threads"])
     return out
 
 
 HEADER = ["sequence", "method", "scans", "path m", "drift %", "drift deg/100m", "ATE m", "end err m / deg",
-          "scans/s", "peak MB", "device"]
+          "scans/s", "CPU ms/scan", "peak MB", "device"]
 
 
 def format_table(rows: List[Dict[str, Any]], markdown: bool = False) -> str:
