@@ -198,6 +198,9 @@ def plot_sweep(rows: List[Dict[str, Any]], x_key: str, xlabel: str, path: Path, 
     axes[0].set_ylabel("CPU time of one registration [ms]")
     axes[1].set_ylabel("peak memory [MB]")
     for ax in axes:
+        lo, hi = ax.get_ylim()
+        if lo > 0 and hi / lo > 20:  # methods orders of magnitude apart: log scale keeps both readable
+            ax.set_yscale("log")
         ax.set_xlabel(xlabel)
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
