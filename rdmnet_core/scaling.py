@@ -198,8 +198,9 @@ def plot_sweep(rows: List[Dict[str, Any]], x_key: str, xlabel: str, path: Path, 
     axes[0].set_ylabel("CPU time of one registration [ms]")
     axes[1].set_ylabel("peak memory [MB]")
     for ax in axes:
-        lo, hi = ax.get_ylim()
-        if lo > 0 and hi / lo > 20:  # methods orders of magnitude apart: log scale keeps both readable
+        values = np.concatenate([np.asarray(line.get_ydata(), float) for line in ax.get_lines()])
+        values = values[np.isfinite(values) & (values > 0)]
+        if len(values) and values.max() / values.min() > 20:  # orders of magnitude apart: log keeps both readable
             ax.set_yscale("log")
         ax.set_xlabel(xlabel)
         ax.grid(True, alpha=0.3)
