@@ -1,7 +1,5 @@
 """rdmnet evaluate and the registration-set metrics (RR, RRE, RTE, IR, FMR), on real KITTI data."""
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -216,7 +214,7 @@ def test_evaluate_bad_inputs_are_clear_errors(kitti09, tmp_path, caplog):
 def test_trajectory_metrics_cross_checked_against_evo(shared_data):
     """ATE and RPE of a perturbed real trajectory, against evo (the reference library), when evo is installed."""
     evo = pytest.importorskip("evo", reason="evo not installed (pip install evo): cross-check skipped")
-    from evo.core import metrics, sync  # noqa: F401
+    from evo.core import metrics
     from evo.core.trajectory import PoseTrajectory3D
 
     gt = read_kitti_poses(shared_data / "kitti_odometry_gt_poses" / "07.txt")[:400]
