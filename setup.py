@@ -37,7 +37,9 @@ setup(
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
-        "test": ["pytest>=7", "pyarrow>=12"],
+        # The peer LiDAR odometry that `rdmnet compare` benchmarks against.
+        "bench": ["kiss-icp>=1.3"],
+        "test": ["pytest>=7", "pyarrow>=12", "kiss-icp>=1.3"],
     },
     zip_safe=True,
     maintainer="rdmnet_ros developers",
