@@ -49,9 +49,8 @@ def main(args) -> int:
     from .. import config_io
     from ..model.config import load_rdmnet_config
     from ..registration import resolve_device
-    from ..train.datasets import PairDatasetError
     from ..train.ddp import init_distributed, shutdown_distributed
-    from ..train.trainer import Trainer, load_train_config
+    from ..train.trainer import load_train_config
 
     try:
         cfg = load_train_config(args.config)
@@ -84,39 +83,52 @@ def main(args) -> int:
     if ctx.enabled and device.type == "cuda":
         device = torch.device("cuda", ctx.local_rank)
     args.output.mkdir(parents=True, exist_ok=True)
+    handler = None
     if ctx.is_main:
         handler = logging.FileHandler(args.output / "train.log")
         handler.setFormatter(logging.Formatter("%(asctime)s [%(levelname)s] %(name)s: %(message)s"))
-        logging.getLogger("rdmnet").addHandler(handler)
-        logging.getLogger("rdmnet_core").addHandler(handler)
+        for name in ("rdmnet", "rdmnet_core"):
+            logger = logging.getLogger(name)
+            logger.addHandler(handler)
+            if logger.getEffectiveLevel() > logging.INFO:  # the log file always gets the per-step lines
+                logger.setLevel(logging.INFO)
         config_io.dump_yaml({"model": config_io.to_dict(model_cfg)["model"],
                              "inference": config_io.to_dict(model_cfg)["inference"],
                              "train": config_io.to_dict(cfg)}, args.output / "config.yaml")
     try:
+        return _run(args, model_cfg, cfg, device, ctx)
+    finally:
+        shutdown_distributed(ctx)
+        if handler is not None:  # main() may run several times in one process (tests, notebooks)
+            for name in ("rdmnet", "rdmnet_core"):
+                logging.getLogger(name).removeHandler(handler)
+            handler.close()
+
+
+def _run(args, model_cfg, cfg, device, ctx) -> int:
+    from ..train.datasets import PairDatasetError
+    from ..train.trainer import Trainer
+
+    try:
         trainer = Trainer(model_cfg, cfg, args.output, device=device, dist_ctx=ctx, progress=not args.no_progress)
     except (PairDatasetError, ValueError) as exc:
         LOG.error("%s", exc)
-        shutdown_distributed(ctx)
         return 2
     last = trainer.ckpt_dir / "last.pth"
     if args.resume or args.validate_only:
         if not last.is_file():
-            LOG.error("--resume: no checkpoint at %s", last)
-            shutdown_distributed(ctx)
+            LOG.error("--resume / --validate-only: no checkpoint at %s", last)
             return 2
         trainer.load_checkpoint(last)
     LOG.info("%d training pairs, %d validation pairs, %d steps/epoch, %d parameters, device %s, world size %d",
              len(trainer.datasets["train"]), len(trainer.datasets.get("val", [])), trainer.steps_per_epoch,
              sum(p.numel() for p in trainer.model.parameters()), device, ctx.world_size)
-    try:
-        if args.validate_only:
-            res = trainer.validate()
-            if ctx.is_main:
-                print(json.dumps(res))
-            return 0 if res is not None else 2
-        summary = trainer.fit(max_steps=args.max_steps, time_budget_s=args.time_budget)
+    if args.validate_only:
+        res = trainer.validate()
         if ctx.is_main:
-            print(json.dumps(summary))
-        return 0
-    finally:
-        shutdown_distributed(ctx)
+            print(json.dumps(res))
+        return 0 if res is not None else 2
+    summary = trainer.fit(max_steps=args.max_steps, time_budget_s=args.time_budget)
+    if ctx.is_main:
+        print(json.dumps(summary))
+    return 0

@@ -76,7 +76,7 @@ class TrainConfig:
     max_steps: int = 0  # 0 = no step limit
     time_budget_s: float = 0.0  # 0 = no wall-clock limit
     checkpoint_every: int = 50  # steps
-    val_every: int = 0  # steps; 0 = after every epoch
+    val_every: int = 0  # steps; 0 = after every epoch, < 0 = never during fit
     val_max_pairs: int = 0  # 0 = all validation pairs
     log_every: int = 1
     sinkhorn_iterations: Optional[int] = None  # training-time override of the model's Sinkhorn iterations
@@ -301,7 +301,7 @@ class Trainer:
                                         coarse=f"{stats['coarse']:.3f}")
                     if self.cfg.checkpoint_every and self.iteration % self.cfg.checkpoint_every == 0:
                         self.save_checkpoint()
-                    if self.cfg.val_every and self.iteration % self.cfg.val_every == 0:
+                    if self.cfg.val_every > 0 and self.iteration % self.cfg.val_every == 0:
                         self._log_validation(metrics)
                     if max_steps and self.iteration >= max_steps:
                         stop_reason = "max_steps"
@@ -312,7 +312,7 @@ class Trainer:
                 if stop_reason == "max_epochs":
                     self.epoch += 1
                     self.epoch_step = 0
-                    if not self.cfg.val_every:
+                    if self.cfg.val_every == 0:
                         self._log_validation(metrics)
         except KeyboardInterrupt:
             stop_reason = "interrupted"
