@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 from pathlib import Path
 
 LOG = logging.getLogger("rdmnet.demo")
@@ -19,7 +20,7 @@ LOG = logging.getLogger("rdmnet.demo")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--output", "-o", type=Path, default=Path("results/demo"),
-                   help="results folder (default results/demo); holds sequence/ and odometry/")
+                   help="results folder (default results/demo); holds sequence/ and odometry/, replaced on a rerun")
     p.add_argument("--scans", type=int, default=40, help="number of simulated scans at 10 Hz (default 40)")
     p.add_argument("--sensor", default="hdl64", choices=("hdl64", "vlp16", "os1-64"), help="sensor preset")
     p.add_argument("--trajectory", default="loop",
@@ -52,8 +53,11 @@ def main(args) -> int:
     out: Path = args.output
     sequence, odometry = out / "sequence", out / "odometry"
     if odometry.exists() and any(odometry.iterdir()):
-        LOG.error("%s already holds results; choose another --output", odometry)
-        return 2
+        if not (odometry / "summary.json").is_file():
+            LOG.error("%s holds files that are not an earlier demo's results; choose another --output", odometry)
+            return 2
+        LOG.info("replacing the earlier demo results in %s", odometry)
+        shutil.rmtree(odometry)
     progress = ["--no-progress"] if args.no_progress else []
     rc = rdmnet(["simulate", "--output", str(sequence), "--scans", str(args.scans), "--sensor", args.sensor,
                  "--trajectory", args.trajectory, "--seed", str(args.seed), "--overwrite", *progress])
