@@ -90,11 +90,21 @@ def test_training_loss_falls_and_resume_is_exact(sim_sequence, tmp_path):
     mc = tiny_model_config()
     cfg = tiny_train_config(sim_sequence)
     cfg.data.cache_dir = str(tmp_path / "cache")
-    torch.set_num_threads(2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: one thread is faster (and steadier on a shared machine) than two
+    try:
+        _loss_and_resume(mc, cfg, sim_sequence, tmp_path)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _loss_and_resume(mc, cfg, sim_sequence, tmp_path):
     full = Trainer(mc, cfg, tmp_path / "full", progress=False)
     full.datasets["train"].records = full.datasets["train"].records[:1]  # overfit one pair
     full.steps_per_epoch = 1
-    summary = full.fit(max_steps=8)
+    full.fit(max_steps=4)
+    at4 = {k: v.clone() for k, v in full.model.state_dict().items()}
+    summary = full.fit(max_steps=8)  # fit continues where it stopped
     losses = [h["loss"] for h in full.history]
     assert summary["iteration"] == 8 and len(losses) == 8
     assert np.mean(losses[-3:]) < 0.9 * np.mean(losses[:3]), losses
@@ -109,26 +119,26 @@ def test_training_loss_falls_and_resume_is_exact(sim_sequence, tmp_path):
     model, cfg_loaded, meta = load_model(tmp_path / "full" / "checkpoints" / "last.pth")
     assert meta["iteration"] == 8 and cfg_loaded.model.backbone.init_dim == 8
 
-    # interrupted after 3 steps, resumed for the rest: same parameters as the uninterrupted run
+    # interrupted after 2 steps, resumed to 4: same as the uninterrupted run at 4
     part = Trainer(mc, cfg, tmp_path / "part", progress=False)
     part.datasets["train"].records = part.datasets["train"].records[:1]
     part.steps_per_epoch = 1
-    part.fit(max_steps=3)
+    part.fit(max_steps=2)
     resumed = Trainer(mc, cfg, tmp_path / "part", progress=False)
     resumed.datasets["train"].records = resumed.datasets["train"].records[:1]
     resumed.steps_per_epoch = 1
     resumed.load_checkpoint(tmp_path / "part" / "checkpoints" / "last.pth")
-    resumed.fit(max_steps=8)
-    assert resumed.iteration == 8
+    resumed.fit(max_steps=4)
+    assert resumed.iteration == 4
+    assert resumed.scheduler.get_last_lr() == pytest.approx([full.history[3]["lr"]])
     # Same losses step by step. Parameters: CPU float reductions are not bit-stable across runs and Adam turns
     # float noise of near-zero gradients into lr-sized moves, so compare against how far training moved them: a
     # resume bug (lost Adam moments, restarted LR schedule, replayed data) differs by the order of that distance.
-    assert [h["loss"] for h in full.history[3:]] == pytest.approx([h["loss"] for h in resumed.history], rel=1e-3)
+    assert [h["loss"] for h in full.history[2:4]] == pytest.approx([h["loss"] for h in resumed.history], rel=1e-3)
     flat = lambda sd: torch.cat([v.reshape(-1).float() for v in sd.values()])  # noqa: E731
     init = flat(Trainer(mc, cfg, tmp_path / "init", progress=False).model.state_dict())
-    a, b = flat(full.model.state_dict()), flat(resumed.model.state_dict())
+    a, b = flat(at4), flat(resumed.model.state_dict())
     assert torch.linalg.norm(a - b) < 0.02 * torch.linalg.norm(a - init)
-    assert resumed.scheduler.get_last_lr() == full.scheduler.get_last_lr()
 
     # validation metrics of the eval-mode network (values are whatever 8 steps give; the keys and ranges matter)
     res = full.validate()
@@ -145,7 +155,16 @@ def test_cli_train_and_resume(sim_sequence, tmp_path):
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(conf))
     out = tmp_path / "run"
-    base = ["train", "--config", str(path), "--output", str(out), "--train", str(sim_sequence), "--no-progress"]
+    base = ["train", "--config", str(path), "--output", str(out), "--train", str(sim_sequence), "--no-progress",
+            "--threads", "1"]
+    threads = torch.get_num_threads()
+    try:
+        _cli_runs(main, base, out, path, tmp_path, sim_sequence)
+    finally:
+        torch.set_num_threads(threads)  # --threads sets the process-wide torch setting
+
+
+def _cli_runs(main, base, out, path, tmp_path, sim_sequence):
     assert main(base + ["--max-steps", "2"]) == 0
     assert torch.load(out / "checkpoints" / "last.pth", weights_only=True)["iteration"] == 2
     assert main(base + ["--resume", "--max-steps", "3"]) == 0
@@ -190,3 +209,23 @@ def test_ddp_two_cpu_processes_keep_identical_parameters(sim_sequence, tmp_path)
     assert not torch.equal(r0["final"], r0["init"])  # it trained
     assert torch.equal(r0["final"], r1["final"])  # averaged gradients -> identical Adam steps
     assert (tmp_path / "checkpoints" / "last.pth").is_file()  # written by rank 0
+
+
+def test_icp_refinement_of_ground_truth(sim_sequence, tmp_path):
+    """The optional ICP refinement pulls a perturbed GT back to the exact simulated transform, and is cached."""
+    from rdmnet_core.geometry import relative_errors
+    from rdmnet_core.train.datasets import _icp_refine
+
+    seq = open_sequence(sim_sequence)
+    ds = PairDataset([seq], tmp_path / "cache", voxel_size=0.3)
+    rec = ds.records[0]
+    ref, src = ds.cache.load(seq, rec.ref_index), ds.cache.load(seq, rec.src_index)
+    bad = rec.transform.copy()
+    bad[:3, 3] += [0.15, -0.1, 0.05]
+    refined = _icp_refine(ref, src, bad)
+    e_bad = relative_errors(bad, rec.transform)[1]
+    e_ref = relative_errors(refined, rec.transform)[1]
+    assert e_ref < 0.5 * e_bad, (e_bad, e_ref)
+    refined_ds = PairDataset([seq], tmp_path / "cache", voxel_size=0.3, icp_refine=True)
+    assert len(list((tmp_path / "cache").rglob("icp_*.json"))) == len(refined_ds)
+    assert relative_errors(refined_ds.records[0].transform, rec.transform)[1] < 0.1

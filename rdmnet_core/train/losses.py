@@ -18,7 +18,7 @@ Labels are computed without gradients (KD-trees); everything with a gradient is 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Optional
+from typing import Dict
 
 import numpy as np
 import torch
