@@ -5,6 +5,13 @@ RoFormer #1 / #2, vote layer, NMS, point-to-node partition, GT node pairs, coars
 Weights: the reduced random checkpoint (strict load of each sub-module's keys). All three pairs.
 Tolerances: index/bool outputs and the fine correspondence points exactly; RoFormer/vote features 1e-5 (measured
 < 1e-6: only BLAS summation order differs); Sinkhorn log scores on unmasked entries; final pose 1e-4 rad / 1 mm.
+
+Sinkhorn: the official float32 log-domain iteration (method="log") reproduces the golden log scores to 1e-4 and the
+LGR stage bit-exactly; the LGR/pose checks use it because the golden poses of pairs A and C are decided by float
+rounding (degenerate inlier sets, see test_golden_end_to_end.py). The fast exp-domain default (method="exp", float64
+mat-vecs) is checked against the same iteration run in float64 log domain (1e-6) and against the golden output with
+2e-3: the float32 official output itself differs from its float64 evaluation by 1.48e-3 on pair A patch 0 (a 2x1
+patch with scores ~80 that has not converged after 100 iterations, so rounding is amplified); elsewhere < 1e-4.
 """
 from __future__ import annotations
 
@@ -153,8 +160,8 @@ def test_superpoint_matching(g):
 
 
 # ---------------------------------------------------------------- Sinkhorn and LGR
-@functools.lru_cache(maxsize=3)
-def _fine_inputs(golden_dir: str, pair: str):
+@functools.lru_cache(maxsize=6)
+def _fine_inputs(golden_dir: str, pair: str, method: str = "log"):
     """Patch points/masks/scores of the 256 coarse correspondences from the golden arrays + our Sinkhorn output."""
     g = load_golden(golden_dir, pair)
     n2 = int(g["lengths_s2"][0])
@@ -165,7 +172,7 @@ def _fine_inputs(golden_dir: str, pair: str):
     ref_masks, src_masks = t(g["p2n_ref_node_knn_masks"])[rc], t(g["p2n_src_node_knn_masks"])[sc]
     scores = torch.einsum("bnd,bmd->bnm", gather_patches(ref_feats, ref_knn), gather_patches(src_feats, src_knn))
     scores = scores / 64 ** 0.5
-    ot = LearnableLogOptimalTransport(100)
+    ot = LearnableLogOptimalTransport(100, method=method)
     _strict(ot, load_reduced_state_dict(golden_dir), "optimal_transport")
     with torch.no_grad():
         log_scores = ot(scores, ref_masks, src_masks)
@@ -174,30 +181,44 @@ def _fine_inputs(golden_dir: str, pair: str):
                 coarse_scores=t(g["coarse_node_corr_scores"]))
 
 
-def _check_sinkhorn(g, scores, log_scores):
+def _check_sinkhorn(g, scores, log_scores, atol=1e-4, sum_rel=1e-6):
     np.testing.assert_allclose(scores[:4], g["ot_input_scores_first4"], atol=1e-5, rtol=0)
     golden = g["ot_output_log_scores_first4"]
     valid = golden > -1e6
     out = log_scores[:4].numpy()
     np.testing.assert_array_equal(out > -1e6, valid)
-    np.testing.assert_allclose(out[valid], golden[valid], atol=1e-4, rtol=1e-5)
+    np.testing.assert_allclose(out[valid], golden[valid], atol=atol, rtol=1e-5)
     assert np.all(out[~valid] == -1e12)
     all_out = log_scores.double()
     total = float(all_out[all_out > -1e6].sum())
-    assert total == pytest.approx(float(g["ot_output_log_scores_sum"][0]), rel=1e-6)
+    assert total == pytest.approx(float(g["ot_output_log_scores_sum"][0]), rel=sum_rel)
 
 
 @pytest.mark.parametrize("pair", PAIR_IDS)
 def test_sinkhorn(golden_dir, pair):
-    """Default (cropped, bucketed) Sinkhorn: same values as the official full-size one up to summation order."""
+    """Cropped, bucketed log-domain Sinkhorn: same values as the official full-size one up to summation order."""
     d = _fine_inputs(str(golden_dir), pair)
     _check_sinkhorn(load_golden(golden_dir, pair), d["scores"], d["log_scores"])
+
+
+@pytest.mark.parametrize("pair", PAIR_IDS)
+def test_sinkhorn_exp_domain(golden_dir, state_dict, pair):
+    """The fast default: the same iterates as the log domain evaluated in float64 (1e-6 on all valid entries of all
+    256 patches) and the golden output within float32's reproducibility of it (module docstring)."""
+    d = _fine_inputs(str(golden_dir), pair, "exp")
+    ref64 = _strict(LearnableLogOptimalTransport(100, method="log"), state_dict, "optimal_transport").double()
+    with torch.no_grad():
+        exact = ref64(d["scores"].double(), d["ref_masks"], d["src_masks"])
+    valid = exact > -1e6
+    assert torch.equal(valid, d["log_scores"] > -1e6)
+    torch.testing.assert_close(d["log_scores"].double()[valid], exact[valid], atol=1e-5, rtol=1e-6)
+    _check_sinkhorn(load_golden(golden_dir, pair), d["scores"], d["log_scores"], atol=2e-3, sum_rel=1e-5)
 
 
 def test_sinkhorn_full_size_path(golden_dir, state_dict):
     """crop=False: the official 129x129 computation (pair A only: ~5 s)."""
     d = _fine_inputs(str(golden_dir), "A")
-    ot = _strict(LearnableLogOptimalTransport(100, crop=False), state_dict, "optimal_transport")
+    ot = _strict(LearnableLogOptimalTransport(100, crop=False, method="log"), state_dict, "optimal_transport")
     with torch.no_grad():
         full = ot(d["scores"], d["ref_masks"], d["src_masks"])
     _check_sinkhorn(load_golden(golden_dir, "A"), d["scores"], full)
@@ -224,3 +245,20 @@ def test_lgr(golden_dir, pair):
     assert _rotation_angle(est[:3, :3], ref[:3, :3]) < 1e-4
     assert np.linalg.norm(est[:3, 3] - ref[:3, 3]) < 1e-3
     np.testing.assert_array_equal(est[3], [0, 0, 0, 1])
+
+
+def test_lgr_exp_domain_sinkhorn_pair_b(golden_dir):
+    """Pair B has a well-conditioned inlier set: the exp-domain Sinkhorn default gives the same fine
+    correspondences as the official run and its pose (A and C: degenerate, decided by rounding; see above)."""
+    g = load_golden(golden_dir, "B")
+    d = _fine_inputs(str(golden_dir), "B", "exp")
+    lgr = LocalGlobalRegistration(topk=1, acceptance_radius=0.6, mutual=False, confidence_threshold=0.0,
+                                  use_dustbin=True, correspondence_threshold=3, num_refinement_steps=5)
+    ref_c, src_c, scores, transform = lgr(d["ref_points"], d["src_points"], d["ref_masks"], d["src_masks"],
+                                          d["log_scores"], d["coarse_scores"])
+    np.testing.assert_array_equal(ref_c.numpy(), g["fine_ref_corr_points"])
+    np.testing.assert_array_equal(src_c.numpy(), g["fine_src_corr_points"])
+    np.testing.assert_allclose(scores, g["fine_corr_scores"], rtol=1e-4, atol=1e-6)
+    est, ref = transform.double().numpy(), g["estimated_transform"].astype(np.float64)
+    assert _rotation_angle(est[:3, :3], ref[:3, :3]) < 1e-4
+    assert np.linalg.norm(est[:3, 3] - ref[:3, 3]) < 1e-3

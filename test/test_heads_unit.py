@@ -257,6 +257,31 @@ def test_sinkhorn_cropped_equals_full_on_prefix_masks():
     assert torch.all(crop[~valid] == -1e12)
 
 
+def test_sinkhorn_exp_domain_equals_log_domain():
+    """The exp-domain default runs the same iterates as the official log-domain loop: equal on valid entries, -1e12
+    on masked ones, for cropped and full-size solves, arbitrary (non-prefix) masks and large score ranges (scores
+    up to +-60: plan entries far below float32's e^-87 must not corrupt the scalings); gradients stay finite."""
+    g = torch.Generator().manual_seed(21)
+    b, m, n = 6, 40, 33
+    scores = torch.randn(b, m, n, generator=g, dtype=torch.float64) * 20.0
+    rm = torch.rand(b, m, generator=g) > 0.3
+    cm = torch.rand(b, n, generator=g) > 0.3
+    for crop in (False, True):
+        exact = LearnableLogOptimalTransport(100, crop=crop, method="log").double()
+        fast = LearnableLogOptimalTransport(100, crop=crop, method="exp", absorb_every=7).double()
+        with torch.no_grad():
+            e, f = exact(scores, rm, cm), fast(scores, rm, cm)
+        valid = e > -1e6
+        assert torch.equal(valid, f > -1e6)
+        torch.testing.assert_close(f[valid], e[valid], atol=1e-8, rtol=1e-8)
+        assert torch.all(f[~valid] < -1e11)
+    s = scores.float().requires_grad_(True)
+    LearnableLogOptimalTransport(20)(s, rm, cm)[:, :m, :n].masked_fill(~(rm[:, :, None] & cm[:, None, :]), 0).sum().backward()
+    assert torch.isfinite(s.grad).all() and s.grad.abs().sum() > 0
+    with pytest.raises(ValueError):
+        LearnableLogOptimalTransport(10, method="fast")
+
+
 # ---------------------------------------------------------------- LGR and RANSAC pose recovery
 def _synthetic_patches(rng, gt, num_patches=24, k=32, noise=0.02):
     """Patch pairs around random centres; even patches are true pairs, odd patches pair unrelated places (wrong

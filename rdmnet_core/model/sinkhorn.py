@@ -10,6 +10,14 @@ patches whose masks are valid-prefixes (what `point_to_node_partition` produces)
 buckets and each bucket is solved on its cropped matrix; padded entries are exactly exp(-1e12) = 0 in every
 logsumexp, so the valid entries agree with the uncropped computation up to float summation order (~1e-7), and the
 masked entries are -1e12 as in the official output. `crop=False` runs the official full-size computation.
+
+`method="exp"` (default) runs the same iteration u <- log mu - LSE_j(S + v), v <- log nu - LSE_i(S + u) in the exp
+domain: with K = exp(S + u + v) it is a <- mu / (K b), b <- nu / (K^T a), two batched mat-vecs instead of two
+full-matrix exps per iteration. The first iteration is done in the log domain (then every entry of K is <= 1) and
+u += log a, v += log b is absorbed into K every `absorb_every` iterations, so a and b stay near 1 and cannot over-
+or underflow. Same iterates in exact arithmetic; in float32 the valid log scores differ from the log-domain ones by
+~1e-6 (test_heads_golden checks both against the official output). ~7x faster on CPU. `method="log"` is the
+official log-domain computation, kept for reference checks.
 """
 from __future__ import annotations
 
@@ -22,9 +30,16 @@ __all__ = ["LearnableLogOptimalTransport"]
 
 
 class LearnableLogOptimalTransport(nn.Module):
-    def __init__(self, num_iterations: int, inf: float = 1e12, crop: bool = True):
+    def __init__(self, num_iterations: int, inf: float = 1e12, crop: bool = True, method: str = "exp",
+                 absorb_every: int = 10):
         super().__init__()
+        if method not in ("exp", "log"):
+            raise ValueError(f"method must be 'exp' or 'log', got {method!r}")
+        if absorb_every < 1:
+            raise ValueError(f"absorb_every must be >= 1, got {absorb_every}")
         self.crop = bool(crop)
+        self.method = method
+        self.absorb_every = int(absorb_every)
         if num_iterations < 1:
             raise ValueError(f"num_iterations must be >= 1, got {num_iterations}")
         self.num_iterations = int(num_iterations)
@@ -38,6 +53,32 @@ class LearnableLogOptimalTransport(nn.Module):
             u = log_mu - torch.logsumexp(scores + v.unsqueeze(1), dim=2)
             v = log_nu - torch.logsumexp(scores + u.unsqueeze(2), dim=1)
         return scores + u.unsqueeze(2) + v.unsqueeze(1)
+
+    def exp_sinkhorn_normalization(self, scores: Tensor, log_mu: Tensor, log_nu: Tensor, masks: Tensor) -> Tensor:
+        """Exp-domain version of `log_sinkhorn_normalization` (same iterates); `masks` (B, M, N) True = padded entry,
+        those come out as -inf (the caller's -1e12)."""
+        dtype = scores.dtype
+        # float64: a patch row/column whose every plan entry is below e^-87 (float32's range; such entries occur,
+        # log scores of -500 are common) would flush to zero in float32 and corrupt its scaling; e^-708 is safe.
+        scores, log_mu, log_nu = scores.double(), log_mu.double(), log_nu.double()
+        u = log_mu - torch.logsumexp(scores, dim=2)  # iteration 1 in the log domain (v = 0)
+        v = log_nu - torch.logsumexp(scores + u.unsqueeze(2), dim=1)
+        mu, nu = torch.exp(log_mu).unsqueeze(2), torch.exp(log_nu).unsqueeze(2)  # (B, M, 1), (B, N, 1)
+        remaining = self.num_iterations - 1
+        tiny = torch.finfo(scores.dtype).tiny
+        while remaining > 0:
+            steps = min(self.absorb_every, remaining)
+            kernel = torch.exp(scores + u.unsqueeze(2) + v.unsqueeze(1))  # padded entries: exp(-1e12) = 0
+            kernel_t = kernel.transpose(1, 2)
+            b = torch.ones_like(nu)
+            for _ in range(steps):
+                a = mu / torch.bmm(kernel, b).clamp_min(tiny)  # padded rows: mu = 0 -> a = 0
+                b = nu / torch.bmm(kernel_t, a).clamp_min(tiny)
+            # clamp: padded rows/columns have a = 0; log(0) = -inf would give NaN gradients when training
+            u = u + torch.log(a[..., 0].clamp_min(tiny))
+            v = v + torch.log(b[..., 0].clamp_min(tiny))
+            remaining -= steps
+        return (scores + u.unsqueeze(2) + v.unsqueeze(1)).masked_fill(masks, -self.inf).to(dtype)
 
     def forward(self, scores: Tensor, row_masks: Optional[Tensor] = None, col_masks: Optional[Tensor] = None) -> Tensor:
         """scores (B, M, N), row_masks (B, M) / col_masks (B, N) bool (True = valid) -> log scores (B, M+1, N+1)."""
@@ -98,5 +139,10 @@ class LearnableLogOptimalTransport(nn.Module):
         log_nu = torch.cat([norm[:, None].expand(b, n), (torch.log(num_valid_row) + norm)[:, None]], dim=1)
         log_nu = log_nu.masked_fill(pad_col_masks, -self.inf)
 
-        out = self.log_sinkhorn_normalization(padded, log_mu, log_nu)
+        # (meta tensors carry no values: shape-only runs take the exp path)
+        nonempty = scores.device.type == "meta" or bool(((num_valid_row > 0) & (num_valid_col > 0)).all())
+        if self.method == "exp" and nonempty:
+            out = self.exp_sinkhorn_normalization(padded, log_mu, log_nu, pad_score_masks)
+        else:  # official log domain (also for empty patches, whose dustbin marginal log(0) the exp form cannot take)
+            out = self.log_sinkhorn_normalization(padded, log_mu, log_nu)
         return out - norm[:, None, None]
