@@ -190,6 +190,17 @@ def test_point_to_node_partition_invariants():
     assert knn_small.shape == (2, 32) and int(m_small.sum()) == 5 and torch.all(knn_small[~m_small] == 5)
 
 
+def test_point_to_node_partition_blocks_do_not_change_results():
+    """Bounded memory: tiny blocks (many partial ones) give bitwise the same partition as one dense block."""
+    rng = np.random.default_rng(9)
+    pts = torch.from_numpy(rng.uniform(-40, 40, (3001, 3)).astype(np.float32))
+    nodes = torch.from_numpy(rng.uniform(-40, 40, (77, 3)).astype(np.float32))
+    dense = point_to_node_partition(pts, nodes, 64, chunk_elements=10 ** 9)
+    blocked = point_to_node_partition(pts, nodes, 64, chunk_elements=5000)
+    for a, b in zip(dense, blocked):
+        assert torch.equal(a, b)
+
+
 def test_superpoint_matching_finds_identical_features():
     g = torch.Generator().manual_seed(7)
     f = torch.nn.functional.normalize(torch.randn(30, 16, generator=g), dim=1)

@@ -28,36 +28,46 @@ def pairwise_sq_distance(x: Tensor, y: Tensor, normalized: bool = False) -> Tens
     return sq.clamp(min=1e-12)
 
 
-def point_to_node_partition(points: Tensor, nodes: Tensor, point_limit: int
+def point_to_node_partition(points: Tensor, nodes: Tensor, point_limit: int, chunk_elements: int = 1 << 22
                             ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
     """Assign each point to its nearest node and collect, per node, its `point_limit` nearest own points.
 
     points (N, 3), nodes (M, 3) of ONE cloud -> (point_to_node (N,) int64, node_masks (M,) bool (node owns >= 1
     point), node_knn_indices (M, point_limit) int64 local indices in ascending distance, sentinel N,
-    node_knn_masks (M, point_limit) bool)."""
+    node_knn_masks (M, point_limit) bool).
+
+    Exactly the official decisions: nearest node by the official float32 x^2 - 2xy + y^2 distance (clamped at
+    1e-12) and the official masked top-k per node, both evaluated on blocks of at most `chunk_elements` entries of
+    the (M, N) distance matrix (the same float32 values as the dense matrix, checked bitwise by the golden test),
+    so the working memory is bounded instead of O(M * N); time stays O(M * N)."""
     if points.ndim != 2 or nodes.ndim != 2 or points.shape[1] != 3 or nodes.shape[1] != 3:
         raise ValueError(f"points/nodes must be (N, 3)/(M, 3), got {tuple(points.shape)}/{tuple(nodes.shape)}")
     n, m = points.shape[0], nodes.shape[0]
     device = points.device
+    knn = torch.full((m, point_limit), n, dtype=torch.long, device=device)
     if m == 0 or n == 0:
         return (torch.zeros(n, dtype=torch.long, device=device), torch.zeros(m, dtype=torch.bool, device=device),
-                torch.full((m, point_limit), n, dtype=torch.long, device=device),
-                torch.zeros((m, point_limit), dtype=torch.bool, device=device))
-    sq = pairwise_sq_distance(nodes, points)  # (M, N)
-    point_to_node = sq.min(dim=0)[1]
+                knn, torch.zeros((m, point_limit), dtype=torch.bool, device=device))
+    block = max(1, int(chunk_elements) // m)
+    own_sq = torch.empty(n, dtype=points.dtype, device=device)
+    point_to_node = torch.empty(n, dtype=torch.long, device=device)
+    for s in range(0, n, block):
+        own_sq[s:s + block], point_to_node[s:s + block] = pairwise_sq_distance(nodes, points[s:s + block]).min(dim=0)
     node_masks = torch.zeros(m, dtype=torch.bool, device=device)
     node_masks[point_to_node] = True
-    own = torch.zeros_like(sq, dtype=torch.bool)
-    own[point_to_node, torch.arange(n, device=device)] = True
-    sq = sq.masked_fill(~own, 1e12)
+    # Patches: the official top-k over each node's row with non-own points masked, on row blocks. Not a sort of the
+    # own points: exact float32 distance ties occur (golden pairs A-C have them) and top-k orders them depending on
+    # the whole row, which only the same top-k on the same row reproduces.
     k = min(point_limit, n)
-    knn = sq.topk(k=k, dim=1, largest=False)[1]  # (M, k)
-    knn_masks = point_to_node[knn] == torch.arange(m, device=device)[:, None]
+    rows = max(1, int(chunk_elements) // n)
+    for s in range(0, m, rows):
+        node_ids = torch.arange(s, min(s + rows, m), device=device)
+        sq = pairwise_sq_distance(nodes[s:s + rows], points)
+        sq = sq.masked_fill(point_to_node[None, :] != node_ids[:, None], 1e12)
+        knn[s:s + rows, :k] = sq.topk(k=k, dim=1, largest=False)[1]
+    knn_masks = point_to_node[knn.clamp_max(n - 1)] == torch.arange(m, device=device)[:, None]
+    knn_masks[:, k:] = False
     knn = knn.masked_fill(~knn_masks, n)
-    if k < point_limit:  # tiny cloud: pad to the fixed patch width
-        pad = point_limit - k
-        knn = torch.cat([knn, torch.full((m, pad), n, dtype=torch.long, device=device)], 1)
-        knn_masks = torch.cat([knn_masks, torch.zeros((m, pad), dtype=torch.bool, device=device)], 1)
     return point_to_node, node_masks, knn, knn_masks
 
 
