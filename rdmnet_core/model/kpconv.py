@@ -11,8 +11,8 @@ Conventions (all from the official implementation, mirrored on purpose):
 * KPConv output = sum_k W_k sum_h max(0, 1 - |x_h - q - k_k| / sigma) f_h, divided by the number of neighbours
   whose feature SUM is > 0 (at least 1), plus bias.
 
-Memory: the (M, H, K, C) tensor of the textbook formula is never built. Rows are processed in chunks: influences
-(m, H, K) and gathered features (m, H, C) give (m, K, C) by a batched matmul, then one (m, K*C) x (K*C, Cout) GEMM.
+Speed: the (M, H, K, C) tensor of the textbook formula is never built; `KPConv` describes the sparse fast path and
+the official-order `exact` path (bit-identical to the reference, selected with `set_exact_arithmetic`).
 """
 from __future__ import annotations
 
@@ -25,11 +25,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 __all__ = [
-    "kernel_point_disposition", "KPConv", "GroupNorm", "UnaryBlock", "LastUnaryBlock", "ConvBlock",
+    "kernel_point_disposition", "KPConv", "set_exact_arithmetic", "GroupNorm", "UnaryBlock", "LastUnaryBlock", "ConvBlock",
     "ResidualBlock", "maxpool", "nearest_upsample",
 ]
 
-_CHUNK_ELEMENTS = 1 << 21  # 8 MB of float32 per intermediate and chunk: stays cache friendly, bounds memory
+_CHUNK_ELEMENTS = 1 << 22  # dense (rows x H x K) elements per chunk of the fast path (~1/3 of them are real)
 _PAD_DISTANCE = 1e6
 
 
@@ -73,12 +73,24 @@ def _rows_per_chunk(width: int, per_row_cols: int) -> int:
     return max(1, _CHUNK_ELEMENTS // max(1, width * per_row_cols))
 
 
-def _gather_rows(x_padded: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
-    """x_padded[indices] for (m, H) indices -> (m, H, C); index_select on the flat index is the fast path."""
-    return x_padded.index_select(0, indices.reshape(-1)).reshape(*indices.shape, x_padded.shape[1])
-
-
 class KPConv(nn.Module):
+    """Rigid KPConv. Two arithmetic paths give the same function (within float32 rounding):
+
+    * fast (default, ``exact = False``): only real (non-padding) neighbours and only non-zero influences are
+      touched. On raw KITTI most of a stage-1 neighbour row is padding (70 %) and each neighbour sees 1-2 of the
+      15 kernel points (3 % of the (M, H, K) influences are > 0), so the dense formula wastes ~30x the work.
+      Squared distances come from one (K, 5) x (5, E) GEMM, |x - k|^2 = |x|^2 - 2 x.k + |k|^2 (exact where it
+      matters: the centre kernel point is 0 and the query's own neighbour entry is 0, so that pair is exactly 0;
+      elsewhere the rounding is ~1e-7 |x|^2, far below the feature tolerance), the sqrt is taken on the non-zero
+      entries only, and the kernel-point sums are one ``embedding_bag`` (weighted sparse row sums), followed by
+      one (M, K*Cin) x (K*Cin, Cout) GEMM. Processed in row chunks (bounded memory).
+    * exact (``exact = True``, see :func:`set_exact_arithmetic`): the official code's operation order, unchunked
+      ((M, H, K, 3) differences, ``sum(d ** 2)``, batched (K, H) x (H, C) matmuls, per-kernel-point matmuls summed
+      over K). It reproduces the official features bit for bit on the same torch build and thread count, which
+      only matters where the official result is itself rounding noise (degenerate Procrustes in the golden tests).
+      It is ~3-4x slower and needs O(M H K) memory (0.5 GB for a raw KITTI pair at stage 1).
+    """
+
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float, sigma: float,
                  bias: bool = True):
         super().__init__()
@@ -87,6 +99,7 @@ class KPConv(nn.Module):
         self.kernel_size = kernel_size
         self.radius = float(radius)
         self.sigma = float(sigma)
+        self.exact = False  # plain attribute, not state: checkpoints do not carry it
         self.weights = nn.Parameter(torch.empty(kernel_size, in_channels, out_channels))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
         self.register_buffer("kernel_points", _init_kernel_points(kernel_size, radius))
@@ -95,47 +108,107 @@ class KPConv(nn.Module):
     def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
                 neighbor_indices: torch.Tensor) -> torch.Tensor:
         """s_feats (N, Cin), q_points (M, 3), s_points (N, 3), neighbor_indices (M, H) -> (M, Cout)."""
-        pad_pt = torch.full_like(s_points[:1], _PAD_DISTANCE)
-        s_points_p = torch.cat([s_points, pad_pt], 0)
-        s_feats_p = torch.cat([s_feats, torch.zeros_like(s_feats[:1])], 0)
-        # "neighbour has a positive feature sum" is a per-support property: evaluate it once, gather later.
-        positive = torch.cat([s_feats.sum(-1) > 0, s_feats.new_zeros(1, dtype=torch.bool)])
-        m_total, h = neighbor_indices.shape
-        k, cin = self.kernel_size, self.in_channels
-        w_flat = self.weights.reshape(k * cin, self.out_channels)
-        step = _rows_per_chunk(h, max(k, cin, k * cin // max(h, 1)))
-        outs = []
-        for a in range(0, m_total, step):
-            idx = neighbor_indices[a:a + step]
-            rel = _gather_rows(s_points_p, idx) - q_points[a:a + step, None, :]  # (m, H, 3)
-            # Direct (not |a|^2 - 2ab + |b|^2) distances: no cancellation near kernel points, no (m, H, K, 3).
-            dist = torch.cdist(rel, self.kernel_points.expand(rel.shape[0], k, 3),
-                               compute_mode="donot_use_mm_for_euclid_dist")  # (m, H, K)
-            influence = torch.clamp(1.0 - dist / self.sigma, min=0.0)
-            feats = _gather_rows(s_feats_p, idx)  # (m, H, Cin)
-            weighted = torch.bmm(influence.transpose(1, 2), feats)  # (m, K, Cin)
-            out = weighted.reshape(-1, k * cin) @ w_flat  # (m, Cout)
-            count = positive[idx].sum(-1).clamp(min=1)
-            outs.append(out / count.unsqueeze(1).to(out.dtype))
-        out = torch.cat(outs, 0) if outs else s_feats.new_zeros((0, self.out_channels))
+        if self.exact:
+            out = self._forward_exact(s_feats, q_points, s_points, neighbor_indices)
+        else:
+            out = self._forward_fast(s_feats, q_points, s_points, neighbor_indices)
         if self.bias is not None:
             out = out + self.bias
         return out
 
+    def _forward_fast(self, s_feats, q_points, s_points, neighbor_indices):
+        n_s = s_points.shape[0]
+        m_total, h = neighbor_indices.shape
+        k = self.kernel_size
+        kp = self.kernel_points
+        # Rows of the (K, 5) factor of the squared distance: [-2 k, 1, |k|^2] . [x, |x|^2, 1].
+        k_aug = torch.cat([-2.0 * kp, kp.new_ones(k, 1), (kp * kp).sum(1, keepdim=True)], 1)
+        w_flat = self.weights.reshape(k * self.in_channels, self.out_channels)
+        sigma2 = self.sigma * self.sigma
+        # "neighbour has a positive feature sum" is a per-support property: evaluate it once, gather later.
+        positive = (s_feats.sum(-1) > 0).to(s_feats.dtype)
+        step = _rows_per_chunk(h, k)
+        outs = []
+        for a in range(0, m_total, step):
+            idx = neighbor_indices[a:a + step]
+            m = idx.shape[0]
+            flat = torch.nonzero((idx < n_s).reshape(-1)).squeeze(1)  # real neighbours, row-major
+            row = torch.div(flat, h, rounding_mode="floor")
+            sup = idx.reshape(-1).index_select(0, flat)
+            rel = s_points.index_select(0, sup) - q_points[a:a + step].index_select(0, row)  # (E, 3)
+            e = rel.shape[0]
+            x_aug = torch.cat([rel, (rel * rel).sum(1, keepdim=True), rel.new_ones(e, 1)], 1)  # (E, 5)
+            sq = k_aug @ x_aug.T  # (K, E): kernel-point-major, so non-zeros come out grouped by (k, row)
+            kk, ee = torch.nonzero(sq < sigma2, as_tuple=True)
+            influence = 1.0 - sq.reshape(-1).index_select(0, kk * e + ee).clamp(min=0.0).sqrt() / self.sigma
+            bag = kk * m + row.index_select(0, ee)  # ascending: bag (k, row) of every non-zero influence
+            counts = torch.bincount(bag, minlength=k * m)
+            offsets = torch.cumsum(counts, 0) - counts
+            weighted = F.embedding_bag(sup.index_select(0, ee), s_feats, offsets, mode="sum",
+                                       per_sample_weights=influence)  # (K*m, Cin), sum_h w_hk f_h
+            out = weighted.view(k, m, -1).transpose(0, 1).reshape(m, -1) @ w_flat  # (m, Cout)
+            count = torch.zeros(m, dtype=out.dtype, device=out.device).index_add_(
+                0, row, positive.index_select(0, sup)).clamp_(min=1.0)
+            outs.append(out / count.unsqueeze(1))
+        return torch.cat(outs, 0) if outs else s_feats.new_zeros((0, self.out_channels))
+
+    def _forward_exact(self, s_feats, q_points, s_points, neighbor_indices):
+        s_points_p = torch.cat([s_points, torch.zeros_like(s_points[:1]) + _PAD_DISTANCE], 0)
+        rel = s_points_p[neighbor_indices] - q_points.unsqueeze(1)  # (M, H, 3)
+        diff = rel.unsqueeze(2) - self.kernel_points  # (M, H, K, 3)
+        sq = torch.sum(diff ** 2, dim=3)
+        influence = torch.clamp(1 - torch.sqrt(sq) / self.sigma, min=0.0).transpose(1, 2)  # (M, K, H)
+        s_feats_p = torch.cat([s_feats, torch.zeros_like(s_feats[:1])], 0)
+        nf = s_feats_p[neighbor_indices]  # (M, H, C)
+        weighted = torch.matmul(influence, nf).permute(1, 0, 2)  # (K, M, C)
+        out = torch.sum(torch.matmul(weighted, self.weights), dim=0)  # (M, Cout)
+        num = torch.sum(torch.gt(torch.sum(nf, dim=-1), 0.0), dim=-1)
+        return out / torch.max(num, torch.ones_like(num)).unsqueeze(1)
+
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
-                f"radius={self.radius:g}, sigma={self.sigma:g}")
+                f"radius={self.radius:g}, sigma={self.sigma:g}" + (", exact" if self.exact else ""))
+
+
+def set_exact_arithmetic(module: nn.Module, exact: bool = True) -> nn.Module:
+    """Switch every KPConv and GroupNorm inside `module` to the official operation order (`exact=True`, bit-identical to the
+    reference, slow) or back to the fast path (the default). Returns `module`."""
+    for sub in module.modules():
+        if isinstance(sub, (KPConv, GroupNorm)):
+            sub.exact = bool(exact)
+    return module
 
 
 class GroupNorm(nn.Module):
-    """nn.GroupNorm applied to (N, C) features as one (1, C, N) sample (the official wrapper, key `norm.norm`)."""
+    """nn.GroupNorm applied to (N, C) features as one (1, C, N) sample (the official wrapper, key `norm.norm`).
+
+    Fast path (default): statistics straight on the (N, C) layout (column sums, two-pass variance, then one fused
+    scale-and-shift), so the output stays a contiguous (N, C) array. The official wrapper's
+    transposes leave a (C, N)-strided view that every later Linear / gather then reads across cache lines (or
+    copies). Same function, different summation order (~1e-7 relative); ``exact = True`` (`set_exact_arithmetic`)
+    runs the official transpose + nn.GroupNorm instead, bit-identical to the reference.
+    """
 
     def __init__(self, num_groups: int, num_channels: int):
         super().__init__()
         self.norm = nn.GroupNorm(num_groups, num_channels)
+        self.exact = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
+        if self.exact:
+            return self.norm(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
+        g, n, c = self.norm.num_groups, x.shape[0], x.shape[1]
+        cg = c // g
+        count = max(n * cg, 1)
+        # Two passes (mean, then the centred squares): as accurate as nn.GroupNorm; column sums over the point axis
+        # are contiguous-friendly, unlike a variance over the strided (N, C/G) block of each group.
+        mean = (x.sum(0).view(g, cg).sum(1) / count).repeat_interleave(cg)
+        centred = x - mean
+        var = centred.square().sum(0).view(g, cg).sum(1) / count
+        scale = torch.rsqrt(var + self.norm.eps).repeat_interleave(cg)
+        if self.norm.affine:
+            return torch.addcmul(self.norm.bias, centred, scale * self.norm.weight)
+        return centred * scale
 
 
 class UnaryBlock(nn.Module):
