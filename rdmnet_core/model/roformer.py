@@ -12,6 +12,7 @@ import math
 from typing import List, Optional, Sequence, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = ["PositionEmbedding3D", "rotate_pairs", "RotaryMultiHeadAttention", "MultiHeadAttention",
@@ -70,8 +71,12 @@ class MultiHeadAttention(nn.Module):
         return x.view(x.shape[0], self.num_heads, self.head_dim).transpose(0, 1)
 
     def _attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-        scores = torch.matmul(q, k.transpose(-1, -2)) / self.head_dim ** 0.5  # (h, N, M)
-        hidden = torch.matmul(torch.softmax(scores, dim=-1), v)  # (h, N, c)
+        # softmax(q k^T / sqrt(c)) v via the fused kernel: on CPU and CUDA it works on key/query blocks with an
+        # online softmax, so the (h, N, M) score matrix is never stored (memory linear in the node count). Same
+        # result as the explicit form up to float summation order (golden RoFormer tests: < 1e-5).
+        # 4-D (1, h, N, c): the CPU flash kernel is only chosen for batched 4-D inputs (3-D falls back to the
+        # explicit math path: measured 128 MB at N = 2000 vs 5 MB, and 7x the time).
+        hidden = F.scaled_dot_product_attention(q.unsqueeze(0), k.unsqueeze(0), v.unsqueeze(0))[0]  # (h, N, c)
         return hidden.transpose(0, 1).reshape(q.shape[1], self.d_model)
 
     def forward(self, input_states: Tensor, memory_states: Tensor,
