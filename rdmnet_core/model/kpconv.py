@@ -257,8 +257,18 @@ def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
     x_p = torch.cat([x, torch.zeros_like(x[:1])], 0)
     if neighbor_indices.shape[0] == 0:
         return x.new_zeros((0, x.shape[1]))
-    # A bag-max reads the rows in place: no (M, H, C) gather (bit-identical to gather + max).
-    return F.embedding_bag(neighbor_indices, x_p, mode="max")
+    if x.requires_grad and torch.is_grad_enabled():
+        # A bag-max reads the rows in place (no (M, H, C) gather) and has a backward.
+        return F.embedding_bag(neighbor_indices, x_p, mode="max")
+    # Inference: a running maximum over the neighbour columns, (M, C) at a time. Same bits as the bag-max, ~2x
+    # faster on CPU (the bag-max also records arg-max indices for a backward that is not needed here).
+    cols = neighbor_indices.T.contiguous()
+    out = x_p.index_select(0, cols[0])
+    column = torch.empty_like(out)
+    for j in range(1, cols.shape[0]):
+        torch.index_select(x_p, 0, cols[j], out=column)
+        torch.maximum(out, column, out=out)
+    return out
 
 
 def nearest_upsample(x: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:
