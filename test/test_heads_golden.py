@@ -144,8 +144,10 @@ def test_gt_node_correspondences(g):
     np.testing.assert_allclose(overlaps, g["gt_node_corr_overlaps"], atol=1e-6, rtol=0)
 
 
-def test_superpoint_matching(g):
-    ref_idx, src_idx, scores = SuperPointMatching(256, True)(
+@pytest.mark.parametrize("chunk", [1 << 20, 3000], ids=["one-block", "blocks"])
+def test_superpoint_matching(g, chunk):
+    """Also with small blocks (~10 ref rows / src columns per block) of the bounded-memory matching."""
+    ref_idx, src_idx, scores = SuperPointMatching(256, True, chunk_elements=chunk)(
         t(g["superpoint_ref_feats_norm"]), t(g["superpoint_src_feats_norm"]),
         t(g["p2n_ref_node_masks"]), t(g["p2n_src_node_masks"]))
     gr, gs, gsc = g["coarse_ref_node_corr_indices"], g["coarse_src_node_corr_indices"], g["coarse_node_corr_scores"]

@@ -201,6 +201,23 @@ def test_point_to_node_partition_blocks_do_not_change_results():
         assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("dual", [True, False])
+def test_superpoint_matching_blocks_equal_one_block(dual):
+    """Bounded memory: blocked row/column sums and per-block top-k candidates give the one-block result (the same
+    pairs in the same order; scores to float32 rounding: BLAS may round a row block's products differently)."""
+    g = torch.Generator().manual_seed(3)
+    ref = torch.nn.functional.normalize(torch.randn(203, 32, generator=g), dim=1)
+    src = torch.nn.functional.normalize(torch.randn(157, 32, generator=g), dim=1)
+    rm, sm = torch.rand(203, generator=g) > 0.1, torch.rand(157, generator=g) > 0.1
+    one = SuperPointMatching(300, dual, chunk_elements=10 ** 9)(ref, src, rm, sm)
+    blocked = SuperPointMatching(300, dual, chunk_elements=700)(ref, src, rm, sm)
+    assert torch.equal(one[0], blocked[0]) and torch.equal(one[1], blocked[1])
+    torch.testing.assert_close(blocked[2], one[2], rtol=1e-6, atol=0)
+    assert rm[one[0]].all() and sm[one[1]].all()
+    none = SuperPointMatching(5, dual)(ref, src, torch.zeros(203, dtype=torch.bool), sm)
+    assert all(x.numel() == 0 for x in none)
+
+
 def test_superpoint_matching_finds_identical_features():
     g = torch.Generator().manual_seed(7)
     f = torch.nn.functional.normalize(torch.randn(30, 16, generator=g), dim=1)

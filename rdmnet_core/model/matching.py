@@ -80,12 +80,23 @@ def gather_patches(values: Tensor, knn_indices: Tensor) -> Tensor:
 class SuperPointMatching(nn.Module):
     """Global top-k superpoint pairs by s_ij = exp(-(2 - 2 cos)) on L2-normalised features, optionally dual-normalised
     s * s / (row_sum * col_sum); only nodes with masks True take part. Returns (ref_idx, src_idx, scores) in
-    `torch.topk` order (descending score); indices refer to the full node lists."""
+    `torch.topk` order (descending score); indices refer to the full node lists.
 
-    def __init__(self, num_correspondences: int, dual_normalization: bool = True):
+    Memory: the (Mr, Ms) score matrix is never held whole. Row sums come from row blocks, column sums from column
+    blocks (each block reduces complete rows / columns), then every row block keeps its own top-k candidates and one
+    top-k over the candidates gives the global result; a block holds at most `chunk_elements` scores. Up to 1M
+    pairs (about 1000 x 1000 superpoints) are one block, i.e. the official computation bit for bit; beyond, BLAS may
+    round a block's dot products differently from the dense product (scores within ~1e-7 relative)."""
+
+    def __init__(self, num_correspondences: int, dual_normalization: bool = True, chunk_elements: int = 1 << 20):
         super().__init__()
         self.num_correspondences = int(num_correspondences)
         self.dual_normalization = bool(dual_normalization)
+        self.chunk_elements = int(chunk_elements)
+
+    @staticmethod
+    def _similarity(ref: Tensor, src: Tensor) -> Tensor:
+        return torch.exp(-pairwise_sq_distance(ref, src, normalized=True))
 
     def forward(self, ref_feats: Tensor, src_feats: Tensor, ref_masks: Optional[Tensor] = None,
                 src_masks: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
@@ -95,13 +106,32 @@ class SuperPointMatching(nn.Module):
             src_masks = torch.ones(src_feats.shape[0], dtype=torch.bool, device=src_feats.device)
         ref_indices = torch.nonzero(ref_masks, as_tuple=True)[0]
         src_indices = torch.nonzero(src_masks, as_tuple=True)[0]
-        scores = torch.exp(-pairwise_sq_distance(ref_feats[ref_indices], src_feats[src_indices], normalized=True))
+        ref, src = ref_feats[ref_indices], src_feats[src_indices]
+        nr, ns = ref.shape[0], src.shape[0]
+        if nr == 0 or ns == 0:
+            empty = ref_indices.new_zeros(0)
+            return empty, empty.clone(), ref_feats.new_zeros(0)
+        rows = max(1, self.chunk_elements // ns)
         if self.dual_normalization:
-            scores = (scores / scores.sum(dim=1, keepdim=True)) * (scores / scores.sum(dim=0, keepdim=True))
-        k = min(self.num_correspondences, scores.numel())
-        corr_scores, flat = scores.reshape(-1).topk(k=k, largest=True)
-        ncol = scores.shape[1]
-        return ref_indices[flat // ncol], src_indices[flat % ncol], corr_scores
+            row_sums = torch.cat([self._similarity(ref[i:i + rows], src).sum(dim=1) for i in range(0, nr, rows)])
+            cols = max(1, self.chunk_elements // nr)
+            col_sums = torch.cat([self._similarity(ref, src[j:j + cols]).sum(dim=0) for j in range(0, ns, cols)])
+        k = min(self.num_correspondences, nr * ns)
+        cand_scores, cand_flat = [], []
+        for i in range(0, nr, rows):
+            scores = self._similarity(ref[i:i + rows], src)
+            if self.dual_normalization:
+                scores = (scores / row_sums[i:i + rows, None]) * (scores / col_sums[None, :])
+            top, flat = scores.reshape(-1).topk(k=min(k, scores.numel()), largest=True)
+            cand_scores.append(top)
+            cand_flat.append(flat + i * ns)
+        cand_scores, cand_flat = torch.cat(cand_scores), torch.cat(cand_flat)
+        if len(cand_flat) > k or rows < nr:
+            corr_scores, sel = cand_scores.topk(k=k, largest=True)
+            flat = cand_flat[sel]
+        else:
+            corr_scores, flat = cand_scores, cand_flat
+        return ref_indices[flat // ns], src_indices[flat % ns], corr_scores
 
 
 def _apply_transform(points: Tensor, transform: Tensor) -> Tensor:
