@@ -157,13 +157,54 @@ def test_kpconv_matches_dense_formula_and_is_chunk_invariant(monkeypatch):
     d2 = torch.cdist(q_points, s_points)
     nbr = torch.where(d2 < 1.0, torch.arange(300).expand(100, 300), torch.tensor(300))
     nbr = torch.sort(nbr, dim=1).values[:, :40]  # padded with the sentinel 300
+    nbr[7] = 300  # a row with no real neighbour: bias only
     expected = _dense_kpconv(conv, s_feats, q_points, s_points, nbr)
     with torch.no_grad():
         got = conv(s_feats, q_points, s_points, nbr)
         monkeypatch.setattr(kp, "_CHUNK_ELEMENTS", 64)  # many tiny chunks
         got_chunked = conv(s_feats, q_points, s_points, nbr)
+        kp.set_exact_arithmetic(conv, True)
+        got_exact = conv(s_feats, q_points, s_points, nbr)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got_exact, expected, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(got_chunked, got, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(got[7], conv.bias.detach())
+
+
+def test_exact_backbone_is_bit_identical_to_golden(golden_dir, reduced):
+    """The official operation order (`set_exact_arithmetic`) reproduces the official encoder output bit for bit
+    (pair A, all 5 stages); the fast default path is checked within tolerance by test_encoder_matches_golden."""
+    _, enc, _ = reduced
+    g, pyr, fast = _encode(golden_dir, reduced, "A")
+    kp.set_exact_arithmetic(enc, True)
+    try:
+        with torch.no_grad():
+            exact = enc(torch.ones(pyr.points[0].shape[0], 1), pyr)
+    finally:
+        kp.set_exact_arithmetic(enc, False)
+    assert np.array_equal(exact[4].numpy(), g["enc_feats_s5"])
+    for i in range(4):
+        ref_rows, src_rows = stacked_head_rows(exact[i].numpy(), pyr.lengths[i])
+        assert np.array_equal(ref_rows, g[f"enc_feats_s{i + 1}_ref_first32"])
+        assert np.array_equal(src_rows, g[f"enc_feats_s{i + 1}_src_first32"])
+        # fast and exact paths: the same function up to float32 rounding
+        assert_close(fast[i].numpy(), exact[i].numpy())
+
+
+def test_group_norm_fast_path_matches_torch():
+    torch.manual_seed(4)
+    gn = kp.GroupNorm(4, 16)
+    torch.nn.init.normal_(gn.norm.weight)
+    torch.nn.init.normal_(gn.norm.bias)
+    x = torch.randn(500, 16) * 3 + 50  # large common offset: the two-pass variance must not cancel
+    with torch.no_grad():
+        fast = gn(x)
+        gn.exact = True
+        exact = gn(x)
+    ref = torch.nn.functional.group_norm(x.double().T[None], 4, gn.norm.weight.double(), gn.norm.bias.double())
+    assert fast.is_contiguous()
+    torch.testing.assert_close(fast.double(), ref[0].T, rtol=0, atol=2e-5)
+    torch.testing.assert_close(fast, exact, rtol=0, atol=2e-5)
 
 
 def test_kpconv_backward_gives_gradients():
@@ -175,6 +216,12 @@ def test_kpconv_backward_gives_gradients():
     conv(feats, pts, pts, nbr).square().sum().backward()
     assert feats.grad is not None and torch.isfinite(feats.grad).all()
     assert conv.weights.grad.abs().sum() > 0
+    grads = (feats.grad.clone(), conv.weights.grad.clone())
+    feats.grad, conv.weights.grad = None, None
+    kp.set_exact_arithmetic(conv, True)
+    conv(feats, pts, pts, nbr).square().sum().backward()  # the official order: the same gradients
+    torch.testing.assert_close(feats.grad, grads[0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(conv.weights.grad, grads[1], rtol=1e-5, atol=1e-6)
 
 
 def test_kernel_disposition_and_init():
@@ -188,6 +235,20 @@ def test_kernel_disposition_and_init():
     r = conv.kernel_points.norm(dim=1)
     assert conv.kernel_points.shape == (15, 3) and r[0] == 0
     assert torch.all((r[1:] - 1.32).abs() < 0.1)  # scaled by the conv radius, small jitter only
+
+
+def test_maxpool_inference_path_equals_bag_max():
+    torch.manual_seed(5)
+    x = torch.randn(200, 7)
+    nbr = torch.randint(0, 201, (90, 13))  # 200 = padding
+    nbr[0] = 200
+    bag_max = torch.nn.functional.embedding_bag(nbr, torch.cat([x, torch.zeros(1, 7)]), mode="max")
+    with torch.no_grad():
+        assert torch.equal(kp.maxpool(x, nbr), bag_max)
+    xg = x.clone().requires_grad_(True)
+    out = kp.maxpool(xg, nbr)  # training path (bag-max with a backward)
+    out.sum().backward()
+    assert torch.equal(out.detach(), bag_max) and xg.grad.abs().sum() > 0
 
 
 def test_maxpool_and_nearest_upsample_padding():

@@ -19,6 +19,7 @@ from golden_utils import PAIRS, load_golden, stacked_head_rows
 pytest.importorskip("rdmnet_core.model.backbone")
 from rdmnet_core import Registrar  # noqa: E402
 from rdmnet_core.geometry import rotation_angle  # noqa: E402
+from rdmnet_core.model.kpconv import set_exact_arithmetic  # noqa: E402
 
 RTOL = 1e-4
 ATOL_OF_RANGE = 1e-5
@@ -71,7 +72,12 @@ def assert_patches_equal(side, out, g):
 
 @pytest.fixture(scope="module")
 def registrar(golden_dir):
-    return Registrar.from_checkpoint(golden_dir / "rdmnet_reduced_seed0.pth.tar", device="cpu")
+    """The backbone in the official operation order (`set_exact_arithmetic`): the fast default path is within
+    float32 rounding of it (test_backbone_golden), but only the official order reproduces the degenerate A/C
+    transforms, which are rounding noise of the official run."""
+    reg = Registrar.from_checkpoint(golden_dir / "rdmnet_reduced_seed0.pth.tar", device="cpu")
+    set_exact_arithmetic(reg.model, True)
+    return reg
 
 
 @pytest.fixture(scope="module")
@@ -107,8 +113,9 @@ def _golden_inliers(g):
 
 
 @pytest.mark.parametrize("pair", [
-    pytest.param(p, marks=pytest.mark.xfail(reason=f"{DEGENERATE[p]}: needs bit-identical encoder/RoFormer "
-                                                   f"arithmetic", strict=False)) if p in DEGENERATE else p
+    pytest.param(p, marks=pytest.mark.xfail(reason=f"{DEGENERATE[p]}: needs bit-identical arithmetic upstream; "
+                                                   f"the exact encoder is (test_backbone_golden), RoFormer #1 is "
+                                                   f"not yet (~1e-6)", strict=False)) if p in DEGENERATE else p
     for p in PAIRS])
 def test_final_transform_matches_official(runs, pair):
     g, result, _ = runs[pair]
