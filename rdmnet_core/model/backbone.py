@@ -17,7 +17,7 @@ from typing import List, Sequence
 import torch
 import torch.nn as nn
 
-from .kpconv import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from .kpconv import ConvBlock, LastUnaryBlock, NeighborGeometry, ResidualBlock, UnaryBlock, nearest_upsample
 
 __all__ = ["Encoder", "Decoder"]
 
@@ -54,15 +54,21 @@ class Encoder(nn.Module):
         """feats (N1, input_dim); pyramid with lists points, neighbors, subsampling (rdmnet_core.ops.Pyramid)
         -> [stage-1 .. stage-5 features], each (N_i, output_dims[i])."""
         pts, nb, sub = pyramid.points, pyramid.neighbors, pyramid.subsampling
-        x = self.encoder1_1(feats, pts[0], pts[0], nb[0])
-        x = self.encoder1_2(x, pts[0], pts[0], nb[0])
+        # The real-neighbour pairs of a table are shared by the blocks that use it (fast KPConv path only).
+        exact = self.encoder1_1.KPConv.exact
+        geometry = (lambda q, s, table: None) if exact else (
+            lambda q, s, table: NeighborGeometry(q, s, table, self.encoder1_1.KPConv.kernel_size))
+        g = geometry(pts[0], pts[0], nb[0])
+        x = self.encoder1_1(feats, pts[0], pts[0], nb[0], g)
+        x = self.encoder1_2(x, pts[0], pts[0], nb[0], g)
         out = [x]
         for stage in range(1, 5):
             blocks = [getattr(self, f"encoder{stage + 1}_{j}") for j in (1, 2, 3)]
             p, p_prev = pts[stage], pts[stage - 1]
             x = blocks[0](x, p, p_prev, sub[stage - 1])
-            x = blocks[1](x, p, p, nb[stage])
-            x = blocks[2](x, p, p, nb[stage])
+            g = geometry(p, p, nb[stage])
+            x = blocks[1](x, p, p, nb[stage], g)
+            x = blocks[2](x, p, p, nb[stage], g)
             out.append(x)
         return out
 

@@ -25,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 __all__ = [
-    "kernel_point_disposition", "KPConv", "set_exact_arithmetic", "GroupNorm", "UnaryBlock", "LastUnaryBlock", "ConvBlock",
+    "kernel_point_disposition", "KPConv", "NeighborGeometry", "set_exact_arithmetic", "GroupNorm", "UnaryBlock", "LastUnaryBlock", "ConvBlock",
     "ResidualBlock", "maxpool", "nearest_upsample",
 ]
 
@@ -73,6 +73,28 @@ def _rows_per_chunk(width: int, per_row_cols: int) -> int:
     return max(1, _CHUNK_ELEMENTS // max(1, width * per_row_cols))
 
 
+class NeighborGeometry:
+    """The real (non-padding) neighbour pairs of one neighbour table, in row chunks, with the relative positions
+    as (E, 5) rows [x, |x|^2, 1] (x = support - query): what every fast-path KPConv on that table needs before its
+    own kernel points enter. The encoder builds it once per table and shares it between the 2-3 blocks that use
+    the table. Each chunk is (rows m, local row of each pair (E,), support index (E,), x_aug (E, 5))."""
+
+    def __init__(self, q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
+                 kernel_size: int = 15):
+        n_s = s_points.shape[0]
+        m_total, h = neighbor_indices.shape
+        step = _rows_per_chunk(h, kernel_size)
+        self.chunks = []
+        for a in range(0, m_total, step):
+            idx = neighbor_indices[a:a + step]
+            flat = torch.nonzero((idx < n_s).reshape(-1)).squeeze(1)  # real neighbours, row-major
+            row = torch.div(flat, h, rounding_mode="floor")
+            sup = idx.reshape(-1).index_select(0, flat)
+            rel = s_points.index_select(0, sup) - q_points[a:a + step].index_select(0, row)  # (E, 3)
+            x_aug = torch.cat([rel, (rel * rel).sum(1, keepdim=True), rel.new_ones(rel.shape[0], 1)], 1)
+            self.chunks.append((idx.shape[0], row, sup, x_aug))
+
+
 class KPConv(nn.Module):
     """Rigid KPConv. Two arithmetic paths give the same function (within float32 rounding):
 
@@ -106,19 +128,20 @@ class KPConv(nn.Module):
         nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
 
     def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
-                neighbor_indices: torch.Tensor) -> torch.Tensor:
-        """s_feats (N, Cin), q_points (M, 3), s_points (N, 3), neighbor_indices (M, H) -> (M, Cout)."""
+                neighbor_indices: torch.Tensor, geometry: Optional["NeighborGeometry"] = None) -> torch.Tensor:
+        """s_feats (N, Cin), q_points (M, 3), s_points (N, 3), neighbor_indices (M, H) -> (M, Cout).
+        `geometry`: the table's `NeighborGeometry` when the caller shares it between convolutions (fast path)."""
         if self.exact:
             out = self._forward_exact(s_feats, q_points, s_points, neighbor_indices)
         else:
-            out = self._forward_fast(s_feats, q_points, s_points, neighbor_indices)
+            out = self._forward_fast(s_feats, q_points, s_points, neighbor_indices, geometry)
         if self.bias is not None:
             out = out + self.bias
         return out
 
-    def _forward_fast(self, s_feats, q_points, s_points, neighbor_indices):
-        n_s = s_points.shape[0]
-        m_total, h = neighbor_indices.shape
+    def _forward_fast(self, s_feats, q_points, s_points, neighbor_indices, geometry=None):
+        if geometry is None:
+            geometry = NeighborGeometry(q_points, s_points, neighbor_indices, self.kernel_size)
         k = self.kernel_size
         kp = self.kernel_points
         # Rows of the (K, 5) factor of the squared distance: [-2 k, 1, |k|^2] . [x, |x|^2, 1].
@@ -127,17 +150,9 @@ class KPConv(nn.Module):
         sigma2 = self.sigma * self.sigma
         # "neighbour has a positive feature sum" is a per-support property: evaluate it once, gather later.
         positive = (s_feats.sum(-1) > 0).to(s_feats.dtype)
-        step = _rows_per_chunk(h, k)
         outs = []
-        for a in range(0, m_total, step):
-            idx = neighbor_indices[a:a + step]
-            m = idx.shape[0]
-            flat = torch.nonzero((idx < n_s).reshape(-1)).squeeze(1)  # real neighbours, row-major
-            row = torch.div(flat, h, rounding_mode="floor")
-            sup = idx.reshape(-1).index_select(0, flat)
-            rel = s_points.index_select(0, sup) - q_points[a:a + step].index_select(0, row)  # (E, 3)
-            e = rel.shape[0]
-            x_aug = torch.cat([rel, (rel * rel).sum(1, keepdim=True), rel.new_ones(e, 1)], 1)  # (E, 5)
+        for m, row, sup, x_aug in geometry.chunks:
+            e = x_aug.shape[0]
             sq = k_aug @ x_aug.T  # (K, E): kernel-point-major, so non-zeros come out grouped by (k, row)
             kk, ee = torch.nonzero(sq < sigma2, as_tuple=True)
             influence = 1.0 - sq.reshape(-1).index_select(0, kk * e + ee).clamp(min=0.0).sqrt() / self.sigma
@@ -247,8 +262,8 @@ class ConvBlock(nn.Module):
         self.norm = GroupNorm(group_norm, out_channels)
         self.negative_slope = negative_slope
 
-    def forward(self, s_feats, q_points, s_points, neighbor_indices):
-        x = self.KPConv(s_feats, q_points, s_points, neighbor_indices)
+    def forward(self, s_feats, q_points, s_points, neighbor_indices, geometry=None):
+        x = self.KPConv(s_feats, q_points, s_points, neighbor_indices, geometry)
         return F.leaky_relu(self.norm(x), self.negative_slope)
 
 
@@ -296,9 +311,9 @@ class ResidualBlock(nn.Module):
         else:
             self.unary_shortcut = nn.Identity()
 
-    def forward(self, s_feats, q_points, s_points, neighbor_indices):
+    def forward(self, s_feats, q_points, s_points, neighbor_indices, geometry=None):
         x = self.unary1(s_feats)
-        x = self.KPConv(x, q_points, s_points, neighbor_indices)
+        x = self.KPConv(x, q_points, s_points, neighbor_indices, geometry)
         x = F.leaky_relu(self.norm_conv(x), self.negative_slope)
         x = self.unary2(x)
         shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats
