@@ -65,18 +65,18 @@ class LearnableLogOptimalTransport(nn.Module):
         v = log_nu - torch.logsumexp(scores + u.unsqueeze(2), dim=1)
         mu, nu = torch.exp(log_mu).unsqueeze(2), torch.exp(log_nu).unsqueeze(2)  # (B, M, 1), (B, N, 1)
         remaining = self.num_iterations - 1
-        tiny = torch.finfo(scores.dtype).tiny
+        tiny = scores.new_full((1, 1, 1), torch.finfo(scores.dtype).tiny)
         while remaining > 0:
             steps = min(self.absorb_every, remaining)
             kernel = torch.exp(scores + u.unsqueeze(2) + v.unsqueeze(1))  # padded entries: exp(-1e12) = 0
             kernel_t = kernel.transpose(1, 2)
             b = torch.ones_like(nu)
-            for _ in range(steps):
-                a = mu / torch.bmm(kernel, b).clamp_min(tiny)  # padded rows: mu = 0 -> a = 0
-                b = nu / torch.bmm(kernel_t, a).clamp_min(tiny)
+            for _ in range(steps):  # tiny + K b in one baddbmm: padded rows have mu = 0 and K b = 0 -> a = 0
+                a = mu / torch.baddbmm(tiny, kernel, b)
+                b = nu / torch.baddbmm(tiny, kernel_t, a)
             # clamp: padded rows/columns have a = 0; log(0) = -inf would give NaN gradients when training
-            u = u + torch.log(a[..., 0].clamp_min(tiny))
-            v = v + torch.log(b[..., 0].clamp_min(tiny))
+            u = u + torch.log(a[..., 0].clamp_min(tiny[0, 0, 0]))
+            v = v + torch.log(b[..., 0].clamp_min(tiny[0, 0, 0]))
             remaining -= steps
         return (scores + u.unsqueeze(2) + v.unsqueeze(1)).masked_fill(masks, -self.inf).to(dtype)
 
