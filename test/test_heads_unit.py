@@ -46,6 +46,22 @@ def test_rotate_pairs_is_relative():
     torch.testing.assert_close(rotate_pairs(q, a).norm(dim=-1), q.norm(dim=-1))
 
 
+def test_roformer_fused_attention_equals_explicit():
+    """The fused (flash) attention default and the official explicit form (exact=True) agree to float rounding."""
+    torch.manual_seed(2)
+    model = RoFormer(input_dim=24, hidden_dim=32, output_dim=16, num_heads=4, blocks=2).eval()
+    gen = torch.Generator().manual_seed(5)
+    args = (torch.randn(300, 3, generator=gen) * 10, torch.randn(257, 3, generator=gen) * 10,
+            torch.randn(300, 24, generator=gen), torch.randn(257, 24, generator=gen))
+    fused = _roformer_outputs(model, *args)
+    for sub in model.modules():
+        if isinstance(sub, roformer_mod.MultiHeadAttention):
+            sub.exact = True
+    explicit = _roformer_outputs(model, *args)
+    for a, b in zip(fused, explicit):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+
+
 def _roformer_outputs(model, ref_p, src_p, ref_f, src_f):
     with torch.no_grad():
         return model(ref_p, src_p, ref_f, src_f)

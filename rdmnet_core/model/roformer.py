@@ -66,11 +66,16 @@ class MultiHeadAttention(nn.Module):
         self.proj_q = nn.Linear(d_model, d_model)
         self.proj_k = nn.Linear(d_model, d_model)
         self.proj_v = nn.Linear(d_model, d_model)
+        self.exact = False  # True: explicit softmax(q k^T / sqrt(c)) v as the official code (O(N M) memory)
 
     def _split(self, x: Tensor) -> Tensor:  # (N, h*c) -> (h, N, c)
         return x.view(x.shape[0], self.num_heads, self.head_dim).transpose(0, 1)
 
     def _attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        if self.exact:  # the official operation order (explicit (h, N, M) scores), for bit-level reproduction
+            scores = torch.matmul(q, k.transpose(-1, -2)) / self.head_dim ** 0.5
+            hidden = torch.matmul(torch.softmax(scores, dim=-1), v)
+            return hidden.transpose(0, 1).reshape(q.shape[1], self.d_model)
         # softmax(q k^T / sqrt(c)) v via the fused kernel: on CPU and CUDA it works on key/query blocks with an
         # online softmax, so the (h, N, M) score matrix is never stored (memory linear in the node count). Same
         # result as the explicit form up to float summation order (golden RoFormer tests: < 1e-5).
