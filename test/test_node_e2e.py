@@ -213,6 +213,9 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
         # rdmnet/path follows within path_period (0.5 s): the restarted trajectory, 5 poses up to the last scan.
         obs.wait_for(lambda: obs.paths and len(obs.paths[-1].poses) == 5
                      and stamp_to_ns(obs.paths[-1].header.stamp) == stamps[-1], 10, node, "the path of the replay")
+        # Diagnostics go out on a timer (diagnostics_period), so the last snapshot may predate the last scan.
+        obs.wait_for(lambda: obs.diagnostics and obs.diagnostics[-1].get("processed") == "10", 10, node,
+                     "diagnostics counting all 10 processed scans")
         assert node.poll() is None, "node died"
     finally:
         rc = stop_process(node)
