@@ -155,7 +155,16 @@ def _storage_name(paths: List[Path]) -> str:
     return "directory"
 
 
-class _McapRecovery(Recording):
+class _CdrRecovery(Recording):
+    """Base of the recovery readers: payloads are (message type, CDR bytes), decoded with the bag's own
+    message definitions (``self._store``, built by the subclass)."""
+
+    def deserialize(self, raw: object, msgtype: str) -> object:
+        conn_type, data = raw
+        return self._store.deserialize_cdr(data, conn_type)
+
+
+class _McapRecovery(_CdrRecovery):
     """Sequential reader for mcap files without a usable footer/summary (recording interrupted)."""
 
     def __init__(self, path: Path, reason: str) -> None:
@@ -211,10 +220,6 @@ class _McapRecovery(Recording):
             raise RecordingReadError(f"{self.path}: mcap data ends early (truncated or corrupt): "
                                      f"{type(exc).__name__}: {exc}") from exc
 
-    def deserialize(self, raw: object, msgtype: str) -> object:
-        conn_type, data = raw
-        return self._store.deserialize_cdr(data, conn_type)
-
 
 _VFS_LOCK = threading.Lock()
 _VFS_NAME = "rdmnet-stale-pagecount"
@@ -252,7 +257,7 @@ def _stale_pagecount_vfs() -> str:
     return _VFS_NAME
 
 
-class _Sqlite3Recovery(Recording):
+class _Sqlite3Recovery(_CdrRecovery):
     """Row-order reader for sqlite3 bags whose tail is missing."""
 
     def __init__(self, path: Path, reason: str) -> None:
@@ -298,10 +303,6 @@ class _Sqlite3Recovery(Recording):
         except Exception as exc:  # noqa: BLE001
             raise RecordingReadError(f"{self.path}: sqlite3 data ends early (truncated or corrupt): "
                                      f"{type(exc).__name__}: {exc}") from exc
-
-    def deserialize(self, raw: object, msgtype: str) -> object:
-        conn_type, data = raw
-        return self._store.deserialize_cdr(data, conn_type)
 
     def close(self) -> None:
         self._db.close()
