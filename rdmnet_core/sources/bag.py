@@ -70,6 +70,26 @@ def _pose_matrix(pose) -> np.ndarray:
     return from_quaternion_xyzw(quat / norm, np.array([p.x, p.y, p.z], dtype=np.float64))
 
 
+def _until_data_ends(stream: Iterator, errors: List[str], what: str, strict: bool = False,
+                     log: bool = False) -> Iterator:
+    """The items of a Recording.messages stream until its data ends early (truncated or corrupt bag).
+
+    The RecordingReadError is appended to ``errors`` (with the count read so far) and ends the stream; ``log``
+    logs it at once, ``strict`` raises it after recording it.
+    """
+    count = 0
+    try:
+        for item in stream:
+            yield item
+            count += 1
+    except RecordingReadError as exc:
+        errors.append(f"{exc} (after {count} {what})")
+        if log:
+            LOG.error("%s", errors[-1])
+        if strict:
+            raise
+
+
 class BagSource(ScanSource):
     """PointCloud2 scans of one topic of a bag.
 
@@ -114,20 +134,10 @@ class BagSource(ScanSource):
 
         with open_recording(self.path) as rec:
             self.errors.extend(rec.open_errors)
-            stream = rec.messages([self.topic])
             index = -1
-            while True:
-                try:
-                    _, log_ns, raw = next(stream)
-                except StopIteration:
-                    break
-                except RecordingReadError as exc:
-                    self.errors.append(f"{exc} (after {index + 1} messages of {self.topic})")
-                    LOG.error("%s", self.errors[-1])
-                    if self.strict:
-                        raise
-                    break
-                index += 1
+            for index, (_, log_ns, raw) in enumerate(
+                    _until_data_ends(rec.messages([self.topic]), self.errors, f"messages of {self.topic}",
+                                     strict=self.strict, log=True)):
                 try:
                     msg = rec.deserialize(raw, POINTCLOUD2)
                 except Exception as exc:  # noqa: BLE001 - rosbags raises several types for bad payloads
@@ -169,17 +179,8 @@ def read_odometry_topic(bag_path, topic: str, *, errors: Optional[List[str]] = N
         if msgtype not in POSE_TYPES:
             raise TopicSelectionError(f"topic {topic!r} has type {msgtype}, expected one of {POSE_TYPES}",
                                       rec.topics)
-        stream = rec.messages([topic])
-        index = -1
-        while True:
-            try:
-                _, log_ns, raw = next(stream)
-            except StopIteration:
-                break
-            except RecordingReadError as exc:
-                problems.append(f"{exc} (after {index + 1} poses of {topic})")
-                break
-            index += 1
+        for index, (_, log_ns, raw) in enumerate(_until_data_ends(rec.messages([topic]), problems,
+                                                                  f"poses of {topic}")):
             try:
                 msg = rec.deserialize(raw, msgtype)
                 pose = msg.pose.pose if msgtype in (ODOMETRY, POSE_WITH_COV_STAMPED) else msg.pose
