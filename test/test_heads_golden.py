@@ -232,35 +232,32 @@ def _rotation_angle(r_a: np.ndarray, r_b: np.ndarray) -> float:
     return float(2.0 * np.arcsin(min(1.0, np.linalg.norm(r_a - r_b) / (2.0 * np.sqrt(2.0)))))
 
 
-@pytest.mark.parametrize("pair", PAIR_IDS)
-def test_lgr(golden_dir, pair):
-    g = load_golden(golden_dir, pair)
-    d = _fine_inputs(str(golden_dir), pair)
+def _assert_lgr_matches_golden(g, d, score_rtol: float, score_atol: float):
+    """LGR (official RDMNet settings) on the fine-matching inputs ``d``: the golden fine correspondences exactly,
+    their scores to the given tolerance, the golden transform to 1e-4 rad / 1 mm. Returns our transform."""
     lgr = LocalGlobalRegistration(topk=1, acceptance_radius=0.6, mutual=False, confidence_threshold=0.0,
                                   use_dustbin=True, correspondence_threshold=3, num_refinement_steps=5)
     ref_c, src_c, scores, transform = lgr(d["ref_points"], d["src_points"], d["ref_masks"], d["src_masks"],
                                           d["log_scores"], d["coarse_scores"])
     np.testing.assert_array_equal(ref_c.numpy(), g["fine_ref_corr_points"])
     np.testing.assert_array_equal(src_c.numpy(), g["fine_src_corr_points"])
-    np.testing.assert_allclose(scores, g["fine_corr_scores"], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(scores, g["fine_corr_scores"], rtol=score_rtol, atol=score_atol)
     est, ref = transform.double().numpy(), g["estimated_transform"].astype(np.float64)
     assert _rotation_angle(est[:3, :3], ref[:3, :3]) < 1e-4
     assert np.linalg.norm(est[:3, 3] - ref[:3, 3]) < 1e-3
+    return transform
+
+
+@pytest.mark.parametrize("pair", PAIR_IDS)
+def test_lgr(golden_dir, pair):
+    transform = _assert_lgr_matches_golden(load_golden(golden_dir, pair), _fine_inputs(str(golden_dir), pair),
+                                           score_rtol=1e-5, score_atol=1e-7)
+    est = transform.double().numpy()
     np.testing.assert_array_equal(est[3], [0, 0, 0, 1])
 
 
 def test_lgr_exp_domain_sinkhorn_pair_b(golden_dir):
     """Pair B has a well-conditioned inlier set: the exp-domain Sinkhorn default gives the same fine
     correspondences as the official run and its pose (A and C: degenerate, decided by rounding; see above)."""
-    g = load_golden(golden_dir, "B")
-    d = _fine_inputs(str(golden_dir), "B", "exp")
-    lgr = LocalGlobalRegistration(topk=1, acceptance_radius=0.6, mutual=False, confidence_threshold=0.0,
-                                  use_dustbin=True, correspondence_threshold=3, num_refinement_steps=5)
-    ref_c, src_c, scores, transform = lgr(d["ref_points"], d["src_points"], d["ref_masks"], d["src_masks"],
-                                          d["log_scores"], d["coarse_scores"])
-    np.testing.assert_array_equal(ref_c.numpy(), g["fine_ref_corr_points"])
-    np.testing.assert_array_equal(src_c.numpy(), g["fine_src_corr_points"])
-    np.testing.assert_allclose(scores, g["fine_corr_scores"], rtol=1e-4, atol=1e-6)
-    est, ref = transform.double().numpy(), g["estimated_transform"].astype(np.float64)
-    assert _rotation_angle(est[:3, :3], ref[:3, :3]) < 1e-4
-    assert np.linalg.norm(est[:3, 3] - ref[:3, 3]) < 1e-3
+    _assert_lgr_matches_golden(load_golden(golden_dir, "B"), _fine_inputs(str(golden_dir), "B", "exp"),
+                               score_rtol=1e-4, score_atol=1e-6)
