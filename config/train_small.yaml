@@ -9,6 +9,7 @@ train:
     cache_dir: ""              # "" = <output>/cache
     voxel_size: null           # null = the model's input voxel (0.45 m for rdmnet_small)
     pair_distance: 10.0
+    pair_start_stride: 2       # training pairs start at every 2nd frame (overlapping): ~4x the official chain's
     point_limit: 12000         # per cloud (official 30000): a 0.45 m KITTI scan has ~10-13k points
     val_point_limit: null
     icp_refine: false          # ground truth of simulated sequences is exact
@@ -16,7 +17,8 @@ train:
   augment:
     enabled: true
     noise: 0.01
-    rotation_factor: 1.0
+    rotation_factor: 0.125     # yaw U(0, 45 deg), signed by the ref/src choice: +-45 deg, beyond the rotation of
+                               # any 10 m KITTI pair; the odometry engine pre-aligns with its motion prior anyway
     yaw_only: true             # official: any 3D rotation; LiDAR pairs only need yaw, cheaper to learn
     scale_min: 0.8
     scale_max: 1.2
@@ -42,7 +44,7 @@ train:
     num_targets: 64            # GT patch pairs per step into Sinkhorn (official 128)
     overlap_threshold: 0.1
   optim:
-    lr: 1.0e-4
+    lr: 5.0e-4                 # official 1e-4 over ~40 KITTI epochs; a 2 h CPU budget is ~4k steps
     weight_decay: 1.0e-6
     lr_decay: 0.95
     lr_decay_steps: 500        # short CPU runs: decay per 500 steps (official: per 4 epochs)

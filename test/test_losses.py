@@ -140,6 +140,10 @@ def test_select_pairs_fcgf_rule():
     d = [pos[j, 0] - pos[i, 0] for i, j in pairs]
     assert all(8.5 <= v <= 10.0 for v in d)
     assert select_pairs(pos[:3], 10.0) == []
+    # overlapping sampling: a search from every 2nd frame, same spacing rule
+    dense = select_pairs(pos, 10.0, start_stride=2)
+    assert dense[:3] == [(0, 6), (2, 8), (4, 10)]
+    assert len(dense) == len(range(0, 60 - 7, 2)) and set(pairs) <= set(select_pairs(pos, 10.0, start_stride=1))
 
 
 def test_augmentation_keeps_the_transform_exact():

@@ -30,6 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kitti-root", default=None, help="KITTI odometry root: seq 00-05 train, 06-07 val")
     parser.add_argument("--cache-dir", default=None, help="voxelised-scan cache (default <output>/cache)")
     parser.add_argument("--resume", action="store_true", help="continue from <output>/checkpoints/last.pth")
+    parser.add_argument("--init-weights", type=Path, default=None, metavar="CKPT",
+                        help="start from these network weights (fine-tuning; optimizer and schedule start fresh)")
     parser.add_argument("--max-steps", type=int, default=None, help="stop at this total iteration count")
     parser.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
                         help="stop (and checkpoint) after this much wall time in this run")
@@ -120,6 +122,11 @@ def _run(args, model_cfg, cfg, device, ctx) -> int:
             LOG.error("--resume / --validate-only: no checkpoint at %s", last)
             return 2
         trainer.load_checkpoint(last)
+    elif args.init_weights is not None:
+        if not args.init_weights.is_file():
+            LOG.error("--init-weights: no file %s", args.init_weights)
+            return 2
+        trainer.load_weights(args.init_weights)
     LOG.info("%d training pairs, %d validation pairs, %d steps/epoch, %d parameters, device %s, world size %d",
              len(trainer.datasets["train"]), len(trainer.datasets.get("val", [])), trainer.steps_per_epoch,
              sum(p.numel() for p in trainer.model.parameters()), device, ctx.world_size)

@@ -44,10 +44,14 @@ class PairDatasetError(ValueError):
     """A sequence cannot provide training pairs (no ground truth, no scans, nothing 10 m apart)."""
 
 
-def select_pairs(positions: np.ndarray, pair_distance: float = 10.0, lookahead: int = 100) -> List[Tuple[int, int]]:
+def select_pairs(positions: np.ndarray, pair_distance: float = 10.0, lookahead: int = 100,
+                 start_stride: int = 0) -> List[Tuple[int, int]]:
     """(earlier, later) frame pairs of the FCGF/D3Feat rule on (N, 3) sensor positions (see module docstring).
 
-    A frame with no partner within ``lookahead`` frames advances the search by one frame."""
+    ``start_stride`` 0 is the official non-overlapping chain (the next search starts after the partner); k > 0
+    starts a search at every k-th frame instead, so pairs overlap: about ``pair frames / k`` times more pairs of
+    the same 10 m spacing, which is what a short simulated training set needs. A frame with no partner within
+    ``lookahead`` frames advances the search by one frame."""
     p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     n = len(p)
     pairs: List[Tuple[int, int]] = []
@@ -61,7 +65,7 @@ def select_pairs(positions: np.ndarray, pair_distance: float = 10.0, lookahead: 
         j = c + int(far[0]) - 1
         if j > c:
             pairs.append((c, j))
-        c = j + 1
+        c = c + start_stride if start_stride > 0 else j + 1
     return pairs
 
 
@@ -167,7 +171,7 @@ class PairDataset(Dataset):
     """
 
     def __init__(self, sequences: Sequence[SequenceInfo], cache_dir, *, voxel_size: float = 0.3,
-                 pair_distance: float = 10.0, point_limit: Optional[int] = None,
+                 pair_distance: float = 10.0, pair_start_stride: int = 0, point_limit: Optional[int] = None,
                  augment: Optional[AugmentConfig] = None, icp_refine: bool = False, seed: int = 0) -> None:
         self.sequences = {s.name: s for s in sequences}
         if len(self.sequences) != len(sequences):
@@ -179,7 +183,7 @@ class PairDataset(Dataset):
         self.epoch = 0
         self.records: List[PairRecord] = []
         for seq in sequences:
-            pairs = select_pairs(seq.poses[:, :3, 3], pair_distance)
+            pairs = select_pairs(seq.poses[:, :3, 3], pair_distance, start_stride=pair_start_stride)
             if not pairs:
                 LOG.warning("sequence %s: no frame pair %.1f m apart (%d frames); skipped", seq.name, pair_distance,
                             len(seq.files))

@@ -46,6 +46,9 @@ class DataConfig:
     cache_dir: str = ""  # voxelised scans; "" = <output>/cache
     voxel_size: Optional[float] = None  # scan voxelisation; None = the model's input voxel (0.3 m official)
     pair_distance: float = 10.0
+    # Training pairs only (validation keeps the official chain): 0 = official non-overlapping chain; k > 0 = a pair
+    # starting at every k-th frame (overlapping pairs, many more of them from a short simulated sequence).
+    pair_start_stride: int = 0
     point_limit: Optional[int] = 30000  # per cloud in training (official 30000), random subset
     val_point_limit: Optional[int] = None
     icp_refine: bool = False
@@ -113,6 +116,7 @@ def build_datasets(cfg: TrainConfig, cache_dir, voxel_size: float = 0.3) -> Dict
     common = dict(voxel_size=voxel, pair_distance=cfg.data.pair_distance,
                   icp_refine=cfg.data.icp_refine, seed=cfg.seed)
     out = {"train": PairDataset(train, cache_dir, point_limit=cfg.data.point_limit,
+                                pair_start_stride=cfg.data.pair_start_stride,
                                 augment=cfg.augment if cfg.augment.enabled else None, **common)}
     if val:
         out["val"] = PairDataset(val, cache_dir, point_limit=cfg.data.val_point_limit, augment=None, **common)
@@ -209,6 +213,13 @@ class Trainer:
         torch.save(self.state(), tmp)
         tmp.replace(path)
         return path
+
+    def load_weights(self, path) -> None:
+        """Start from a checkpoint's network weights only (fine-tuning): optimizer, schedule and counters stay new."""
+        ckpt = torch.load(path, map_location=self.device, weights_only=True)
+        self.model.load_state_dict(ckpt.get("model", ckpt), strict=True)
+        broadcast_parameters(self.module, self.ctx)
+        LOG.info("initial weights from %s", path)
 
     def load_checkpoint(self, path) -> None:
         ckpt = torch.load(path, map_location=self.device, weights_only=True)
