@@ -15,7 +15,9 @@ ground truth's first rows, in order.
 Registration sets (``--pairs``): scan pairs of the sequence chosen by the FCGF / RDMNet KITTI rule (``--pair-distance``
 10 m) or every ``--pair-gap`` frames, each registered by the chosen registrar with no initial guess (the paper's
 protocol), scored with :mod:`rdmnet_core.pair_metrics`: RR (RRE < 5 deg and RTE < 2 m), RRE / RTE over the
-successful pairs, IR at ``--ir-radius`` (0.6 m) and FMR (IR >= 5 %).
+successful pairs, IR at ``--ir-radius`` (0.6 m) and FMR (IR >= 5 %). ``--all-pairs`` takes every (i, j > i) pair of a
+short sequence instead; ``--refine`` GICP-refines each estimate and reports the model-only figures beside the refined
+ones (IR / FMR are of the network's correspondences either way).
 """
 from __future__ import annotations
 
@@ -52,6 +54,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--pairs", action="store_true", help="register pairs of INPUT's scans and score them")
     g.add_argument("--pair-distance", type=float, default=10.0, help="KITTI pair rule distance (m, default 10)")
     g.add_argument("--pair-gap", type=int, help="instead: pair every frame i with i + GAP")
+    g.add_argument("--all-pairs", action="store_true",
+                   help="instead: every (i, j > i) pair of a short sequence (e.g. the 5 real KITTI frames)")
+    g.add_argument("--refine", action="store_true",
+                   help="also GICP-refine each estimate; reports model-only and refined metrics side by side")
+    g.add_argument("--per-pair", action="store_true", help="print RRE / RTE of every pair")
     g.add_argument("--max-pairs", type=int, help="at most this many pairs")
     g.add_argument("--registrar", choices=("rdmnet", "icp"), default="rdmnet", help="registrar (default rdmnet)")
     g.add_argument("--checkpoint", help="RDMNet weights (default: the shipped model)")
@@ -187,10 +194,13 @@ def evaluate_results_folder(folder: Path, gt: Optional[Path] = None, gt_topic=No
 
 # --------------------------------------------------------------------------------------------- registration sets
 def choose_pairs(gt_poses: np.ndarray, distance: float = 10.0, gap: Optional[int] = None,
-                 max_pairs: Optional[int] = None) -> List[Tuple[int, int]]:
+                 max_pairs: Optional[int] = None, all_pairs: bool = False) -> List[Tuple[int, int]]:
     from ..pair_metrics import kitti_pair_indices
 
-    if gap is not None:
+    if all_pairs:
+        n = len(gt_poses)
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    elif gap is not None:
         if gap < 1:
             raise EvaluationInputError("--pair-gap must be >= 1")
         pairs = [(i, i + gap) for i in range(0, len(gt_poses) - gap)]
@@ -217,6 +227,7 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
     est = [None] * len(pairs)
     gts = [None] * len(pairs)
     corr: List[Any] = [None] * len(pairs)
+    seeds: List[Any] = [None] * len(pairs)  # model-only transforms when the registrar refines
     seconds: List[float] = []
     messages: Dict[str, int] = {}
     remaining = {k: 2 for k in range(len(pairs))}
@@ -247,6 +258,8 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
                 est[k] = np.asarray(reg.transform, np.float64)
                 gts[k] = np.linalg.inv(T[1]) @ T[0]  # src -> ref
                 corr[k] = (reg.ref_corr_points, reg.src_corr_points)
+                if reg.seed_transform is not None:
+                    seeds[k] = np.asarray(reg.seed_transform, np.float64)
                 if not reg.success:
                     key = f"registration failed: {reg.message}"
                     messages[key] = messages.get(key, 0) + 1
@@ -265,6 +278,21 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
     metrics = registration_set_metrics(np.array([est[k] for k in done]).reshape(-1, 4, 4),
                                        np.array([gts[k] for k in done]).reshape(-1, 4, 4),
                                        [corr[k] for k in done] if has_corr else None, ir_radius=ir_radius)
+    G = np.array([gts[k] for k in done]).reshape(-1, 4, 4)
+    if done and all(seeds[k] is not None for k in done):
+        # Refinement changes only the transform: IR / FMR (of the network's correspondences) stay those above.
+        metrics["unrefined"] = registration_set_metrics(np.array([seeds[k] for k in done]), G, None,
+                                                        ir_radius=ir_radius)
+    from ..pair_metrics import pair_errors
+
+    rre, rte = pair_errors(np.array([est[k] for k in done]).reshape(-1, 4, 4), G)
+    metrics["per_pair"] = [{"src": int(pairs[k][0]), "ref": int(pairs[k][1]), "rre_deg": float(a), "rte_m": float(b),
+                            "gt_distance_m": float(np.linalg.norm(g[:3, 3]))}
+                           for k, a, b, g in zip(done, rre, rte, G)]
+    if "unrefined" in metrics:
+        rre0, rte0 = pair_errors(np.array([seeds[k] for k in done]), G)
+        for row, a, b in zip(metrics["per_pair"], rre0, rte0):
+            row.update(unrefined_rre_deg=float(a), unrefined_rte_m=float(b))
     metrics["pairs_requested"] = len(pairs)
     metrics["notes"] = {m: v for m, v in messages.items() if v}
     metrics["seconds_per_pair"] = float(np.median(seconds)) if seconds else float("nan")
@@ -289,18 +317,19 @@ def _run_pairs(args) -> Dict[str, Any]:
         raise EvaluationInputError(f"{args.input}: no scan stamp is covered by the ground truth")
     # Scans without ground truth keep their position but can never be picked (their pose is put out of reach).
     at_scans[~valid, :3, 3] = np.nan
-    pairs = choose_pairs(at_scans, args.pair_distance, args.pair_gap, None)
+    pairs = choose_pairs(at_scans, args.pair_distance, args.pair_gap, None, all_pairs=args.all_pairs)
     pairs = [(a, b) for a, b in pairs if valid[a] and valid[b]][:args.max_pairs or None]
     if not pairs:
         raise EvaluationInputError(f"{args.input}: no pair satisfies the rule (the KITTI rule needs > "
                                    f"{args.pair_distance:g} m within 100 frames; use --pair-gap on short sequences)")
     cfg = RegistrarConfig(kind=args.registrar, checkpoint=args.checkpoint or "", device=args.device)
+    cfg.refine.enabled = bool(args.refine)
     registrar = make_registrar(cfg)
     metrics = evaluate_registration_set(source, registrar, pairs, args.ir_radius, progress=not args.no_progress)
-    metrics.update({"sequence": str(args.input), "registrar": args.registrar,
+    metrics.update({"sequence": str(args.input), "registrar": args.registrar, "refine": bool(args.refine),
                     "checkpoint": args.checkpoint or ("(shipped default)" if args.registrar == "rdmnet" else None),
-                    "rule": f"every {args.pair_gap} frames" if args.pair_gap else
-                    f"KITTI pair rule, {args.pair_distance:g} m"})
+                    "rule": "every pair" if args.all_pairs else f"every {args.pair_gap} frames" if args.pair_gap
+                    else f"KITTI pair rule, {args.pair_distance:g} m"})
     return metrics
 
 
@@ -334,26 +363,39 @@ def format_trajectory(m: Dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def format_pairs(m: Dict[str, Any]) -> str:
+def format_pairs(m: Dict[str, Any], per_pair: bool = False) -> str:
     if not m.get("pairs"):
         return f"registration set: no pairs evaluated ({m.get('notes') or m.get('note', '')})"
-    s = (f"registration set: {m['pairs']} pairs, RR {100 * m['rr']:.2f} % ({m['criterion']}), "
-         f"RRE {_f(m['rre_deg'], '.3f')} deg, RTE {_f(m['rte_m'] * 100 if np.isfinite(m['rte_m']) else None, '.1f')} "
-         f"cm (successful pairs); all pairs: median RRE {m['rre_median_deg']:.3f} deg, median RTE "
-         f"{m['rte_median_m']:.3f} m")
-    if m.get("ir") is None:
-        s += f"\nIR / FMR: n/a ({m.get('ir_note')})"
+    if "unrefined" in m:
+        s = _set_line("model only", m["unrefined"]) + "\n" + _set_line("refined (GICP)", m) + "\n"
     else:
-        s += (f"\nIR@{m['ir_radius_m']:g} m {100 * m['ir']:.2f} %, FMR {100 * m['fmr']:.2f} % "
+        s = _set_line("registration set", m) + "\n"
+    if m.get("ir") is None:
+        s += f"IR / FMR: n/a ({m.get('ir_note')})"
+    else:
+        s += (f"IR@{m['ir_radius_m']:g} m {100 * m['ir']:.2f} %, FMR {100 * m['fmr']:.2f} % "
               f"(IR >= {100 * m['fmr_min_ir']:g} %)")
+    if per_pair:
+        for row in m.get("per_pair", []):
+            s += (f"\npair {row['src']} -> {row['ref']} ({row['gt_distance_m']:.2f} m): RRE {row['rre_deg']:.3f} deg, "
+                  f"RTE {100 * row['rte_m']:.1f} cm")
+            if "unrefined_rre_deg" in row:
+                s += f" (model only {row['unrefined_rre_deg']:.3f} deg, {100 * row['unrefined_rte_m']:.1f} cm)"
     return s
+
+
+def _set_line(label: str, m: Dict[str, Any]) -> str:
+    return (f"{label}: {m['pairs']} pairs, RR {100 * m['rr']:.2f} % ({m['criterion']}), "
+            f"RRE {_f(m['rre_deg'], '.3f')} deg, RTE {_f(m['rte_m'] * 100 if np.isfinite(m['rte_m']) else None, '.1f')} "
+            f"cm (successful pairs); all pairs: median RRE {m['rre_median_deg']:.3f} deg, median RTE "
+            f"{m['rte_median_m']:.3f} m")
 
 
 def main(args) -> int:
     try:
         if args.pairs:
             result = _run_pairs(args)
-            print(format_pairs(result))
+            print(format_pairs(result, per_pair=args.per_pair))
         elif args.input.is_dir() and (args.input / "poses_tum.txt").is_file():
             result = evaluate_results_folder(args.input, args.gt, args.gt_topic, args.rpe_delta)
             print(format_trajectory(result["trajectory"]))
