@@ -19,6 +19,7 @@ COMMANDS = {
     "play": ("rdmnet_ros.play", "publish a bag's PointCloud2 (and /clock) into the ROS graph"),
     "simulate": ("rdmnet_core.commands.simulate", "simulate a LiDAR sequence with exact ground truth"),
     "train": ("rdmnet_core.commands.train", "train RDMNet on KITTI-layout or simulated sequences"),
+    "export": ("rdmnet_core.commands.export", "turn a training snapshot into a deployable model file"),
     "evaluate": ("rdmnet_core.commands.evaluate", "trajectory and registration metrics against ground truth"),
     "benchmark": ("rdmnet_core.commands.benchmark", "latency / memory benchmarks of the network"),
     "compare": ("rdmnet_core.commands.compare", "benchmark against KISS-ICP on the same sequences; scaling sweeps"),

@@ -1,0 +1,38 @@
+"""A training snapshot -> a deployable model file (what ships as ``rdmnet_core/weights/rdmnet_default.pth``).
+
+Training snapshots carry the optimizer's Adam moments (twice the weights again) and the scheduler; a deployed model
+needs only the official-format ``{'epoch', 'iteration', 'model'}`` plus the architecture (``config``: the small
+config's 0.45 m voxel cannot be inferred from tensor shapes) and a ``provenance`` dict saying how it was trained.
+Everything is plain tensors, numbers and strings, so it loads with ``torch.load(weights_only=True)``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import torch
+
+__all__ = ["export_model"]
+
+
+def export_model(checkpoint, output, provenance: Optional[Dict[str, Any]] = None, half: bool = False) -> Path:
+    """Write the deployable file of ``checkpoint`` (a `rdmnet train` snapshot) to ``output``; returns its path.
+
+    ``half`` stores float16 weights (half the size; they are cast back to float32 at load)."""
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    if "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"{checkpoint}: not a `rdmnet train` snapshot (needs 'model' and 'config')")
+    state = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in ckpt["model"].items()}
+    train_cfg = ckpt.get("train_config") or {}
+    prov = {"source_checkpoint": str(Path(checkpoint).name), "epoch": int(ckpt.get("epoch", 0)),
+            "iteration": int(ckpt.get("iteration", 0)),
+            "train_sequences": [Path(p).name for p in (train_cfg.get("data") or {}).get("train", [])]}
+    prov.update(provenance or {})
+    out = {"epoch": prov["epoch"], "iteration": prov["iteration"], "model": state, "config": ckpt["config"],
+           "provenance": prov}
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_name(output.name + ".tmp")
+    torch.save(out, tmp)
+    tmp.replace(output)
+    return output
