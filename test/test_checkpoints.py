@@ -140,3 +140,36 @@ def test_default_checkpoint_lookup(tmp_path, monkeypatch, golden_dir):
     assert default_checkpoint_path() == target
     reg = Registrar.from_checkpoint(device="cpu")
     assert reg.checkpoint == target and reg.config.model.backbone.init_dim == 16
+
+
+def test_export_drops_training_state_and_keeps_architecture(tmp_path):
+    """`rdmnet export`: a training snapshot (with Adam state) -> weights + embedded config + provenance that load
+    with weights_only and no config argument, bit-identical weights; the small config's 0.45 m voxel survives
+    (it cannot be inferred from tensor shapes)."""
+    from rdmnet_core import Registrar
+    from rdmnet_core.cli import main as cli_main
+    from rdmnet_core.model.rdmnet import RDMNet
+
+    cfg = load_rdmnet_config("rdmnet_small.yaml")
+    torch.manual_seed(0)
+    model = RDMNet(cfg.model)
+    opt = torch.optim.Adam(model.parameters())
+    for p in model.parameters():
+        p.grad = torch.ones_like(p)
+    opt.step()
+    snap = tmp_path / "last.pth"
+    torch.save({"epoch": 3, "iteration": 1234, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                "config": config_to_dict(cfg), "train_config": {"data": {"train": ["/x/sim00", "/x/sim05"]}}}, snap)
+    out = tmp_path / "weights" / "model.pth"
+    assert cli_main(["export", str(snap), str(out), "--note", "unit test"]) == 0
+    assert out.stat().st_size < 0.6 * snap.stat().st_size  # no Adam moments
+    raw = torch.load(out, map_location="cpu", weights_only=True)
+    assert set(raw) == {"epoch", "iteration", "model", "config", "provenance"}
+    assert raw["provenance"]["train_sequences"] == ["sim00", "sim05"] and raw["provenance"]["note"] == "unit test"
+    reg = Registrar.from_checkpoint(out, device="cpu")
+    assert reg.config.input_voxel_size == pytest.approx(0.45)
+    for k, v in reg.model.state_dict().items():
+        assert torch.equal(v, model.state_dict()[k]), k
+    assert cli_main(["export", str(tmp_path / "missing.pth"), str(out)]) == 2
+    torch.save({"model": model.state_dict()}, tmp_path / "bare.pth")  # no config: not a training snapshot
+    assert cli_main(["export", str(tmp_path / "bare.pth"), str(tmp_path / "x.pth")]) == 2
