@@ -186,11 +186,22 @@ class KPConv(nn.Module):
 
 
 def set_exact_arithmetic(module: nn.Module, exact: bool = True) -> nn.Module:
-    """Switch every KPConv and GroupNorm inside `module` to the official operation order (`exact=True`, bit-identical to the
-    reference, slow) or back to the fast path (the default). Returns `module`."""
+    """Switch `module` (a whole RDMNet or any part of it) to the official operation order (`exact=True`: bit-identical
+    to the reference run on the same torch build and thread count, slow) or back to the fast defaults. Covers every
+    KPConv and GroupNorm, every RoFormer (batch-1 layout, explicit attention) and the Sinkhorn layer (official
+    full-size float32 log-domain loop instead of the cropped exp-domain default: cropping alone re-orders the sums
+    over padded zeros, ~1e-7 in the valid log scores). On the golden pairs every stored intermediate then matches
+    bit for bit (test_golden_end_to_end). Returns `module`."""
+    # Imported here: the heads are optional parts of `module`, and kpconv stays importable on its own.
+    from .roformer import MultiHeadAttention, RoFormer
+    from .sinkhorn import LearnableLogOptimalTransport
+
     for sub in module.modules():
-        if isinstance(sub, (KPConv, GroupNorm)):
+        if isinstance(sub, (KPConv, GroupNorm, RoFormer, MultiHeadAttention)):
             sub.exact = bool(exact)
+        elif isinstance(sub, LearnableLogOptimalTransport):
+            sub.method = "log" if exact else "exp"
+            sub.crop = not exact
     return module
 
 

@@ -135,7 +135,11 @@ class RDMNet(nn.Module):
             ref_feats_c, src_feats_c = self.transformer(
                 points_c[:n_ref_c], points_c[n_ref_c:], feats_c[:n_ref_c], feats_c[n_ref_c:])
             feats_c = torch.cat([ref_feats_c, src_feats_c], dim=0)
-            n2p_logits = self.proj_n2p_score(feats_c)  # (N5, 1)
+            if self.transformer.exact:  # official: per cloud on (1, N, C) (rounds differently, see roformer.py)
+                n2p_logits = torch.cat([self.proj_n2p_score(ref_feats_c.unsqueeze(0))[0],
+                                        self.proj_n2p_score(src_feats_c.unsqueeze(0))[0]], dim=0)
+            else:
+                n2p_logits = self.proj_n2p_score(feats_c)  # (N5, 1)
         out["roformer1_ref_feats"], out["roformer1_src_feats"] = ref_feats_c, src_feats_c
         out["n2p_ref_logits"], out["n2p_src_logits"] = n2p_logits[:n_ref_c, 0], n2p_logits[n_ref_c:, 0]
 
@@ -154,7 +158,9 @@ class RDMNet(nn.Module):
             else:  # official inference_use_vote=False: the nodes themselves are the superpoints
                 voted_points, voted_feats = points_c, feats_c
                 keep = torch.ones(points_c.shape[0], dtype=torch.bool, device=points_c.device)
-            n2n_logits = self.proj_n2n_score(voted_feats)[:, 0]
+            # per cloud, as the official code (one GEMM over both clouds rounds a few rows differently)
+            n2n_logits = torch.cat([self.proj_n2n_score(voted_feats[:n_ref_c]),
+                                    self.proj_n2n_score(voted_feats[n_ref_c:])], dim=0)[:, 0]
         out["voted_points"], out["voted_feats"] = voted_points, voted_feats
         out["n2n_ref_logits"], out["n2n_src_logits"] = n2n_logits[:n_ref_c], n2n_logits[n_ref_c:]
         out["nms_mask"] = keep
@@ -164,12 +170,12 @@ class RDMNet(nn.Module):
         ref_points_c = voted_points[:n_ref_c][ref_keep]
         src_points_c = voted_points[n_ref_c:][src_keep]
         out["superpoints_ref"], out["superpoints_src"] = ref_points_c, src_points_c
-        n2p_scores = torch.sigmoid(n2p_logits[:, 0])
-        n2n_scores = torch.sigmoid(n2n_logits)
-        out["superpoint_ref_n2p_scores"] = n2p_scores[:n_ref_c][ref_keep]
-        out["superpoint_src_n2p_scores"] = n2p_scores[n_ref_c:][src_keep]
-        out["superpoint_ref_n2n_scores"] = n2n_scores[:n_ref_c][ref_keep]
-        out["superpoint_src_n2n_scores"] = n2n_scores[n_ref_c:][src_keep]
+        # sigmoid per cloud as the official code: its vectorised body and scalar tail round differently, so the
+        # bits of an entry depend on the length of the tensor it is computed in
+        out["superpoint_ref_n2p_scores"] = torch.sigmoid(n2p_logits[:n_ref_c, 0])[ref_keep]
+        out["superpoint_src_n2p_scores"] = torch.sigmoid(n2p_logits[n_ref_c:, 0])[src_keep]
+        out["superpoint_ref_n2n_scores"] = torch.sigmoid(n2n_logits[:n_ref_c])[ref_keep]
+        out["superpoint_src_n2n_scores"] = torch.sigmoid(n2n_logits[n_ref_c:])[src_keep]
 
         with stage("roformer2"):
             ref_feats_c, src_feats_c = self.transformer2(

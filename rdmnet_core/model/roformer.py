@@ -5,6 +5,14 @@ is that of plain attention); cross-attention layers are vanilla multi-head atten
 Every layer is post-LN: x = LN(x + Linear(attn(x))), then x = LN(x + FFN(x)) with a ReLU FFN of width 2*d.
 Module/attribute names reproduce the official state-dict keys (``embedding.proj``, ``in_proj``,
 ``transformer.layers.<i>.attention.attention.proj_q`` ..., ``out_proj``).
+
+Exact mode (`RoFormer.exact`, set by `rdmnet_core.model.kpconv.set_exact_arithmetic`): the official operation order,
+bit-identical to the reference run on the same torch build and thread count. Float32 results depend on more than
+the formula: nn.Linear on a (1, N, C) tensor goes through matmul + bias, on (N, C) through one fused addmm (they
+differ in the last bit); sigmoid/cos/sin take a vectorised path for whole SIMD blocks and a scalar one for the tail,
+so the tensor they run on must have the official shape; einsum and matmul reduce in their own order. Exact mode
+therefore runs on batch-1 (1, N, C) tensors as the official code, applies the sigmoid after the x2 repetition of the
+angles, and computes attention as explicit einsum scores, softmax, einsum (rotary self) / matmul (cross) values.
 """
 from __future__ import annotations
 
@@ -68,21 +76,34 @@ class MultiHeadAttention(nn.Module):
         self.proj_v = nn.Linear(d_model, d_model)
         self.exact = False  # True: explicit softmax(q k^T / sqrt(c)) v as the official code (O(N M) memory)
 
-    def _split(self, x: Tensor) -> Tensor:  # (N, h*c) -> (h, N, c)
-        return x.view(x.shape[0], self.num_heads, self.head_dim).transpose(0, 1)
+    def _split(self, x: Tensor) -> Tensor:  # ([B,] N, h*c) -> ([B,] h, N, c), a view as the official rearrange
+        return x.unflatten(-1, (self.num_heads, self.head_dim)).transpose(-3, -2)
+
+    def _merge(self, hidden: Tensor) -> Tensor:  # ([B,] h, N, c) -> ([B,] N, h*c)
+        hidden = hidden.transpose(-3, -2)
+        return hidden.reshape(*hidden.shape[:-2], self.d_model)
+
+    @staticmethod
+    def _weight_values(probs: Tensor, v: Tensor) -> Tensor:
+        return torch.matmul(probs, v)  # official vanilla attention: matmul
 
     def _attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-        if self.exact:  # the official operation order (explicit (h, N, M) scores), for bit-level reproduction
-            scores = torch.matmul(q, k.transpose(-1, -2)) / self.head_dim ** 0.5
-            hidden = torch.matmul(torch.softmax(scores, dim=-1), v)
-            return hidden.transpose(0, 1).reshape(q.shape[1], self.d_model)
-        # softmax(q k^T / sqrt(c)) v via the fused kernel: on CPU and CUDA it works on key/query blocks with an
-        # online softmax, so the (h, N, M) score matrix is never stored (memory linear in the node count). Same
-        # result as the explicit form up to float summation order (golden RoFormer tests: < 1e-5).
-        # 4-D (1, h, N, c): the CPU flash kernel is only chosen for batched 4-D inputs (3-D falls back to the
-        # explicit math path: measured 128 MB at N = 2000 vs 5 MB, and 7x the time).
-        hidden = F.scaled_dot_product_attention(q.unsqueeze(0), k.unsqueeze(0), v.unsqueeze(0))[0]  # (h, N, c)
-        return hidden.transpose(0, 1).reshape(q.shape[1], self.d_model)
+        """q ([B,] h, N, c), k/v ([B,] h, M, c) -> ([B,] N, h*c)."""
+        batched = q.dim() == 4
+        if not batched:
+            q, k, v = q.unsqueeze(0), k.unsqueeze(0), v.unsqueeze(0)
+        if self.exact:  # the official operation order (explicit (B, h, N, M) scores), for bit-level reproduction
+            scores = torch.einsum("bhnc,bhmc->bhnm", q, k) / self.head_dim ** 0.5
+            hidden = self._weight_values(torch.softmax(scores, dim=-1), v)
+        else:
+            # softmax(q k^T / sqrt(c)) v via the fused kernel: on CPU and CUDA it works on key/query blocks with
+            # an online softmax, so the (h, N, M) score matrix is never stored (memory linear in the node count).
+            # Same result as the explicit form up to float summation order (golden RoFormer tests: < 1e-5).
+            # 4-D (1, h, N, c): the CPU flash kernel is only chosen for batched 4-D inputs (3-D falls back to the
+            # explicit math path: measured 128 MB at N = 2000 vs 5 MB, and 7x the time).
+            hidden = F.scaled_dot_product_attention(q, k, v)
+        hidden = self._merge(hidden)
+        return hidden if batched else hidden[0]
 
     def forward(self, input_states: Tensor, memory_states: Tensor,
                 input_pos: Optional[Tensor] = None, memory_pos: Optional[Tensor] = None) -> Tensor:
@@ -101,11 +122,17 @@ class RotaryMultiHeadAttention(MultiHeadAttention):
         super().__init__(d_model, num_heads)
         self.pos_encoder = _SinusoidalDivTerm(self.head_dim)
 
+    @staticmethod
+    def _weight_values(probs: Tensor, v: Tensor) -> Tensor:
+        return torch.einsum("bhnm,bhmc->bhnc", probs, v)  # official rotary attention: einsum
+
     def angles(self, pos_emb: Tensor) -> Tensor:
-        """(N, d_model/2) embedding -> (h, N, head_dim) rotation angles."""
-        n = pos_emb.shape[0]
-        per_head = pos_emb.view(n, self.num_heads, self.head_dim // 2).transpose(0, 1)
-        return 2.0 * math.pi * torch.sigmoid(per_head).repeat_interleave(2, dim=-1)
+        """([B,] N, d_model/2) embedding -> ([B,] h, N, head_dim) rotation angles.
+
+        Official order: repeat x2, sigmoid on the contiguous result, then * pi * 2 (two roundings, the constant
+        as the official code writes it) - the same values as 2 pi sigmoid(x) up to the last bit."""
+        per_head = pos_emb.unflatten(-1, (self.num_heads, self.head_dim // 2)).transpose(-3, -2)
+        return torch.sigmoid(per_head.repeat_interleave(2, dim=-1)) * 3.14159265359 * 2
 
     def forward(self, input_states: Tensor, memory_states: Tensor,
                 input_pos: Optional[Tensor] = None, memory_pos: Optional[Tensor] = None) -> Tensor:
@@ -193,10 +220,30 @@ class RoFormer(nn.Module):
         self.in_proj = nn.Linear(input_dim, hidden_dim)
         self.transformer = RoFormerStack(blocks, hidden_dim, num_heads)
         self.out_proj = nn.Linear(hidden_dim, output_dim)
+        self._exact = False
+
+    @property
+    def exact(self) -> bool:
+        """True: the official operation order on batch-1 tensors (bit-level reproduction, O(N M) attention
+        memory); False (default): 2-D tensors and the fused attention kernel."""
+        return self._exact
+
+    @exact.setter
+    def exact(self, value: bool) -> None:
+        self._exact = bool(value)
+        for sub in self.modules():
+            if isinstance(sub, MultiHeadAttention):
+                sub.exact = self._exact
 
     def forward(self, ref_points: Tensor, src_points: Tensor, ref_feats: Tensor, src_feats: Tensor) -> Tuple[Tensor, Tensor]:
         """points (N, 3) / (M, 3), feats (N, input_dim) / (M, input_dim) -> (N, output_dim), (M, output_dim)."""
+        if self._exact:  # the official batch dimension: nn.Linear on (1, N, C) rounds differently from (N, C)
+            ref_points, src_points = ref_points.unsqueeze(0), src_points.unsqueeze(0)
+            ref_feats, src_feats = ref_feats.unsqueeze(0), src_feats.unsqueeze(0)
         ref_pos = self.embedding(ref_points)
         src_pos = self.embedding(src_points)
         ref_feats, src_feats = self.transformer(self.in_proj(ref_feats), self.in_proj(src_feats), ref_pos, src_pos)
-        return self.out_proj(ref_feats), self.out_proj(src_feats)
+        ref_feats, src_feats = self.out_proj(ref_feats), self.out_proj(src_feats)
+        if self._exact:
+            ref_feats, src_feats = ref_feats[0], src_feats[0]
+        return ref_feats, src_feats

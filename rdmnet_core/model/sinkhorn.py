@@ -17,7 +17,8 @@ full-matrix exps per iteration. The first iteration is done in the log domain (t
 u += log a, v += log b is absorbed into K every `absorb_every` iterations, so a and b stay near 1 and cannot over-
 or underflow. Same iterates in exact arithmetic; in float32 the valid log scores differ from the log-domain ones by
 ~1e-6 (test_heads_golden checks both against the official output). ~7x faster on CPU. `method="log"` is the
-official log-domain computation, kept for reference checks.
+official log-domain computation, kept for reference checks: with `crop=False` as well it is bit-identical to the
+official output (what `rdmnet_core.model.kpconv.set_exact_arithmetic` selects).
 """
 from __future__ import annotations
 
