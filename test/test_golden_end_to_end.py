@@ -9,6 +9,10 @@ Tolerances (float32 re-implementation, same inputs, same thread count as the gol
     array's range, only covers entries near zero);
   * Sinkhorn log-scores on unmasked entries only (masked ones are -1e12 by construction);
   * estimated transform: rotation within 1e-4 rad, translation within 1 mm.
+The run uses the official operation order (`set_exact_arithmetic`), which on this torch build reproduces the official
+run bit for bit; test_exact_arithmetic_is_bit_identical pins that, the tolerances above are what a faithful float32
+re-implementation must meet anyway (the fast defaults are checked against them in test_backbone_golden and
+test_heads_golden).
 """
 import numpy as np
 import pytest
@@ -72,11 +76,18 @@ def assert_patches_equal(side, out, g):
 
 @pytest.fixture(scope="module")
 def registrar(golden_dir):
-    """The backbone in the official operation order (`set_exact_arithmetic`): the fast default path is within
-    float32 rounding of it (test_backbone_golden), but only the official order reproduces the degenerate A/C
-    transforms, which are rounding noise of the official run."""
+    """The network in the official operation order (`set_exact_arithmetic`): the fast defaults are within float32
+    rounding of it (test_backbone_golden, test_heads_golden), but only the official order reproduces the degenerate
+    A/C transforms, which are rounding noise of the official run.
+
+    Exception, for time: the Sinkhorn layer keeps its bucketed crop (official log-domain iteration on the cropped
+    patches). Cropping only re-orders the sums over padded zeros (valid log scores within ~1e-7, fine scores within
+    1e-6) and leaves every decision and the A/C transforms bit-identical (measured), while the full 129x129 loop
+    costs 4-6x the Sinkhorn time (~20 s per pair on the loaded CI box). test_heads_golden's
+    test_sinkhorn_full_size_path checks the uncropped exact loop bit for bit."""
     reg = Registrar.from_checkpoint(golden_dir / "rdmnet_reduced_seed0.pth.tar", device="cpu")
     set_exact_arithmetic(reg.model, True)
+    reg.model.optimal_transport.crop = True
     return reg
 
 
@@ -100,9 +111,11 @@ def runs(golden_dir, registrar):
 
 # The official LGR result of pairs A and C rests on a degenerate inlier set (A: 4 inliers sharing ONE source point,
 # so the weighted covariance is exactly 0; C: two distinct points, rank 1): its rotation is set by float32 rounding
-# in the SVD input, and only bit-identical arithmetic upstream reproduces it. test_final_transform_on_determined_part
-# checks what these inlier sets do determine.
-DEGENERATE = {"A": "rank-0 Procrustes in the official run", "C": "rank-1 Procrustes in the official run"}
+# in the SVD input, and only bit-identical arithmetic upstream reproduces it. The exact path is bit-identical (the
+# first stage that was not, RoFormer #1 at ~1e-6, differed only in the official (1, N, C) batch layout and operation
+# order, see roformer.py), so A and C are checked strictly like B. This test therefore also fails on a torch build or
+# CPU whose kernels round differently from the golden run's (torch 2.13.0 CPU, 2 threads); then
+# test_final_transform_on_determined_part still checks what these inlier sets do determine.
 
 
 def _golden_inliers(g):
@@ -112,11 +125,7 @@ def _golden_inliers(g):
     return ref[inl], src[inl]
 
 
-@pytest.mark.parametrize("pair", [
-    pytest.param(p, marks=pytest.mark.xfail(reason=f"{DEGENERATE[p]}: needs bit-identical arithmetic upstream; "
-                                                   f"the exact encoder is (test_backbone_golden), RoFormer #1 is "
-                                                   f"not yet (~1e-6)", strict=False)) if p in DEGENERATE else p
-    for p in PAIRS])
+@pytest.mark.parametrize("pair", list(PAIRS))
 def test_final_transform_matches_official(runs, pair):
     g, result, _ = runs[pair]
     T_gold = np.asarray(g["estimated_transform"], dtype=np.float64)
@@ -204,3 +213,30 @@ def test_network_intermediates_match_official(runs, pair):
     assert result.num_correspondences == len(g["fine_corr_scores"])
     assert out["n2p_ref_logits"].shape[0] == int(lengths5[0])
     assert out["p2p_ref_scores"].shape[0] == int(np.asarray(g["lengths_s2"])[0])
+
+
+# Every golden array from the encoder to the Sinkhorn input, in pipeline order (test_heads_golden checks the
+# uncropped Sinkhorn output bit for bit; here it is cropped, see the `registrar` fixture).
+BITWISE = ("enc_feats_s5", "roformer1_ref_feats", "roformer1_src_feats", "n2p_ref_logits", "n2p_src_logits",
+           "dec_feats_s2", "p2p_ref_scores", "p2p_src_scores", "vote_ctr_reg_out", "voted_points", "voted_feats",
+           "n2n_ref_logits", "n2n_src_logits", "nms_mask", "superpoints_ref", "superpoints_src",
+           "roformer2_ref_feats", "roformer2_src_feats", "superpoint_ref_feats_norm", "superpoint_src_feats_norm",
+           "superpoint_ref_n2p_scores", "superpoint_src_n2p_scores", "superpoint_ref_n2n_scores",
+           "superpoint_src_n2n_scores", "p2n_ref_node_knn_indices", "p2n_src_node_knn_indices",
+           "coarse_ref_node_corr_indices", "coarse_src_node_corr_indices", "coarse_node_corr_scores")
+
+
+@pytest.mark.parametrize("pair", list(PAIRS))
+def test_exact_arithmetic_is_bit_identical(runs, pair):
+    """`set_exact_arithmetic` reproduces the official run bit for bit (same torch build and thread count): every
+    stored intermediate up to the Sinkhorn input and the final transform. Guards the exact path against changes that
+    keep the fast path within tolerance but alter the official operation order. Reports the first stage that differs."""
+    g, result, out = runs[pair]
+    for s in range(1, 5):
+        ref_rows, src_rows = stacked_head_rows(out[f"enc_feats_s{s}"].numpy(), np.asarray(g[f"lengths_s{s}"]))
+        assert_equal(f"enc_feats_s{s}_ref_first32", ref_rows, g[f"enc_feats_s{s}_ref_first32"])
+        assert_equal(f"enc_feats_s{s}_src_first32", src_rows, g[f"enc_feats_s{s}_src_first32"])
+    for name in BITWISE:
+        assert_equal(name, out[name], g[name])
+    assert_equal("ot_input_scores_first4", out["ot_input_scores"][:4], g["ot_input_scores_first4"])
+    assert_equal("estimated_transform", out["estimated_transform"], g["estimated_transform"])

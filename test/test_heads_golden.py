@@ -218,12 +218,24 @@ def test_sinkhorn_exp_domain(golden_dir, state_dict, pair):
 
 
 def test_sinkhorn_full_size_path(golden_dir, state_dict):
-    """crop=False: the official 129x129 computation (pair A only: ~5 s)."""
+    """crop=False with the log domain (what `set_exact_arithmetic` selects): the official 129x129 float32
+    computation, bit for bit at the golden run's thread count (pair A only: ~5 s unloaded). The elementwise exp and
+    the row sums round by position in the tensor and per thread chunk, so only the full-size batch reproduces it."""
     d = _fine_inputs(str(golden_dir), "A")
+    g = load_golden(golden_dir, "A")
     ot = _strict(LearnableLogOptimalTransport(100, crop=False, method="log"), state_dict, "optimal_transport")
-    with torch.no_grad():
-        full = ot(d["scores"], d["ref_masks"], d["src_masks"])
-    _check_sinkhorn(load_golden(golden_dir, "A"), d["scores"], full)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch.no_grad():
+            full = ot(d["scores"], d["ref_masks"], d["src_masks"])
+    finally:
+        torch.set_num_threads(before)
+    _check_sinkhorn(g, d["scores"], full)
+    np.testing.assert_array_equal(d["scores"][:4].numpy(), g["ot_input_scores_first4"])
+    np.testing.assert_array_equal(full[:4].numpy(), g["ot_output_log_scores_first4"])
+    all_out = full.double()
+    assert float(all_out[all_out > -1e6].sum()) == float(g["ot_output_log_scores_sum"][0])
 
 
 def _rotation_angle(r_a: np.ndarray, r_b: np.ndarray) -> float:
