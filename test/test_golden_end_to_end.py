@@ -240,3 +240,26 @@ def test_exact_arithmetic_is_bit_identical(runs, pair):
         assert_equal(name, out[name], g[name])
     assert_equal("ot_input_scores_first4", out["ot_input_scores"][:4], g["ot_input_scores_first4"])
     assert_equal("estimated_transform", out["estimated_transform"], g["estimated_transform"])
+
+
+def test_set_exact_arithmetic_switches_every_part_and_back(golden_dir):
+    """One switch for the whole official operation order, and back to exactly the fast defaults."""
+    from rdmnet_core.model.kpconv import GroupNorm, KPConv
+    from rdmnet_core.model.roformer import MultiHeadAttention, RoFormer
+
+    model = Registrar.from_checkpoint(golden_dir / "rdmnet_reduced_seed0.pth.tar", device="cpu").model
+
+    def switches(m):
+        flags = [(type(s).__name__, s.exact) for s in m.modules()
+                 if isinstance(s, (KPConv, GroupNorm, RoFormer, MultiHeadAttention))]
+        return flags, (m.optimal_transport.method, m.optimal_transport.crop)
+
+    defaults = switches(model)
+    assert {f for _, f in defaults[0]} == {False} and defaults[1] == ("exp", True)
+    kinds = {k for k, _ in defaults[0]}
+    assert kinds == {"KPConv", "GroupNorm", "RoFormer", "MultiHeadAttention", "RotaryMultiHeadAttention"}
+    set_exact_arithmetic(model, True)
+    exact = switches(model)
+    assert {f for _, f in exact[0]} == {True} and exact[1] == ("log", False)
+    set_exact_arithmetic(model, False)
+    assert switches(model) == defaults
