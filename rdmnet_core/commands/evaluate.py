@@ -258,8 +258,10 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
                 est[k] = np.asarray(reg.transform, np.float64)
                 gts[k] = np.linalg.inv(T[1]) @ T[0]  # src -> ref
                 corr[k] = (reg.ref_corr_points, reg.src_corr_points)
-                if reg.seed_transform is not None:
-                    seeds[k] = np.asarray(reg.seed_transform, np.float64)
+                # A refining registrar keeps the model's answer as seed_transform; a registration that failed
+                # before refinement has only the model's answer.
+                seeds[k] = np.asarray(reg.seed_transform if reg.seed_transform is not None else reg.transform,
+                                      np.float64)
                 if not reg.success:
                     key = f"registration failed: {reg.message}"
                     messages[key] = messages.get(key, 0) + 1
@@ -279,7 +281,7 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
                                        np.array([gts[k] for k in done]).reshape(-1, 4, 4),
                                        [corr[k] for k in done] if has_corr else None, ir_radius=ir_radius)
     G = np.array([gts[k] for k in done]).reshape(-1, 4, 4)
-    if done and all(seeds[k] is not None for k in done):
+    if done and getattr(registrar, "refiner", None) is not None:
         # Refinement changes only the transform: IR / FMR (of the network's correspondences) stay those above.
         metrics["unrefined"] = registration_set_metrics(np.array([seeds[k] for k in done]), G, None,
                                                         ir_radius=ir_radius)
