@@ -111,13 +111,89 @@ def test_radius_search_exact_ties_broken_by_index(backend):
 
 
 def test_numpy_backend_redoes_ambiguous_rows_exactly():
-    """Ties at the KD-tree candidate boundary must go through the exact ball query and still match the naive
-    result (the float64 KD-tree alone picks an arbitrary subset of the tied candidates)."""
+    """k-NN method: ties at the KD-tree candidate boundary must go through the exact ball query and still match the
+    naive result (the float64 KD-tree alone picks an arbitrary subset of the tied candidates)."""
     pts = _lattice(7, 2)
-    res = radius_search_cloud_numpy(pts, pts, 2.5, 40, 0, len(pts))  # ranks 34..57 tie at d2 = 5
+    res = radius_search_cloud_numpy(pts, pts, 2.5, 40, 0, len(pts), method="knn")  # ranks 34..57 tie at d2 = 5
     assert res.num_exact_rows > 0
     expected = _naive_radius_search(pts, pts, [len(pts)], [len(pts)], 2.5, 40)
     assert np.array_equal(res.indices[:, :expected.shape[1]], expected)
+
+
+@pytest.mark.parametrize("self_search", [True, False])
+@pytest.mark.parametrize("method", ["pairs", "knn"])
+def test_numpy_methods_equal_naive_on_ties(method, self_search):
+    """Both CPU methods (pair enumeration + one key sort, k-NN + exact redo), for a self search (each pair visited
+    once, mirrored) and a cross search, on lattice clouds where truncation cuts through exact d2 ties; with an
+    index offset and a sentinel as inside a stacked search."""
+    s = _lattice(7, 4)
+    q = s if self_search else _lattice(6, 5) + np.float32(0.5)
+    for radius, limit in ((2.5, 40), (1.5, 7), (2.5, 400)):
+        res = radius_search_cloud_numpy(q, s, radius, limit, 1000, 5000, method=method, self_search=self_search)
+        expected = _naive_radius_search(q, s, [len(q)], [len(s)], radius, limit) + 1000
+        expected[expected == len(s) + 1000] = 5000
+        width = expected.shape[1]
+        assert np.array_equal(res.indices[:, :width], expected), (radius, limit)
+        assert np.all(res.indices[:, width:] == 5000)
+        d2 = ((q[:, None, :] - s[None]) ** 2).sum(-1)
+        counts = (d2 < np.float32(radius) ** 2).sum(1)
+        # k-NN counts are only exact up to the limit (all the width needs); pair enumeration counts every one.
+        assert np.array_equal(res.counts if method == "pairs" else np.minimum(res.counts, limit),
+                              counts if method == "pairs" else np.minimum(counts, limit))
+
+
+def test_auto_method_falls_back_to_knn_for_dense_clouds(monkeypatch):
+    """Rows with far more neighbours than the limit (raw, unvoxelized scans) use the k-NN method (memory
+    O(n_q * limit)); the result is the same either way."""
+    import importlib
+
+    rs = importlib.import_module("rdmnet_core.ops.radius_search")  # the package attribute is the function
+
+    rng = np.random.default_rng(8)
+    pts = rng.uniform(-1, 1, (3000, 3)).astype(np.float32)
+    used = []
+    for name in ("_cloud_pairs", "_cloud_knn"):
+        fn = getattr(rs, name)
+        monkeypatch.setattr(rs, name, lambda *a, _fn=fn, _name=name, **k: used.append(_name) or _fn(*a, **k))
+    dense = radius_search(_t(pts), _t(pts), _t([3000]), _t([3000]), 0.8, 10)  # ~250 neighbours per row
+    sparse = radius_search(_t(pts), _t(pts), _t([3000]), _t([3000]), 0.1, 10)  # ~1 neighbour per row
+    assert used == ["_cloud_knn", "_cloud_pairs"]
+    for table, radius in ((dense, 0.8), (sparse, 0.1)):
+        assert np.array_equal(table.numpy(), _naive_radius_search(pts, pts, [3000], [3000], radius, 10))
+
+
+def test_lazy_upsampling_and_nearest_column():
+    """`upsampling` is built on first access and equals the direct radius search; `nearest_upsampling` is its
+    column 0 whether computed before or after, also after `to()` and pickling (DataLoader workers)."""
+    import pickle
+
+    rng = np.random.default_rng(9)
+    ref = _t(rng.uniform(-20, 20, (800, 3)).astype(np.float32))
+    src = _t(rng.uniform(-20, 20, (700, 3)).astype(np.float32))
+    pyr = build_pyramid(ref, src, 5, 0.3, 1.275, LIMITS)
+    near = [pyr.nearest_upsampling(i) for i in range(4)]
+    moved = pickle.loads(pickle.dumps(pyr.to("cpu")))
+    r = 1.275
+    for i in range(4):
+        p, n, p2, n2 = pyr.points[i], pyr.lengths[i], pyr.points[i + 1], pyr.lengths[i + 1]
+        direct = radius_search(p, p2, n, n2, 2 * r, LIMITS[i + 1])
+        assert torch.equal(moved.upsampling[i], direct)
+        assert torch.equal(pyr.upsampling[i], direct)
+        assert torch.equal(near[i], direct[:, 0]) and torch.equal(pyr.nearest_upsampling(i), direct[:, 0])
+        r *= 2
+
+
+def test_nearest_upsampling_without_any_neighbour_is_sentinel():
+    """Two far-apart single-cluster clouds at a tiny radius: no stage-1 point has a stage-2 support within 2 r
+    except its own cell's barycentre; a 0-wide table gives the sentinel."""
+    q = np.array([[0, 0, 0], [10, 0, 0]], np.float32)
+    s = np.array([[5, 5, 5]], np.float32)
+    table = radius_search(_t(q), _t(s), _t([2]), _t([1]), 0.5, 3)
+    assert table.shape == (2, 0)
+    from rdmnet_core.ops import Pyramid
+
+    pyr = Pyramid([_t(q), _t(s)], [_t([2]), _t([1])], [], [], [table])
+    assert pyr.nearest_upsampling(0).tolist() == [1, 1]
 
 
 def test_radius_strict_inequality_and_width():

@@ -83,10 +83,13 @@ class Decoder(nn.Module):
 
     def forward_stages(self, enc_feats: Sequence[torch.Tensor], feats_s5: torch.Tensor, pyramid) -> List[torch.Tensor]:
         """-> [stage-4 (N4, 16d), stage-3 (N3, 8d), stage-2 (N2, output_dim + 1)] decoder outputs."""
-        up = pyramid.upsampling
-        x4 = self.decoder4(torch.cat([nearest_upsample(feats_s5, up[3]), enc_feats[3]], dim=1))
-        x3 = self.decoder3(torch.cat([nearest_upsample(x4, up[2]), enc_feats[2]], dim=1))
-        x2 = self.decoder2(torch.cat([nearest_upsample(x3, up[1]), enc_feats[1]], dim=1))
+        # Column 0 of the upsampling tables only (the nearest coarse point); a Pyramid gives it without building
+        # the full tables.
+        up = pyramid.nearest_upsampling if hasattr(pyramid, "nearest_upsampling") else (
+            lambda i: pyramid.upsampling[i])
+        x4 = self.decoder4(torch.cat([nearest_upsample(feats_s5, up(3)), enc_feats[3]], dim=1))
+        x3 = self.decoder3(torch.cat([nearest_upsample(x4, up(2)), enc_feats[2]], dim=1))
+        x2 = self.decoder2(torch.cat([nearest_upsample(x3, up(1)), enc_feats[1]], dim=1))
         return [x4, x3, x2]
 
     def forward(self, enc_feats: Sequence[torch.Tensor], feats_s5: torch.Tensor, pyramid) -> torch.Tensor:

@@ -298,9 +298,11 @@ def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
 
 
 def nearest_upsample(x: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:
-    """Feature of the nearest coarse point (column 0 of the upsampling table; padding -> zero row)."""
+    """Feature of the nearest coarse point (column 0 of the (M, W) upsampling table, or that column alone as (M,);
+    padding -> zero row)."""
     x_p = torch.cat([x, torch.zeros_like(x[:1])], 0)
-    return x_p.index_select(0, upsample_indices[:, 0])
+    nearest = upsample_indices if upsample_indices.ndim == 1 else upsample_indices[:, 0]
+    return x_p.index_select(0, nearest)
 
 
 class ResidualBlock(nn.Module):

@@ -6,12 +6,12 @@ Stage 1 = the input points; stage i+1 = grid subsample of stage i with voxel `vo
     neighbors[i]   : stage-i queries in stage-i supports,        radius r_i,   limit L_i
     subsampling[i] : stage-(i+1) queries in stage-i supports,    radius r_i,   limit L_i
     upsampling[i]  : stage-i queries in stage-(i+1) supports,    radius 2 r_i, limit L_(i+1)
-Lists are 0-based in code (neighbors[0] is stage 1). Every stacked array is [ref; src].
+Lists are 0-based in code (neighbors[0] is stage 1). Every stacked array is [ref; src]. The upsampling tables are
+built on first access (`Pyramid.upsampling`); the decoder needs only their column 0 (`Pyramid.nearest_upsampling`).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -25,22 +25,70 @@ class PyramidError(ValueError):
     """The input clouds cannot form a pyramid (empty cloud, bad shapes or settings)."""
 
 
-@dataclass
 class Pyramid:
-    points: List[torch.Tensor] = field(default_factory=list)  # num_stages x (N_i, 3) float32
-    lengths: List[torch.Tensor] = field(default_factory=list)  # num_stages x (2,) int64 [N_ref, N_src]
-    neighbors: List[torch.Tensor] = field(default_factory=list)  # num_stages x (N_i, W) int64, sentinel N_i
-    subsampling: List[torch.Tensor] = field(default_factory=list)  # num_stages-1 x (N_(i+1), W), sentinel N_i
-    upsampling: List[torch.Tensor] = field(default_factory=list)  # num_stages-1 x (N_i, W), sentinel N_(i+1)
+    """The stacked per-stage arrays. `points`, `lengths`, `neighbors`, `subsampling` are plain lists;
+    `upsampling` is computed on first access when the pyramid came from `build_pyramid` (and then cached).
+
+    Why lazy: the network reads only column 0 of the upsampling tables (nearest-neighbour upsampling in the
+    decoder, stages 2..4) and never the stage-1 table, yet the full tables are the most expensive searches of the
+    pyramid (radius 2 r, ~40 % of its CPU time). `nearest_upsampling(i)` gives that column 0 alone from a
+    1-neighbour search, the same indices bit for bit (column 0 of a row sorted by (d2, index) is its nearest
+    support, sentinel if none lies within 2 r)."""
+
+    def __init__(self, points: Optional[List[torch.Tensor]] = None, lengths: Optional[List[torch.Tensor]] = None,
+                 neighbors: Optional[List[torch.Tensor]] = None, subsampling: Optional[List[torch.Tensor]] = None,
+                 upsampling: Optional[List[torch.Tensor]] = None, *,
+                 upsampling_searches: Optional[List[Tuple[float, int]]] = None, backend: Optional[str] = None):
+        self.points: List[torch.Tensor] = points if points is not None else []  # (N_i, 3) float32
+        self.lengths: List[torch.Tensor] = lengths if lengths is not None else []  # (2,) int64 [N_ref, N_src]
+        self.neighbors: List[torch.Tensor] = neighbors if neighbors is not None else []  # (N_i, W), sentinel N_i
+        self.subsampling: List[torch.Tensor] = subsampling if subsampling is not None else []  # sentinel N_i
+        # (radius, limit) of each upsampling table still to compute; None once `_upsampling` is a full list.
+        self._up_searches = upsampling_searches if upsampling is None else None
+        self._upsampling: List[torch.Tensor] = upsampling if upsampling is not None else []
+        self._nearest: Dict[int, torch.Tensor] = {}
+        self._backend = backend
 
     @property
     def num_stages(self) -> int:
         return len(self.points)
 
+    @property
+    def upsampling(self) -> List[torch.Tensor]:
+        """num_stages-1 x (N_i, W) int64: stage-i queries in stage-(i+1) supports, sentinel N_(i+1)."""
+        if self._up_searches is not None:
+            self._upsampling = [self._upsampling_search(i, r, limit) for i, (r, limit) in enumerate(self._up_searches)]
+            self._up_searches = None
+        return self._upsampling
+
+    def nearest_upsampling(self, stage: int) -> torch.Tensor:
+        """(N_stage,) int64 = upsampling[stage][:, 0]: the nearest stage-(stage+1) point within 2 r (sentinel
+        N_(stage+1) if none), from a 1-neighbour search unless the full table is already there."""
+        if self._up_searches is None:
+            return self._column0(self._upsampling[stage], stage)
+        if stage not in self._nearest:
+            radius, _ = self._up_searches[stage]
+            self._nearest[stage] = self._column0(self._upsampling_search(stage, radius, 1), stage)
+        return self._nearest[stage]
+
+    def _column0(self, table: torch.Tensor, stage: int) -> torch.Tensor:
+        if table.shape[1] == 0:  # width 0: no query has a support within the radius
+            return torch.full((table.shape[0],), self.points[stage + 1].shape[0], dtype=torch.int64,
+                              device=table.device)
+        return table[:, 0]
+
+    def _upsampling_search(self, stage: int, radius: float, limit: int) -> torch.Tensor:
+        p, n = self.points[stage], self.lengths[stage]
+        p2, n2 = self.points[stage + 1], self.lengths[stage + 1]
+        return radius_search(p, p2, n, n2, radius, limit, backend=self._backend)
+
     def to(self, device) -> "Pyramid":
         move = lambda xs: [x.to(device) for x in xs]  # noqa: E731
-        return Pyramid(move(self.points), move(self.lengths), move(self.neighbors), move(self.subsampling),
-                       move(self.upsampling))
+        out = Pyramid(move(self.points), move(self.lengths), move(self.neighbors), move(self.subsampling),
+                      None if self._up_searches is not None else move(self._upsampling),
+                      upsampling_searches=self._up_searches)  # back end by device (both give the same bits)
+        out._nearest = {k: v.to(device) for k, v in self._nearest.items()}
+        return out
 
     def split(self, stage: int, x: torch.Tensor):
         """(ref part, src part) of a stacked per-point array of stage `stage` (0-based)."""
@@ -72,7 +120,7 @@ def build_pyramid(
     points = torch.cat([ref_points, src_points], 0).to(torch.float32).contiguous()
     lengths = torch.tensor([ref_points.shape[0], src_points.shape[0]], dtype=torch.int64, device=points.device)
 
-    pyr = Pyramid()
+    pyr = Pyramid(backend=backend)
     voxel = float(voxel_size)
     for i in range(num_stages):
         if i > 0:
@@ -81,13 +129,17 @@ def build_pyramid(
         pyr.points.append(points)
         pyr.lengths.append(lengths)
     r = float(radius)
+    up_searches: List[Tuple[float, int]] = []
+    trees: dict = {}  # each stage's KD-trees serve its 3 searches (CPU back end); the stage tensors live until the end
     for i in range(num_stages):
         p, n = pyr.points[i], pyr.lengths[i]
-        pyr.neighbors.append(radius_search(p, p, n, n, r, int(neighbor_limits[i]), backend=backend))
+        pyr.neighbors.append(radius_search(p, p, n, n, r, int(neighbor_limits[i]), backend=backend,
+                                           tree_cache=trees))
         if i < num_stages - 1:
             p2, n2 = pyr.points[i + 1], pyr.lengths[i + 1]
-            pyr.subsampling.append(radius_search(p2, p, n2, n, r, int(neighbor_limits[i]), backend=backend))
-            pyr.upsampling.append(radius_search(p, p2, n, n2, 2.0 * r, int(neighbor_limits[i + 1]),
-                                                backend=backend))
+            pyr.subsampling.append(radius_search(p2, p, n2, n, r, int(neighbor_limits[i]), backend=backend,
+                                                 tree_cache=trees))
+            up_searches.append((2.0 * r, int(neighbor_limits[i + 1])))
         r *= 2.0
+    pyr._up_searches = up_searches  # upsampling tables: on first access (see Pyramid)
     return pyr

@@ -11,9 +11,16 @@ Reproduces the official C++ op (`radius_neighbors`, nanoflann) plus the Python t
 Each cloud is searched on its own, indices are global in the stacked support array.
 
 Back ends (identical output):
-* numpy/scipy (CPU tensors): a KD-tree proposes the `limit + margin` nearest candidates in float64; membership and
-  order are then decided with the exact float32 formula. A row whose truncation boundary is too close to the farthest
-  proposed candidate (a case float64 could order differently) is redone with an exact full ball query.
+* numpy/scipy (CPU tensors), two methods chosen per cloud by the expected number of neighbour pairs:
+  - "pairs" (the usual case: pyramid stages of grid-subsampled clouds): KD-trees enumerate every (query, support)
+    pair within the radius grown by a guard band (`query_pairs` for a self search, which finds each unordered pair
+    once, `sparse_distance_matrix` between two trees otherwise); membership is decided with the exact float32 d2,
+    and ONE sort of 64-bit keys (row, d2 bits, support index) orders every row at once. 2-5x faster than k-NN
+    queries, memory proportional to the neighbour pairs.
+  - "knn" (dense clouds, e.g. raw scans fed without voxelization, where rows hold thousands of neighbours): a
+    KD-tree proposes the `limit + margin` nearest candidates in float64; membership and order are then decided with
+    the exact float32 formula. A row whose truncation boundary is too close to the farthest proposed candidate (a
+    case float64 could order differently) is redone with an exact full ball query. Memory O(n_q * limit).
 * torch (CUDA tensors, or forced): exact brute force in chunks of spatially sorted queries, each against the
   supports inside its bounding box grown by r.
 """
@@ -32,6 +39,8 @@ __all__ = ["radius_search", "RadiusSearchResult", "radius_search_cloud_numpy", "
 _KEY_INVALID = np.iinfo(np.int64).max
 _MARGIN = 8  # extra KD-tree candidates beyond the limit, absorbs float64-vs-float32 order swaps
 _REL_GUARD = 1e-5  # relative guard band (float32 d2 error is ~3 ulp = 4e-7)
+_SAMPLE_QUERIES = 256  # queries sampled to estimate the neighbour pairs of a search ("auto" method)
+_PAIRS_BUDGET = 2.0  # "pairs" while the expected pairs <= this x n_q x (limit + margin) (the k-NN candidates)
 
 
 class RadiusSearchResult:
@@ -74,12 +83,33 @@ def _gathered_d2_np(q: np.ndarray, s_cols: Sequence[np.ndarray], idx: np.ndarray
     return d2
 
 
+def _guard_bound(r2: np.float32) -> float:
+    """KD-tree (float64) search radius that contains every pair with float32 d2 < r2."""
+    return float(np.sqrt(np.float64(r2))) * (1.0 + _REL_GUARD) + 1e-9
+
+
+def _expected_pairs(q: np.ndarray, s_tree: cKDTree, bound: float) -> float:
+    """Neighbour pairs within `bound`, estimated from ~_SAMPLE_QUERIES evenly strided queries (cheap: ~1 % of
+    the search). Only picks the method; both methods give the same result."""
+    step = max(1, q.shape[0] // _SAMPLE_QUERIES)
+    counts = s_tree.query_ball_point(q[::step].astype(np.float64), bound, return_length=True)
+    return float(np.mean(counts)) * q.shape[0]
+
+
 def radius_search_cloud_numpy(
     q: np.ndarray, s: np.ndarray, radius: float, limit: int, offset: int, sentinel: int,
-    out: Optional[np.ndarray] = None, tree: Optional[cKDTree] = None,
+    out: Optional[np.ndarray] = None, tree: Optional[cKDTree] = None, *, q_tree: Optional[cKDTree] = None,
+    self_search: bool = False, method: str = "auto",
 ) -> RadiusSearchResult:
     """One cloud: q (n_q, 3), s (n_s, 3) float32 -> up to `limit` sorted neighbours per query (global indices =
-    local + offset, padding `sentinel`), written into `out` (n_q, W >= min(limit, n_s)) when given."""
+    local + offset, padding `sentinel`), written into `out` (n_q, W >= min(limit, n_s)) when given.
+
+    `tree` / `q_tree`: float64 KD-trees of s / q when the caller already has them. `self_search=True` promises that
+    q is s (the same points in the same order), which lets the "pairs" method visit every pair once.
+    `method`: "auto" (pairs unless the expected neighbour pairs exceed `_PAIRS_BUDGET` x the k-NN work), "pairs"
+    or "knn" (see the module docstring; identical results)."""
+    if method not in ("auto", "pairs", "knn"):
+        raise ValueError(f"method must be 'auto', 'pairs' or 'knn', got {method!r}")
     n_q, n_s = q.shape[0], s.shape[0]
     width = min(limit, n_s)
     if out is None:
@@ -89,11 +119,91 @@ def radius_search_cloud_numpy(
         out[:] = sentinel
         return RadiusSearchResult(out, np.zeros(n_q, np.int64))
     r2 = _radius2_f32(radius)
-    thresh = np.int64(np.array(r2).view(np.int32)) << 32  # key < thresh  <=>  d2 < r2
-    bound = float(np.sqrt(np.float64(r2))) * (1.0 + _REL_GUARD) + 1e-9
+    bound = _guard_bound(r2)
     tree = tree if tree is not None else cKDTree(s.astype(np.float64))
+    # Keys (row, d2, index) need row bits + index bits + 31 (non-negative float32 d2) <= 63.
+    key_bits_ok = _bits(n_q) + _bits(n_s) <= 32
+    if method == "auto":
+        k = min(limit + _MARGIN, n_s)
+        method = "pairs" if key_bits_ok and _expected_pairs(q, tree, bound) <= _PAIRS_BUDGET * n_q * k else "knn"
+    if method == "pairs" and key_bits_ok:
+        return _cloud_pairs(q, s, r2, bound, width, offset, sentinel, out, tree, q_tree, self_search)
+    return _cloud_knn(q, s, r2, bound, limit, width, offset, sentinel, out, tree)
+
+
+def _bits(n: int) -> int:
+    """Bits of a local index in [0, n)."""
+    return max(1, int(n - 1).bit_length())
+
+
+def _cloud_pairs(q, s, r2, bound, width, offset, sentinel, out, tree, q_tree, self_search) -> RadiusSearchResult:
+    n_q, n_s = q.shape[0], s.shape[0]
+    # Contiguous coordinate columns: the pair gathers below read them at random positions.
+    q_cols = np.ascontiguousarray(q.T)
+    s_cols = q_cols if self_search else np.ascontiguousarray(s.T)
+    if self_search:
+        # Each unordered pair {a, b} (a < b) once: d2(a, b) == d2(b, a) bit for bit (q - s is an exact negation
+        # of s - q, the squares are equal), so one d2 serves both directed entries; the diagonal is d2 = 0.
+        pairs = tree.query_pairs(bound, output_type="ndarray")
+        a, b = np.ascontiguousarray(pairs.T)
+        d2 = _pair_d2(q_cols, q_cols, a, b)
+        keep = d2 < r2
+        a, b, d2 = a[keep], b[keep], d2[keep]
+        diag = np.arange(n_q)
+        rows = np.concatenate([a, b, diag])
+        cols = np.concatenate([b, a, diag])
+        d2 = np.concatenate([d2, d2, np.zeros(n_q, np.float32)])
+    else:
+        if q_tree is None:
+            q_tree = cKDTree(q.astype(np.float64))
+        found = q_tree.sparse_distance_matrix(tree, bound, output_type="ndarray")
+        rows, cols = np.ascontiguousarray(found["i"]), np.ascontiguousarray(found["j"])
+        d2 = _pair_d2(q_cols, s_cols, rows, cols)
+        keep = d2 < r2
+        rows, cols, d2 = rows[keep], cols[keep], d2[keep]
+    # One sort orders every row by (d2, index): key = row | d2 bits (31, order-preserving for d2 >= 0) | index.
+    col_bits = _bits(n_s)
+    keys = rows.astype(np.int64)
+    keys <<= 31
+    keys |= d2.view(np.int32)
+    keys <<= col_bits
+    keys |= cols
+    keys.sort()
+    rows = keys >> (31 + col_bits)
+    counts = np.bincount(rows, minlength=n_q)
+    # Sorted entry e of row r has rank e - start(r); it lands at flat position r * width + rank of the head.
+    shift = np.arange(n_q, dtype=np.int64) * width - (np.cumsum(counts) - counts)
+    pos = shift[rows]
+    pos += np.arange(keys.shape[0])
+    sel = pos < (rows + 1) * width  # rank < width
+    head = np.full((n_q, width), sentinel, np.int64)
+    head.reshape(-1)[pos[sel]] = (keys[sel] & ((1 << col_bits) - 1)) + offset
+    out[:, :width] = head
+    return RadiusSearchResult(out, counts.astype(np.int64))
+
+
+def _pair_d2(q_cols: np.ndarray, s_cols: np.ndarray, qi: np.ndarray, si: np.ndarray) -> np.ndarray:
+    """Canonical float32 d2 between query qi[e] and support si[e] -> (E,), coordinate by coordinate; q_cols /
+    s_cols are the (3, n) coordinate columns."""
+    d2 = None
+    for c in range(3):
+        d = q_cols[c].take(qi)
+        d -= s_cols[c].take(si)
+        d *= d
+        if d2 is None:
+            d2 = d
+        else:
+            d2 += d  # ((dx*dx + dy*dy) + dz*dz): same association as the C++ code
+    return d2
+
+
+def _cloud_knn(q, s, r2, bound, limit, width, offset, sentinel, out, tree) -> RadiusSearchResult:
+    n_q, n_s = q.shape[0], s.shape[0]
+    thresh = np.int64(np.array(r2).view(np.int32)) << 32  # key < thresh  <=>  d2 < r2
     q64 = q.astype(np.float64)
-    k = min(limit + _MARGIN, n_s)
+    # Spare candidates only make exact redos rarer (correctness never depends on them): a 1-neighbour search
+    # (the decoder's nearest upsampling) takes 2, not 8.
+    k = min(limit + min(_MARGIN, limit + 1), n_s)
     num_exact = 0
     dist, idx = tree.query(q64, k=k, distance_upper_bound=bound, workers=-1)
     dist = dist.reshape(n_q, k)
@@ -216,9 +326,13 @@ def _split(lengths: torch.Tensor) -> List[Tuple[int, int]]:
 
 def radius_search(
     q_points: torch.Tensor, s_points: torch.Tensor, q_lengths: torch.Tensor, s_lengths: torch.Tensor,
-    radius: float, neighbor_limit: int, *, backend: Optional[str] = None,
+    radius: float, neighbor_limit: int, *, backend: Optional[str] = None, tree_cache: Optional[dict] = None,
 ) -> torch.Tensor:
-    """Neighbour table (Nq, W) int64 on the input device; see the module docstring for the exact definition."""
+    """Neighbour table (Nq, W) int64 on the input device; see the module docstring for the exact definition.
+
+    `tree_cache` (numpy back end): a dict that keeps the per-cloud KD-trees between calls on the SAME, unmodified
+    point tensors (keyed by storage address and cloud range; `build_pyramid` uses one per pyramid). Never share
+    it across tensors that may be freed or written in between."""
     for name, p in (("q_points", q_points), ("s_points", s_points)):
         if p.ndim != 2 or p.shape[1] != 3 or p.dtype != torch.float32:
             raise ValueError(f"{name} must be (N, 3) float32, got {tuple(p.shape)} {p.dtype}")
@@ -232,7 +346,8 @@ def radius_search(
     which = select_backend(q_points, backend)
     sentinel = s_points.shape[0]
     if which == "numpy":
-        return _radius_search_numpy(q_points, s_points, q_split, s_split, radius, neighbor_limit, sentinel)
+        return _radius_search_numpy(q_points, s_points, q_split, s_split, radius, neighbor_limit, sentinel,
+                                    tree_cache)
     results = [
         radius_search_cloud_torch(q_points[qs:qs + qn].detach(), s_points[ss:ss + sn].detach(),
                                   radius, neighbor_limit, ss, sentinel)
@@ -250,15 +365,33 @@ def radius_search(
     return torch.cat(cols, 0)
 
 
-def _radius_search_numpy(q_points, s_points, q_split, s_split, radius, limit, sentinel) -> torch.Tensor:
+def _radius_search_numpy(q_points, s_points, q_split, s_split, radius, limit, sentinel,
+                         tree_cache: Optional[dict] = None) -> torch.Tensor:
     q_np = q_points.detach().numpy()
     s_np = s_points.detach().numpy()
+    # Same points as queries and supports (a pyramid's `neighbors` tables): the pair enumeration visits each
+    # unordered pair once.
+    self_search = (q_np.shape == s_np.shape and q_np.strides == s_np.strides
+                   and q_np.__array_interface__["data"][0] == s_np.__array_interface__["data"][0]
+                   and q_split == s_split)
+    cache = {} if tree_cache is None else tree_cache
+
+    def tree_of(arr: np.ndarray, start: int, n: int) -> cKDTree:
+        key = (arr.__array_interface__["data"][0], arr.shape, start, n)
+        if key not in cache:
+            cache[key] = cKDTree(arr[start:start + n].astype(np.float64))
+        return cache[key]
+
     alloc = min(limit, max((n for _, n in s_split), default=0))
     out = np.empty((q_np.shape[0], alloc), np.int64)  # filled in place cloud by cloud (no concatenation copy)
     max_count = 0
     for (qs, qn), (ss, sn) in zip(q_split, s_split):
+        tree = tree_of(s_np, ss, sn) if qn and sn else None
+        q_tree = None
+        if qn and sn and (self_search or tree_cache is not None):
+            q_tree = tree if self_search else tree_of(q_np, qs, qn)
         res = radius_search_cloud_numpy(q_np[qs:qs + qn], s_np[ss:ss + sn], radius, limit, ss, sentinel,
-                                        out=out[qs:qs + qn])
+                                        out=out[qs:qs + qn], tree=tree, q_tree=q_tree, self_search=self_search)
         if res.counts.size:
             max_count = max(max_count, int(res.counts.max()))
     width = min(limit, max_count)
