@@ -29,7 +29,7 @@ __all__ = [
     "ResidualBlock", "maxpool", "nearest_upsample",
 ]
 
-_CHUNK_ELEMENTS = 1 << 22  # dense (rows x H x K) elements per chunk of the fast path (~1/3 of them are real)
+_CHUNK_ELEMENTS = 1 << 18  # (real neighbour pairs x K) distance entries per chunk (1 MB: stays in L2)
 _PAD_DISTANCE = 1e6
 
 
@@ -69,30 +69,79 @@ def _init_kernel_points(kernel_size: int, radius: float) -> torch.Tensor:
     return (pts * radius).to(torch.float32)
 
 
-def _rows_per_chunk(width: int, per_row_cols: int) -> int:
-    return max(1, _CHUNK_ELEMENTS // max(1, width * per_row_cols))
+def _flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
+    """Flat (row-major) positions of the True entries. numpy's on CPU: ~3x faster than torch.nonzero there."""
+    if mask.device.type == "cpu":
+        return torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return torch.nonzero(mask.reshape(-1)).squeeze(1)
+
+
+def _less_than(x: torch.Tensor, threshold: float) -> torch.Tensor:
+    """x < threshold as a bool tensor (no autograd). numpy's on CPU: ~3x faster than torch's comparison there."""
+    x = x.detach()
+    if x.device.type == "cpu":
+        a = x.numpy()
+        # As torch does: a Python scalar takes the array's dtype (float32 distances compare in float32).
+        return torch.from_numpy(a < (a.dtype.type(threshold) if a.dtype.kind == "f" else threshold))
+    return x < threshold
+
+
+def _floor_div(x: torch.Tensor, d: int) -> torch.Tensor:
+    """x // d for non-negative int64 x (numpy's division by a scalar on CPU, several times faster there)."""
+    if x.device.type == "cpu":
+        return torch.from_numpy(x.numpy() // d)
+    return torch.div(x, d, rounding_mode="floor")
 
 
 class NeighborGeometry:
-    """The real (non-padding) neighbour pairs of one neighbour table, in row chunks, with the relative positions
-    as (E, 5) rows [x, |x|^2, 1] (x = support - query): what every fast-path KPConv on that table needs before its
-    own kernel points enter. The encoder builds it once per table and shares it between the 2-3 blocks that use
-    the table. Each chunk is (rows m, local row of each pair (E,), support index (E,), x_aug (E, 5))."""
+    """The real (non-padding) neighbour pairs of one neighbour table: what every fast-path KPConv on that table
+    needs before its own kernel points and features enter. The encoder builds it once per table and shares it
+    between the 2-3 blocks that use it. Pairs are in row-major table order (grouped by query row).
+
+    Attributes: `x_aug` (5, E) float32, columns [x, |x|^2, 1] with x = support - query (coordinate-major, so the
+    distance GEMM reads it as a transposed operand without a copy); `sup` (E,) support index; `sup_k` (E,)
+    sup * K - (chunk-local pair index) * K (see the end of __init__);
+    `row_start` (M,) index of each row's first pair; `num_rows`; `kernel_size`; `chunks`: (first row, end row,
+    first pair, end pair) ranges of whole rows with about `_CHUNK_ELEMENTS / kernel_size` pairs each (bounded
+    working memory for the (pairs, K) distance blocks)."""
 
     def __init__(self, q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
                  kernel_size: int = 15):
         n_s = s_points.shape[0]
         m_total, h = neighbor_indices.shape
-        step = _rows_per_chunk(h, kernel_size)
+        flat = _flat_nonzero(_less_than(neighbor_indices, n_s))  # real neighbours, row-major
+        row = _floor_div(flat, max(h, 1))
+        self.sup = neighbor_indices.reshape(-1).index_select(0, flat)
+        self.kernel_size = kernel_size
+        self.num_rows = m_total
+        e_total = flat.shape[0]
+        x_aug = q_points.new_empty((5, e_total))
+        s_cols, q_cols = s_points.detach().T.contiguous(), q_points.detach().T.contiguous()
+        for c in range(3):  # coordinate by coordinate: 1-D gathers into contiguous rows
+            torch.index_select(s_cols[c], 0, self.sup, out=x_aug[c])
+            x_aug[c].sub_(q_cols[c].index_select(0, row))
+        torch.mul(x_aug[0], x_aug[0], out=x_aug[3])
+        x_aug[3].addcmul_(x_aug[1], x_aug[1]).addcmul_(x_aug[2], x_aug[2])
+        x_aug[4].fill_(1.0)
+        self.x_aug = x_aug
+        counts = torch.bincount(row, minlength=m_total)
+        row_end = torch.cumsum(counts, 0)
+        self.row_start = row_end - counts
+        # Row ranges of ~step pairs each (rows never split: every row's sum stays in one chunk).
+        row_end_np = row_end.cpu().numpy()
+        step = max(1, _CHUNK_ELEMENTS // max(1, kernel_size))
+        cuts = np.unique(np.searchsorted(row_end_np, np.arange(step, e_total, step), side="left") + 1)
+        bounds = [0] + [int(c) for c in cuts if 0 < c < m_total] + [m_total]
         self.chunks = []
-        for a in range(0, m_total, step):
-            idx = neighbor_indices[a:a + step]
-            flat = torch.nonzero((idx < n_s).reshape(-1)).squeeze(1)  # real neighbours, row-major
-            row = torch.div(flat, h, rounding_mode="floor")
-            sup = idx.reshape(-1).index_select(0, flat)
-            rel = s_points.index_select(0, sup) - q_points[a:a + step].index_select(0, row)  # (E, 3)
-            x_aug = torch.cat([rel, (rel * rel).sum(1, keepdim=True), rel.new_ones(rel.shape[0], 1)], 1)
-            self.chunks.append((idx.shape[0], row, sup, x_aug))
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            e0 = int(row_end_np[a - 1]) if a > 0 else 0
+            self.chunks.append((a, b, e0, int(row_end_np[b - 1]) if b > 0 else 0))
+        # Row of pair e's support in the (N * K, Cout) per-kernel-point table, minus the chunk-local flat position
+        # e_local * K of its distance row: adding a non-zero's flat position (e_local * K + k) gives sup * K + k.
+        local = torch.arange(e_total, device=flat.device)
+        for a, b, e0, e1 in self.chunks:
+            local[e0:e1] -= e0
+        self.sup_k = self.sup * kernel_size - local * kernel_size
 
 
 class KPConv(nn.Module):
@@ -101,11 +150,14 @@ class KPConv(nn.Module):
     * fast (default, ``exact = False``): only real (non-padding) neighbours and only non-zero influences are
       touched. On raw KITTI most of a stage-1 neighbour row is padding (70 %) and each neighbour sees 1-2 of the
       15 kernel points (3 % of the (M, H, K) influences are > 0), so the dense formula wastes ~30x the work.
-      Squared distances come from one (K, 5) x (5, E) GEMM, |x - k|^2 = |x|^2 - 2 x.k + |k|^2 (exact where it
+      Squared distances come from one (E, 5) x (5, K) GEMM, |x - k|^2 = |x|^2 - 2 x.k + |k|^2 (exact where it
       matters: the centre kernel point is 0 and the query's own neighbour entry is 0, so that pair is exactly 0;
-      elsewhere the rounding is ~1e-7 |x|^2, far below the feature tolerance), the sqrt is taken on the non-zero
-      entries only, and the kernel-point sums are one ``embedding_bag`` (weighted sparse row sums), followed by
-      one (M, K*Cin) x (K*Cin, Cout) GEMM. Processed in row chunks (bounded memory).
+      elsewhere the rounding is ~1e-7 |x|^2, far below the feature tolerance); the non-zero influences are found
+      with numpy on CPU (comparison and flatnonzero ~3x faster than torch's there) and the sqrt is taken on them
+      only. Features are projected first, g = f W_k for every support and kernel point ((N, Cin) x (Cin, K*Cout),
+      one GEMM), so that each output row is ONE ``embedding_bag`` weighted sum of g rows over its non-zero
+      (neighbour, kernel point) pairs, which arrive grouped by row from the pair-major distance block: no
+      per-(kernel point, row) bags, no transposes. Processed in chunks of whole rows (bounded memory).
     * exact (``exact = True``, see :func:`set_exact_arithmetic`): the official code's operation order, unchunked
       ((M, H, K, 3) differences, ``sum(d ** 2)``, batched (K, H) x (H, C) matmuls, per-kernel-point matmuls summed
       over K). It reproduces the official features bit for bit on the same torch build and thread count, which
@@ -140,32 +192,37 @@ class KPConv(nn.Module):
         return out
 
     def _forward_fast(self, s_feats, q_points, s_points, neighbor_indices, geometry=None):
-        if geometry is None:
-            geometry = NeighborGeometry(q_points, s_points, neighbor_indices, self.kernel_size)
-        k = self.kernel_size
+        k, c_out = self.kernel_size, self.out_channels
+        if geometry is None or geometry.kernel_size != k:
+            geometry = NeighborGeometry(q_points, s_points, neighbor_indices, k)
         kp = self.kernel_points
-        # Rows of the (K, 5) factor of the squared distance: [-2 k, 1, |k|^2] . [x, |x|^2, 1].
-        k_aug = torch.cat([-2.0 * kp, kp.new_ones(k, 1), (kp * kp).sum(1, keepdim=True)], 1)
-        w_flat = self.weights.reshape(k * self.in_channels, self.out_channels)
+        # Columns of the (5, K) factor of the squared distance: [x, |x|^2, 1] . [-2 k, 1, |k|^2].
+        k_aug = torch.cat([-2.0 * kp, kp.new_ones(k, 1), (kp * kp).sum(1, keepdim=True)], 1).T
         sigma2 = self.sigma * self.sigma
-        # "neighbour has a positive feature sum" is a per-support property: evaluate it once, gather later.
-        positive = (s_feats.sum(-1) > 0).to(s_feats.dtype)
+        # Per-support, per-kernel-point outputs: g[n * K + k] = f_n W_k, so that a query's output is ONE weighted
+        # sum of rows, sum over its non-zero (neighbour h, kernel point k) pairs of influence * g[h * K + k].
+        g = (s_feats @ self.weights.permute(1, 0, 2).reshape(self.in_channels, k * c_out)).view(-1, c_out)
         outs = []
-        for m, row, sup, x_aug in geometry.chunks:
-            e = x_aug.shape[0]
-            sq = k_aug @ x_aug.T  # (K, E): kernel-point-major, so non-zeros come out grouped by (k, row)
-            kk, ee = torch.nonzero(sq < sigma2, as_tuple=True)
-            influence = 1.0 - sq.reshape(-1).index_select(0, kk * e + ee).clamp(min=0.0).sqrt() / self.sigma
-            bag = kk * m + row.index_select(0, ee)  # ascending: bag (k, row) of every non-zero influence
-            counts = torch.bincount(bag, minlength=k * m)
-            offsets = torch.cumsum(counts, 0) - counts
-            weighted = F.embedding_bag(sup.index_select(0, ee), s_feats, offsets, mode="sum",
-                                       per_sample_weights=influence)  # (K*m, Cin), sum_h w_hk f_h
-            out = weighted.view(k, m, -1).transpose(0, 1).reshape(m, -1) @ w_flat  # (m, Cout)
-            count = torch.zeros(m, dtype=out.dtype, device=out.device).index_add_(
-                0, row, positive.index_select(0, sup)).clamp_(min=1.0)
-            outs.append(out / count.unsqueeze(1))
-        return torch.cat(outs, 0) if outs else s_feats.new_zeros((0, self.out_channels))
+        for r0, r1, e0, e1 in geometry.chunks:
+            if e1 == e0:
+                outs.append(s_feats.new_zeros((r1 - r0, c_out)))
+                continue
+            sq = geometry.x_aug[:, e0:e1].T @ k_aug  # (e, K), pair-major: non-zeros come out grouped by row
+            flat = _flat_nonzero(_less_than(sq, sigma2))  # ascending pair * K + kernel point
+            rows_g = geometry.sup_k[e0:e1].index_select(0, _floor_div(flat, k)).add_(flat)  # sup * K + k
+            influence = sq.reshape(-1).index_select(0, flat).clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0)
+            # Each query row's first non-zero: its first pair's first flat position.
+            offsets = torch.searchsorted(flat, (geometry.row_start[r0:r1] - e0) * k)
+            outs.append(F.embedding_bag(rows_g, g, offsets, mode="sum", per_sample_weights=influence))
+        out = torch.cat(outs, 0) if len(outs) != 1 else outs[0]
+        if out.shape[0] == 0:
+            return s_feats.new_zeros((0, c_out))
+        # Normalised by the neighbours whose feature sum is > 0 (a per-support property, summed per row).
+        if geometry.sup.shape[0] == 0:
+            return out
+        positive = (s_feats.detach().sum(-1) > 0).to(s_feats.dtype).unsqueeze(1)
+        count = F.embedding_bag(geometry.sup, positive, geometry.row_start, mode="sum").clamp_(min=1.0)
+        return out / count
 
     def _forward_exact(self, s_feats, q_points, s_points, neighbor_indices):
         s_points_p = torch.cat([s_points, torch.zeros_like(s_points[:1]) + _PAD_DISTANCE], 0)
