@@ -14,12 +14,30 @@ Two back ends give identical bits: numpy (CPU) and torch (any device, used for C
 """
 from __future__ import annotations
 
-from typing import List, Optional, Tuple
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, List, Optional, Sequence, Tuple, TypeVar
 
 import numpy as np
 import torch
 
-__all__ = ["grid_subsample", "grid_subsample_cloud_numpy", "grid_subsample_cloud_torch", "select_backend"]
+__all__ = ["grid_subsample", "grid_subsample_cloud_numpy", "grid_subsample_cloud_torch", "select_backend",
+           "map_clouds"]
+
+_T = TypeVar("_T")
+_PARALLEL_MIN_POINTS = 4000  # below this the per-cloud work (~1 ms) does not pay for a thread pool
+
+
+def map_clouds(fn: Callable[..., _T], items: Sequence[tuple], num_points: int) -> List[_T]:
+    """[fn(*item) for item in items], the clouds in parallel threads when torch may use several
+    (`torch.get_num_threads()`, the process's intra-op thread budget) and the work is large enough.
+
+    The numpy/scipy back ends are single-threaded per call but release the GIL in their heavy parts (KD-tree
+    traversals, sorts, gathers), so the two clouds of a pair run side by side; results are the same as serial."""
+    workers = min(len(items), torch.get_num_threads())
+    if workers < 2 or num_points < _PARALLEL_MIN_POINTS:
+        return [fn(*item) for item in items]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda item: fn(*item), items))
 
 
 def select_backend(tensor: torch.Tensor, backend: Optional[str]) -> str:
@@ -57,11 +75,14 @@ def grid_subsample_cloud_numpy(p: np.ndarray, voxel_size: float) -> np.ndarray:
     if p.shape[0] == 0:
         return np.zeros((0, 3), np.float32)
     v32, inv = _voxel_constants(voxel_size)
-    origin = np.floor(p.min(axis=0) * inv) * v32  # float32 throughout (NEP 50 keeps np.float32 scalars)
-    cell = np.floor((p - origin) / v32).astype(np.int64)
-    cell -= cell.min(axis=0)  # non-negative (rounding can give -1), order unchanged
-    ext = cell.max(axis=0) + 1
-    key = (cell[:, 0] * ext[1] + cell[:, 1]) * ext[2] + cell[:, 2]  # ascending key == lexicographic (ix, iy, iz)
+    # Coordinate-major copy: reductions along a contiguous row are ~20x faster than down an (N, 3) column, and
+    # every elementwise formula is unchanged (same bits).
+    pt = np.ascontiguousarray(p.T)
+    origin = np.floor(pt.min(axis=1) * inv) * v32  # float32 throughout (NEP 50 keeps np.float32 scalars)
+    cell = np.floor((pt - origin[:, None]) / v32).astype(np.int64)  # (3, N)
+    cell -= cell.min(axis=1, keepdims=True)  # non-negative (rounding can give -1), order unchanged
+    ext = cell.max(axis=1) + 1
+    key = (cell[0] * ext[1] + cell[1]) * ext[2] + cell[2]  # ascending key == lexicographic (ix, iy, iz)
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     sums = np.zeros((counts.shape[0], 3), np.float32)
     # np.add.at is unbuffered and walks the points in input order: the exact float32 sequential sum of the C++ code.
@@ -106,15 +127,13 @@ def grid_subsample(
     device, clouds in input order and cells in canonical order inside each cloud."""
     lens = _check_inputs(points, lengths)
     which = select_backend(points, backend)
-    outs = []
-    start = 0
-    for n in lens:
-        cloud = points[start:start + n]
-        start += n
-        if which == "numpy":
-            sub = torch.from_numpy(grid_subsample_cloud_numpy(cloud.detach().numpy(), voxel_size))
-        else:
-            sub = grid_subsample_cloud_torch(cloud.detach(), voxel_size)
-        outs.append(sub)
+    starts = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(int).tolist() if lens else []
+    if which == "numpy":
+        p_np = points.detach().numpy()
+        outs = [torch.from_numpy(o) for o in map_clouds(
+            lambda s, n: grid_subsample_cloud_numpy(p_np[s:s + n], voxel_size), list(zip(starts, lens)),
+            points.shape[0])]
+    else:
+        outs = [grid_subsample_cloud_torch(points[s:s + n].detach(), voxel_size) for s, n in zip(starts, lens)]
     out_lengths = torch.tensor([o.shape[0] for o in outs], dtype=torch.int64, device=points.device)
     return torch.cat(outs, 0).to(points.device), out_lengths

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from .grid_subsample import select_backend
+from .grid_subsample import map_clouds, select_backend
 
 __all__ = ["radius_search", "RadiusSearchResult", "radius_search_cloud_numpy", "radius_search_cloud_torch"]
 
@@ -384,16 +384,19 @@ def _radius_search_numpy(q_points, s_points, q_split, s_split, radius, limit, se
 
     alloc = min(limit, max((n for _, n in s_split), default=0))
     out = np.empty((q_np.shape[0], alloc), np.int64)  # filled in place cloud by cloud (no concatenation copy)
-    max_count = 0
-    for (qs, qn), (ss, sn) in zip(q_split, s_split):
+
+    def one_cloud(qs: int, qn: int, ss: int, sn: int) -> int:
         tree = tree_of(s_np, ss, sn) if qn and sn else None
         q_tree = None
         if qn and sn and (self_search or tree_cache is not None):
             q_tree = tree if self_search else tree_of(q_np, qs, qn)
         res = radius_search_cloud_numpy(q_np[qs:qs + qn], s_np[ss:ss + sn], radius, limit, ss, sentinel,
                                         out=out[qs:qs + qn], tree=tree, q_tree=q_tree, self_search=self_search)
-        if res.counts.size:
-            max_count = max(max_count, int(res.counts.max()))
+        return int(res.counts.max()) if res.counts.size else 0
+
+    # Clouds write disjoint row blocks of `out` and their own cache keys: safe in parallel threads.
+    max_count = max(map_clouds(one_cloud, [(qs, qn, ss, sn) for (qs, qn), (ss, sn) in zip(q_split, s_split)],
+                               q_np.shape[0]), default=0)
     width = min(limit, max_count)
     if width < alloc:
         out = np.ascontiguousarray(out[:, :width])
