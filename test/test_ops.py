@@ -257,3 +257,34 @@ def test_far_from_origin_coordinates(backend):
     sub_np = grid_subsample(_t(pts), _t(lens), 0.6, backend="numpy")
     sub = grid_subsample(_t(pts), _t(lens), 0.6, backend=backend)
     assert torch.equal(sub[0], sub_np[0]) and torch.equal(sub[1], sub_np[1])
+
+
+def test_kpconv_fast_path_torch_index_branch_equals_numpy_branch(monkeypatch):
+    """The KPConv fast path finds its non-zero influences with numpy on CPU and with torch elsewhere (CUDA); both
+    branches must give the same output bits (rows are never split across chunks, so the chunk size does not
+    change a row's sum either) and the same gradients. Run here by disabling the numpy branch, on a sentinel-padded
+    radius-search table of two stacked flat clouds."""
+    import rdmnet_core.model.kpconv as kp
+
+    rng = np.random.default_rng(10)
+    pts = rng.uniform(-15, 15, (3000, 3)).astype(np.float32) * np.float32([1, 1, 0.1])
+    p = _t(pts)
+    nbr = radius_search(p, p, _t([1500, 1500]), _t([1500, 1500]), 1.9, 40)
+    torch.manual_seed(2)
+    conv = kp.KPConv(8, 6, 15, 1.9, 0.9)
+    feats = torch.randn(3000, 8)
+
+    def run():
+        f = feats.clone().requires_grad_(True)
+        conv.weights.grad = None
+        out = conv(f, p, p, nbr)
+        out.square().sum().backward()
+        return out.detach(), f.grad, conv.weights.grad.clone()
+
+    fast_numpy = run()
+    monkeypatch.setattr(kp, "_on_numpy", lambda x: False)
+    monkeypatch.setattr(kp, "_CHUNK_ELEMENTS", 1 << 12)  # many chunks on the torch branch too
+    fast_torch = run()
+    assert torch.equal(fast_numpy[0], fast_torch[0])
+    for a, b in zip(fast_numpy[1:], fast_torch[1:]):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)

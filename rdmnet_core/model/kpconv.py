@@ -69,9 +69,14 @@ def _init_kernel_points(kernel_size: int, radius: float) -> torch.Tensor:
     return (pts * radius).to(torch.float32)
 
 
+def _on_numpy(x: torch.Tensor) -> bool:
+    """Whether the index helpers below may go through numpy (CPU tensors; other devices stay in torch)."""
+    return x.device.type == "cpu"
+
+
 def _flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
     """Flat (row-major) positions of the True entries. numpy's on CPU: ~3x faster than torch.nonzero there."""
-    if mask.device.type == "cpu":
+    if _on_numpy(mask):
         return torch.from_numpy(np.flatnonzero(mask.numpy()))
     return torch.nonzero(mask.reshape(-1)).squeeze(1)
 
@@ -79,7 +84,7 @@ def _flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
 def _less_than(x: torch.Tensor, threshold: float) -> torch.Tensor:
     """x < threshold as a bool tensor (no autograd). numpy's on CPU: ~3x faster than torch's comparison there."""
     x = x.detach()
-    if x.device.type == "cpu":
+    if _on_numpy(x):
         a = x.numpy()
         # As torch does: a Python scalar takes the array's dtype (float32 distances compare in float32).
         return torch.from_numpy(a < (a.dtype.type(threshold) if a.dtype.kind == "f" else threshold))
@@ -88,7 +93,7 @@ def _less_than(x: torch.Tensor, threshold: float) -> torch.Tensor:
 
 def _floor_div(x: torch.Tensor, d: int) -> torch.Tensor:
     """x // d for non-negative int64 x (numpy's division by a scalar on CPU, several times faster there)."""
-    if x.device.type == "cpu":
+    if _on_numpy(x):
         return torch.from_numpy(x.numpy() // d)
     return torch.div(x, d, rounding_mode="floor")
 

@@ -205,7 +205,8 @@ def _cloud_knn(q, s, r2, bound, limit, width, offset, sentinel, out, tree) -> Ra
     # (the decoder's nearest upsampling) takes 2, not 8.
     k = min(limit + min(_MARGIN, limit + 1), n_s)
     num_exact = 0
-    dist, idx = tree.query(q64, k=k, distance_upper_bound=bound, workers=-1)
+    # One worker: the caller already runs the clouds in parallel (map_clouds) within the torch thread budget.
+    dist, idx = tree.query(q64, k=k, distance_upper_bound=bound, workers=1)
     dist = dist.reshape(n_q, k)
     idx = idx.reshape(n_q, k)
     saturated = idx[:, -1] < n_s  # KD-tree rows are distance sorted, misses (index n_s) last
