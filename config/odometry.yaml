@@ -42,7 +42,7 @@ registrar:
     max_iterations: 50
     num_threads: 1                 # 1 keeps results bit-identical run to run
   refine:
-    enabled: false                 # off until measured to help the shipped model (replay reports both when on)
+    enabled: true                  # GICP from the network's answer (network registrar only); replay reports both
     gicp:
       registration_type: GICP
       downsampling_resolution: 0.3

@@ -30,8 +30,8 @@ rdmnet_node:
       num_neighbors: 20
       max_iterations: 50
       num_threads: 1              # 1 = deterministic (fixed reduction order)
-    refine:                       # optional GICP refinement of each network registration
-      enabled: false
+    refine:                       # GICP refinement of each network registration (not of registrar icp)
+      enabled: true
       gicp:
         registration_type: GICP
         downsampling_resolution: 0.3

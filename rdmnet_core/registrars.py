@@ -45,9 +45,14 @@ class GicpConfig:
 
 @dataclass
 class RefineConfig:
-    """Refinement of each model registration by a local method seeded with the model's transform."""
+    """Refinement of each network registration by a local method (GICP) seeded with the network's transform.
 
-    enabled: bool = False
+    On by default: the shipped small model finds the right basin (prior-free, 10 m apart) but its own pose is good
+    to ~0.1-0.3 m / 0.2-0.8 deg, which chained over keyframes drifts several per cent; GICP from that seed brings
+    it to centimetres (README, "Shipped default model"). It applies to the network only: the icp registrar is
+    itself a local method."""
+
+    enabled: bool = True
     gicp: GicpConfig = field(
         default_factory=lambda: GicpConfig(max_correspondence_distance=0.5, max_iterations=30)
     )
@@ -64,6 +69,11 @@ class RegistrarConfig:
     device: str = "auto"  # auto | cpu | cuda | cuda:N (RDMNet only)
     icp: GicpConfig = field(default_factory=GicpConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+
+    @property
+    def refines(self) -> bool:
+        """Whether registrations get refined: ``refine.enabled`` and a network registrar."""
+        return bool(self.refine.enabled) and self.kind == "rdmnet"
 
     def __post_init__(self) -> None:
         if self.kind not in REGISTRAR_KINDS:
@@ -209,7 +219,7 @@ class RefinedRegistrar:
 
 
 def make_registrar(config: Optional[RegistrarConfig] = None) -> Any:
-    """Registrar of ``config.kind``, wrapped with refinement when ``config.refine.enabled``."""
+    """Registrar of ``config.kind``, wrapped with refinement when ``config.refines``."""
     config = config or RegistrarConfig()
     if config.kind == "icp":
         registrar: Any = GicpRegistrar(config.icp)
@@ -219,6 +229,6 @@ def make_registrar(config: Optional[RegistrarConfig] = None) -> Any:
         registrar = Registrar.from_checkpoint(
             config.checkpoint or None, config=config.model_config or None, device=config.device
         )
-    if config.refine.enabled:
+    if config.refines:
         registrar = RefinedRegistrar(registrar, Refiner(config.refine))
     return registrar

@@ -198,19 +198,27 @@ def test_evaluate_pairs_icp_on_real_kitti(kitti09, tmp_path, capsys):
 
 
 def test_evaluate_all_pairs_with_refinement_reports_both(kitti09, tmp_path, capsys):
-    """--all-pairs on the 5 real frames: 10 pairs; --refine keeps the seed's (model-only) metrics beside the
-    refined ones, pair by pair, each against the official ground truth."""
+    """--all-pairs on the 5 real frames: 10 pairs; --refine keeps the shipped network's (model-only) metrics beside
+    the refined ones, pair by pair, each against the official ground truth."""
+    pytest.importorskip("rdmnet_core.model.backbone")
+    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
+
+    try:
+        default_checkpoint_path()
+    except CheckpointError:
+        pytest.skip("no default model in this checkout")
     out = tmp_path / "pairs.json"
-    rc = cli_main(["evaluate", str(kitti09), "--pairs", "--all-pairs", "--registrar", "icp", "--refine",
+    rc = cli_main(["evaluate", str(kitti09), "--pairs", "--all-pairs", "--refine",
                    "--per-pair", "--no-progress", "--json", str(out)])
     assert rc == 0
     m = json.loads(out.read_text())
     assert m["pairs"] == 10 and m["refine"] and m["rule"] == "every pair"
     assert [(r["src"], r["ref"]) for r in m["per_pair"]] == [(i, j) for i in range(5) for j in range(i + 1, 5)]
     assert m["unrefined"]["pairs"] == 10
-    for r in m["per_pair"]:  # GICP on 0.4-1.6 m real pairs: a few cm and < 0.2 deg, before and after refinement
-        assert r["rte_m"] < 0.06 and r["rre_deg"] < 0.2
-        assert r["unrefined_rte_m"] < 0.06 and r["unrefined_rre_deg"] < 0.2
+    for r in m["per_pair"]:  # 0.4-1.6 m real pairs: refined to GICP level (a few cm, < 0.2 deg); the network
+        assert r["rte_m"] < 0.06 and r["rre_deg"] < 0.2  # alone well inside the RR criterion (5 deg / 2 m)
+        assert r["unrefined_rte_m"] < 0.5 and r["unrefined_rre_deg"] < 2.0
+    assert m["ir"] is not None  # the network's correspondences give IR / FMR
     text = capsys.readouterr().out
     assert "model only: 10 pairs" in text and "refined (GICP): 10 pairs" in text and "pair 3 -> 4" in text
 

@@ -160,14 +160,28 @@ def test_extrinsic(kitti_run, kitti09, tmp_path):
 
 
 def test_refinement_reports_both(kitti09, tmp_path):
+    """The default: the shipped network, refined by GICP; both answers of every registration are kept and scored
+    against the official ground truth. The icp registrar is never refined (it is itself the local method)."""
+    pytest.importorskip("rdmnet_core.model.backbone")
+    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
+
+    try:
+        default_checkpoint_path()
+    except CheckpointError:
+        pytest.skip("no default model in this checkout")
     out = tmp_path / "refine"
-    assert replay(kitti09, "--output", out, "--registrar", "icp", "--refine") == 0
+    assert replay(kitti09, "--output", out) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["registrar"] == "rdmnet" and summary["refine"] is True
     reg = json.loads((out / "metrics.json").read_text())["registration"]
     assert reg["unrefined"]["pairs"] == 4 and reg["refined"]["pairs"] == 4
-    assert reg["refined"]["rte_max_m"] < 0.05
+    assert reg["refined"]["rte_max_m"] < 0.05  # real KITTI, 0.4 m steps: GICP-level once seeded in the basin
     assert yaml.safe_load((out / "config.yaml").read_text())["registrar"]["refine"]["enabled"] is True
     log = read_registration_log(out / "registrations.csv")
     assert np.isfinite(log["seed"][log["has_registration"]]).all()
+    icp = tmp_path / "icp"
+    assert replay(kitti09, "--output", icp, "--registrar", "icp", "--refine") == 0
+    assert json.loads((icp / "summary.json").read_text())["refine"] is False
 
 
 def test_bad_invocations(kitti09, tmp_path):

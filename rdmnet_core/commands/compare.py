@@ -168,6 +168,7 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
         device = str(getattr(getattr(registrar, "base", registrar), "device", "cpu"))  # refinement wraps it
         info["device"] = _device_name(device)
         info["checkpoint"] = reg_cfg.checkpoint or ("(shipped default)" if method == "rdmnet" else None)
+        info["refine"] = reg_cfg.refines
 
         T_bl = engine.extrinsic_base_lidar
         T_lb = np.linalg.inv(T_bl)
@@ -301,9 +302,10 @@ def format_table(rows: List[Dict[str, Any]], markdown: bool = False) -> str:
     return "\n".join([fmt.format(*HEADER)] + [fmt.format(*r) for r in body]) + "\n"
 
 
-def method_label(method: str, checkpoint: Optional[str]) -> str:
+def method_label(method: str, checkpoint: Optional[str], refine: bool = False) -> str:
     if method == "rdmnet":
-        return f"rdmnet ({Path(checkpoint).name})" if checkpoint else "rdmnet (shipped model)"
+        label = f"rdmnet ({Path(checkpoint).name})" if checkpoint else "rdmnet (shipped model)"
+        return label + (" + GICP refine" if refine else "")
     if method == "icp":
         return "icp (this engine + GICP)"
     from ..peers import kiss_icp_version
@@ -341,7 +343,8 @@ def run_compare(args) -> List[Dict[str, Any]]:
                 "config": args.config, "device": args.device, "threads": args.threads,
                 "max_scans": args.max_scans, "gt_topic": args.gt_topic}
         row = _run_subprocess(spec)
-        row.update({"sequence": name, "source": path, "label": method_label(method, args.checkpoint)})
+        row.update({"sequence": name, "source": path,
+                    "label": method_label(method, args.checkpoint, bool(row.get("refine")))})
         if "error" not in row:
             row["metrics"] = evaluate_run(poses, path, args.gt_topic)
             row["poses"] = str(poses)

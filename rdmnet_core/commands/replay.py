@@ -186,12 +186,12 @@ def main(args) -> int:
              BagOdometrySink(out / "odometry"), RegistrationLogSink(out / "registrations.csv")]
 
     LOG.info("replaying %s with the %s registrar%s", source.name, reg_cfg.kind,
-             " + GICP refinement" if reg_cfg.refine.enabled else "")
+             " + GICP refinement" if reg_cfg.refines else "")
     summary = run(source, engine, sinks, progress=not args.no_progress, max_scans=args.max_scans)
     _move_bag_file(out / "odometry", out / "odometry.mcap")
 
     result = summary.to_dict()
-    result.update({"registrar": reg_cfg.kind, "refine": reg_cfg.refine.enabled, "engine_stats": engine.stats,
+    result.update({"registrar": reg_cfg.kind, "refine": reg_cfg.refines, "engine_stats": engine.stats,
                    "outputs": sorted(p.name for p in out.iterdir())})
     for skip in summary.skipped:
         LOG.info("skipped scan %d (stamp %d) at %s: %s", skip["index"], skip["stamp_ns"], skip["stage"],
@@ -228,7 +228,7 @@ def main(args) -> int:
     if log is not None and len(log["stamp_ns"]) == len(stamps):
         degraded, keyframes = log["status"] == "degraded", log["is_keyframe"]
     plot_trajectory(out / "trajectory.png", poses, gt_plot, degraded=degraded, keyframes=keyframes,
-                    title=f"{Path(str(args.source)).name}: {reg_cfg.kind}{' + refine' if reg_cfg.refine.enabled else ''}")
+                    title=f"{Path(str(args.source)).name}: {reg_cfg.kind}{' + refine' if reg_cfg.refines else ''}")
     result["outputs"] = sorted(p.name for p in out.iterdir()) + ["summary.json"]
     (out / "summary.json").write_text(json.dumps(_json_safe(result), indent=1, default=str, allow_nan=False))
     LOG.info("%d scans in, %d registered (%d degraded), %d skipped; results in %s", summary.scans_in,
