@@ -64,10 +64,13 @@ def ros_env(domain_id: int) -> Dict[str, str]:
     return env
 
 
-def start_node(env: Dict[str, str], log_path: Path, *params: str) -> subprocess.Popen:
-    """rdmnet_node as a process, with the shipped params file plus overrides ``name:=value``."""
-    cmd = [sys.executable, "-m", "rdmnet_ros.node", "--ros-args", "--params-file", str(PARAMS_FILE),
-           "-p", "registrar:=icp"]
+def start_node(env: Dict[str, str], log_path: Path, *params: str, registrar: Optional[str] = "icp"
+               ) -> subprocess.Popen:
+    """rdmnet_node as a process, with the shipped params file plus overrides ``name:=value`` (``registrar=None``:
+    the params file's own registrar, the shipped network)."""
+    cmd = [sys.executable, "-m", "rdmnet_ros.node", "--ros-args", "--params-file", str(PARAMS_FILE)]
+    if registrar:
+        cmd += ["-p", f"registrar:={registrar}"]
     for p in params:
         cmd += ["-p", p]
     log = open(log_path, "w")
@@ -267,6 +270,39 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     replay_stamps, replay_poses = read_tum_poses(out / "poses_tum.txt")
     assert list(replay_stamps) == stamps
     np.testing.assert_allclose(poses, replay_poses, atol=REPLAY_TOLERANCE)
+
+
+def test_node_with_shipped_defaults_runs_the_network(tmp_path, kitti_bag):
+    """Out of the box (params file as shipped: registrar rdmnet, the shipped model, GICP refinement): the node
+    loads the network and follows the real KITTI ground truth over DDS."""
+    pytest.importorskip("rdmnet_core.model.backbone")
+    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
+
+    try:
+        default_checkpoint_path()
+    except CheckpointError:
+        pytest.skip("no default model in this checkout")
+    bag, stamps, gt = kitti_bag
+    domain = unique_domain_id()
+    env = ros_env(domain)
+    node = start_node(env, tmp_path / "node.log", "use_sim_time:=true", registrar=None)
+    obs = Observer(domain)
+    try:
+        obs.wait_for_node(node)
+        played = _play(env, bag, "--step-on", "/rdmnet/odometry", "--step-timeout", "60")
+        assert played.returncode == 0 and "0 lockstep timeouts" in played.stderr, played.stderr
+        obs.wait_for(lambda: len(obs.odometry) >= 5, 60, node, "5 odometry messages")
+        obs.wait_for(lambda: obs.diagnostics and obs.diagnostics[-1].get("processed") == "5", 10, node,
+                     "diagnostics counting 5 processed scans")
+        assert obs.latest_diag()["registrar"] == "rdmnet"
+    finally:
+        rc = stop_process(node)
+        obs.close()
+    assert rc == 0, (tmp_path / "node.log").read_text()
+    poses = np.stack([msg_to_pose(m.pose.pose) for m in obs.odometry[:5]])
+    for k in range(1, 5):
+        rre, rte = relative_errors(poses[k], gt.poses[k])
+        assert rte < MAX_TRANSLATION_ERROR_M and rre < MAX_ROTATION_ERROR_DEG, (k, rte, rre)
 
 
 def _cloud(stamp_ns: int, points: np.ndarray) -> PointCloud2:
