@@ -146,8 +146,9 @@ def _rss_sampling_timer(device):
             self._thread.start()
 
         def rss(self) -> int:
-            self._fh.seek(0)
-            return int(self._fh.read().split()[1]) * page
+            # pread: the sampler thread and the stage hooks read concurrently; a shared seek + read could
+            # interleave and return an empty buffer.
+            return int(os.pread(self._fh.fileno(), 256, 0).split()[1]) * page
 
         def _sample(self) -> None:
             while not self._stop.is_set():
