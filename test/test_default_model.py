@@ -1,0 +1,95 @@
+"""The shipped default model (``rdmnet_core/weights/rdmnet_default.pth``): what every command uses when no
+checkpoint is given. Checked as a user meets it: it loads with no arguments, is small, and registers real KITTI
+scans and a held-out simulated 10 m pair (a trajectory and seed it was not trained on) against exact ground truth.
+
+Tolerances: the real pairs are 0.4-1.6 m apart (KITTI 09 frames 10-14, official ground truth, which is itself good
+to a few cm): the default registrar (network + GICP refinement) must meet the issue's targets for the default model
+(RTE 10 cm, RRE 0.3 deg); the network alone about 2x its worst measured pair. The simulated 10 m pair must pass the
+RR criterion (5 deg / 2 m) by a wide margin: RTE < 0.5 m, RRE < 1 deg.
+"""
+import numpy as np
+import pytest
+
+from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
+from rdmnet_core.geometry import inverse, rotation_angle
+
+try:
+    DEFAULT = default_checkpoint_path()
+except CheckpointError:  # a checkout without the weights file (it is package data of every release)
+    DEFAULT = None
+
+pytestmark = pytest.mark.skipif(DEFAULT is None, reason="no default model in this checkout")
+
+
+@pytest.fixture(scope="module")
+def registrar():
+    from rdmnet_core import Registrar
+
+    return Registrar.from_checkpoint(device="cpu")
+
+
+# Model-only bounds on the real pairs: about 2x the worst measured pair (rdmnet evaluate --all-pairs --refine).
+MODEL_ONLY_RTE_M = 0.4
+MODEL_ONLY_RRE_DEG = 0.6
+
+
+def _errors(T, T_gt):
+    return float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3])), float(np.degrees(rotation_angle(inverse(T_gt) @ T)))
+
+
+def test_default_model_file_is_small_safe_and_self_describing(registrar):
+    import torch
+
+    assert DEFAULT.stat().st_size < 20e6
+    raw = torch.load(DEFAULT, map_location="cpu", weights_only=True)
+    assert {"model", "config", "provenance"} <= set(raw)
+    assert raw["provenance"]["train_sequences"], "the file says what it was trained on"
+    assert registrar.checkpoint == DEFAULT
+    assert registrar.config.input_voxel_size == pytest.approx(0.45)  # from the embedded config, not the shapes
+
+
+def test_default_model_on_real_kitti_pairs(registrar, kitti09):
+    """Every pair of the 5 real frames. The network alone stays well inside the RR criterion (measured: up to
+    21 cm / 0.27 deg); the default registrar (network + GICP refinement, what replay and the node run) meets
+    the issue's targets for real pairs: RTE <= 10 cm, RRE <= 0.3 deg."""
+    from rdmnet_core.registrars import RegistrarConfig, make_registrar
+    from rdmnet_core.sources import open_source
+
+    source = open_source(kitti09)
+    scans = list(source)
+    gt = source.ground_truth.poses
+    assert len(scans) == 5
+    default = make_registrar(RegistrarConfig())  # as configured out of the box
+    assert default.base.checkpoint == DEFAULT
+    for i in range(5):
+        for j in range(i + 1, 5):
+            T_gt = inverse(gt[j]) @ gt[i]
+            reg = default.register(scans[i].points, scans[j].points)
+            assert reg.success, reg.message
+            rte, rre = _errors(reg.seed_transform, T_gt)  # the network's own answer
+            assert rte < MODEL_ONLY_RTE_M and rre < MODEL_ONLY_RRE_DEG, f"model {i}->{j}: {rte:.3f} m, {rre:.3f} deg"
+            rte, rre = _errors(reg.transform, T_gt)
+            assert rte < 0.10 and rre < 0.3, f"refined {i}->{j}: RTE {rte:.3f} m, RRE {rre:.3f} deg"
+
+
+def test_default_model_on_held_out_simulated_10m_pair(registrar, tmp_path):
+    from rdmnet_core.cli import main as rdmnet
+    from rdmnet_core.pair_metrics import kitti_pair_indices
+    from rdmnet_core.sources import open_source
+
+    seq = tmp_path / "sim"
+    # KITTI 09 path from frame 100 at 5 Hz (~2.3 m per scan): scans 0 and 4 are the first 10 m pair
+    assert rdmnet(["simulate", "--output", str(seq), "--scans", "7", "--stride", "2", "--start-index", "100",
+                   "--trajectory", "kitti-09", "--seed", "4242", "--motion-distortion", "--no-bag",
+                   "--no-progress"]) == 0
+    source = open_source(seq)
+    scans = list(source)
+    gt = source.ground_truth.poses
+    pairs = kitti_pair_indices(gt, 10.0)
+    assert pairs, "the simulated stretch holds a 10 m pair"
+    i, j = pairs[0]
+    reg = registrar.register(scans[i].points, scans[j].points)
+    T_gt = inverse(gt[j]) @ gt[i]
+    assert np.linalg.norm(T_gt[:3, 3]) > 7.0
+    rte, rre = _errors(reg.transform, T_gt)
+    assert reg.success and rte < 0.5 and rre < 1.0, f"pair {i}->{j}: RTE {rte:.3f} m, RRE {rre:.3f} deg"
