@@ -17,7 +17,16 @@ def test_demo_writes_a_replay_folder_with_accurate_metrics(tmp_path, capsys):
     # 15 scans of a simulated VLP-16 at 10 Hz (~12 m): a working pipeline stays within decimetres of the exact
     # ground truth; a broken chain (wrong frame, inverted transform) is metres off.
     assert metrics["trajectory"]["ate"]["rmse_m"] < 0.2
-    assert "rdmnet demo" in capsys.readouterr().out
+    out_text = capsys.readouterr().out
+    assert "rdmnet demo" in out_text
+    # With the shipped default present the demo runs the network (refined), not the GICP fallback.
+    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
+
+    try:
+        default_checkpoint_path()
+        assert "registrar rdmnet" in out_text
+    except CheckpointError:
+        assert "registrar icp" in out_text
     # A rerun replaces the demo's own results instead of failing.
     assert rdmnet(args) == 0
 

@@ -4,8 +4,9 @@ Simulates a short HDL-64E drive (exact ground truth, nothing to download), repla
 exactly as ``rdmnet replay`` does, and prints the trajectory metrics. The results folder is a normal replay folder
 (poses, config, mcap, metrics, plot) next to the simulated sequence.
 
-The registrar is RDMNet with the shipped default weights. Until a trained default is shipped with the package, the
-demo says so and falls back to the GICP registrar, so that the first run still shows real odometry.
+The registrar is RDMNet with the shipped default weights, refined by GICP as configured by default. A checkout
+without the weights file says so and falls back to the GICP registrar, so that the first run still shows real
+odometry.
 """
 from __future__ import annotations
 
