@@ -30,3 +30,17 @@ def golden_dir() -> Path:
 @pytest.fixture(scope="session")
 def kitti09(shared_data) -> Path:
     return _require(shared_data / "kitti_09_frames_0010-0014")
+
+
+@pytest.fixture(scope="session")
+def shipped_model() -> Path:
+    """The shipped default model (package data of every release); in CI its absence is a failure, not a skip."""
+    pytest.importorskip("rdmnet_core.model.backbone")
+    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
+
+    try:
+        return default_checkpoint_path()
+    except CheckpointError as exc:
+        if os.environ.get("CI"):
+            pytest.fail(str(exc))
+        pytest.skip(str(exc))

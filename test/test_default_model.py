@@ -10,19 +10,11 @@ RR criterion (5 deg / 2 m) by a wide margin: RTE < 0.5 m, RRE < 1 deg.
 import numpy as np
 import pytest
 
-from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
 from rdmnet_core.geometry import inverse, rotation_angle
-
-try:
-    DEFAULT = default_checkpoint_path()
-except CheckpointError:  # a checkout without the weights file (it is package data of every release)
-    DEFAULT = None
-
-pytestmark = pytest.mark.skipif(DEFAULT is None, reason="no default model in this checkout")
 
 
 @pytest.fixture(scope="module")
-def registrar():
+def registrar(shipped_model):
     from rdmnet_core import Registrar
 
     return Registrar.from_checkpoint(device="cpu")
@@ -37,18 +29,18 @@ def _errors(T, T_gt):
     return float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3])), float(np.degrees(rotation_angle(inverse(T_gt) @ T)))
 
 
-def test_default_model_file_is_small_safe_and_self_describing(registrar):
+def test_default_model_file_is_small_safe_and_self_describing(registrar, shipped_model):
     import torch
 
-    assert DEFAULT.stat().st_size < 20e6
-    raw = torch.load(DEFAULT, map_location="cpu", weights_only=True)
+    assert shipped_model.stat().st_size < 20e6
+    raw = torch.load(shipped_model, map_location="cpu", weights_only=True)
     assert {"model", "config", "provenance"} <= set(raw)
     assert raw["provenance"]["train_sequences"], "the file says what it was trained on"
-    assert registrar.checkpoint == DEFAULT
+    assert registrar.checkpoint == shipped_model
     assert registrar.config.input_voxel_size == pytest.approx(0.45)  # from the embedded config, not the shapes
 
 
-def test_default_model_on_real_kitti_pairs(registrar, kitti09):
+def test_default_model_on_real_kitti_pairs(registrar, kitti09, shipped_model):
     """Every pair of the 5 real frames. The network alone stays well inside the RR criterion (measured: up to
     21 cm / 0.27 deg); the default registrar (network + GICP refinement, what replay and the node run) meets
     the issue's targets for real pairs: RTE <= 10 cm, RRE <= 0.3 deg."""
@@ -60,7 +52,7 @@ def test_default_model_on_real_kitti_pairs(registrar, kitti09):
     gt = source.ground_truth.poses
     assert len(scans) == 5
     default = make_registrar(RegistrarConfig())  # as configured out of the box
-    assert default.base.checkpoint == DEFAULT
+    assert default.base.checkpoint == shipped_model
     for i in range(5):
         for j in range(i + 1, 5):
             T_gt = inverse(gt[j]) @ gt[i]

@@ -197,16 +197,9 @@ def test_evaluate_pairs_icp_on_real_kitti(kitti09, tmp_path, capsys):
     assert cli_main(["evaluate", str(kitti09), "--pairs", "--registrar", "icp", "--no-progress"]) == 2
 
 
-def test_evaluate_all_pairs_with_refinement_reports_both(kitti09, tmp_path, capsys):
+def test_evaluate_all_pairs_with_refinement_reports_both(kitti09, tmp_path, capsys, shipped_model):
     """--all-pairs on the 5 real frames: 10 pairs; --refine keeps the shipped network's (model-only) metrics beside
     the refined ones, pair by pair, each against the official ground truth."""
-    pytest.importorskip("rdmnet_core.model.backbone")
-    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
-
-    try:
-        default_checkpoint_path()
-    except CheckpointError:
-        pytest.skip("no default model in this checkout")
     out = tmp_path / "pairs.json"
     rc = cli_main(["evaluate", str(kitti09), "--pairs", "--all-pairs", "--refine",
                    "--per-pair", "--no-progress", "--json", str(out)])

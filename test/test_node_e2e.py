@@ -272,16 +272,9 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     np.testing.assert_allclose(poses, replay_poses, atol=REPLAY_TOLERANCE)
 
 
-def test_node_with_shipped_defaults_runs_the_network(tmp_path, kitti_bag):
+def test_node_with_shipped_defaults_runs_the_network(tmp_path, kitti_bag, shipped_model):
     """Out of the box (params file as shipped: registrar rdmnet, the shipped model, GICP refinement): the node
     loads the network and follows the real KITTI ground truth over DDS."""
-    pytest.importorskip("rdmnet_core.model.backbone")
-    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
-
-    try:
-        default_checkpoint_path()
-    except CheckpointError:
-        pytest.skip("no default model in this checkout")
     bag, stamps, gt = kitti_bag
     domain = unique_domain_id()
     env = ros_env(domain)

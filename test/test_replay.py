@@ -159,16 +159,9 @@ def test_extrinsic(kitti_run, kitti09, tmp_path):
     assert np.isclose(got["end_pose_error"]["trans_m"], ref["end_pose_error"]["trans_m"], atol=1e-6)
 
 
-def test_refinement_reports_both(kitti09, tmp_path):
+def test_refinement_reports_both(kitti09, tmp_path, shipped_model):
     """The default: the shipped network, refined by GICP; both answers of every registration are kept and scored
     against the official ground truth. The icp registrar is never refined (it is itself the local method)."""
-    pytest.importorskip("rdmnet_core.model.backbone")
-    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
-
-    try:
-        default_checkpoint_path()
-    except CheckpointError:
-        pytest.skip("no default model in this checkout")
     out = tmp_path / "refine"
     assert replay(kitti09, "--output", out) == 0
     summary = json.loads((out / "summary.json").read_text())
