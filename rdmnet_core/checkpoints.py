@@ -28,7 +28,7 @@ from .resources import weights_dir
 
 __all__ = [
     "CheckpointError", "CheckpointMismatchError", "CheckpointFile", "StateDictReport", "DEFAULT_CHECKPOINT_NAME",
-    "read_checkpoint", "compare_state_dict", "expected_state_dict_shapes", "infer_config_from_state_dict",
+    "load_checkpoint_object", "read_checkpoint", "compare_state_dict", "expected_state_dict_shapes", "infer_config_from_state_dict",
     "load_checkpoint", "load_model", "default_checkpoint_path",
 ]
 
@@ -113,8 +113,9 @@ def compare_state_dict(expected: Mapping[str, Any], actual: Mapping[str, Any]) -
     return report
 
 
-def read_checkpoint(path: Union[str, Path]) -> CheckpointFile:
-    """Read a checkpoint safely; raises :class:`CheckpointError` with the reason and the fix."""
+def load_checkpoint_object(path: Union[str, Path]) -> Mapping[str, Any]:
+    """The top-level dict of a checkpoint file, loaded with ``weights_only=True``; :class:`CheckpointError` with the
+    reason and the fix for a missing, corrupt, pickled-code or non-dict file."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
@@ -135,6 +136,13 @@ def read_checkpoint(path: Union[str, Path]) -> CheckpointFile:
     if not isinstance(obj, Mapping):
         raise CheckpointError(f"{path}: expected a dict ({{'model': state_dict}} or a state dict), "
                               f"got {type(obj).__name__}")
+    return obj
+
+
+def read_checkpoint(path: Union[str, Path]) -> CheckpointFile:
+    """Read a checkpoint safely; raises :class:`CheckpointError` with the reason and the fix."""
+    path = Path(path)
+    obj = load_checkpoint_object(path)
     config = None
     meta: Dict[str, Any] = {}
     if "model" in obj and isinstance(obj["model"], Mapping):

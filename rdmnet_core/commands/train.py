@@ -126,7 +126,13 @@ def _run(args, model_cfg, cfg, device, ctx) -> int:
         if not args.init_weights.is_file():
             LOG.error("--init-weights: no file %s", args.init_weights)
             return 2
-        trainer.load_weights(args.init_weights)
+        from ..checkpoints import CheckpointError
+
+        try:
+            trainer.load_weights(args.init_weights)
+        except CheckpointError as exc:
+            LOG.error("--init-weights: %s", exc)
+            return 2
     LOG.info("%d training pairs, %d validation pairs, %d steps/epoch, %d parameters, device %s, world size %d",
              len(trainer.datasets["train"]), len(trainer.datasets.get("val", [])), trainer.steps_per_epoch,
              sum(p.numel() for p in trainer.model.parameters()), device, ctx.world_size)

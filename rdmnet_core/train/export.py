@@ -12,6 +12,8 @@ from typing import Any, Dict, Optional
 
 import torch
 
+from ..checkpoints import load_checkpoint_object
+
 __all__ = ["export_model"]
 
 
@@ -19,7 +21,7 @@ def export_model(checkpoint, output, provenance: Optional[Dict[str, Any]] = None
     """Write the deployable file of ``checkpoint`` (a `rdmnet train` snapshot) to ``output``; returns its path.
 
     ``half`` stores float16 weights (half the size; they are cast back to float32 at load)."""
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    ckpt = load_checkpoint_object(checkpoint)
     if "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"{checkpoint}: not a `rdmnet train` snapshot (needs 'model' and 'config')")
     state = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in ckpt["model"].items()}

@@ -216,8 +216,9 @@ class Trainer:
 
     def load_weights(self, path) -> None:
         """Start from a checkpoint's network weights only (fine-tuning): optimizer, schedule and counters stay new."""
-        ckpt = torch.load(path, map_location=self.device, weights_only=True)
-        self.model.load_state_dict(ckpt.get("model", ckpt), strict=True)
+        from ..checkpoints import read_checkpoint
+
+        self.model.load_state_dict(read_checkpoint(path).state_dict, strict=True)
         broadcast_parameters(self.module, self.ctx)
         LOG.info("initial weights from %s", path)
 
