@@ -277,22 +277,21 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
         messages["pairs not evaluated: a scan is missing from the source"] = unseen
     # Registrars without correspondences (ICP) leave IR / FMR undefined; for the others an empty set is IR 0.
     has_corr = any(len(corr[k][0]) for k in done)
-    metrics = registration_set_metrics(np.array([est[k] for k in done]).reshape(-1, 4, 4),
-                                       np.array([gts[k] for k in done]).reshape(-1, 4, 4),
-                                       [corr[k] for k in done] if has_corr else None, ir_radius=ir_radius)
+    E = np.array([est[k] for k in done]).reshape(-1, 4, 4)
     G = np.array([gts[k] for k in done]).reshape(-1, 4, 4)
+    S = np.array([seeds[k] for k in done]).reshape(-1, 4, 4)
+    metrics = registration_set_metrics(E, G, [corr[k] for k in done] if has_corr else None, ir_radius=ir_radius)
     if done and getattr(registrar, "refiner", None) is not None:
         # Refinement changes only the transform: IR / FMR (of the network's correspondences) stay those above.
-        metrics["unrefined"] = registration_set_metrics(np.array([seeds[k] for k in done]), G, None,
-                                                        ir_radius=ir_radius)
+        metrics["unrefined"] = registration_set_metrics(S, G, None, ir_radius=ir_radius)
     from ..pair_metrics import pair_errors
 
-    rre, rte = pair_errors(np.array([est[k] for k in done]).reshape(-1, 4, 4), G)
+    rre, rte = pair_errors(E, G)
     metrics["per_pair"] = [{"src": int(pairs[k][0]), "ref": int(pairs[k][1]), "rre_deg": float(a), "rte_m": float(b),
                             "gt_distance_m": float(np.linalg.norm(g[:3, 3]))}
                            for k, a, b, g in zip(done, rre, rte, G)]
     if "unrefined" in metrics:
-        rre0, rte0 = pair_errors(np.array([seeds[k] for k in done]), G)
+        rre0, rte0 = pair_errors(S, G)
         for row, a, b in zip(metrics["per_pair"], rre0, rte0):
             row.update(unrefined_rre_deg=float(a), unrefined_rte_m=float(b))
     metrics["pairs_requested"] = len(pairs)
@@ -328,7 +327,7 @@ def _run_pairs(args) -> Dict[str, Any]:
     cfg.refine.enabled = bool(args.refine)
     registrar = make_registrar(cfg)
     metrics = evaluate_registration_set(source, registrar, pairs, args.ir_radius, progress=not args.no_progress)
-    metrics.update({"sequence": str(args.input), "registrar": args.registrar, "refine": bool(args.refine),
+    metrics.update({"sequence": str(args.input), "registrar": args.registrar, "refine": cfg.refines,
                     "checkpoint": args.checkpoint or ("(shipped default)" if args.registrar == "rdmnet" else None),
                     "rule": "every pair" if args.all_pairs else f"every {args.pair_gap} frames" if args.pair_gap
                     else f"KITTI pair rule, {args.pair_distance:g} m"})
