@@ -172,7 +172,8 @@ class PairDataset(Dataset):
 
     def __init__(self, sequences: Sequence[SequenceInfo], cache_dir, *, voxel_size: float = 0.3,
                  pair_distance: float = 10.0, pair_start_stride: int = 0, point_limit: Optional[int] = None,
-                 augment: Optional[AugmentConfig] = None, icp_refine: bool = False, seed: int = 0) -> None:
+                 augment: Optional[AugmentConfig] = None, icp_refine: bool = False, seed: int = 0,
+                 bidirectional: bool = False, extra_pair_distances: Sequence[float] = ()) -> None:
         self.sequences = {s.name: s for s in sequences}
         if len(self.sequences) != len(sequences):
             raise PairDatasetError(f"duplicate sequence names: {[s.name for s in sequences]}")
@@ -184,6 +185,9 @@ class PairDataset(Dataset):
         self.records: List[PairRecord] = []
         for seq in sequences:
             pairs = select_pairs(seq.poses[:, :3, 3], pair_distance, start_stride=pair_start_stride)
+            for d in extra_pair_distances:  # other spacings (recovery registers pairs closer or farther than 10 m)
+                pairs += [p for p in select_pairs(seq.poses[:, :3, 3], float(d), start_stride=pair_start_stride)
+                          if p not in pairs]
             if not pairs:
                 LOG.warning("sequence %s: no frame pair %.1f m apart (%d frames); skipped", seq.name, pair_distance,
                             len(seq.files))
@@ -192,6 +196,13 @@ class PairDataset(Dataset):
                 self.records.append(PairRecord(seq.name, i, j, T))
         if icp_refine:
             self.records = [self._refined(r) for r in self.records]
+        if bidirectional:
+            # The odometry engine registers the newer scan onto the older keyframe: the reverse of the official
+            # pairs. A model trained one way only learns "the source lies behind the reference" (measured: RR
+            # 98 % forward, 43 % reversed on real KITTI pairs), so each pair is also used the other way round.
+            # Interleaved (forward, reverse, ...) so that a capped validation subset sees both directions.
+            self.records = [x for r in self.records
+                            for x in (r, PairRecord(r.sequence, r.ref_index, r.src_index, inverse(r.transform)))]
 
     def __len__(self) -> int:
         return len(self.records)

@@ -52,6 +52,9 @@ class DataConfig:
     point_limit: Optional[int] = 30000  # per cloud in training (official 30000), random subset
     val_point_limit: Optional[int] = None
     icp_refine: bool = False
+    # Each pair also with src and ref swapped (training and validation): the engine registers new onto old.
+    bidirectional: bool = False
+    extra_pair_distances: List[float] = field(default_factory=list)  # training pairs at other spacings too (m)
     num_workers: int = 1  # DataLoader workers building pyramids next to the training step
 
 
@@ -114,8 +117,9 @@ def build_datasets(cfg: TrainConfig, cache_dir, voxel_size: float = 0.3) -> Dict
         raise ValueError("no training sequences: set train.data.train / --train or train.data.kitti_root")
     voxel = cfg.data.voxel_size if cfg.data.voxel_size is not None else voxel_size
     common = dict(voxel_size=voxel, pair_distance=cfg.data.pair_distance,
-                  icp_refine=cfg.data.icp_refine, seed=cfg.seed)
+                  icp_refine=cfg.data.icp_refine, seed=cfg.seed, bidirectional=cfg.data.bidirectional)
     out = {"train": PairDataset(train, cache_dir, point_limit=cfg.data.point_limit,
+                                extra_pair_distances=cfg.data.extra_pair_distances,
                                 pair_start_stride=cfg.data.pair_start_stride,
                                 augment=cfg.augment if cfg.augment.enabled else None, **common)}
     if val:

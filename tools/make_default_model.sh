@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Regenerate the shipped default model (rdmnet_core/weights/rdmnet_default.pth) from nothing:
+#   1. simulate the training and validation sequences (fixed paths, sensors and seeds);
+#   2. expand the real KITTI seq 00 scans of ../shared/data (scans 0-69 train, 70-99 validate only);
+#   3. fine-tune rdmnet_small from the previous default (config/train_default.yaml), resumable;
+#   4. export the deployable file with its provenance.
+#
+#   tools/make_default_model.sh WORK_DIR [TIME_BUDGET_S]      # rerun the same line to resume where it stopped
+#
+# Environment: RDMNET_SHARED (default ../shared), RDMNET_INIT (start weights; default the shipped model),
+# THREADS (torch threads, default 1), DEVICE (auto).
+set -euo pipefail
+WORK=${1:?usage: make_default_model.sh WORK_DIR [TIME_BUDGET_S]}
+BUDGET=${2:-7200}
+HERE=$(cd "$(dirname "$0")/.." && pwd)
+SHARED=${RDMNET_SHARED:-$HERE/../shared}
+RDMNET=${RDMNET:-rdmnet}
+THREADS=${THREADS:-1}
+DEVICE=${DEVICE:-auto}
+INIT=${RDMNET_INIT:-$HERE/rdmnet_core/weights/rdmnet_default.pth}
+mkdir -p "$WORK/data"
+
+# name:trajectory:seed:sensor -- training paths 00/02/03/04/05; 07 validates; 01, 06, 08, 09, 10 stay unseen.
+SIMS="hdl00:kitti-00:100:hdl64 hdl02:kitti-02:102:hdl64 hdl03:kitti-03:103:hdl64 hdl05:kitti-05:105:hdl64
+os102:kitti-02:302:os1-64 vlp03:kitti-03:403:vlp16 os104:kitti-04:504:os1-64 vlp05:kitti-05:605:vlp16
+val07:kitti-07:107:hdl64"
+for spec in $SIMS; do
+  IFS=: read -r name traj seed sensor <<< "$spec"
+  out=$WORK/data/$name
+  [ -f "$out/poses.txt" ] && continue
+  scans=300; [ "$name" = val07 ] && scans=120
+  cars=0; [ $((seed % 2)) -eq 0 ] && cars=8     # moving cars (per km) in every other sequence
+  rm -rf "$out.tmp"
+  "$RDMNET" simulate --output "$out.tmp" --trajectory "$traj" --seed "$seed" --sensor "$sensor" --scans $scans \
+    --stride 2 --motion-distortion --moving-cars $cars --no-bag --no-progress
+  mv "$out.tmp" "$out"
+done
+
+REAL=$SHARED/data/kitti00_keyframes_000-099
+if [ ! -f "$WORK/data/real00_train/poses.txt" ]; then
+  python3 "$REAL/expand.py" "$WORK/data/real00_train" --first 0 --count 70
+  python3 "$REAL/expand.py" "$WORK/data/real00_val" --first 70 --count 30
+fi
+
+TRAIN="$WORK/data/hdl00 $WORK/data/hdl02 $WORK/data/hdl03 $WORK/data/hdl05 $WORK/data/os102 $WORK/data/vlp03
+$WORK/data/os104 $WORK/data/vlp05"
+# The real scans are few (70): listed three times, so about one pair in six is real.
+TRAIN="$TRAIN $WORK/data/real00_train $WORK/data/real00_train $WORK/data/real00_train"
+VAL="$WORK/data/real00_val $WORK/data/val07"
+START=(--init-weights "$INIT")
+[ -f "$WORK/run/checkpoints/last.pth" ] && START=(--resume)
+"$RDMNET" train --config train_default.yaml --output "$WORK/run" --train $TRAIN --val $VAL \
+  --threads "$THREADS" --workers 1 --device "$DEVICE" --time-budget "$BUDGET" --no-progress "${START[@]}"
+"$RDMNET" export "$WORK/run/checkpoints/last.pth" "$WORK/rdmnet_default.pth"
+echo "model: $WORK/rdmnet_default.pth (copy to rdmnet_core/weights/ to ship it)"
