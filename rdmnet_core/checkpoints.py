@@ -28,7 +28,7 @@ from .resources import weights_dir
 
 __all__ = [
     "CheckpointError", "CheckpointMismatchError", "CheckpointFile", "StateDictReport", "DEFAULT_CHECKPOINT_NAME",
-    "load_checkpoint_object", "read_checkpoint", "compare_state_dict", "expected_state_dict_shapes", "infer_config_from_state_dict",
+    "load_checkpoint_object", "read_checkpoint", "check_finite", "compare_state_dict", "expected_state_dict_shapes", "infer_config_from_state_dict",
     "load_checkpoint", "load_model", "default_checkpoint_path",
 ]
 
@@ -158,7 +158,25 @@ def read_checkpoint(path: Union[str, Path]) -> CheckpointFile:
     # Weights saved from a DistributedDataParallel wrapper carry a 'module.' prefix on every key.
     if all(k.startswith("module.") for k in state_dict):
         state_dict = {k[len("module."):]: v for k, v in state_dict.items()}
+    check_finite(state_dict, path)
     return CheckpointFile(path=path, state_dict=dict(state_dict), config=dict(config) if config else None, meta=meta)
+
+
+def check_finite(state_dict: Mapping[str, torch.Tensor], where: Union[str, Path] = "state dict") -> None:
+    """:class:`CheckpointError` naming every key (up to 20) whose tensor holds NaN or Inf: such weights would load
+    and then turn every registration into NaN (the node would degrade every scan, forever)."""
+    bad = []
+    for key, v in state_dict.items():
+        if torch.is_floating_point(v) or torch.is_complex(v):
+            finite = torch.isfinite(v)
+            if not bool(finite.all()):
+                n_nan = int(torch.isnan(v).sum())
+                bad.append(f"{key} ({n_nan} NaN, {int((~finite).sum()) - n_nan} Inf of {v.numel()})")
+    if bad:
+        more = f" ... and {len(bad) - _REPORT_LIST_LIMIT} more" if len(bad) > _REPORT_LIST_LIMIT else ""
+        raise CheckpointError(f"{where}: {len(bad)} weight tensor(s) hold non-finite values (NaN/Inf): "
+                              f"{', '.join(bad[:_REPORT_LIST_LIMIT])}{more}. The file is damaged or comes from a "
+                              f"diverged training run; use an earlier checkpoint.")
 
 
 def expected_state_dict_shapes(cfg: RDMNetConfig) -> Dict[str, Tuple[int, ...]]:
@@ -174,10 +192,13 @@ def expected_state_dict_shapes(cfg: RDMNetConfig) -> Dict[str, Tuple[int, ...]]:
     return {k: tuple(v.shape) for k, v in model.state_dict().items()}
 
 
-def _need(sd: Mapping[str, torch.Tensor], key: str) -> torch.Tensor:
+def _need(sd: Mapping[str, torch.Tensor], key: str, ndim: Optional[int] = None, layout: str = "") -> torch.Tensor:
     if key not in sd:
         raise CheckpointError(f"cannot infer the RDMNet architecture: key {key!r} is missing (is this an RDMNet "
                               f"checkpoint? its first keys are {list(sd)[:5]})")
+    if ndim is not None and sd[key].dim() != ndim:
+        raise CheckpointError(f"cannot infer the RDMNet architecture: key {key!r} has shape {tuple(sd[key].shape)}, "
+                              f"expected {ndim} dimensions{' ' + layout if layout else ''}")
     return sd[key]
 
 
@@ -201,12 +222,12 @@ def infer_config_from_state_dict(state_dict: Mapping[str, torch.Tensor],
     """
     base = base or official_kitti_config()
     sd = state_dict
-    kp = _need(sd, "encoder.encoder1_1.KPConv.weights")  # (kernel_size, input_dim, init_dim)
+    kp = _need(sd, "encoder.encoder1_1.KPConv.weights", 3, "(kernel_size, input_dim, init_dim)")
     kernel_size, input_dim, init_dim = (int(x) for x in kp.shape)
-    output_dim = int(_need(sd, "decoder.decoder2.mlp.weight").shape[0]) - 1
-    in_proj = _need(sd, "transformer.in_proj.weight")  # (hidden, input)
-    out_proj = _need(sd, "transformer.out_proj.weight")  # (output, hidden)
-    in_proj2 = _need(sd, "transformer2.in_proj.weight")
+    output_dim = int(_need(sd, "decoder.decoder2.mlp.weight", 2, "(output_dim + 1, input)").shape[0]) - 1
+    in_proj = _need(sd, "transformer.in_proj.weight", 2, "(hidden, input)")
+    out_proj = _need(sd, "transformer.out_proj.weight", 2, "(output, hidden)")
+    in_proj2 = _need(sd, "transformer2.in_proj.weight", 2, "(hidden, input)")
     mlps, i = [], 0
     while f"vote.mlp_modules.{i}.weight" in sd and sd[f"vote.mlp_modules.{i}.weight"].dim() == 2:
         mlps.append(int(sd[f"vote.mlp_modules.{i}.weight"].shape[0]))

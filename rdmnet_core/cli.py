@@ -1,13 +1,14 @@
 """The ``rdmnet`` command: one sub-command per job, each a thin shell over a library module.
 
-Every sub-command lives in its own module exposing ``add_arguments(parser)`` and ``main(args) -> int``; the
-modules are imported only when their command runs, so ``rdmnet --help`` stays fast (no torch import).
+Every sub-command lives in its own module exposing ``add_arguments(parser)`` and ``main(args) -> int`` (and
+optionally ``EPILOG``, shown at the end of its ``--help``). Every module of the table is imported to build the parser
+(they import torch lazily, so ``rdmnet --help`` stays fast); one that is absent or fails to import is a broken
+install: ``rdmnet`` then prints which command and why, and exits 3, instead of hiding the command.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import logging
 import sys
 from typing import List, Optional
@@ -26,20 +27,18 @@ COMMANDS = {
 }
 
 
-def _available_commands():
-    """Commands whose module is installed (some arrive with later features)."""
-    found = {}
-    for name, (module, help_text) in COMMANDS.items():
-        spec = importlib.util.find_spec(module.rsplit(".", 1)[0])
-        if spec is None:
-            continue
-        try:
-            if importlib.util.find_spec(module) is None:
-                continue
-        except ModuleNotFoundError:
-            continue
-        found[name] = (module, help_text)
-    return found
+class CommandModuleError(ImportError):
+    """A command listed in COMMANDS whose module is absent or cannot be imported: a broken install, never hidden."""
+
+
+def _command_module(name: str, module: str):
+    """The module of command ``name``; :class:`CommandModuleError` naming the command when it cannot be imported.
+    Every command of the table ships with the package, so an absent one means a broken install."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise CommandModuleError(f"rdmnet command {name!r}: its module {module} cannot be imported ({exc}); the "
+                                 f"installation is incomplete, reinstall the package") from exc
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,15 +48,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, help_text) in _available_commands().items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
         p.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(p)
+        mod = _command_module(name, module)
+        p.epilog = getattr(mod, "EPILOG", None)
+        mod.add_arguments(p)
     return parser
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    parser = build_parser()
+    try:
+        parser = build_parser()
+    except CommandModuleError as exc:
+        print(f"rdmnet: {exc}", file=sys.stderr)
+        return 3
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
