@@ -17,6 +17,7 @@ from typing import List, Optional
 COMMANDS = {
     "demo": ("rdmnet_core.commands.demo", "run the out-of-the-box odometry demo on the shipped model"),
     "replay": ("rdmnet_core.commands.replay", "run odometry over a bag or KITTI folder and write a results folder"),
+    "batch": ("rdmnet_core.commands.batch", "replay many logs (bags, KITTI folders) locally or on a Ray cluster"),
     "play": ("rdmnet_ros.play", "publish a bag's PointCloud2 (and /clock) into the ROS graph"),
     "simulate": ("rdmnet_core.commands.simulate", "simulate a LiDAR sequence with exact ground truth"),
     "train": ("rdmnet_core.commands.train", "train RDMNet on KITTI-layout or simulated sequences"),
