@@ -46,6 +46,7 @@ SKIP_EMPTY = "empty_cloud"
 SKIP_NON_FINITE = "all_points_non_finite"
 SKIP_TOO_FEW = "too_few_points"
 SKIP_STAMP = "stamp_not_increasing"
+SKIP_OUT_OF_BOUNDS = "too_few_points_within_max_abs_coordinate"
 
 # Degradation reasons.
 DEG_FAILED = "registration_failed"
@@ -71,6 +72,10 @@ class OdometryConfig:
     voxel_size: float = 0.3  # m; 0 = no downsampling
     min_range: float = 0.0  # m; 0 = no near crop
     max_range: float = 0.0  # m; 0 = no far crop
+    # m; points with any |coordinate| beyond it are dropped (counted in stats "points_dropped") before the voxel
+    # filter: finite garbage (a corrupt driver packet, 3e38) must not reach the voxel keys or the registrar.
+    # 1000 m is 4x the range of any automotive LiDAR; 0 = no bound (except 1e12 m, which the voxel keys need).
+    max_abs_coordinate: float = 1000.0
     min_points: int = 100  # after preprocessing; fewer -> skip "too_few_points"
     # Motion prior
     prior_mode: str = "auto"  # auto: initial_guess if the registrar takes it, else pretransform | pretransform | none
@@ -188,16 +193,34 @@ def rigid(T: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------------- preprocessing
+# Largest |cell index| voxel_downsample accepts: cell indices and their per-axis ranges stay exact in int64
+# (and in float64), whatever the point coordinates.
+_MAX_CELL_INDEX = 2.0**52
+
+
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Barycentre of the points in each occupied ``voxel`` cell, cells in lexicographic (ix, iy, iz) order."""
+    """Barycentre of the points in each occupied ``voxel`` cell, cells in lexicographic (ix, iy, iz) order.
+
+    Every point must be finite and within 2^52 cells of the origin, else ``ValueError`` (the engine drops such points
+    first and counts them, see ``OdometryConfig.max_abs_coordinate``). Cells are never merged: when the occupied
+    box is too large for one int64 key per cell, the cells are compared as (ix, iy, iz) rows instead."""
     if voxel <= 0 or len(points) == 0:
         return np.ascontiguousarray(points, dtype=np.float32)
-    p = points.astype(np.float64)
-    cells = np.floor(p / voxel).astype(np.int64)
+    p = points[:, :3].astype(np.float64)
+    scaled = p / voxel
+    if not np.isfinite(scaled).all() or np.abs(scaled).max() > _MAX_CELL_INDEX:
+        bad = int((~np.isfinite(scaled) | (np.abs(scaled) > _MAX_CELL_INDEX)).any(axis=1).sum())
+        raise ValueError(f"voxel_downsample: {bad} of {len(p)} points are non-finite or beyond "
+                         f"{_MAX_CELL_INDEX * voxel:.3g} m (voxel {voxel} m); drop them first")
+    cells = np.floor(scaled).astype(np.int64)
     cells -= cells.min(axis=0)
     dims = cells.max(axis=0) + 1
-    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    _, inverse_idx, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
+        keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+        _, inverse_idx, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    else:  # one int64 key per cell would overflow and merge distinct cells
+        _, inverse_idx, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+        inverse_idx = inverse_idx.reshape(-1)
     out = np.zeros((len(counts), 3))
     np.add.at(out, inverse_idx, p)
     return (out / counts[:, None]).astype(np.float32)
@@ -332,8 +355,17 @@ class OdometryEngine:
         finite = np.isfinite(pts).all(axis=1)
         if not finite.any():
             return None, SKIP_NON_FINITE
+        dropped = self._stats.setdefault("points_dropped", {"non_finite": 0, "out_of_bounds": 0})
         if not finite.all():
+            dropped["non_finite"] += int(len(pts) - finite.sum())
             pts = pts[finite]
+        bound = c.max_abs_coordinate if c.max_abs_coordinate > 0 else 1e12  # 0: only what the voxel keys need
+        inside = (np.abs(pts[:, :3]) <= bound).all(axis=1)
+        if not inside.all():
+            dropped["out_of_bounds"] += int(len(pts) - inside.sum())
+            pts = pts[inside]
+            if len(pts) < c.min_points:  # the scan is lost because of the bound: say so
+                return None, SKIP_OUT_OF_BOUNDS
         if c.min_range > 0 or c.max_range > 0:
             r2 = np.einsum("ij,ij->i", pts, pts)
             keep = np.ones(len(pts), bool)

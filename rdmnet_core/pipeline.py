@@ -37,7 +37,9 @@ class RunSummary:
     skipped_by_reason: Dict[str, int] = field(default_factory=dict)
     skipped: List[Dict[str, Any]] = field(default_factory=list)  # {index, stamp_ns, reason, stage}, capped
     degraded_by_reason: Dict[str, int] = field(default_factory=dict)
-    source_errors: List[str] = field(default_factory=list)
+    source_errors: List[str] = field(default_factory=list)  # damage to the recording (truncated, corrupt)
+    # the source's own notes: synthetic stamps, ground truth unavailable or partial, message counts off the index
+    source_warnings: List[str] = field(default_factory=list)
     seconds: float = 0.0
     mean_ms_per_scan: float = 0.0
     interrupted: bool = False
@@ -105,6 +107,7 @@ def run(source: Iterable, engine: Any, sinks: Iterable[Any] = (), progress: bool
     for skip in getattr(source, "skipped", []) or []:
         _add_skip(summary, skip.index, skip.stamp_ns, skip.reason, "source")
     summary.source_errors = list(getattr(source, "errors", []) or [])
+    summary.source_warnings = list(dict.fromkeys(getattr(source, "warnings", []) or []))
     stats = engine.stats
     summary.keyframes = int(stats.get("keyframes", 0))
     summary.degraded_by_reason = dict(stats.get("degraded_reasons", {}))

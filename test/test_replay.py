@@ -115,7 +115,7 @@ def test_bag_with_bad_messages_gives_the_same_poses(kitti_run, kitti09, tmp_path
     stream = [scans[0], scans[1], bad_empty, scans[2], bad_nan, scans[3], backwards, scans[4]]
     bag = write_pointcloud_bag(tmp_path / "bag", stream, topic="/velodyne_points", gt=src.ground_truth)
     out = tmp_path / "out"
-    assert replay(bag, "--output", out, "--registrar", "icp", "--gt-topic", "/ground_truth") == 0
+    assert replay(bag, "--output", out, "--registrar", "icp", "--gt-topic", "/ground_truth") == 4  # data lost
     assert {p.name for p in out.iterdir()} == OUTPUTS
     np.testing.assert_array_equal(read_kitti_poses(out / "poses_kitti.txt"),
                                   read_kitti_poses(kitti_run / "poses_kitti.txt"))
