@@ -35,7 +35,7 @@ def kitti09(shared_data) -> Path:
 @pytest.fixture(scope="session")
 def shipped_model() -> Path:
     """The shipped default model (package data of every release); in CI its absence is a failure, not a skip."""
-    pytest.importorskip("rdmnet_core.model.backbone")
+    import rdmnet_core.model.backbone  # noqa: F401  (a broken install fails here, never skips)
     from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
 
     try:

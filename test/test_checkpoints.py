@@ -12,7 +12,7 @@ from rdmnet_core.checkpoints import (CheckpointError, CheckpointMismatchError, c
                                      load_model, read_checkpoint)
 from rdmnet_core.model.config import config_to_dict, load_rdmnet_config, official_kitti_config
 
-pytest.importorskip("rdmnet_core.model.backbone")
+import rdmnet_core.model.backbone  # noqa: E402,F401  (a broken install fails, never skips)
 
 REDUCED = "rdmnet_reduced_seed0.pth.tar"
 

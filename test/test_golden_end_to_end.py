@@ -20,7 +20,7 @@ import torch
 
 from golden_utils import PAIRS, load_golden, stacked_head_rows
 
-pytest.importorskip("rdmnet_core.model.backbone")
+import rdmnet_core.model.backbone  # noqa: E402,F401  (a broken install fails, never skips)
 from rdmnet_core import Registrar  # noqa: E402
 from rdmnet_core.geometry import rotation_angle  # noqa: E402
 from rdmnet_core.model.kpconv import set_exact_arithmetic  # noqa: E402

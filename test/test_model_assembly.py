@@ -11,7 +11,7 @@ from rdmnet_core import config_io
 from rdmnet_core.model.config import (RDMNetConfig, config_from_dict, config_to_dict, load_rdmnet_config,
                                       official_kitti_config)
 
-pytest.importorskip("rdmnet_core.model.backbone")
+import rdmnet_core.model.backbone  # noqa: E402,F401  (a broken install fails, never skips)
 from rdmnet_core.model.rdmnet import RDMNet, StageTimer  # noqa: E402
 
 

@@ -339,17 +339,20 @@ def test_refinement_recovers_a_perturbed_seed(kitti):
 
 
 # ----------------------------------------------------------------------------------------------- the network
-def test_engine_runs_the_rdmnet_registrar(golden_dir, shared_data):
-    """Mechanics with the real network (random golden weights: accuracy is not checked)."""
-    ckpt = golden_dir / "rdmnet_reduced_seed0.pth.tar"
-    pytest.importorskip("rdmnet_core.registration")
-    demo = sorted((shared_data / "rdmnet_demo_scans").glob("*.npy"))
-    pts = [np.load(p)[:, :3].astype(np.float32) for p in demo[:2]]
-    registrar = make_registrar(RegistrarConfig(kind="rdmnet", checkpoint=str(ckpt), device="cpu"))
-    engine = OdometryEngine(OdometryConfig(voxel_size=1.5), registrar)  # few points: the test stays fast
-    e0 = engine.process(Scan(1_000_000_000, pts[0], index=0)).estimate
-    e1 = engine.process(Scan(1_100_000_000, pts[1], index=1)).estimate
+def test_engine_runs_the_rdmnet_registrar(kitti, shipped_model):
+    """The engine with the shipped (trained) default network, refinement off, on real KITTI 09 frames 10 -> 11
+    (0.4 m apart): the scan is registered (status OK, not a prior fallback) and the network's own pose is within
+    the measured model-only error of this pair (README per-pair table, pair 0-1: 14.8 cm / 0.14 deg) x ~2."""
+    from rdmnet_core.registrars import RefineConfig
+
+    scans, gt = kitti
+    registrar = make_registrar(RegistrarConfig(kind="rdmnet", checkpoint=str(shipped_model), device="cpu",
+                                               refine=RefineConfig(enabled=False)))
+    engine = OdometryEngine(OdometryConfig(), registrar)
+    e0 = engine.process(scans[0]).estimate
+    e1 = engine.process(scans[1]).estimate
     assert e0.status == EstimateStatus.INITIALIZING
-    assert e1.status in (EstimateStatus.OK, EstimateStatus.DEGRADED)
-    assert e1.registration is not None and np.isfinite(e1.pose).all()
-    assert e1.pose.shape == (4, 4) and np.allclose(e1.pose[:3, :3] @ e1.pose[:3, :3].T, np.eye(3), atol=1e-6)
+    assert e1.status == EstimateStatus.OK, e1.message
+    assert e1.registration is not None and e1.registration.num_inliers >= 10
+    rot_deg, trans_m = pose_error(e1.pose, gt[1])
+    assert trans_m < 0.30 and rot_deg < 0.30, (trans_m, rot_deg)

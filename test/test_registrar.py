@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("rdmnet_core.model.backbone")
+import rdmnet_core.model.backbone  # noqa: E402,F401  (a broken install fails, never skips)
 from rdmnet_core import Registrar, Registration  # noqa: E402
 from rdmnet_core.ops import grid_subsample  # noqa: E402
 from rdmnet_core.registration import RegistrationInputError, compute_confidence, resolve_device  # noqa: E402
