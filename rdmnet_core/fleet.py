@@ -34,8 +34,8 @@ LOG_SUFFIXES = (".mcap", ".db3", ".bag")
 SUMMARY_JSON = "batch_summary.json"
 SUMMARY_MD = "batch_summary.md"
 WORK_DIR = "_batch"
-# Test hook: "crash-once:NAME:MARKER" makes the worker of log NAME die (os._exit) while MARKER exists (and removes
-# MARKER first), so the retry of a crashed worker can be tested without a real crash.
+# Test hook: "crash-once:NAME:MARKER" makes the worker of log NAME die (os._exit) if MARKER exists (removing it
+# first), "crash-always:NAME" on every attempt: the retry of a crashed worker is tested without a real crash.
 FAULT_ENV = "RDMNET_BATCH_FAULT"
 
 
@@ -198,6 +198,8 @@ def _maybe_inject_fault(name: str) -> None:
         if target == name and os.path.exists(marker):
             os.remove(marker)
             os._exit(70)
+    elif spec == f"crash-always:{name}":
+        os._exit(70)
 
 
 def process_log(spec: Dict[str, Any], on_scan: Optional[Callable[[], None]] = None) -> Dict[str, Any]:
