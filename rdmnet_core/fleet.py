@@ -10,8 +10,9 @@ wrote it. Layout of the batch output folder::
     DIR/_batch/logs/NAME.log  each log's replay log
     DIR/_batch/partial/NAME/  a log in progress (moved to DIR/NAME when complete, so DIR/NAME is never half written)
 
-Failures stay with their log: a log that cannot be opened, raises, or whose recording ends early (truncated /
-corrupt) gets its row with the error, the batch goes on. A worker process that dies is replaced and its log retried
+Failures stay with their log: a log that cannot be opened or raises (``failed``), or whose recording ends early
+or has undecodable scans (``data_lost``, as `rdmnet replay`'s exit status 4) gets its row with the error, and the
+batch goes on. A worker process that dies is replaced and its log retried
 once (Ray: ``max_retries=1``). A rerun skips every log whose results folder is complete (``force`` redoes them).
 """
 from __future__ import annotations
@@ -35,7 +36,7 @@ SUMMARY_JSON = "batch_summary.json"
 SUMMARY_MD = "batch_summary.md"
 WORK_DIR = "_batch"
 # Test hook: "crash-once:NAME:MARKER" makes the worker of log NAME die (os._exit) if MARKER exists (removing it
-# first), "crash-always:NAME" on every attempt: the retry of a crashed worker is tested without a real crash.
+# first), "crash-always:NAME" on every attempt (several joined by ';'): the retry of a crashed worker is tested without a real crash.
 FAULT_ENV = "RDMNET_BATCH_FAULT"
 
 
@@ -137,15 +138,20 @@ def is_complete(folder: Path) -> bool:
 
 
 def log_status(result: Optional[Dict[str, Any]], error: Optional[str] = None) -> str:
-    """ok: results from the whole log. damaged: results from the readable part of a recording that ends early or
-    is corrupt. failed: no results (cannot open, crashed, or not one scan registered)."""
+    """The log's status from its summary.json, by the exit status `rdmnet replay` gives the same run: ``ok`` (0),
+    ``data_lost`` (4: results written, but scans were skipped or the recording is truncated / corrupt), ``failed``
+    (no results: cannot open, crashed, nothing registered, interrupted)."""
     if error is not None or result is None:
         return "failed"
-    if int(result.get("registered", 0)) == 0:
-        return "failed"
-    if result.get("source_errors") or result.get("interrupted"):
-        return "damaged"
-    return "ok"
+    from types import SimpleNamespace
+
+    from .commands.replay import EXIT_DATA_LOST, EXIT_OK, exit_status
+
+    code = exit_status(SimpleNamespace(interrupted=bool(result.get("interrupted")),
+                                       registered=int(result.get("registered") or 0),
+                                       skipped_total=int(result.get("skipped_total") or 0),
+                                       source_errors=list(result.get("source_errors") or [])))
+    return {EXIT_OK: "ok", EXIT_DATA_LOST: "data_lost"}.get(code, "failed")
 
 
 def row_from_results(name: str, source: str, folder: Path) -> Dict[str, Any]:
@@ -166,9 +172,10 @@ def _row(name: str, source: str, result: Optional[Dict[str, Any]], metrics: Opti
                                                 "source_errors", "registrar", "refine")})
         row["replay_seconds"] = result.get("seconds")
         if error is None and row["status"] == "failed":
-            row["error"] = "no scan registered"
-        elif error is None and row["status"] == "damaged":
-            row["error"] = "; ".join(result.get("source_errors") or []) or "interrupted"
+            row["error"] = "interrupted" if result.get("interrupted") else "no scan registered"
+        elif error is None and row["status"] == "data_lost":
+            row["error"] = "; ".join(result.get("source_errors") or []) or \
+                f"{result.get('skipped_total')} scans skipped"
     traj = (metrics or {}).get("trajectory") or {}
     if "ate" in traj:
         drift = traj.get("kitti_drift") or {}
@@ -192,14 +199,14 @@ def _set_threads(threads: int) -> None:
 
 
 def _maybe_inject_fault(name: str) -> None:
-    spec = os.environ.get(FAULT_ENV, "")
-    if spec.startswith("crash-once:"):
-        _, target, marker = spec.split(":", 2)
-        if target == name and os.path.exists(marker):
-            os.remove(marker)
+    for spec in os.environ.get(FAULT_ENV, "").split(";"):
+        if spec.startswith("crash-once:"):
+            _, target, marker = spec.split(":", 2)
+            if target == name and os.path.exists(marker):
+                os.remove(marker)
+                os._exit(70)
+        elif spec == f"crash-always:{name}":
             os._exit(70)
-    elif spec == f"crash-always:{name}":
-        os._exit(70)
 
 
 def process_log(spec: Dict[str, Any], on_scan: Optional[Callable[[], None]] = None) -> Dict[str, Any]:
@@ -508,17 +515,18 @@ def markdown_table(table: Dict[str, Any]) -> str:
              "CPU s | error / skip reasons |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in table["logs"]:
-        notes = r.get("error") or ", ".join(f"{k}: {v}" for k, v in (r.get("skipped_by_reason") or {}).items())
-        notes = (notes or "").replace("|", "\\|").replace("\n", " ")
+        skips = ", ".join(f"{k}: {v}" for k, v in (r.get("skipped_by_reason") or {}).items())
+        notes = "; ".join(x for x in (skips, r.get("error")) if x)
+        notes = notes.replace("|", "\\|").replace("\n", " ")
         if len(notes) > 160:
             notes = notes[:157] + "..."
-        status = r["status"] + (" (done before)" if r.get("resumed") else "")
+        status = r["status"].replace("_", " ") + (" (done before)" if r.get("resumed") else "")
         lines.append(f"| {r['name']} | {status} | {_fmt(r.get('scans_in'))} | {_fmt(r.get('registered'))} | "
                      f"{_fmt(r.get('degraded'))} | {_fmt(r.get('skipped_total'))} | {_fmt(r.get('ate_m'))} | "
                      f"{_fmt(r.get('drift_percent'), 2)} | {_fmt(r.get('end_error_percent'), 2)} | "
                      f"{_fmt(r.get('wall_s'), 1)} | {_fmt(r.get('cpu_s'), 1)} | {notes} |")
     t = table["totals"]
-    lines += ["", f"{t['logs']} logs: {t['ok']} ok, {t['damaged']} damaged, {t['failed']} failed "
+    lines += ["", f"{t['logs']} logs: {t['ok']} ok, {t['data_lost']} with data lost, {t['failed']} failed "
                   f"({t['resumed']} done before this run). {t['scans_in']} scans, {t['registered']} registered, "
                   f"{t['degraded']} degraded, {t['skipped']} skipped.",
               f"This run: {t['processed_logs']} logs, {t['processed_scans']} scans in {t['wall_s']:.1f} s wall "
@@ -533,7 +541,7 @@ def build_table(rows: List[Dict[str, Any]], wall_s: float, executor: str, config
     totals = {
         "logs": len(rows),
         "ok": sum(r["status"] == "ok" for r in rows),
-        "damaged": sum(r["status"] == "damaged" for r in rows),
+        "data_lost": sum(r["status"] == "data_lost" for r in rows),
         "failed": sum(r["status"] == "failed" for r in rows),
         "resumed": len(rows) - len(fresh),
         "scans_in": sum(int(r.get("scans_in") or 0) for r in rows),

@@ -87,14 +87,14 @@ def check_first_run(out, logs, references):
         assert rows[name]["ate_m"] is not None and rows[name]["wall_s"] > 0 and rows[name]["cpu_s"] > 0
         assert_same_results(references / name, out / name)
     assert rows["driveB"]["scans_in"] == 8 and rows["kitti_09_frames_0010-0014"]["scans_in"] == 5
-    # The truncated bag: results from its readable part, reported as damaged with the reader's error.
-    assert rows["trunc"]["status"] == "damaged" and "ends early" in rows["trunc"]["error"]
+    # The truncated bag: results from its readable part, reported as data lost with the reader's error.
+    assert rows["trunc"]["status"] == "data_lost" and "ends early" in rows["trunc"]["error"]
     assert 0 < rows["trunc"]["registered"] < 8 and fleet.is_complete(out / "trunc")
     # The garbage file: no results folder, the open error in its row.
     assert rows["garbage"]["status"] == "failed" and "cannot open" in rows["garbage"]["error"]
     assert not (out / "garbage").exists()
     t = table["totals"]
-    assert (t["logs"], t["ok"], t["damaged"], t["failed"], t["resumed"]) == (5, 3, 1, 1, 0)
+    assert (t["logs"], t["ok"], t["data_lost"], t["failed"], t["resumed"]) == (5, 3, 1, 1, 0)
     assert t["scans_per_second"] > 0 and t["logs_per_minute"] > 0
     assert not any((out / fleet.WORK_DIR / "partial").iterdir())
     return rows
@@ -123,7 +123,7 @@ def test_discovery_and_names(logs, tmp_path):
 def test_local_pool(logs, references, tmp_path):
     out = tmp_path / "batch"
     args = ("batch", logs["folder"], logs["kitti09"], "--output", out, "--registrar", "icp", "--workers", 2)
-    assert run(*args) == 1  # one damaged, one failed log
+    assert run(*args) == 1  # one log failed (and one lost data)
     first = check_first_run(out, logs, references)
     assert {first[n]["threads"] for n in GOOD} == {max(1, fleet_cores() // 2)}
     stamp = (out / "simA" / "summary.json").stat().st_mtime_ns
@@ -136,6 +136,8 @@ def test_local_pool(logs, references, tmp_path):
     _, rows = table_of(out)
     assert set(rows) == {"simA"} and not rows["simA"].get("resumed")
     assert_same_results(references / "simA", out / "simA")
+    # Only data lost (the truncated log, done before): exit status 4 as `rdmnet replay` gives for it.
+    assert run("batch", logs["folder"] / "trunc.mcap", "--output", out, "--registrar", "icp") == 4
 
 
 def fleet_cores():
@@ -145,25 +147,21 @@ def fleet_cores():
 
 
 def test_local_worker_crash_is_retried_once(logs, references, tmp_path, monkeypatch):
+    """One worker dies once (retried: ok), one dies on every attempt (failed after one retry); the third log and
+    the retried one still give replay's results."""
     marker = tmp_path / "crash-marker"
     marker.touch()
-    monkeypatch.setenv(fleet.FAULT_ENV, f"crash-once:kitti_09_frames_0010-0014:{marker}")
+    monkeypatch.setenv(fleet.FAULT_ENV, f"crash-once:kitti_09_frames_0010-0014:{marker};crash-always:simA")
     out = tmp_path / "crash"
-    assert run("batch", logs["kitti09"], "--output", out, "--registrar", "icp", "--workers", 1) == 0
+    assert run("batch", logs["kitti09"], logs["paths"]["simA"], logs["paths"]["driveB"], "--output", out,
+               "--registrar", "icp", "--workers", 2) == 1
     _, rows = table_of(out)
     row = rows["kitti_09_frames_0010-0014"]
     assert row["status"] == "ok" and row["attempts"] == 2 and not marker.exists()
     assert_same_results(references / "kitti_09_frames_0010-0014", out / "kitti_09_frames_0010-0014")
-
-    # A worker that dies on every attempt: the log fails after one retry, the others still complete.
-    monkeypatch.setenv(fleet.FAULT_ENV, "crash-always:simA")
-    out = tmp_path / "crash2"
-    assert run("batch", logs["paths"]["simA"], logs["paths"]["driveB"], "--output", out, "--registrar", "icp",
-               "--workers", 2) == 1
-    _, rows = table_of(out)
     assert rows["simA"]["status"] == "failed" and "died twice" in rows["simA"]["error"]
     assert rows["simA"]["attempts"] == 2 and not (out / "simA").exists()
-    assert rows["driveB"]["status"] == "ok"
+    assert rows["driveB"]["status"] == "ok" and rows["driveB"]["attempts"] == 1
     assert_same_results(references / "driveB", out / "driveB")
 
 

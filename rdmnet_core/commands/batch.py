@@ -5,7 +5,8 @@ below apply to every log), in ``DIR/NAME``; ``DIR/batch_summary.json`` / ``.md``
 process pool by default (``--workers``, default one per core, torch threads split between them), on a local Ray
 with ``--ray`` or on an existing Ray cluster with ``--ray-address`` (needs ``pip install 'rdmnet_ros[fleet]'``).
 A rerun skips the logs whose results folder is complete (``--force`` redoes them). Exit status: 0 when every log
-is ok, 1 when any failed or is damaged (truncated / corrupt recording), 2 when the batch could not start.
+is ok, 1 when any log failed, 4 when none failed but some lost data (skipped scans, truncated / corrupt recording:
+`rdmnet replay`'s 4), 2 when the batch could not start, 130 when interrupted.
 See :mod:`rdmnet_core.fleet`.
 """
 from __future__ import annotations
@@ -145,11 +146,11 @@ def main(args) -> int:
     sys.stdout.write(fleet.markdown_table(table))
     sys.stdout.flush()
     t = table["totals"]
-    LOG.info("%d ok, %d damaged, %d failed of %d logs; table in %s", t["ok"], t["damaged"], t["failed"],
+    LOG.info("%d ok, %d with data lost, %d failed of %d logs; table in %s", t["ok"], t["data_lost"], t["failed"],
              t["logs"], out / fleet.SUMMARY_MD)
     if interrupted:
         return 130
-    return 0 if t["ok"] == t["logs"] else 1
+    return 1 if t["failed"] else 4 if t["data_lost"] else 0
 
 
 if __name__ == "__main__":  # pragma: no cover
