@@ -194,39 +194,37 @@ def _check_target(module: str, func: str, what: str):
 def test_console_scripts_targets_exist(setup_kwargs):
     scripts = setup_kwargs["entry_points"]["console_scripts"]
     assert scripts, "no console_scripts"
-    problems, not_written = [], []
+    problems = []
     for entry in scripts:
         name, _, target = (s.strip() for s in entry.partition("="))
         module, _, func = target.partition(":")
         assert name and module and func, f"malformed console_scripts entry {entry!r}"
         result = _check_target(module, func, f"console script {name!r}")
         if result == "missing":
-            not_written.append(f"{name} -> {target}")
+            problems.append(f"console script {name!r}: its module {module} does not exist ({target})")
         elif result:
             problems.append(result)
-    if not_written:
-        warnings.warn(f"console_scripts whose module is not written yet: {not_written}", stacklevel=1)
     assert not problems, problems
     assert any(e.startswith("rdmnet ") or e.startswith("rdmnet=") for e in scripts)
 
 
 def test_cli_command_modules_expose_the_protocol():
-    """Each rdmnet sub-command module that exists defines add_arguments(parser) and main(args)."""
+    """Every rdmnet sub-command of cli.COMMANDS has its module, with add_arguments(parser) and main(args)."""
     tree = ast.parse((REPO / "rdmnet_core" / "cli.py").read_text())
     table = next(s.value for s in tree.body if isinstance(s, ast.Assign)
                  and any(getattr(t, "id", None) == "COMMANDS" for t in s.targets))
     commands = _eval(table, {})
-    problems, not_written = [], []
+    problems = []
     for name, (module, _help) in commands.items():
         path = _module_file(module)
-        if path is None:
-            not_written.append(f"{name} -> {module}")
+        if path is None:  # cli.py would refuse to start (exit 3); the suite fails first
+            problems.append(f"command {name!r}: its module {module} does not exist")
             continue
         defined = _top_level_names(ast.parse(path.read_text(), str(path)))
         problems += [f"command {name!r}: {module} lacks {f}()" for f in ("add_arguments", "main") if f not in defined]
-    if not_written:
-        warnings.warn(f"rdmnet sub-commands whose module is not written yet: {not_written}", stacklevel=1)
     assert not problems, problems
+    assert {"demo", "replay", "play", "simulate", "train", "export", "evaluate", "benchmark", "compare"} <= \
+        set(commands), "a documented command is missing from cli.COMMANDS"
 
 
 def test_data_files_exist(setup_kwargs):
