@@ -53,9 +53,15 @@ def _is_log_dir(path: Path) -> bool:
     return is_kitti_folder(path) or (path / "metadata.yaml").is_file()
 
 
+def _is_results_dir(path: Path) -> bool:
+    return (path / SUMMARY_JSON).is_file() or ((path / "summary.json").is_file() and
+                                              (path / "poses_tum.txt").is_file())
+
+
 def discover_logs(paths: Iterable) -> List[Path]:
     """The logs named by ``paths``: each a log itself (bag file, rosbag2 directory, KITTI folder), or a folder
-    searched recursively for logs (a folder that is a log is not searched further). Order: as given, then sorted."""
+    searched recursively for logs (a folder that is a log is not searched further; batch and results folders are
+    left out, so an output folder inside a searched one is not taken for logs). Order: as given, then sorted."""
     found: List[Path] = []
     seen = set()
 
@@ -70,6 +76,8 @@ def discover_logs(paths: Iterable) -> List[Path]:
             if child.name.startswith(".") or child.name == WORK_DIR:
                 continue
             if child.is_dir():
+                if _is_results_dir(child):
+                    continue  # our own output (a batch folder or a results folder with its odometry.mcap)
                 if _is_log_dir(child):
                     add(child)
                 else:

@@ -114,6 +114,12 @@ def test_discovery_and_names(logs, tmp_path):
     assert [p.name for p in found] == ["driveB", "garbage.mcap", "simA", "trunc.mcap", "kitti_09_frames_0010-0014"]
     assert fleet.result_names([tmp_path / "a" / "bag", tmp_path / "b" / "bag", tmp_path / "c.mcap"]) == \
         ["a__bag", "b__bag", "c"]
+    # An output folder inside a searched folder is not taken for logs (its results hold odometry.mcap files).
+    (tmp_path / "data" / "out" / "x").mkdir(parents=True)
+    for f in ("summary.json", "poses_tum.txt", "odometry.mcap"):
+        (tmp_path / "data" / "out" / "x" / f).write_text("")
+    (tmp_path / "data" / "drive.mcap").write_text("")
+    assert fleet.discover_logs([tmp_path / "data"]) == [tmp_path / "data" / "drive.mcap"]
     (tmp_path / "empty").mkdir()
     with pytest.raises(fleet.FleetError, match="no logs found"):
         fleet.discover_logs([tmp_path / "empty"])
