@@ -245,3 +245,14 @@ def test_every_command_is_listed():
     text = cli.build_parser().format_help()
     for name in cli.COMMANDS:
         assert name in text
+
+
+def test_non_finite_points_are_dropped_and_counted():
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-30, 30, (3000, 3)).astype(np.float32)
+    pts[::100, 1] = np.nan
+    pts[1::100, 2] = np.inf
+    engine = OdometryEngine(OdometryConfig(), make_registrar_stub())
+    res = engine.process(Scan(1, pts, frame_id="l"))  # the first scan: initialisation, no registration
+    assert res.estimate is not None
+    assert engine.stats["points_dropped"] == {"non_finite": 60, "out_of_bounds": 0}
