@@ -208,9 +208,18 @@ def test_evaluate_all_pairs_with_refinement_reports_both(kitti09, tmp_path, caps
     assert m["pairs"] == 10 and m["refine"] and m["rule"] == "every pair"
     assert [(r["src"], r["ref"]) for r in m["per_pair"]] == [(i, j) for i in range(5) for j in range(i + 1, 5)]
     assert m["unrefined"]["pairs"] == 10
-    for r in m["per_pair"]:  # 0.4-1.6 m real pairs: refined to GICP level (a few cm, < 0.2 deg); the network
-        assert r["rte_m"] < 0.06 and r["rre_deg"] < 0.2  # alone well inside the RR criterion (5 deg / 2 m)
-        assert r["unrefined_rte_m"] < 0.5 and r["unrefined_rre_deg"] < 2.0
+    # 0.4-1.6 m real pairs. Measured (README per-pair table; the same on AVX2 and AVX-512 kernels to 0.1 mm):
+    # refined max 2.6 cm / 0.068 deg, mean 1.5 cm / 0.052 deg; model only max 21.2 cm / 0.268 deg, mean
+    # 11.3 cm / 0.154 deg. Bounds: about 1.5x the measured max / mean, so a network or refiner regression that
+    # moves any pair by a few cm or a tenth of a degree fails, while kernel rounding (< 1 mm) does not.
+    rte = np.array([r["rte_m"] for r in m["per_pair"]])
+    rre = np.array([r["rre_deg"] for r in m["per_pair"]])
+    urte = np.array([r["unrefined_rte_m"] for r in m["per_pair"]])
+    urre = np.array([r["unrefined_rre_deg"] for r in m["per_pair"]])
+    assert rte.max() < 0.04 and rre.max() < 0.10, (rte.max(), rre.max())
+    assert rte.mean() < 0.025 and rre.mean() < 0.08, (rte.mean(), rre.mean())
+    assert urte.max() < 0.30 and urre.max() < 0.40, (urte.max(), urre.max())
+    assert urte.mean() < 0.17 and urre.mean() < 0.23, (urte.mean(), urre.mean())
     assert m["ir"] is not None  # the network's correspondences give IR / FMR
     text = capsys.readouterr().out
     assert "model only: 10 pairs" in text and "refined (GICP): 10 pairs" in text and "pair 3 -> 4" in text
@@ -231,8 +240,8 @@ def test_evaluate_bad_inputs_are_clear_errors(kitti09, tmp_path, caplog):
 
 
 def test_trajectory_metrics_cross_checked_against_evo(shared_data):
-    """ATE and RPE of a perturbed real trajectory, against evo (the reference library), when evo is installed."""
-    evo = pytest.importorskip("evo", reason="evo not installed (pip install evo): cross-check skipped")
+    """ATE and RPE of a perturbed real trajectory, against evo (the reference library; in the [test] extra, so
+    this cross-check always runs: a missing evo is an import error, not a skip)."""
     from evo.core import metrics
     from evo.core.trajectory import PoseTrajectory3D
 
@@ -258,4 +267,4 @@ def test_trajectory_metrics_cross_checked_against_evo(shared_data):
         rpe.process_data((traj_ref, traj_est))
         assert ours["rpe_per_frame"][key] == pytest.approx(rpe.get_statistic(metrics.StatisticsType.rmse),
                                                            rel=1e-4, abs=1e-9)
-    assert evo is not None
+    assert ours["ate"]["rmse_m"] > 0.05  # the perturbation is large enough for the comparison to mean something
