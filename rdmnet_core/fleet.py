@@ -544,14 +544,14 @@ def markdown_table(table: Dict[str, Any]) -> str:
 
 
 def build_table(rows: List[Dict[str, Any]], wall_s: float, executor: str, config: Dict[str, Any]) -> Dict[str, Any]:
-    fresh = [r for r in rows if not r.get("resumed")]
+    fresh = [r for r in rows if not r.get("resumed") and not r.get("interrupted")]  # processed in this run
     processed_scans = sum(int(r.get("scans_in") or 0) for r in fresh)
     totals = {
         "logs": len(rows),
         "ok": sum(r["status"] == "ok" for r in rows),
         "data_lost": sum(r["status"] == "data_lost" for r in rows),
         "failed": sum(r["status"] == "failed" for r in rows),
-        "resumed": len(rows) - len(fresh),
+        "resumed": sum(bool(r.get("resumed")) for r in rows),
         "scans_in": sum(int(r.get("scans_in") or 0) for r in rows),
         "registered": sum(int(r.get("registered") or 0) for r in rows),
         "degraded": sum(int(r.get("degraded") or 0) for r in rows),

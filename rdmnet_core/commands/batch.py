@@ -136,7 +136,7 @@ def main(args) -> int:
     for spec in specs:
         if spec["index"] not in rows:  # interrupted
             rows[spec["index"]] = {"name": spec["name"], "source": spec["path"], "status": "failed",
-                                   "error": "interrupted before it finished"}
+                                   "error": "interrupted before it finished", "interrupted": True}
         partial = out / fleet.WORK_DIR / "partial" / spec["name"]
         if partial.exists():
             shutil.rmtree(partial, ignore_errors=True)
