@@ -3,8 +3,8 @@ checkpoint is given. Checked as a user meets it: it loads with no arguments, is 
 scans and a held-out simulated 10 m pair (a trajectory and seed it was not trained on) against exact ground truth.
 
 Tolerances: the real pairs are 0.4-1.6 m apart (KITTI 09 frames 10-14, official ground truth, which is itself good
-to a few cm): the default registrar (network + GICP refinement) must meet the issue's targets for the default model
-(RTE 10 cm, RRE 0.3 deg); the network alone about 2x its worst measured pair. The simulated 10 m pair must pass the
+to a few cm): the default registrar (network + GICP refinement) and the network alone each within about 1.5x of
+their worst measured pair (below), far inside the issue's targets (RTE 10 cm, RRE 0.3 deg). The simulated 10 m pair must pass the
 RR criterion (5 deg / 2 m) by a wide margin: RTE < 0.5 m, RRE < 1 deg.
 """
 import numpy as np
@@ -20,9 +20,14 @@ def registrar(shipped_model):
     return Registrar.from_checkpoint(device="cpu")
 
 
-# Model-only bounds on the real pairs: about 2x the worst measured pair (rdmnet evaluate --all-pairs --refine).
-MODEL_ONLY_RTE_M = 0.4
-MODEL_ONLY_RRE_DEG = 0.6
+# Bounds on the real pairs, from the worst measured pair (rdmnet evaluate --all-pairs --refine; README per-pair
+# table; the same on AVX2 and AVX-512 kernels to < 1 mm): model only 21.2 cm / 0.268 deg -> 0.30 m / 0.40 deg
+# (1.4x / 1.5x); refined 2.6 cm / 0.068 deg -> 4 cm / 0.12 deg (1.5x / 1.8x). A regression of the network or the
+# refiner that moves any pair by a few cm or a tenth of a degree fails.
+MODEL_ONLY_RTE_M = 0.30
+MODEL_ONLY_RRE_DEG = 0.40
+REFINED_RTE_M = 0.04
+REFINED_RRE_DEG = 0.12
 
 
 def _errors(T, T_gt):
@@ -61,7 +66,7 @@ def test_default_model_on_real_kitti_pairs(registrar, kitti09, shipped_model):
             rte, rre = _errors(reg.seed_transform, T_gt)  # the network's own answer
             assert rte < MODEL_ONLY_RTE_M and rre < MODEL_ONLY_RRE_DEG, f"model {i}->{j}: {rte:.3f} m, {rre:.3f} deg"
             rte, rre = _errors(reg.transform, T_gt)
-            assert rte < 0.10 and rre < 0.3, f"refined {i}->{j}: RTE {rte:.3f} m, RRE {rre:.3f} deg"
+            assert rte < REFINED_RTE_M and rre < REFINED_RRE_DEG, f"refined {i}->{j}: RTE {rte:.3f} m, RRE {rre:.3f} deg"
 
 
 def test_default_model_on_held_out_simulated_10m_pair(registrar, tmp_path):
