@@ -4,8 +4,8 @@ scans and a held-out simulated 10 m pair (a trajectory and seed it was not train
 
 Tolerances: the real pairs are 0.4-1.6 m apart (KITTI 09 frames 10-14, official ground truth, which is itself good
 to a few cm): the default registrar (network + GICP refinement) and the network alone each within about 1.5x of
-their worst measured pair (below), far inside the issue's targets (RTE 10 cm, RRE 0.3 deg). The simulated 10 m pair must pass the
-RR criterion (5 deg / 2 m) by a wide margin: RTE < 0.5 m, RRE < 1 deg.
+their worst measured pair (below), far inside the issue's targets (RTE 10 cm, RRE 0.3 deg). The simulated 10 m pair: within 3.4x of
+its measured error (5.8 cm / 0.147 deg): RTE < 0.2 m, RRE < 0.5 deg.
 """
 import numpy as np
 import pytest
@@ -89,4 +89,5 @@ def test_default_model_on_held_out_simulated_10m_pair(registrar, tmp_path):
     T_gt = inverse(gt[j]) @ gt[i]
     assert np.linalg.norm(T_gt[:3, 3]) > 7.0
     rte, rre = _errors(reg.transform, T_gt)
-    assert reg.success and rte < 0.5 and rre < 1.0, f"pair {i}->{j}: RTE {rte:.3f} m, RRE {rre:.3f} deg"
+    # measured 5.8 cm / 0.147 deg; bounds 3.4x that (the RR criterion is 2 m / 5 deg)
+    assert reg.success and rte < 0.20 and rre < 0.50, f"pair {i}->{j}: RTE {rte:.3f} m, RRE {rre:.3f} deg"
