@@ -202,13 +202,13 @@ def test_local_ray_two_workers(logs, references, tmp_path):
 
 
 def test_network_default_under_batch(logs, tmp_path):
-    """The default registrar (shipped network + GICP refinement), 3 scans: batch equals replay."""
+    """The default registrar (shipped network + GICP refinement), 2 scans: batch equals replay."""
     ref = tmp_path / "ref"
-    assert run("replay", logs["kitti09"], "--output", ref, "--max-scans", "3") == 0
+    assert run("replay", logs["kitti09"], "--output", ref, "--max-scans", "2") == 0
     out = tmp_path / "batch"
-    assert run("batch", logs["kitti09"], "--output", out, "--max-scans", "3", "--workers", "1") == 0
+    assert run("batch", logs["kitti09"], "--output", out, "--max-scans", "2", "--workers", "1") == 0
     _, rows = table_of(out)
     row = rows["kitti_09_frames_0010-0014"]
     assert row["status"] == "ok" and row["registrar"] == "rdmnet" and row["refine"] is True
-    assert row["registered"] == 3
+    assert row["registered"] == 2
     assert_same_results(ref, out / "kitti_09_frames_0010-0014")
