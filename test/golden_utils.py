@@ -166,3 +166,45 @@ def sub_state_dict(state_dict, prefix: str):
 def load_reduced_config(golden_dir: Union[str, Path]) -> dict:
     with open(Path(golden_dir) / "config_reduced.json") as f:
         return json.load(f)["cfg"]
+
+
+# ---------------------------------------------------------------------------------------------------- portability
+# The golden files were computed on one machine. float32 results of the MKL / oneDNN / ATen kernels depend on the
+# instruction set (AVX-512, AVX2, the portable "default" kernels), so the float stages are checked within
+# tolerances measured across kernel settings (README "Tests"); only index / integer / point-gather outputs are
+# exact. Bit-identity with the golden run (the `set_exact_arithmetic` feature) holds only on kernels that round
+# like the golden machine's: those checks run only with RDMNET_GOLDEN_BITWISE=1.
+import os  # noqa: E402
+
+import pytest  # noqa: E402
+
+GOLDEN_BITWISE = os.environ.get("RDMNET_GOLDEN_BITWISE") == "1"
+requires_golden_kernels = pytest.mark.skipif(
+    not GOLDEN_BITWISE,
+    reason="bit-identity with the golden run needs the golden machine's float kernels (measured: not on AVX2 or "
+           "ATEN_CPU_CAPABILITY=default); set RDMNET_GOLDEN_BITWISE=1 there")
+
+# Pairs whose official inlier set is degenerate (A: 4 inliers sharing one source point, weighted covariance exactly
+# 0; C: two distinct points, rank 1): their official rotation is float32 rounding noise of the SVD input, which no
+# other kernel reproduces (measured here on AVX2: A 0.97 rad off, C 1.3e-4 rad / 3.6 mm). They are checked by what
+# is well defined: the correspondences, and the official inliers mapped within 1 mm (determined_part_error).
+DEGENERATE_PAIRS = ("A", "C")
+
+
+def golden_inliers(g, radius: float = 0.6):
+    """(ref, src) float64 fine correspondences that the official transform maps within ``radius``."""
+    T = np.asarray(g["estimated_transform"], np.float64)
+    ref, src = (np.asarray(g[k], np.float64) for k in ("fine_ref_corr_points", "fine_src_corr_points"))
+    inl = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - ref, axis=1) < radius
+    return ref[inl], src[inl]
+
+
+def determined_part_error(g, T, radius: float = 0.6):
+    """(max distance between our and the official images of the official inliers' source points, whether all of
+    them are inliers of T too, number of official inliers): what a degenerate inlier set does determine."""
+    T_gold = np.asarray(g["estimated_transform"], np.float64)
+    T = np.asarray(T, np.float64)
+    ref, src = golden_inliers(g, radius)
+    ours = src @ T[:3, :3].T + T[:3, 3]
+    gold = src @ T_gold[:3, :3].T + T_gold[:3, 3]
+    return float(np.abs(ours - gold).max()), bool((np.linalg.norm(ours - ref, axis=1) < radius).all()), len(src)

@@ -6,22 +6,28 @@ import numpy as np
 import pytest
 import torch
 
-from golden_utils import PAIRS, load_golden, load_reduced_config, load_reduced_state_dict, stacked_head_rows, \
-    sub_state_dict
+from golden_utils import PAIRS, load_golden, load_reduced_config, load_reduced_state_dict, requires_golden_kernels, \
+    stacked_head_rows, sub_state_dict
 from rdmnet_core.model import kpconv as kp
 from rdmnet_core.model.backbone import Decoder, Encoder
 from rdmnet_core.ops import build_pyramid
 
-# Suggested tolerances of golden_README.md section 5 for a faithful float32 re-implementation (1e-4 relative,
-# 1e-5 absolute). Rounding errors grow with the feature scale through 15 normalised layers, so the absolute bound
-# is at least 2e-6 x the array's largest magnitude (~20 float32 ulps of it; 5.8e-5 for the stage-5 features,
-# whose largest entry is ~29 while the worst observed error is 1.9e-5).
-RTOL, ATOL = 1e-4, 1e-5
+# Tolerances: golden_README.md section 5 suggests 1e-4 relative / 1e-5 absolute for a faithful float32
+# re-implementation; rounding errors grow with the feature scale through 15 normalised layers, so the absolute bound
+# scales with the array's largest magnitude. Measured spread against the golden run across kernel settings (AMD EPYC
+# without AVX-512: default = ATEN_CPU_CAPABILITY=avx2 = MKL_ENABLE_INSTRUCTIONS=AVX2, and ATEN_CPU_CAPABILITY=default): the
+# worst array used 0.50 of the suggested bound (encoder stage 5, 4.8e-5 absolute at a largest entry of ~29), so the
+# bound is twice it, 2e-4 relative / max(2e-5, 4e-6 x max|g|): the worst is at 1/4 (4x margin). A real regression
+# (a wrong weight, a wrong neighbour) moves features by 1e-2 or more.
+RTOL, ATOL = 2e-4, 2e-5
+ATOL_OF_MAX = 4e-6
+# p2p overlap scores (sigmoids in [0, 1]): measured up to 6.6e-7 absolute; bound 3e-6 (4.5x).
+P2P_ATOL = 3e-6
 
 
 def assert_close(actual, desired):
     desired = np.asarray(desired)
-    atol = max(ATOL, 2e-6 * float(np.abs(desired).max()))
+    atol = max(ATOL, ATOL_OF_MAX * float(np.abs(desired).max()))
     np.testing.assert_allclose(actual, desired, rtol=RTOL, atol=atol)
 
 
@@ -129,8 +135,8 @@ def test_decoder_matches_golden(golden_dir, reduced):
     # channel 64 is the p2p overlap logit
     p2p = torch.sigmoid(x2[:, -1]).clamp(0, 1).numpy()
     n_ref = int(pyr.lengths[1][0])
-    np.testing.assert_allclose(p2p[:n_ref], g["p2p_ref_scores"], atol=1e-6)
-    np.testing.assert_allclose(p2p[n_ref:], g["p2p_src_scores"], atol=1e-6)
+    np.testing.assert_allclose(p2p[:n_ref], g["p2p_ref_scores"], atol=P2P_ATOL)
+    np.testing.assert_allclose(p2p[n_ref:], g["p2p_src_scores"], atol=P2P_ATOL)
 
 
 def _dense_kpconv(conv, s_feats, q_points, s_points, nbr):
@@ -171,9 +177,7 @@ def test_kpconv_matches_dense_formula_and_is_chunk_invariant(monkeypatch):
     torch.testing.assert_close(got[7], conv.bias.detach())
 
 
-def test_exact_backbone_is_bit_identical_to_golden(golden_dir, reduced):
-    """The official operation order (`set_exact_arithmetic`) reproduces the official encoder output bit for bit
-    (pair A, all 5 stages); the fast default path is checked within tolerance by test_encoder_matches_golden."""
+def _exact_encode(golden_dir, reduced):
     _, enc, _ = reduced
     g, pyr, fast = _encode(golden_dir, reduced, "A")
     kp.set_exact_arithmetic(enc, True)
@@ -182,13 +186,32 @@ def test_exact_backbone_is_bit_identical_to_golden(golden_dir, reduced):
             exact = enc(torch.ones(pyr.points[0].shape[0], 1), pyr)
     finally:
         kp.set_exact_arithmetic(enc, False)
+    return g, pyr, fast, exact
+
+
+def test_exact_backbone_matches_golden(golden_dir, reduced):
+    """The official operation order (`set_exact_arithmetic`) against the official encoder output (pair A, all 5
+    stages), within the same tolerance as the fast path, on any kernels; and fast vs exact: the same function up to
+    float32 rounding."""
+    g, pyr, fast, exact = _exact_encode(golden_dir, reduced)
+    assert_close(exact[4].numpy(), g["enc_feats_s5"])
+    for i in range(4):
+        ref_rows, src_rows = stacked_head_rows(exact[i].numpy(), pyr.lengths[i])
+        assert_close(ref_rows, g[f"enc_feats_s{i + 1}_ref_first32"])
+        assert_close(src_rows, g[f"enc_feats_s{i + 1}_src_first32"])
+        assert_close(fast[i].numpy(), exact[i].numpy())
+
+
+@requires_golden_kernels
+def test_exact_backbone_is_bit_identical_to_golden(golden_dir, reduced):
+    """On the golden machine's kernels the official order reproduces the official encoder output bit for bit
+    (opt-in, RDMNET_GOLDEN_BITWISE=1: on AVX2 ~85 % of the entries differ by an ulp or so)."""
+    g, pyr, _, exact = _exact_encode(golden_dir, reduced)
     assert np.array_equal(exact[4].numpy(), g["enc_feats_s5"])
     for i in range(4):
         ref_rows, src_rows = stacked_head_rows(exact[i].numpy(), pyr.lengths[i])
         assert np.array_equal(ref_rows, g[f"enc_feats_s{i + 1}_ref_first32"])
         assert np.array_equal(src_rows, g[f"enc_feats_s{i + 1}_src_first32"])
-        # fast and exact paths: the same function up to float32 rounding
-        assert_close(fast[i].numpy(), exact[i].numpy())
 
 
 def test_group_norm_fast_path_matches_torch():

@@ -149,3 +149,23 @@ def test_scaling_rdmnet_point_runs_the_network_and_reports_cpu_time(kitti09, gol
     assert 0 < row["cpu_ms"] and 0 < row["latency_ms"]
     assert row["stages_ms"]["total"] == pytest.approx(row["latency_ms"])
     assert 200 < row["peak_rss_mb"] < 3000  # torch + model + one registration
+
+
+def test_compare_runs_the_product_rdmnet_method(kitti09, tmp_path, shipped_model):
+    """The product row of `rdmnet compare`: the shipped default model, GICP-refined, in the engine, on the real
+    KITTI 09 frames. Measured (README comparison table; here 1 thread): ATE 0.006 m, end-pose error 0.025 m /
+    0.032-0.051 deg; bounds about 3x / 2x that, below what KISS-ICP misses by on the same frames (0.037 m ATE)."""
+    out = tmp_path / "rows.json"
+    rc = cli_main(["compare", "--no-sim", "--methods", "rdmnet", "--work-dir", str(tmp_path / "w"),
+                   "--json", str(out), "--threads", "1"])
+    assert rc == 0
+    rows = json.loads(out.read_text())
+    assert [r["method"] for r in rows] == ["rdmnet"]
+    r = rows[0]
+    assert "error" not in r, r.get("error")
+    assert r["scans_in"] == r["estimates"] == 5
+    m = r["metrics"]
+    assert m["matched_poses"] == 5
+    assert m["ate"]["rmse_m"] < 0.02 and m["end_pose_error"]["trans_m"] < 0.05
+    assert m["end_pose_error"]["rot_deg"] < 0.10
+    assert r["device"].startswith("cpu") and r["peak_rss_mb"] > r["baseline_rss_mb"]

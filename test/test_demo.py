@@ -4,7 +4,7 @@ import json
 from rdmnet_core.cli import main as rdmnet
 
 
-def test_demo_writes_a_replay_folder_with_accurate_metrics(tmp_path, capsys):
+def test_demo_writes_a_replay_folder_with_accurate_metrics(tmp_path, capsys, shipped_model):
     out = tmp_path / "demo"
     args = ["demo", "--output", str(out), "--scans", "15", "--sensor", "vlp16", "--no-progress"]
     assert rdmnet(args) == 0
@@ -14,19 +14,19 @@ def test_demo_writes_a_replay_folder_with_accurate_metrics(tmp_path, capsys):
         assert (odo / name).is_file(), name
     assert len((odo / "poses_tum.txt").read_text().splitlines()) == 15
     metrics = json.loads((odo / "metrics.json").read_text())
-    # 15 scans of a simulated VLP-16 at 10 Hz (~12 m): a working pipeline stays within decimetres of the exact
-    # ground truth; a broken chain (wrong frame, inverted transform) is metres off.
-    assert metrics["trajectory"]["ate"]["rmse_m"] < 0.2
+    # 15 scans of a simulated VLP-16 at 10 Hz (~11 m) against exact ground truth. Measured: ATE 7.9 mm, end-pose
+    # error 1.6 cm / 0.13 deg; bounds about 4x / 3x that (a broken chain or the GICP fallback is far off).
+    assert metrics["trajectory"]["ate"]["rmse_m"] < 0.03
+    assert metrics["trajectory"]["end_pose_error"]["trans_m"] < 0.06
+    assert metrics["trajectory"]["end_pose_error"]["rot_deg"] < 0.4
     out_text = capsys.readouterr().out
     assert "rdmnet demo" in out_text
-    # With the shipped default present the demo runs the network (refined), not the GICP fallback.
-    from rdmnet_core.checkpoints import CheckpointError, default_checkpoint_path
-
-    try:
-        default_checkpoint_path()
-        assert "registrar rdmnet" in out_text
-    except CheckpointError:
-        assert "registrar icp" in out_text
+    # The shipped default is package data (its absence fails the shipped_model fixture in CI): the demo must run
+    # the network (refined), never fall back to GICP, and say so in its results.
+    assert "registrar rdmnet" in out_text and "registrar icp" not in out_text
+    summary = json.loads((odo / "summary.json").read_text())
+    assert summary["registrar"] == "rdmnet" and summary["refine"] is True
+    assert summary["registered"] == 15 and summary["skipped_total"] == 0
     # A rerun replaces the demo's own results instead of failing.
     assert rdmnet(args) == 0
 

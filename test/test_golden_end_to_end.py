@@ -8,17 +8,22 @@ Tolerances (float32 re-implementation, same inputs, same thread count as the gol
   * continuous arrays: |a - g| <= 1e-4 * |g| + 1e-5 * max|g| (1e-4 relative; the absolute floor, 1e-5 of the
     array's range, only covers entries near zero);
   * Sinkhorn log-scores on unmasked entries only (masked ones are -1e12 by construction);
-  * estimated transform: rotation within 1e-4 rad, translation within 1 mm.
-The run uses the official operation order (`set_exact_arithmetic`), which on this torch build reproduces the official
-run bit for bit; test_exact_arithmetic_is_bit_identical pins that, the tolerances above are what a faithful float32
-re-implementation must meet anyway (the fast defaults are checked against them in test_backbone_golden and
-test_heads_golden).
+  * estimated transform: pair B (well-conditioned inlier set) rotation within 1e-4 rad, translation within 1 mm
+    (measured on AVX2 / portable kernels: every entry within 9.5e-5 of the official); pairs A and C (degenerate
+    inlier sets, golden_utils.DEGENERATE_PAIRS): the official inliers are inliers of ours and mapped within 1 mm.
+The run uses the official operation order (`set_exact_arithmetic`). Measured spread against the golden run across
+kernel settings (AMD EPYC without AVX-512: default = ATEN_CPU_CAPABILITY=avx2 = MKL_ENABLE_INSTRUCTIONS=AVX2, and
+ATEN_CPU_CAPABILITY=default): every continuous array within 0.18 of the bound above (the worst: n2n logits), i.e.
+a margin of >= 5x; every discrete decision equal (pair A: coarse pairs swapped only inside near ties). It is
+bit-identical to the golden run only on the golden machine's kernels: test_exact_arithmetic_is_bit_identical runs
+with RDMNET_GOLDEN_BITWISE=1 only.
 """
 import numpy as np
 import pytest
 import torch
 
-from golden_utils import PAIRS, load_golden, stacked_head_rows
+from golden_utils import (DEGENERATE_PAIRS, PAIRS, determined_part_error, load_golden, requires_golden_kernels,
+                          stacked_head_rows)
 
 import rdmnet_core.model.backbone  # noqa: E402,F401  (a broken install fails, never skips)
 from rdmnet_core import Registrar  # noqa: E402
@@ -77,8 +82,8 @@ def assert_patches_equal(side, out, g):
 @pytest.fixture(scope="module")
 def registrar(golden_dir):
     """The network in the official operation order (`set_exact_arithmetic`): the fast defaults are within float32
-    rounding of it (test_backbone_golden, test_heads_golden), but only the official order reproduces the degenerate
-    A/C transforms, which are rounding noise of the official run.
+    rounding of it (test_backbone_golden, test_heads_golden); on the golden machine's kernels the official order
+    also reproduces the degenerate A/C transforms, which are rounding noise of the official run.
 
     Exception, for time: the Sinkhorn layer keeps its bucketed crop (official log-domain iteration on the cropped
     patches). Cropping only re-orders the sums over padded zeros (valid log scores within ~1e-7, fine scores within
@@ -109,23 +114,12 @@ def runs(golden_dir, registrar):
         torch.set_num_threads(before)
 
 
-# The official LGR result of pairs A and C rests on a degenerate inlier set (A: 4 inliers sharing ONE source point,
-# so the weighted covariance is exactly 0; C: two distinct points, rank 1): its rotation is set by float32 rounding
-# in the SVD input, and only bit-identical arithmetic upstream reproduces it. The exact path is bit-identical (the
-# first stage that was not, RoFormer #1 at ~1e-6, differed only in the official (1, N, C) batch layout and operation
-# order, see roformer.py), so A and C are checked strictly like B. This test therefore also fails on a torch build or
-# CPU whose kernels round differently from the golden run's (torch 2.13.0 CPU, 2 threads); then
-# test_final_transform_on_determined_part still checks what these inlier sets do determine.
+# The official LGR result of pairs A and C rests on a degenerate inlier set (golden_utils.DEGENERATE_PAIRS): its
+# rotation is float32 rounding noise, so only pair B's transform is compared directly; for A and C the test below
+# checks what their inlier sets determine (it runs for B too).
 
 
-def _golden_inliers(g):
-    T = np.asarray(g["estimated_transform"], np.float64)
-    ref, src = (np.asarray(g[k], np.float64) for k in ("fine_ref_corr_points", "fine_src_corr_points"))
-    inl = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - ref, axis=1) < 0.6
-    return ref[inl], src[inl]
-
-
-@pytest.mark.parametrize("pair", list(PAIRS))
+@pytest.mark.parametrize("pair", [p for p in PAIRS if p not in DEGENERATE_PAIRS])
 def test_final_transform_matches_official(runs, pair):
     g, result, _ = runs[pair]
     T_gold = np.asarray(g["estimated_transform"], dtype=np.float64)
@@ -143,15 +137,11 @@ def test_final_transform_on_determined_part(runs, pair):
     """Where the official inlier set determines the transform, ours agrees: the official inliers are inliers of our
     transform too, and our transform maps their source points onto the official images within 1 mm."""
     g, result, _ = runs[pair]
-    T_gold = np.asarray(g["estimated_transform"], dtype=np.float64)
-    ref, src = _golden_inliers(g)
-    assert len(src) >= 3
-    T = result.transform
-    ours = src @ T[:3, :3].T + T[:3, 3]
-    gold = src @ T_gold[:3, :3].T + T_gold[:3, 3]
-    assert np.abs(ours - gold).max() < 1e-3, f"{np.abs(ours - gold).max() * 1e3:.3g} mm"
-    assert (np.linalg.norm(ours - ref, axis=1) < 0.6).all()
-    assert result.num_inliers == len(src)
+    err, all_inliers, n = determined_part_error(g, result.transform)
+    assert n >= 3
+    assert err < 1e-3, f"{err * 1e3:.3g} mm"
+    assert all_inliers
+    assert result.num_inliers == n
 
 
 @pytest.mark.parametrize("pair", list(PAIRS))
@@ -226,11 +216,13 @@ BITWISE = ("enc_feats_s5", "roformer1_ref_feats", "roformer1_src_feats", "n2p_re
            "coarse_ref_node_corr_indices", "coarse_src_node_corr_indices", "coarse_node_corr_scores")
 
 
+@requires_golden_kernels
 @pytest.mark.parametrize("pair", list(PAIRS))
 def test_exact_arithmetic_is_bit_identical(runs, pair):
-    """`set_exact_arithmetic` reproduces the official run bit for bit (same torch build and thread count): every
-    stored intermediate up to the Sinkhorn input and the final transform. Guards the exact path against changes that
-    keep the fast path within tolerance but alter the official operation order. Reports the first stage that differs."""
+    """`set_exact_arithmetic` reproduces the official run bit for bit on the golden machine's kernels (same torch
+    build and thread count): every stored intermediate up to the Sinkhorn input and the final transform. Not on
+    other instruction sets (measured on AVX2: 800-900 of the 1024 stage-1 head entries differ by ~1 ulp), hence
+    opt-in (RDMNET_GOLDEN_BITWISE=1). Reports the first stage that differs."""
     g, result, out = runs[pair]
     for s in range(1, 5):
         ref_rows, src_rows = stacked_head_rows(out[f"enc_feats_s{s}"].numpy(), np.asarray(g[f"lengths_s{s}"]))

@@ -144,6 +144,34 @@ def _loss_and_resume(mc, cfg, sim_sequence, tmp_path):
     res = full.validate()
     assert res["pairs"] == len(full.datasets["val"])
     assert 0.0 <= res["rr"] <= 1.0 and 0.0 <= res["ir"] <= 1.0 and 0.0 <= res["fmr"] <= 1.0
+    # ... and the metric arithmetic against known answers: an oracle network that returns the ground truth moved
+    # by 0.5 m along x (RR 1, RTE exactly 0.5 m, RRE 0) with fine correspondences of which 3 of 4 are exact (IR
+    # 0.75, FMR 1); then 3 m off (RR 0, RRE / RTE NaN: means over no successful pair).
+    from rdmnet_core.train.trainer import validate_model
+    from rdmnet_core.train.forward import make_collate
+
+    val = full.datasets["val"]
+    gts = [make_collate(full.model.cfg.backbone)([val[i]]).transform.double() for i in range(len(val))]
+
+    class Oracle(torch.nn.Module):
+        def __init__(self, dx):
+            super().__init__()
+            self.cfg, self.k, self.dx = full.model.cfg, 0, dx
+
+        def forward(self, pyramid, feats):
+            T = gts[self.k].clone()
+            self.k += 1
+            T[0, 3] += self.dx
+            src = torch.rand(40, 3, dtype=torch.float64) * 20
+            ref = src @ gts[self.k - 1][:3, :3].T + gts[self.k - 1][:3, 3]
+            ref[::4] += 2.0  # 10 of 40 correspondences off by 3.5 m
+            return {"estimated_transform": T, "fine_ref_corr_points": ref, "fine_src_corr_points": src}
+
+    good = validate_model(Oracle(0.5), val, "cpu")
+    assert good["rr"] == 1.0 and good["rte_m"] == pytest.approx(0.5, abs=1e-9) and good["rre_deg"] < 1e-4
+    assert good["ir"] == pytest.approx(0.75) and good["fmr"] == 1.0
+    bad = validate_model(Oracle(3.0), val, "cpu")
+    assert bad["rr"] == 0.0 and np.isnan(bad["rte_m"]) and bad["ir"] == pytest.approx(0.75)
 
 
 def test_cli_train_and_resume(sim_sequence, tmp_path):
