@@ -28,6 +28,23 @@ odometry:
   sigma_rotation_deg: 0.2
   min_quality: 0.05
   degraded_inflation: 100.0
+  network_every_scan: false        # true: the network registers every scan (the v1 engine; GPUs that keep up)
+  edge_mode: sync                 # sync: edges and recoveries in line (deterministic) | async: on a worker thread
+  max_pending_jobs: 4              # async backlog bound; an edge beyond it keeps the tracking edge (counted)
+  fit_radius: 0.3                  # m: the measure of fit every candidate edge is scored by (rdmnet_core.fit)
+  min_fit: 0.2                     # below it a registration is no alignment at all
+  edge_fit_margin: 0.01            # a network edge must fit this much better to replace the tracking edge
+  disagreement_m: 0.3              # tracking vs network edge beyond this: a counted disagreement
+  disagreement_deg: 1.0
+  recovery_max_correction_m: 1.0   # recovery: GICP from the network answer must agree within this
+  recovery_max_correction_deg: 3.0
+  recovery_yaw_hypotheses_deg: [35.0, -35.0]  # recovery: yaw pre-rotations tried against the newest keyframe
+  gap_factor: 3.0                  # a stamp step over gap_factor x the stream's typical step (and min_gap_s) is a gap
+  min_gap_s: 0.5                   # s
+  max_prior_dt: 3.0                # s: the prior is never extrapolated further
+  stamp_jump_back_s: 1.0           # s: a stamp this far back is a restarted stream (recovery), less is skipped
+  prior_tolerance_cap_m: 1.5       # m: cap of the t^2 / 2 growth of the prior tolerance
+  prior_tolerance_cap_deg: 8.0
   extrinsic_base_lidar: []         # [] | [x,y,z,roll,pitch,yaw] | [x,y,z,qx,qy,qz,qw] | 16 row-major
 registrar:
   kind: rdmnet                     # rdmnet (the product) | icp (small_gicp baseline)

@@ -28,6 +28,7 @@ histories are capped deques; everything else is a fixed number of 4x4 matrices.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from typing import Any, Deque, Dict, Optional, Sequence, Tuple
@@ -35,6 +36,7 @@ from typing import Any, Deque, Dict, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .fit import FitConfig, ReferenceFit
 from .geometry import from_quaternion_xyzw, inverse, make_transform, rotation_angle
 from .registrars import accepts_initial_guess
 from .types import EstimateStatus, OdometryEstimate, Registration, Scan
@@ -55,6 +57,22 @@ DEG_INLIERS = "too_few_inliers"
 DEG_CONFIDENCE = "low_confidence"
 DEG_PRIOR = "implausible_motion_vs_prior"
 DEG_SPEED = "implausible_speed"
+DEG_FIT = "poor_fit"
+DEG_GAP = "gap_in_data"
+DEG_STAMP_JUMP = "stamp_jump_back"
+DEG_RECOVERY = "recovery_pending"
+DEG_NO_PRIOR = "no_motion_prior"  # no velocity yet (second scan, after a reset): the network registers prior-free
+
+# Where a pose came from (OdometryEstimate.pose_source; counted in stats["pose_sources"]).
+SRC_INIT = "init"
+SRC_TRACKING = "tracking"  # GICP against the current keyframe, seeded by the motion prior
+SRC_EDGE = "network_edge"  # a keyframe whose edge the network won in arbitration
+SRC_RECOVERY = "recovery"  # re-localised against a buffered keyframe without the prior
+SRC_PRIOR = "prior"  # degraded: the bounded motion prior
+SRC_REANCHOR = "reanchor"  # degraded, and the keyframe re-anchored on the prior (the last resort)
+SRC_NETWORK = "network"  # network_every_scan: the network registered the scan (the v1 engine)
+POSE_SOURCES = (SRC_INIT, SRC_TRACKING, SRC_EDGE, SRC_RECOVERY, SRC_PRIOR, SRC_REANCHOR, SRC_NETWORK)
+EDGE_MODES = ("sync", "async")
 
 PRIOR_MODES = ("auto", "pretransform", "none")
 
@@ -97,6 +115,39 @@ class OdometryConfig:
     # cloud, over a short step that also re-measures the velocity the prior runs on.
     degraded_reanchor_after: int = 3
     degraded_keyframe_stretch: float = 1.5
+    # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
+    # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
+    network_every_scan: bool = False
+    # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
+    # async: on a worker thread, applied when they finish (the live node: tracking never waits for the network).
+    edge_mode: str = "sync"
+    max_pending_jobs: int = 4  # async backlog bound; an edge beyond it keeps the tracking edge (counted)
+    fit_radius: float = 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
+    min_fit: float = 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)
+    # A network edge replaces the tracking edge only when it fits better by this much (noise of the score: ~0.005).
+    edge_fit_margin: float = 0.01
+    # Tracking and network edges further apart than this are a disagreement (counted and reported).
+    disagreement_m: float = 0.3
+    disagreement_deg: float = 1.0
+    # Recovery accepts a network answer only when GICP from it moves it less than this (two methods agree).
+    recovery_max_correction_m: float = 1.0
+    recovery_max_correction_deg: float = 3.0
+    # Against the newest keyframe, recovery also tries the keyframe pre-rotated by these yaws (deg): turns beyond
+    # the network's +-45 deg training range, one network call each.
+    recovery_yaw_hypotheses_deg: Tuple[float, ...] = (35.0, -35.0)
+    # A gap in the data: a stamp step over gap_factor x the typical step of the stream (the median of the last
+    # steps; so a regular 1.25 Hz log is no gap) and over min_gap_s. Over a gap the network recovers without the
+    # prior. The prior is never extrapolated over more than max_prior_dt.
+    gap_factor: float = 3.0
+    min_gap_s: float = 0.5
+    max_prior_dt: float = 3.0  # s
+    # A stamp this far before the last one is a restarted stream (recovery); a smaller step back is out of order
+    # and skipped.
+    stamp_jump_back_s: float = 1.0
+    # The prior tolerance's growth with time (a t^2 / 2 term) is capped: a wrong answer of metres and tens of
+    # degrees never passes, whatever dt.
+    prior_tolerance_cap_m: float = 1.5
+    prior_tolerance_cap_deg: float = 8.0
     # Covariance model (registration of a scan against its keyframe at confidence 1)
     sigma_translation: float = 0.05  # m
     sigma_rotation_deg: float = 0.2
@@ -115,6 +166,10 @@ class OdometryConfig:
         if self.keyframe_buffer_size < 1:
             raise ValueError("keyframe_buffer_size must be >= 1")
         parse_extrinsic(self.extrinsic_base_lidar)  # validate early
+        if self.edge_mode not in EDGE_MODES:
+            raise ValueError(f"edge_mode {self.edge_mode!r} not in {EDGE_MODES}")
+        if self.max_prior_dt <= 0 or self.stamp_jump_back_s <= 0:
+            raise ValueError("max_prior_dt and stamp_jump_back_s must be > 0")
 
 
 def parse_extrinsic(values: Optional[Sequence[float]]) -> np.ndarray:
@@ -231,9 +286,11 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
 class Keyframe:
     scan_index: int
     stamp_ns: int
-    pose: np.ndarray  # T_lidar0_lidar (LiDAR chain)
+    pose: np.ndarray  # T_lidar0_lidar (LiDAR chain); corrected in place when a network edge wins late (async)
     covariance: np.ndarray  # 6x6, LiDAR chain, odom-frame perturbation
     points: np.ndarray  # preprocessed cloud (never modified)
+    fit: Optional[ReferenceFit] = None  # k-d tree of ``points`` for the measure of fit
+    kf_id: int = -1  # running keyframe number (scan indices may be unknown, -1)
 
 
 @dataclass
@@ -259,64 +316,136 @@ class _Motion:
     last_good_stamp_ns: int = 0
 
 
+@dataclass
+class _Candidate:
+    """One answer for a (scan, keyframe) pair, scored by the shared measure of fit."""
+
+    name: str  # tracking | network | network+gicp
+    transform: np.ndarray  # scan -> keyframe LiDAR frame
+    fit: float
+    registration: Optional[Registration] = None
+
+
+@dataclass
+class _EdgeResult:
+    previous: Keyframe
+    keyframe: Keyframe
+    tracking: _Candidate
+    best: _Candidate
+    candidates: Tuple[_Candidate, ...]
+    disagreement: bool
+    note: str = ""
+
+
+@dataclass
+class _RecoveryResult:
+    scan: Scan
+    points: np.ndarray
+    reason: str  # what lost the tracking
+    keyframe: Optional[Keyframe] = None
+    best: Optional[_Candidate] = None
+    tried: int = 0
+    note: str = ""
+
+
 class OdometryEngine:
     """Turns a stream of :class:`Scan` into :class:`OdometryEstimate` (see module docstring).
 
-    ``registrar``: anything with ``register(src (N,3), ref (M,3)[, initial_guess]) -> Registration``.
+    ``registrar``: anything with ``register(src (N,3), ref (M,3)[, initial_guess]) -> Registration``. A classical
+    registrar (no ``is_learned`` attribute, e.g. :class:`~rdmnet_core.registrars.GicpRegistrar`) is itself the
+    tracker and there is no network; a learned one (``is_learned = True``: the RDMNet ``Registrar``, or a
+    :class:`~rdmnet_core.registrars.RefinedRegistrar` around it, which brings its refiner's GICP) is the network.
+    ``tracker``: the GICP that tracks every scan (default: small_gicp with the default GicpConfig).
     ``extrinsic_base_lidar``: 4x4 T_base_lidar; None takes ``config.extrinsic_base_lidar``.
-    Not thread-safe: one engine per stream.
+    Not thread-safe: one engine per stream; in async mode it owns one worker thread (``close()`` stops it).
     """
 
     def __init__(self, config: Optional[OdometryConfig] = None, registrar: Any = None,
-                 extrinsic_base_lidar: Optional[np.ndarray] = None) -> None:
+                 extrinsic_base_lidar: Optional[np.ndarray] = None, tracker: Any = None) -> None:
+        from .registrars import GicpConfig, GicpRegistrar, RefineConfig, RefinedRegistrar  # noqa: F401
+
         if registrar is None:
             raise ValueError("OdometryEngine needs a registrar (see rdmnet_core.registrars.make_registrar)")
         self.config = config or OdometryConfig()
         self.registrar = registrar
+        c = self.config
+        if not getattr(registrar, "is_learned", False):  # a classical registrar is itself the tracker
+            self._network, self._tracker = None, registrar
+            self._refine_gicp = None
+        else:
+            base = registrar.base if isinstance(registrar, RefinedRegistrar) else registrar
+            self._network = base
+            self._tracker = tracker if tracker is not None else GicpRegistrar(GicpConfig())
+            gicp = registrar.refiner.config.gicp if isinstance(registrar, RefinedRegistrar) else RefineConfig().gicp
+            self._refine_gicp = GicpRegistrar(gicp)  # its own instance: it may run on the worker thread
+        self._fit_config = FitConfig(radius=c.fit_radius)
         T_bl = parse_extrinsic(self.config.extrinsic_base_lidar) if extrinsic_base_lidar is None \
             else np.asarray(extrinsic_base_lidar, dtype=np.float64)
         self.extrinsic_base_lidar = parse_extrinsic(T_bl.ravel())  # validates rigidity
         self._T_bl_inv = inverse(self.extrinsic_base_lidar)
         self._Ad_bl = adjoint(self.extrinsic_base_lidar)
         mode = self.config.prior_mode
-        self._use_initial_guess = mode == "auto" and accepts_initial_guess(registrar)
+        every_scan = c.network_every_scan and self._network is not None
+        self._every_scan = every_scan
+        self._use_initial_guess = mode == "auto" and accepts_initial_guess(registrar if every_scan else
+                                                                           self._tracker)
         self._use_prior = mode != "none"
-        c = self.config
         var_t = c.sigma_translation**2
         var_r = np.radians(c.sigma_rotation_deg) ** 2
         self._nominal_cov = np.diag([var_t] * 3 + [var_r] * 3)
+        self._executor = None
         self.reset()
+
+    @property
+    def has_network(self) -> bool:
+        return self._network is not None
 
     # ------------------------------------------------------------------------------------------------ public API
     def reset(self) -> None:
-        """Forget everything: the next scan starts a new trajectory at the origin."""
+        """Forget everything: the next scan starts a new trajectory at the origin (pending network jobs are
+        abandoned: their results are dropped)."""
         c = self.config
+        self._generation = getattr(self, "_generation", 0) + 1
         self._keyframes: Deque[Keyframe] = collections.deque(maxlen=c.keyframe_buffer_size)
-        self._keyframe_poses: Deque[np.ndarray] = collections.deque(maxlen=max(1, c.keyframe_history))
+        self._keyframe_poses: Deque[Tuple[int, np.ndarray]] = collections.deque(maxlen=max(1, c.keyframe_history))
         self._poses: Deque[Tuple[int, np.ndarray]] = collections.deque(maxlen=max(1, c.pose_history))
         self._motion: Optional[_Motion] = None
         self._consecutive_degraded = 0
+        self._pending: list = []  # (generation, kind, future) of async jobs
+        self._recovery_pending = False
+        self._last_tracked_stamp = -1
+        self._recent_dt: Deque[float] = collections.deque(maxlen=9)  # stamp steps of the stream, for gaps
         self._stats: Dict[str, Any] = {
             "processed": 0, "registered": 0, "degraded": 0, "keyframes": 0, "keyframe_resets": 0,
-            "skipped": {}, "degraded_reasons": {},
+            "skipped": {}, "degraded_reasons": {}, "pose_sources": {},
+            "edges": {"network_won": 0, "tracking_won": 0, "disagreements": 0, "network_failed": 0,
+                      "skipped_backlog": 0, "corrections_applied": 0, "max_backlog": 0},
+            "recoveries": {"attempted": 0, "succeeded": 0, "failed": 0, "stale": 0},
+            "stamp_jumps": {"gap": 0, "back": 0},
         }
+
+    def close(self) -> None:
+        """Stop the async worker (pending jobs finish, their results are dropped)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
 
     @property
     def stats(self) -> Dict[str, Any]:
         """Counters since the last reset: ``processed`` (scans past the input checks), ``registered`` (accepted
         registrations, status OK), ``degraded``, ``keyframes``, ``keyframe_resets`` (re-anchored while degraded),
-        ``skipped`` / ``degraded_reasons`` (reason -> count), ``skipped_total``. A copy: safe to keep."""
-        s = dict(self._stats)
-        s["skipped"] = dict(s["skipped"])
-        s["degraded_reasons"] = dict(s["degraded_reasons"])
+        ``skipped`` / ``degraded_reasons`` (reason -> count), ``skipped_total``, ``pose_sources`` (which path gave
+        each pose), ``edges`` (arbitration of keyframe edges), ``recoveries``, ``stamp_jumps``. A copy."""
+        s = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self._stats.items()}
         s["skipped_total"] = sum(s["skipped"].values())
+        s["pending_jobs"] = len(self._pending)
         return s
 
     def keyframe_poses(self) -> np.ndarray:
-        """(K, 4, 4) base-frame poses of the keyframes (the last ``keyframe_history``)."""
+        """(K, 4, 4) base-frame poses of the keyframes (the last ``keyframe_history``), corrected by late edges."""
         if not self._keyframe_poses:
             return np.zeros((0, 4, 4))
-        return np.stack(list(self._keyframe_poses))
+        return np.stack([p for _, p in self._keyframe_poses])
 
     def trajectory(self) -> Tuple[np.ndarray, np.ndarray]:
         """(stamps_ns, (N,4,4) base poses) of the last ``pose_history`` estimates; empty when history is off."""
@@ -330,18 +459,24 @@ class OdometryEngine:
 
     def process(self, scan: Scan) -> ProcessResult:
         """Register one scan; returns its estimate, or the reason it was skipped (counted in ``stats``)."""
+        self._apply_finished_jobs()
         m = self._motion
+        jump = ""
         if m is not None and scan.stamp_ns <= m.stamp_ns:
-            return self._skip(scan, SKIP_STAMP, f"stamp {scan.stamp_ns} <= last {m.stamp_ns}")
+            back = (m.stamp_ns - scan.stamp_ns) * 1e-9
+            if back <= self.config.stamp_jump_back_s:
+                return self._skip(scan, SKIP_STAMP, f"stamp {scan.stamp_ns} <= last {m.stamp_ns}")
+            jump = DEG_STAMP_JUMP  # a restarted stream (or a bogus earlier stamp): the time base starts again
         points, reason = self._preprocess(scan)
         if reason:
             return self._skip(scan, reason, f"{len(scan)} raw points")
         self._stats["processed"] += 1
         if m is None:
             return ProcessResult(self._initialize(scan, points))
-        return ProcessResult(self._track(scan, points, m))
+        if self._every_scan:
+            return ProcessResult(self._track_every_scan(scan, points, m))
+        return ProcessResult(self._track(scan, points, m, jump))
 
-    # ------------------------------------------------------------------------------------------------ steps
     def _skip(self, scan: Scan, reason: str, detail: str) -> ProcessResult:
         self._stats["skipped"][reason] = self._stats["skipped"].get(reason, 0) + 1
         LOG.warning("skipped scan %d (stamp %d): %s (%s)", scan.index, scan.stamp_ns, reason, detail)
@@ -388,57 +523,155 @@ class OdometryEngine:
             stamp_ns=scan.stamp_ns, pose=np.eye(4), twist=np.zeros(6), pose_covariance=cov.copy(),
             twist_covariance=np.eye(6) * 1e6,  # no velocity information from a single scan
             status=EstimateStatus.INITIALIZING, is_keyframe=True, scan_index=scan.index,
-            message="first scan: origin of the odom frame",
+            message="first scan: origin of the odom frame", pose_source=SRC_INIT,
         )
+        self._count_source(SRC_INIT)
         self._record(est)
         return est
 
-    def _track(self, scan: Scan, points: np.ndarray, m: _Motion) -> OdometryEstimate:
+    # ------------------------------------------------------------------------------------------------ prior
+    def _prior(self, m: _Motion, dt: float) -> np.ndarray:
+        """Constant body velocity, extrapolated over at most ``max_prior_dt`` (never a runaway extrapolation)."""
+        dt_eff = float(np.clip(dt, 0.0, self.config.max_prior_dt))
+        return rigid(m.pose @ se3_exp(m.velocity * dt_eff))
+
+    # ------------------------------------------------------------------------------------------------ tracking
+    def _track(self, scan: Scan, points: np.ndarray, m: _Motion, jump: str) -> OdometryEstimate:
         c = self.config
         kf = self._keyframes[-1]
         dt = (scan.stamp_ns - m.stamp_ns) * 1e-9
-        T_pred = rigid(m.pose @ se3_exp(m.velocity * dt))  # constant body velocity
-        guess = rigid(inverse(kf.pose) @ T_pred) if self._use_prior else np.eye(4)
-        reg, error = self._register(points, kf.points, guess)
-        reason = error or self._reject_reason(reg, kf, T_pred, m, dt)
-
+        T_pred = self._prior(m, dt)
+        typical = float(np.median(self._recent_dt)) if self._recent_dt else c.min_gap_s
+        gap = jump or (DEG_GAP if dt > max(c.gap_factor * typical, c.min_gap_s) or dt > c.max_prior_dt else "")
+        if not gap:
+            self._recent_dt.append(dt)
+        if gap:
+            self._stats["stamp_jumps"]["back" if jump else "gap"] += 1
+        if gap:  # the prior is no guide over a gap: the network recovers without it (below), else GICP seeds
+            reason, reg, cand = gap, None, None
+            if self._network is None:
+                cand = self._track_over_gap(points, m, kf, dt, typical)
+                reason = "" if cand is not None else gap
+                reg = cand.registration if cand is not None else None
+        elif not m.velocity_known and self._network is not None:
+            # No velocity yet: GICP from the identity converges to a wrong minimum once scans are metres apart
+            # (a 9 m step scores 0.33, as a right answer may), so the network registers this one prior-free.
+            reason, reg, cand = DEG_NO_PRIOR, None, None
+        else:
+            guess = rigid(inverse(kf.pose) @ T_pred) if self._use_prior else np.eye(4)
+            reg, error = self._register(self._tracker, self._use_initial_guess, points, kf.points, guess)
+            reason = error or self._reject_reason(reg, kf, T_pred, m, dt)
+            cand = None
+            if not reason:
+                T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
+                cand = _Candidate("tracking", T_rel, kf.fit.score(points, T_rel), reg)
+                if cand.fit < c.min_fit:
+                    reason = DEG_FIT
+        if gap and reason:  # degraded over a gap: one typical step of the prior, never a long extrapolation
+            T_pred = self._prior(m, typical)
         if reason:
-            return self._degraded(scan, points, m, kf, T_pred, dt, reason, reg)
+            return self._lost(scan, points, m, kf, T_pred, dt, reason, reg, gap=bool(gap), typical=typical)
+        return self._accept(scan, points, m, kf, cand, dt, SRC_TRACKING, keep_velocity=bool(gap))
 
-        T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
+    def _track_over_gap(self, points: np.ndarray, m: _Motion, kf: Keyframe, dt: float,
+                        typical: float) -> Optional[_Candidate]:
+        """GICP over a gap or stamp jump, where the stamp step says little about the motion: seeded by the prior
+        over the gap (capped at max_prior_dt), over one typical step of the stream, and by no motion; the best
+        fit wins if it is an alignment at all and stays within the bounded tolerance of its own seed."""
+        c = self.config
+        best = None
+        steps = sorted({float(np.clip(dt, 0.0, c.max_prior_dt)), float(typical), 0.0})
+        for step in steps:
+            T_seed = self._prior(m, step)
+            guess = rigid(inverse(kf.pose) @ T_seed)
+            reg, error = self._register(self._tracker, self._use_initial_guess, points, kf.points, guess)
+            if error or self._reject_reason(reg, kf, T_seed, m, max(step, typical)):
+                continue
+            T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
+            cand = _Candidate("tracking", T_rel, kf.fit.score(points, T_rel), reg)
+            if cand.fit >= c.min_fit and (best is None or cand.fit > best.fit):
+                best = cand
+        return best
+
+    def _accept(self, scan: Scan, points: np.ndarray, m: _Motion, kf: Keyframe, cand: _Candidate, dt: float,
+                source: str, message: str = "", keep_velocity: bool = False,
+                force_keyframe: bool = False) -> OdometryEstimate:
+        """A pose from ``cand`` (scan -> ``kf``) is accepted: update the chain, promote, arbitrate the edge."""
+        c = self.config
+        reg = cand.registration
+        T_rel = cand.transform
         pose = rigid(kf.pose @ T_rel)
-        # Variance grows as 1 / confidence (RDMNet: its score; ICP: the inlier ratio), floored at min_quality.
-        quality = float(np.clip(reg.confidence, c.min_quality, 1.0))
+        confidence = reg.confidence if reg is not None else cand.fit
+        quality = float(np.clip(confidence, c.min_quality, 1.0))
         rel_cov = self._nominal_cov / quality
         cov = kf.covariance + adjoint(kf.pose) @ rel_cov @ adjoint(kf.pose).T
         self._stats["registered"] += 1
         self._consecutive_degraded = 0
-        velocity = se3_log(inverse(m.pose) @ pose) / dt
-        if m.velocity_known:  # average out registration noise; a lag of ~dt at the smoothing 0.5 default
-            velocity = c.velocity_smoothing * m.velocity + (1.0 - c.velocity_smoothing) * velocity
-        is_kf = self._should_promote(T_rel, velocity, dt)
+        self._last_tracked_stamp = scan.stamp_ns
+        dt_ok = 0.0 < dt <= c.max_prior_dt
+        if dt_ok and not keep_velocity:
+            velocity = se3_log(inverse(m.pose) @ pose) / dt
+            if m.velocity_known:  # average out registration noise; a lag of ~dt at the smoothing 0.5 default
+                velocity = c.velocity_smoothing * m.velocity + (1.0 - c.velocity_smoothing) * velocity
+        else:  # after a gap or a stamp jump the last known velocity is the best guess of the next step
+            velocity = m.velocity
+        is_kf = force_keyframe or self._should_promote(T_rel, velocity, dt if dt_ok else 0.1)
+        edge_note = ""
         if is_kf:
-            self._push_keyframe(scan, pose, cov, points)
-        est = self._estimate(scan, pose, cov, rel_cov, m, dt, EstimateStatus.OK, is_kf, reg, reg.message)
+            new_kf = self._push_keyframe(scan, pose, cov, points)
+            if self._network is not None and source == SRC_TRACKING:
+                edge = self._run_or_submit("edge", self._edge_job, kf, new_kf, cand)
+                if edge is not None:  # sync: arbitrated now, before the pose is published
+                    if self._apply_edge(edge, late=False):
+                        source, pose, T_rel = SRC_EDGE, new_kf.pose.copy(), edge.best.transform
+                        reg = edge.best.registration or reg
+                        cand = edge.best
+                    edge_note = edge.note
+        self._count_source(source)
+        message = "; ".join(x for x in (message, reg.message if reg is not None else "", edge_note) if x)
+        est = self._estimate(scan, pose, cov, rel_cov, m, dt, EstimateStatus.OK, is_kf, reg, message,
+                             source=source, keyframe=kf, fit=cand.fit)
         self._motion = _Motion(stamp_ns=scan.stamp_ns, pose=pose, covariance=cov, base_pose=est.pose,
-                               velocity=velocity, velocity_known=True, last_good_stamp_ns=scan.stamp_ns)
+                               velocity=velocity, velocity_known=m.velocity_known or (dt_ok and not keep_velocity),
+                               last_good_stamp_ns=scan.stamp_ns)
         return est
 
-    def _register(self, points: np.ndarray, ref: np.ndarray, guess: np.ndarray) -> Tuple[Registration, str]:
+    def _track_every_scan(self, scan: Scan, points: np.ndarray, m: _Motion) -> OdometryEstimate:
+        """network_every_scan: the registrar (network, refined) registers every scan against the keyframe."""
+        kf = self._keyframes[-1]
+        dt = (scan.stamp_ns - m.stamp_ns) * 1e-9
+        T_pred = self._prior(m, dt)
+        guess = rigid(inverse(kf.pose) @ T_pred) if self._use_prior else np.eye(4)
+        reg, error = self._register(self.registrar, self._use_initial_guess, points, kf.points, guess)
+        reason = error or self._reject_reason(reg, kf, T_pred, m, dt)
+        if reason:
+            return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg)
+        T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
+        cand = _Candidate("network", T_rel, kf.fit.score(points, T_rel), reg)
+        return self._accept_plain(scan, points, m, kf, cand, dt)
+
+    def _accept_plain(self, scan, points, m, kf, cand, dt) -> OdometryEstimate:
+        """As ``_accept`` without edges (the every-scan network path)."""
+        net, self._network = self._network, None
+        try:
+            est = self._accept(scan, points, m, kf, cand, dt, SRC_NETWORK)
+        finally:
+            self._network = net
+        return est
+
+    def _register(self, registrar: Any, use_guess: bool, points: np.ndarray, ref: np.ndarray,
+                  guess: np.ndarray) -> Tuple[Registration, str]:
         """Registration of the scan in the keyframe frame (already composed with the guess)."""
         try:
-            if self._use_initial_guess:
-                reg = self.registrar.register(points, ref, initial_guess=guess)
+            if use_guess:
+                reg = registrar.register(points, ref, initial_guess=guess)
                 return reg, ""
             src = points if np.allclose(guess, np.eye(4)) else \
                 (points.astype(np.float64) @ guess[:3, :3].T + guess[:3, 3]).astype(np.float32)
-            reg = self.registrar.register(src, ref)
+            reg = registrar.register(src, ref)
             T = np.asarray(reg.transform, dtype=np.float64) @ guess
             seed = None if reg.seed_transform is None else np.asarray(reg.seed_transform, np.float64) @ guess
-            return Registration(transform=T, ref_corr_points=reg.ref_corr_points,
-                                src_corr_points=reg.src_corr_points, corr_scores=reg.corr_scores,
-                                num_inliers=reg.num_inliers, confidence=reg.confidence, timings=reg.timings,
-                                success=reg.success, message=reg.message, seed_transform=seed), ""
+            return dataclasses.replace(reg, transform=T, seed_transform=seed), ""
         except Exception as exc:  # noqa: BLE001 - a registrar fault degrades one estimate, never the stream
             LOG.exception("registrar raised on scan registration")
             return Registration(transform=guess.copy(), success=False, message=repr(exc)), DEG_ERROR
@@ -458,13 +691,20 @@ class OdometryEngine:
                 or np.degrees(rotation_angle(step)) > c.max_angular_rate_deg * dt):
             return DEG_SPEED
         if m.velocity_known:
-            since_good = (m.stamp_ns - m.last_good_stamp_ns) * 1e-9 + dt
             dev = inverse(T_pred) @ pose
-            tol_t = c.prior_translation_tolerance + 0.5 * c.max_acceleration * since_good**2
-            tol_r = c.prior_rotation_tolerance_deg + 0.5 * c.max_angular_acceleration_deg * since_good**2
+            tol_t, tol_r = self._prior_tolerance(m, dt)
             if np.linalg.norm(dev[:3, 3]) > tol_t or np.degrees(rotation_angle(dev)) > tol_r:
                 return DEG_PRIOR
         return ""
+
+    def _prior_tolerance(self, m: _Motion, dt: float) -> Tuple[float, float]:
+        """(m, deg) allowed between the prior and an answer: noise plus a bounded t^2 / 2 growth."""
+        c = self.config
+        since_good = min((m.stamp_ns - m.last_good_stamp_ns) * 1e-9 + dt, c.max_prior_dt)
+        tol_t = c.prior_translation_tolerance + min(0.5 * c.max_acceleration * since_good**2, c.prior_tolerance_cap_m)
+        tol_r = c.prior_rotation_tolerance_deg + min(0.5 * c.max_angular_acceleration_deg * since_good**2,
+                                                     c.prior_tolerance_cap_deg)
+        return tol_t, tol_r
 
     def _should_promote(self, T_rel: np.ndarray, velocity: np.ndarray, dt: float) -> bool:
         c = self.config
@@ -478,8 +718,212 @@ class OdometryEngine:
                         or np.degrees(rotation_angle(nxt)) > c.keyframe_rotation_deg)
         return False
 
-    def _degraded(self, scan: Scan, points: np.ndarray, m: _Motion, kf: Keyframe, T_pred: np.ndarray, dt: float,
-                  reason: str, reg: Registration) -> OdometryEstimate:
+    # ------------------------------------------------------------------------------------------------ network jobs
+    def _network_candidates(self, points: np.ndarray, kf: Keyframe,
+                            rotation: Optional[np.ndarray] = None) -> Tuple[_Candidate, ...]:
+        """The network's answer for (scan, keyframe) and GICP refined from it, both scored by the fit.
+
+        The network registers the *keyframe onto the scan* (older onto newer: the direction of the KITTI training
+        pairs) with no prior; its answer is inverted into scan -> keyframe. ``rotation`` (3x3, keyframe -> scan
+        frame) pre-rotates the keyframe: a sharp turn then looks like the straight pairs the network was trained
+        on, while the translation (what the prior knows least over a gap) is still the network's alone."""
+        A = np.eye(4)
+        if rotation is not None:
+            A[:3, :3] = rotation
+        src = kf.points if rotation is None else (kf.points.astype(np.float64) @ A[:3, :3].T).astype(np.float32)
+        try:
+            reg = self._network.register(src, points)
+        except Exception as exc:  # noqa: BLE001 - a network fault costs one edge, never the stream
+            LOG.exception("network registration raised")
+            reg = Registration(transform=np.eye(4), success=False, message=repr(exc))
+        T = np.asarray(reg.transform, dtype=np.float64)
+        if not reg.success or not np.isfinite(T).all():
+            return ()
+        T_net = rigid(inverse(rigid(T) @ A))
+        # Registrations are logged scan -> keyframe, like the tracker's (registrations.csv, pair metrics).
+        reg = dataclasses.replace(reg, transform=T_net)
+        out = [_Candidate("network", T_net, kf.fit.score(points, T_net), reg)]
+        ref = self._refine_gicp.register(points, kf.points, initial_guess=T_net)
+        if ref.success:
+            T_ref = rigid(np.asarray(ref.transform, dtype=np.float64))
+            refined = dataclasses.replace(reg, transform=T_ref, seed_transform=T_net)
+            out.append(_Candidate("network+gicp", T_ref, kf.fit.score(points, T_ref), refined))
+        return tuple(out)
+
+    def _edge_job(self, previous: Keyframe, keyframe: Keyframe, tracking: _Candidate) -> _EdgeResult:
+        """Arbitration of the edge previous -> keyframe between the tracker's and the network's answers."""
+        c = self.config
+        cands = self._network_candidates(keyframe.points, previous)
+        best = tracking
+        for cand in cands:
+            if cand.fit > best.fit + (c.edge_fit_margin if best is tracking else 0.0):
+                best = cand
+        disagreement = False
+        note = ""
+        if cands:
+            net = cands[-1]
+            d = inverse(tracking.transform) @ net.transform
+            dt_m, dr = float(np.linalg.norm(d[:3, 3])), float(np.degrees(rotation_angle(d)))
+            disagreement = dt_m > c.disagreement_m or dr > c.disagreement_deg
+            note = (f"edge {previous.scan_index}->{keyframe.scan_index}: {best.name} won (fit tracking "
+                    f"{tracking.fit:.3f}, " + ", ".join(f"{x.name} {x.fit:.3f}" for x in cands) +
+                    (f"; disagreement {dt_m:.2f} m / {dr:.2f} deg" if disagreement else "") + ")")
+        else:
+            note = f"edge {previous.scan_index}->{keyframe.scan_index}: network failed, tracking kept"
+        return _EdgeResult(previous, keyframe, tracking, best, cands, disagreement, note)
+
+    def _apply_edge(self, edge: _EdgeResult, late: bool) -> bool:
+        """Count the arbitration; when the network won, move the keyframe (and, if late, everything after it)."""
+        e = self._stats["edges"]
+        if not edge.candidates:
+            e["network_failed"] += 1
+        if edge.disagreement:
+            e["disagreements"] += 1
+            LOG.info("%s", edge.note)
+        if edge.best is edge.tracking:
+            e["tracking_won"] += 1
+            return False
+        e["network_won"] += 1
+        corrected = rigid(edge.previous.pose @ edge.best.transform)
+        delta = corrected @ inverse(edge.keyframe.pose)
+        self._correct_after(edge.keyframe.kf_id, delta, include_motion=late)
+        if late:
+            e["corrections_applied"] += 1
+        return True
+
+    def _correct_after(self, kf_id: int, delta: np.ndarray, include_motion: bool) -> None:
+        """Left-multiply ``delta`` onto keyframe ``kf_id`` and every later keyframe (and the motion state)."""
+        for kf in self._keyframes:
+            if kf.kf_id >= kf_id:
+                kf.pose = rigid(delta @ kf.pose)
+        D = self._to_base(delta)
+        self._keyframe_poses = collections.deque(
+            ((i, D @ p if i >= kf_id else p) for i, p in self._keyframe_poses),
+            maxlen=self._keyframe_poses.maxlen)
+        m = self._motion
+        if include_motion and m is not None:
+            m.pose = rigid(delta @ m.pose)
+            m.base_pose = self._to_base(m.pose)
+
+    def _recovery_job(self, scan: Scan, points: np.ndarray, keyframes: Tuple[Keyframe, ...],
+                      reason: str, T_pred: Optional[np.ndarray] = None) -> _RecoveryResult:
+        """Re-localise the scan without the prior: the network against the newest buffered keyframe, then the
+        older ones; an answer counts when GICP from it agrees (small correction) and the fit is plausible. When
+        the plain pair fails, the same pair again with the keyframe pre-rotated by the prior's rotation."""
+        c = self.config
+        out = _RecoveryResult(scan, points, reason)
+        for k, kf in enumerate(reversed(keyframes)):
+            rotations = [None]
+            if T_pred is not None:
+                R = inverse(inverse(kf.pose) @ T_pred)[:3, :3]  # keyframe -> scan, as the prior has it
+                if np.degrees(rotation_angle(make_transform(R, np.zeros(3)))) > 5.0:
+                    rotations.append(R)
+            if k == 0:  # a sharp turn the prior missed (50 deg within 9 m in KITTI 00): yaw hypotheses
+                rotations += [Rotation.from_euler("z", a, degrees=True).as_matrix()
+                              for a in c.recovery_yaw_hypotheses_deg]
+            for rotation in rotations:
+                out.tried += 1
+                cands = self._network_candidates(points, kf, rotation)
+                if len(cands) < 2:
+                    continue
+                net, refined = cands
+                corr = inverse(net.transform) @ refined.transform
+                agree = (np.linalg.norm(corr[:3, 3]) <= c.recovery_max_correction_m
+                         and np.degrees(rotation_angle(corr)) <= c.recovery_max_correction_deg)
+                if agree and refined.fit >= c.min_fit:
+                    out.keyframe, out.best = kf, refined
+                    out.note = (f"recovered against keyframe {kf.scan_index} (fit {refined.fit:.3f}, network "
+                                f"{net.fit:.3f}{', prior-rotated' if rotation is not None else ''}; "
+                                f"{out.tried} pair(s) tried)")
+                    return out
+        out.note = f"recovery failed ({out.tried} pair(s) tried)"
+        return out
+
+    def _run_or_submit(self, kind: str, fn, *args):
+        """sync: run ``fn`` now and return its result; async: queue it on the worker (None)."""
+        if self.config.edge_mode == "sync":
+            return fn(*args)
+        if len(self._pending) >= self.config.max_pending_jobs:
+            if kind == "edge":
+                self._stats["edges"]["skipped_backlog"] += 1
+                LOG.warning("keyframe worker backlog full (%d jobs): edge kept from tracking", len(self._pending))
+            return None
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdmnet-keyframes")
+        self._pending.append((self._generation, kind, self._executor.submit(fn, *args)))
+        self._stats["edges"]["max_backlog"] = max(self._stats["edges"]["max_backlog"], len(self._pending))
+        if kind == "recovery":
+            self._recovery_pending = True
+        return None
+
+    def _apply_finished_jobs(self) -> None:
+        """async: fold in the edges and recoveries that finished since the last scan, in submission order."""
+        while self._pending and self._pending[0][2].done():
+            generation, kind, fut = self._pending.pop(0)
+            if kind == "recovery":
+                self._recovery_pending = False
+            if generation != self._generation:
+                continue  # from before a reset
+            try:
+                result = fut.result()
+            except Exception:  # noqa: BLE001
+                LOG.exception("keyframe worker job failed")
+                continue
+            if kind == "edge":
+                self._apply_edge(result, late=True)
+            else:
+                self._apply_recovery_late(result)
+
+    def _apply_recovery_late(self, rec: _RecoveryResult) -> None:
+        r = self._stats["recoveries"]
+        if rec.best is None:
+            r["failed"] += 1
+            return
+        if self._last_tracked_stamp > rec.scan.stamp_ns:  # tracking came back on its own meanwhile
+            r["stale"] += 1
+            return
+        r["succeeded"] += 1
+        pose = rigid(rec.keyframe.pose @ rec.best.transform)
+        cov = rec.keyframe.covariance + adjoint(rec.keyframe.pose) @ self._nominal_cov @ adjoint(rec.keyframe.pose).T
+        self._push_keyframe(rec.scan, pose, cov, rec.points)
+        m = self._motion
+        self._motion = _Motion(stamp_ns=rec.scan.stamp_ns, pose=pose, covariance=cov, base_pose=self._to_base(pose),
+                               velocity=m.velocity, velocity_known=m.velocity_known,
+                               last_good_stamp_ns=rec.scan.stamp_ns)
+        self._consecutive_degraded = 0
+        LOG.info("late %s", rec.note)
+
+    # ------------------------------------------------------------------------------------------------ lost tracking
+    def _lost(self, scan: Scan, points: np.ndarray, m: _Motion, kf: Keyframe, T_pred: np.ndarray, dt: float,
+              reason: str, reg: Optional[Registration], gap: bool = False,
+              typical: float = 0.1) -> OdometryEstimate:
+        """Tracking failed (rejected, poor fit, a gap, a stamp jump): recover with the network, else degrade."""
+        if self._network is not None:
+            if self.config.edge_mode == "async":
+                if not self._recovery_pending:
+                    self._stats["recoveries"]["attempted"] += 1
+                    self._run_or_submit("recovery", self._recovery_job, scan, points, tuple(self._keyframes), reason,
+                                        T_pred)
+                return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note="network recovery queued")
+            self._stats["recoveries"]["attempted"] += 1
+            rec = self._recovery_job(scan, points, tuple(self._keyframes), reason, T_pred)
+            if rec.best is not None:
+                self._stats["recoveries"]["succeeded"] += 1
+                return self._accept(scan, points, m, rec.keyframe, rec.best, dt, SRC_RECOVERY,
+                                    message=f"{reason}: {rec.note}", keep_velocity=gap, force_keyframe=True)
+            self._stats["recoveries"]["failed"] += 1
+            if gap:  # the network found nothing: GICP from the seeds a gap allows, before giving up
+                cand = self._track_over_gap(points, m, kf, dt, typical)
+                if cand is not None:
+                    return self._accept(scan, points, m, kf, cand, dt, SRC_TRACKING, keep_velocity=True,
+                                        message=f"{reason}: {rec.note}; GICP over the gap")
+            return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note=rec.note)
+        return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg)
+
+    def _degrade(self, scan: Scan, points: np.ndarray, m: _Motion, kf: Keyframe, T_pred: np.ndarray, dt: float,
+                 reason: str, reg: Optional[Registration], note: str = "") -> OdometryEstimate:
         c = self.config
         self._stats["degraded"] += 1
         self._stats["degraded_reasons"][reason] = self._stats["degraded_reasons"].get(reason, 0) + 1
@@ -487,41 +931,62 @@ class OdometryEngine:
         rel_cov = self._nominal_cov * c.degraded_inflation
         cov = m.covariance + adjoint(m.pose) @ rel_cov @ adjoint(m.pose).T
         message = f"{reason}: kept the motion prior ({self._consecutive_degraded} consecutive)"
-        if reg.message:
+        if note:
+            message += f"; {note}"
+        if reg is not None and reg.message:
             message += f"; registrar: {reg.message}"
         LOG.warning("scan %d degraded: %s", scan.index, message)
         T_rel = inverse(kf.pose) @ T_pred
         is_kf = bool(np.linalg.norm(T_rel[:3, 3]) > c.keyframe_distance * c.degraded_keyframe_stretch
                      or 0 < c.degraded_reanchor_after <= self._consecutive_degraded)
+        source = SRC_PRIOR
         if is_kf:
             self._stats["keyframe_resets"] += 1
             self._push_keyframe(scan, T_pred, cov, points)
-            message += "; keyframe re-anchored on the prior"
-        est = self._estimate(scan, T_pred, cov, rel_cov, m, dt, EstimateStatus.DEGRADED, is_kf, reg, message)
+            message += "; keyframe re-anchored on the prior (last resort)"
+            source = SRC_REANCHOR
+        self._count_source(source)
+        est = self._estimate(scan, T_pred, cov, rel_cov, m, dt, EstimateStatus.DEGRADED, is_kf, reg, message,
+                             source=source, keyframe=kf, degraded_reason=reason)
         self._motion = _Motion(stamp_ns=scan.stamp_ns, pose=T_pred, covariance=cov, base_pose=est.pose,
                                velocity=m.velocity, velocity_known=m.velocity_known,
                                last_good_stamp_ns=m.last_good_stamp_ns)
         return est
 
-    def _push_keyframe(self, scan: Scan, pose: np.ndarray, cov: np.ndarray, points: np.ndarray) -> None:
-        self._keyframes.append(Keyframe(scan.index, scan.stamp_ns, pose.copy(), cov.copy(), points))
-        self._keyframe_poses.append(self._to_base(pose))
+    # ------------------------------------------------------------------------------------------------ bookkeeping
+    def _push_keyframe(self, scan: Scan, pose: np.ndarray, cov: np.ndarray, points: np.ndarray) -> Keyframe:
+        kf = Keyframe(scan.index, scan.stamp_ns, pose.copy(), cov.copy(), points,
+                      ReferenceFit(points, self._fit_config), kf_id=int(self._stats["keyframes"]))
+        self._keyframes.append(kf)
+        self._keyframe_poses.append((kf.kf_id, self._to_base(pose)))
         self._stats["keyframes"] += 1
+        return kf
+
+    def _count_source(self, source: str) -> None:
+        self._stats["pose_sources"][source] = self._stats["pose_sources"].get(source, 0) + 1
 
     def _to_base(self, T_lidar: np.ndarray) -> np.ndarray:
         return self.extrinsic_base_lidar @ T_lidar @ self._T_bl_inv
 
     def _estimate(self, scan: Scan, pose: np.ndarray, cov: np.ndarray, rel_cov: np.ndarray, m: _Motion, dt: float,
-                  status: EstimateStatus, is_kf: bool, reg: Optional[Registration], message: str) -> OdometryEstimate:
+                  status: EstimateStatus, is_kf: bool, reg: Optional[Registration], message: str, source: str = "",
+                  keyframe: Optional[Keyframe] = None, fit: float = float("nan"),
+                  degraded_reason: str = "") -> OdometryEstimate:
         base_pose = self._to_base(pose)
-        twist = se3_log(inverse(m.base_pose) @ base_pose) / dt
-        # Two scan-to-keyframe estimates with independent errors differ by ~2x the per-estimate variance.
         Ad = self._Ad_bl
-        twist_cov = Ad @ (2.0 * rel_cov) @ Ad.T / dt**2
+        if 0.0 < dt <= self.config.max_prior_dt:
+            twist = se3_log(inverse(m.base_pose) @ base_pose) / dt
+            # Two scan-to-keyframe estimates with independent errors differ by ~2x the per-estimate variance.
+            twist_cov = Ad @ (2.0 * rel_cov) @ Ad.T / dt**2
+        else:  # a gap or a stamp jump: no velocity measurement over this step; report the prior's, uncertain
+            twist = Ad @ m.velocity
+            twist_cov = np.eye(6) * 1e6
         est = OdometryEstimate(
             stamp_ns=scan.stamp_ns, pose=base_pose, twist=twist, pose_covariance=Ad @ cov @ Ad.T,
             twist_covariance=twist_cov, status=status, is_keyframe=is_kf, scan_index=scan.index,
-            registration=reg, message=message,
+            registration=reg, message=message, pose_source=source, degraded_reason=degraded_reason,
+            keyframe_scan_index=keyframe.scan_index if keyframe is not None else -1,
+            keyframe_stamp_ns=keyframe.stamp_ns if keyframe is not None else -1, fit=fit,
         )
         self._record(est)
         return est

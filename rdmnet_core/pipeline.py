@@ -37,6 +37,12 @@ class RunSummary:
     skipped_by_reason: Dict[str, int] = field(default_factory=dict)
     skipped: List[Dict[str, Any]] = field(default_factory=list)  # {index, stamp_ns, reason, stage}, capped
     degraded_by_reason: Dict[str, int] = field(default_factory=dict)
+    # Which engine path produced each pose (tracking, network_edge, recovery, prior, reanchor, ...), the keyframe
+    # edge arbitration (network_won / tracking_won / disagreements / ...), recoveries and stamp jumps.
+    pose_sources: Dict[str, int] = field(default_factory=dict)
+    edges: Dict[str, int] = field(default_factory=dict)
+    recoveries: Dict[str, int] = field(default_factory=dict)
+    stamp_jumps: Dict[str, int] = field(default_factory=dict)
     source_errors: List[str] = field(default_factory=list)  # damage to the recording (truncated, corrupt)
     # the source's own notes: synthetic stamps, ground truth unavailable or partial, message counts off the index
     source_warnings: List[str] = field(default_factory=list)
@@ -111,6 +117,8 @@ def run(source: Iterable, engine: Any, sinks: Iterable[Any] = (), progress: bool
     stats = engine.stats
     summary.keyframes = int(stats.get("keyframes", 0))
     summary.degraded_by_reason = dict(stats.get("degraded_reasons", {}))
+    for key in ("pose_sources", "edges", "recoveries", "stamp_jumps"):
+        setattr(summary, key, dict(stats.get(key, {})))
     return summary
 
 
@@ -123,7 +131,8 @@ class RegistrationLogSink:
     """
 
     COLUMNS = ["stamp_ns", "scan_index", "status", "is_keyframe", "keyframe_stamp_ns", "num_inliers", "confidence",
-               "registration_ms"] + [f"t{i}" for i in range(12)] + [f"seed{i}" for i in range(12)] + ["message"]
+               "registration_ms"] + [f"t{i}" for i in range(12)] + [f"seed{i}" for i in range(12)] + \
+              ["pose_source", "fit", "degraded_reason", "message"]
 
     def __init__(self, path) -> None:
         self.path = Path(path)
@@ -134,8 +143,11 @@ class RegistrationLogSink:
 
     def write(self, est: OdometryEstimate) -> None:
         reg = est.registration
-        row: List[Any] = [est.stamp_ns, est.scan_index, est.status.value, int(est.is_keyframe),
-                          self._keyframe_stamp if self._keyframe_stamp is not None else -1]
+        # The keyframe the engine registered against (recovery may use an older buffered one); engines that do
+        # not say are assumed to use the newest keyframe before the scan.
+        kf_stamp = est.keyframe_stamp_ns if est.keyframe_stamp_ns >= 0 else \
+            (self._keyframe_stamp if self._keyframe_stamp is not None else -1)
+        row: List[Any] = [est.stamp_ns, est.scan_index, est.status.value, int(est.is_keyframe), kf_stamp]
         if reg is not None:
             row += [reg.num_inliers, f"{reg.confidence:.6f}", f"{1e3 * sum(reg.timings.values()):.3f}"]
             row += [f"{v:.9e}" for v in np.asarray(reg.transform)[:3, :4].ravel()]
@@ -143,7 +155,8 @@ class RegistrationLogSink:
             row += [f"{v:.9e}" for v in np.asarray(seed)[:3, :4].ravel()] if seed is not None else [""] * 12
         else:
             row += ["", "", ""] + [""] * 24
-        row.append(est.message)
+        row += [est.pose_source, "" if not np.isfinite(est.fit) else f"{est.fit:.4f}", est.degraded_reason,
+                est.message]
         self._csv.writerow(row)
         if est.is_keyframe:
             self._keyframe_stamp = est.stamp_ns

@@ -194,6 +194,7 @@ class RefinedRegistrar:
 
     def __init__(self, base: Any, refiner: Refiner) -> None:
         self.base = base
+        self.is_learned = bool(getattr(base, "is_learned", False))  # the engine's role of the wrapped registrar
         self.refiner = refiner
         self._base_takes_guess = accepts_initial_guess(base)
 

@@ -118,6 +118,9 @@ def _degeneracy(points: np.ndarray) -> Optional[str]:
 class Registrar:
     """RDMNet pair registration on one device. Thread-compatible, not thread-safe (one call at a time)."""
 
+    # The odometry engine's role for it: the network (keyframe edges, recovery), not the per-scan tracker.
+    is_learned = True
+
     def __init__(self, model, config: RDMNetConfig, device: Union[str, torch.device] = "auto") -> None:
         self.config = config.validate()
         self.device = resolve_device(device)

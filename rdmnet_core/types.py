@@ -102,3 +102,10 @@ class OdometryEstimate:
     scan_index: int = -1
     registration: Optional[Registration] = None
     message: str = ""
+    # Which path of the engine produced the pose (rdmnet_core.odometry.POSE_SOURCES): "init", "tracking",
+    # "network_edge", "recovery", "prior", "reanchor", "network" (network_every_scan).
+    pose_source: str = ""
+    degraded_reason: str = ""  # why the estimate is DEGRADED ("" otherwise)
+    keyframe_scan_index: int = -1  # the keyframe the scan was registered against (its scan index)
+    keyframe_stamp_ns: int = -1  # and its stamp
+    fit: float = float("nan")  # rdmnet_core.fit score of the accepted registration

@@ -143,7 +143,9 @@ def default_parameters() -> Dict[str, Any]:
     params = {k: _param_value(v) for k, v in dataclasses.asdict(NodeConfig()).items()}
     for key, value in flatten_config(RegistrarConfig()).items():
         params[_REGISTRAR_RENAMES.get(key, key)] = value
-    params.update(flatten_config(OdometryConfig(), "odometry."))
+    # Live: keyframe edges and recoveries run on the engine's worker thread, so tracking never waits for the
+    # network (replay runs them in line: deterministic).
+    params.update(flatten_config(OdometryConfig(edge_mode="async"), "odometry."))
     return params
 
 
@@ -204,6 +206,7 @@ class RdmnetNode(Node):
         self._path_dirty = False
         # rdmnet/keyframes as Pose messages, built once per keyframe (re-converting 10^4 poses per scan is not free).
         self._keyframe_msgs: Deque = collections.deque(maxlen=max(1, odom_cfg.keyframe_history))
+        self._corrections_seen = 0
         self._seen_cloud = False
         self._skip_log: Dict[str, Tuple[float, int]] = {}  # reason -> (last logged, suppressed since)
 
@@ -357,6 +360,13 @@ class RdmnetNode(Node):
             queued = len(self._queue)
         snap = self.health.snapshot(queue_size=queued)
         snap.extra["registrar"] = self._registrar_kind
+        with self._engine_lock:
+            stats = self.engine.stats
+        # Which path produced the poses, the keyframe-edge arbitration and the recoveries (engine v2).
+        for group in ("pose_sources", "edges", "recoveries", "stamp_jumps"):
+            for key, count in sorted(stats.get(group, {}).items()):
+                snap.extra[f"{group}.{key}"] = str(count)
+        snap.extra["keyframe_jobs_pending"] = str(stats.get("pending_jobs", 0))
         self.diag_pub.publish(
             diagnostic_array(snap, self.get_clock().now().to_msg(), f"{self.get_name()}: odometry",
                              self.config.input_topic)
@@ -446,8 +456,14 @@ class RdmnetNode(Node):
         with self._path_lock:
             self._path.append(pose)
             self._path_dirty = True
-        if est.is_keyframe:  # this scan became a keyframe: its pose is the newest keyframe pose
-            self._keyframe_msgs.append(pose.pose)
+        corrections = self.engine.stats["edges"].get("corrections_applied", 0)
+        if est.is_keyframe or corrections != self._corrections_seen:
+            # The keyframe chain as the engine now has it: a network edge that won arbitration after the fact
+            # moved its keyframe (and the ones after it); odom itself steps once by that correction.
+            self._corrections_seen = corrections
+            self._keyframe_msgs = collections.deque(
+                (conversions.pose_stamped_msg(est.stamp_ns, p, cfg.odom_frame).pose
+                 for p in self.engine.keyframe_poses()[-cfg.path_max_poses:]), maxlen=self._keyframe_msgs.maxlen)
             self._publish_keyframes(pose.header.stamp)
         if self.tf_broadcaster is not None:
             self.tf_broadcaster.sendTransform(transform_msg(est, cfg.odom_frame, cfg.base_frame, cfg.invert_tf))
@@ -465,6 +481,7 @@ class RdmnetNode(Node):
             self._queue_cv.notify_all()
         if self._worker.is_alive():
             self._worker.join(timeout=10.0)
+        self.engine.close()
         super().destroy_node()
 
 

@@ -1,5 +1,6 @@
 """``rdmnet replay`` end to end on the real KITTI seq 09 frames: from the KITTI folder and from a rosbag2 / ROS 1
 bag made of the same scans (with bad messages injected), checking every output file."""
+import csv
 import json
 
 import numpy as np
@@ -160,18 +161,24 @@ def test_extrinsic(kitti_run, kitti09, tmp_path):
 
 
 def test_refinement_reports_both(kitti09, tmp_path, shipped_model):
-    """The default: the shipped network, refined by GICP; both answers of every registration are kept and scored
-    against the official ground truth. The icp registrar is never refined (it is itself the local method)."""
+    """The default: GICP tracks, the shipped network registers prior-free where there is no prior (the second
+    scan: no velocity yet) and its answer is refined by GICP; both answers of each network registration are kept
+    and scored against the official ground truth. The icp registrar is never refined."""
     out = tmp_path / "refine"
     assert replay(kitti09, "--output", out) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["registrar"] == "rdmnet" and summary["refine"] is True
+    assert summary["pose_sources"] == {"init": 1, "recovery": 1, "tracking": 3}, summary["pose_sources"]
     reg = json.loads((out / "metrics.json").read_text())["registration"]
-    assert reg["unrefined"]["pairs"] == 4 and reg["refined"]["pairs"] == 4
+    assert reg["refined"]["pairs"] == 1 and reg["unrefined"]["pairs"] == 1  # the network registrations
     assert reg["refined"]["rte_max_m"] < 0.05  # real KITTI, 0.4 m steps: GICP-level once seeded in the basin
     assert yaml.safe_load((out / "config.yaml").read_text())["registrar"]["refine"]["enabled"] is True
+    with open(out / "registrations.csv", newline="") as fh:
+        sources = [r["pose_source"] for r in csv.DictReader(fh)]
     log = read_registration_log(out / "registrations.csv")
-    assert np.isfinite(log["seed"][log["has_registration"]]).all()
+    network_rows = np.array([s in ("recovery", "network_edge") for s in sources])
+    assert np.isfinite(log["seed"][network_rows]).all()
+    assert np.isnan(log["seed"][~network_rows]).all()  # tracked by GICP: no separate model answer
     icp = tmp_path / "icp"
     assert replay(kitti09, "--output", icp, "--registrar", "icp", "--refine") == 0
     assert json.loads((icp / "summary.json").read_text())["refine"] is False

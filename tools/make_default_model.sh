@@ -28,7 +28,7 @@ for spec in $SIMS; do
   IFS=: read -r name traj seed sensor <<< "$spec"
   out=$WORK/data/$name
   [ -f "$out/poses.txt" ] && continue
-  scans=300; [ "$name" = val07 ] && scans=120
+  scans=300; [ "$name" = val07 ] && scans=120; [ "$traj" = kitti-04 ] && scans=135   # KITTI 04 is short
   cars=0; [ $((seed % 2)) -eq 0 ] && cars=8     # moving cars (per km) in every other sequence
   rm -rf "$out.tmp"
   "$RDMNET" simulate --output "$out.tmp" --trajectory "$traj" --seed "$seed" --sensor "$sensor" --scans $scans \

@@ -1,0 +1,199 @@
+"""Engine v2 on real KITTI seq 00 scans (official ground truth): GICP tracking, network keyframe edges with
+arbitration by the shared measure of fit, network recovery over gaps and stamp jumps, gating bounded at any dt.
+
+Faults are injected into the real registrars (the real small_gicp and the shipped network run underneath); nothing
+here is a mock. The scans are ~1.8 m / 0.25 s apart (174 m in all); keyframes every 10 m as in the product.
+"""
+import dataclasses
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rdmnet_core.evaluation import pose_error
+from rdmnet_core.fit import FitConfig, ReferenceFit
+from rdmnet_core.geometry import inverse, make_transform
+from rdmnet_core.odometry import (DEG_GAP, DEG_PRIOR, DEG_STAMP_JUMP, SRC_EDGE, SRC_RECOVERY, SRC_TRACKING,
+                                  OdometryConfig, OdometryEngine, voxel_downsample)
+from rdmnet_core.registrars import GicpConfig, GicpRegistrar, RefineConfig, Refiner, RefinedRegistrar
+from rdmnet_core.sources.kitti import KittiSource
+from rdmnet_core.types import EstimateStatus, Scan
+from scipy.spatial.transform import Rotation
+
+
+@pytest.fixture(scope="module")
+def seq00(shared_data, tmp_path_factory):
+    """The 100 real seq 00 scans as Scans with the LiDAR-frame ground truth (relative to scan 0)."""
+    folder = shared_data / "kitti00_keyframes_000-099"
+    if not folder.exists():
+        pytest.skip(f"shared data not available: {folder}")
+    dest = tmp_path_factory.mktemp("kitti00")
+    subprocess.run([sys.executable, str(folder / "expand.py"), str(dest)], check=True, capture_output=True)
+    src = KittiSource(dest)
+    return list(src), src.ground_truth.poses
+
+
+@pytest.fixture(scope="module")
+def network(shipped_model):
+    from rdmnet_core.registration import Registrar
+
+    return RefinedRegistrar(Registrar.from_checkpoint(shipped_model, device="cpu"), Refiner(RefineConfig()))
+
+
+class Faulty:
+    """A real registrar whose answers on chosen calls are moved by ``offset`` (a wrong but plausible answer)."""
+
+    def __init__(self, inner, offset, calls):
+        self.inner, self.offset, self.calls, self.n = inner, offset, set(calls), 0
+        self.is_learned = getattr(inner, "is_learned", False)
+
+    def register(self, src, ref, initial_guess=None):
+        self.n += 1
+        kw = {} if initial_guess is None else {"initial_guess": initial_guess}
+        reg = self.inner.register(src, ref, **kw)
+        if self.n in self.calls or "all" in self.calls:
+            reg = dataclasses.replace(reg, transform=np.asarray(reg.transform) @ self.offset)
+        return reg
+
+
+def offset(dx=0.0, yaw_deg=0.0):
+    return make_transform(Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix(), [dx, 0.0, 0.0])
+
+
+def run(engine, scans):
+    return [engine.process(s).estimate for s in scans]
+
+
+def errors(ests, gt, idx):
+    """Pose error (m, deg) of each estimate against ground truth, both relative to the first scan given."""
+    g0 = inverse(gt[idx[0]])
+    out = []
+    for e, i in zip(ests, idx):
+        rre, rte = pose_error(e.pose, g0 @ gt[i])
+        out.append((rte, rre))
+    return np.array(out)
+
+
+# ----------------------------------------------------------------------------------------------- fit measure
+def test_fit_separates_right_from_wrong_alignments(seq00):
+    """The shared measure of fit, on a real ~9 m pair: the true transform beats 0.5 m / 2 deg / 9 m errors."""
+    scans, gt = seq00
+    a, b = (voxel_downsample(scans[i].points, 0.3) for i in (20, 25))
+    fit = ReferenceFit(a, FitConfig())
+    T = inverse(gt[20]) @ gt[25]
+    good = fit.score(b, T)
+    # Measured 0.60; wrong answers 0.48 / 0.44 / 0.26 (module docstring of rdmnet_core.fit).
+    assert good > 0.45
+    for wrong in (offset(dx=0.5), offset(yaw_deg=2.0), offset(dx=9.0)):
+        assert fit.score(b, T @ wrong) < good - 0.04
+    assert fit.score(b, np.full((4, 4), np.nan)) == 0.0
+
+
+# ----------------------------------------------------------------------------------------------- gating
+@pytest.mark.parametrize("dt", [0.1, 1.0, 3.0])
+def test_prior_tolerance_is_bounded_at_any_dt(dt):
+    c = OdometryConfig()
+    eng = OdometryEngine(c, GicpRegistrar())
+    from rdmnet_core.odometry import _Motion
+
+    m = _Motion(stamp_ns=0, pose=np.eye(4), covariance=np.eye(6), base_pose=np.eye(4), velocity_known=True)
+    tol_t, tol_r = eng._prior_tolerance(m, dt)
+    assert tol_t <= c.prior_translation_tolerance + c.prior_tolerance_cap_m + 1e-12
+    assert tol_r <= c.prior_rotation_tolerance_deg + c.prior_tolerance_cap_deg + 1e-12
+    if dt == 0.1:  # the 10 Hz figure is unchanged from the v1 engine: 0.55 m / 2.9 deg
+        assert tol_t == pytest.approx(0.55) and tol_r == pytest.approx(2.9)
+
+
+@pytest.mark.parametrize("dt", [0.1, 1.0, 3.0])
+def test_wrong_tracking_answer_is_rejected_at_any_dt(seq00, dt):
+    """A 3 m / 15 deg wrong answer on the 4th scan is rejected whatever the stamp spacing (v1 accepted it at 1 s)."""
+    scans, gt = seq00
+    sel = [Scan(int(1e9 + k * dt * 1e9), scans[i].points, index=k) for k, i in enumerate(range(0, 5))]
+    eng = OdometryEngine(OdometryConfig(min_gap_s=10.0), Faulty(GicpRegistrar(), offset(3.0, 15.0), [3]))
+    ests = run(eng, sel)
+    assert ests[3].status == EstimateStatus.DEGRADED and ests[3].degraded_reason == DEG_PRIOR
+    assert ests[4].status == EstimateStatus.OK
+
+
+# ----------------------------------------------------------------------------------------------- stamps
+def test_stamp_far_in_the_future_does_not_poison_the_state(seq00):
+    """One stamp 1e10 s ahead, then the stream goes on: no runaway pose, no later scan skipped (GICP only)."""
+    scans, gt = seq00
+    idx = list(range(0, 12))
+    sel = [Scan(s.stamp_ns, s.points, index=s.index) for s in (scans[i] for i in idx)]
+    sel[6] = Scan(sel[6].stamp_ns + 10**19, sel[6].points, index=6)
+    eng = OdometryEngine(OdometryConfig(), GicpRegistrar())
+    res = [eng.process(s) for s in sel]
+    assert all(r.estimate is not None for r in res), [r.skipped_reason for r in res]
+    ests = [r.estimate for r in res]
+    err = errors(ests, gt, idx)
+    assert err[:, 0].max() < 1.0, err  # bounded: the prior never extrapolates more than max_prior_dt
+    assert eng.stats["stamp_jumps"] == {"gap": 1, "back": 1}
+    assert err[-1, 0] < 0.5
+
+
+def test_stream_restarted_recovers_with_the_network(seq00, network):
+    """Stamps jump 100 s back mid-drive (a restarted driver): the network re-localises prior-free."""
+    scans, gt = seq00
+    idx = list(range(30, 40))
+    sel = [scans[i] for i in idx]
+    sel = sel[:5] + [Scan(s.stamp_ns - 100 * 10**9, s.points, index=s.index) for s in sel[5:]]
+    eng = OdometryEngine(OdometryConfig(), network)
+    ests = run(eng, sel)
+    assert ests[5].pose_source == SRC_RECOVERY and DEG_STAMP_JUMP in ests[5].message
+    assert all(e.status != EstimateStatus.DEGRADED for e in ests)
+    err = errors(ests, gt, idx)
+    assert err[:, 0].max() < 0.5 and err[:, 1].max() < 1.0, err
+
+
+# ----------------------------------------------------------------------------------------------- gaps
+def test_gap_at_a_turn_recovered_by_the_network_not_by_gicp(seq00, network):
+    """A 1.5 s gap inside the sharp left turn of seq 00 (scans 44 -> 50, ~11 m and ~40 deg of yaw): the
+    prior-seeded GICP loses track; the default engine recovers within 0.5 m / 1 deg."""
+    scans, gt = seq00
+    idx = [40, 41, 42, 43, 44, 50, 51, 52]
+    turn = np.degrees(Rotation.from_matrix((inverse(gt[44]) @ gt[50])[:3, :3]).magnitude())
+    assert turn > 20.0, turn  # the gap really is at a turn
+    default = OdometryEngine(OdometryConfig(), network)
+    ests = run(default, [scans[i] for i in idx])
+    assert ests[5].pose_source == SRC_RECOVERY and DEG_GAP in ests[5].message
+    err = errors(ests, gt, idx)
+    assert err[5:, 0].max() < 0.5 and err[5:, 1].max() < 1.0, err
+    gicp = run(OdometryEngine(OdometryConfig(), GicpRegistrar()), [scans[i] for i in idx])
+    gicp_err = errors(gicp, gt, idx)
+    assert gicp_err[-1, 0] > 2 * err[-1, 0]  # measured: GICP from the prior is metres off after the gap
+
+
+# ----------------------------------------------------------------------------------------------- arbitration
+def test_arbitration_keeps_tracking_when_the_network_edge_is_wrong(seq00, network):
+    """Every network answer moved by 2 m: the tracker's edge wins each keyframe and the chain stays accurate."""
+    scans, gt = seq00
+    idx = list(range(0, 16))
+    wrong_net = RefinedRegistrar(Faulty(network.base, offset(dx=2.0), ["all"]), network.refiner)
+    eng = OdometryEngine(OdometryConfig(), wrong_net)
+    ests = run(eng, [scans[i] for i in idx])
+    edges = eng.stats["edges"]
+    assert edges["tracking_won"] >= 1 and edges["network_won"] == 0, edges
+    assert edges["disagreements"] >= 1  # 2 m apart: reported
+    err = errors(ests, gt, idx)
+    assert err[:, 0].max() < 0.3, err
+
+
+def test_arbitration_takes_the_network_edge_when_tracking_is_wrong(seq00, network):
+    """The tracker's answer for the keyframe scan is 0.8 m / 2 deg off (within the prior tolerance): the
+    network's edge fits better, wins, and the keyframe pose is the network's."""
+    scans, gt = seq00
+    idx = list(range(0, 8))
+    tracker = GicpRegistrar()
+    # Find the call that produces the first promoted keyframe, then fault exactly that call.
+    probe = OdometryEngine(OdometryConfig(), network, tracker=GicpRegistrar())
+    first_kf = next(k for k, e in enumerate(run(probe, [scans[i] for i in idx])) if k > 0 and e.is_keyframe)
+    calls = first_kf - 1  # scan 1 is registered by the network (no velocity yet); tracking starts at scan 2
+    eng = OdometryEngine(OdometryConfig(), network, tracker=Faulty(tracker, offset(0.8, 2.0), [calls]))
+    ests = run(eng, [scans[i] for i in idx])
+    assert ests[first_kf].pose_source == SRC_EDGE, (first_kf, ests[first_kf].message)
+    assert eng.stats["edges"]["network_won"] >= 1
+    err = errors(ests, gt, idx)
+    assert err[first_kf, 0] < 0.3 and err[first_kf, 1] < 0.5, err
+    assert all(e.pose_source in (SRC_TRACKING, SRC_EDGE, SRC_RECOVERY, "init") for e in ests)
