@@ -31,7 +31,7 @@ from rdmnet_core.deskew import DeskewConfig, DeskewStats, deskew_scan, sweep_tim
 from rdmnet_core.evaluation import trajectory_metrics
 from rdmnet_core.odometry import OdometryConfig, OdometryEngine
 from rdmnet_core.registrars import RegistrarConfig, make_registrar
-from rdmnet_core.types import Scan
+from rdmnet_core.types import EstimateStatus, Scan
 
 
 class DeskewingEngine:
@@ -51,7 +51,8 @@ class DeskewingEngine:
         out, timing = deskew_scan(scan, self.twist, self.config, timing)
         self.stats.update(timing, time.process_time() - t0)
         res = self.engine.process(out)
-        if res.estimate is not None:
+        # The first estimate (the origin) carries no velocity: keep the bootstrap twist until the second.
+        if res.estimate is not None and res.estimate.status != EstimateStatus.INITIALIZING:
             self.twist = np.asarray(res.estimate.twist, float)
         return res
 
@@ -68,9 +69,18 @@ def _drift(stamps, poses, gt_stamps, gt_poses) -> Dict[str, float]:
             "path_m": m.get("path_length_m"), "poses": m.get("matched_poses")}
 
 
-def run_engine(scans: List[Scan], gt_stamps, gt_poses, deskew_cfg=None) -> Dict[str, float]:
+def run_engine(scans: List[Scan], gt_stamps, gt_poses, deskew_cfg=None, bootstrap: bool = True) -> Dict[str, float]:
+    """``bootstrap``: the first scan (the first keyframe, reference of the next ~10 m) is deskewed with the twist of
+    the second scan's registration (found by a throw-away engine on the raw scans 0 and 1) instead of zero: what
+    the engine should do by re-deskewing its first keyframe once the first velocity is known."""
     eng = _engine()
     runner = DeskewingEngine(eng, deskew_cfg) if deskew_cfg is not None else eng
+    if deskew_cfg is not None and bootstrap and len(scans) > 1:
+        tmp = _engine()
+        tmp.process(scans[0])
+        first = tmp.process(scans[1])
+        if first.estimate is not None:
+            runner.twist = np.asarray(first.estimate.twist, float)
     stamps, poses = [], []
     c0 = time.process_time()
     for s in scans:
@@ -131,6 +141,7 @@ def main() -> None:
     ap.add_argument("--no-kiss", action="store_true")
     ap.add_argument("--kitti00", default=None)
     ap.add_argument("--output", default=None)
+    ap.add_argument("--only", nargs="+", default=None, help="run labels to run (e.g. 'distorted+deskew')")
     a = ap.parse_args()
     results: Dict[str, Dict] = {}
 
@@ -148,16 +159,22 @@ def main() -> None:
     for sensor in a.sensors:
         for speed in a.speeds:
             name = f"{sensor}@{speed:g}m/s"
-            und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, a.seed, False)
+            need_und = not a.only or any("undistorted" in o for o in a.only)
+            und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, a.seed, False) if need_und \
+                else (None, None, None)
             dis, st_d, gt_d = simulate(sensor, speed, a.scans, a.start_index, a.seed, True)
             runs = {"undistorted": lambda: run_engine(und, st_u, gt_u),
                     "distorted": lambda: run_engine(dis, st_d, gt_d),
-                    "distorted+deskew": lambda: run_engine(dis, st_d, gt_d, DeskewConfig())}
+                    "distorted+deskew": lambda: run_engine(dis, st_d, gt_d, DeskewConfig()),
+                    "distorted+deskew no-bootstrap": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(),
+                                                                        bootstrap=False)}
             if not a.no_kiss:
                 runs.update({"kiss undistorted": lambda: run_kiss(und, st_u, gt_u, False),
                              "kiss distorted": lambda: run_kiss(dis, st_d, gt_d, False),
                              "kiss distorted+deskew": lambda: run_kiss(dis, st_d, gt_d, True)})
             for label, fn in runs.items():
+                if a.only and label not in a.only:
+                    continue
                 r = fn()
                 results[f"{name} {label}"] = r
                 show(f"{name} {label}", r)
@@ -171,6 +188,8 @@ def main() -> None:
         scans = list(src)
         gt = src.ground_truth
         for label, cfg in (("none", None), ("azimuth deskew", DeskewConfig(time_source="azimuth"))):
+            if a.only and f"kitti00 {label}" not in a.only:
+                continue
             r = run_engine(scans, gt.stamps_ns, gt.poses, cfg)
             results[f"kitti00 {label}"] = r
             show(f"kitti00 {label}", r)
