@@ -16,6 +16,18 @@ Runs per drive (KITTI drift over 100 m+ segments, lidar frame, against the exact
   kiss-*                KISS-ICP (1 thread) on the same three inputs, its own deskewing for the last.
 ``--kitti00 DIR``: a KITTI folder written by ../shared/data/kitti00_keyframes_000-099/expand.py (no time field):
 the engine with GICP, azimuth-derived deskewing vs none.
+
+Measured (2-core VM shared with a training job; engine 1f1657a, GICP; KISS-ICP 1.3.0, 1 thread; 110 scans from
+KITTI 01 pose 0, seed 101; KITTI drift t_err % / r_err deg per 100 m; 10 m/s = 109 m, one 100 m segment;
+25 m/s = 272 m, 10 segments):
+
+    drive        undistorted   distorted     +deskew        +deskew w/o bootstrap  KISS undist / dist / +its deskew
+    hdl64 10     0.068/0.050   0.814/0.540   0.086/0.071    0.173/0.124            0.212 / 0.810 / 0.534
+    hdl64 25     0.081/0.084   1.245/0.668   0.124/0.086    0.379/0.223            0.146 / 0.865 / 1.626
+    os1-64 10    0.009/0.061   1.109/0.987   0.073/0.078    0.211/0.179            0.599 / 1.376 / 0.686
+    os1-64 25    0.026/0.050   1.720/0.981   0.162/0.103    0.333/0.186            0.171 / 1.183 / 1.661
+    KITTI seq 00 (100 real scans, 174 m, 4 segments): none 0.848/1.180 (ATE 0.200 m), azimuth deskew 0.887/1.194
+    (ATE 0.148 m).
 """
 from __future__ import annotations
 
