@@ -248,8 +248,9 @@ def _full_size_sinkhorn(golden_dir, state_dict):
 def test_sinkhorn_full_size_path(golden_dir, state_dict):
     """crop=False with the log domain (what `set_exact_arithmetic` selects): the official 129x129 float32
     computation (pair A only: ~5 s unloaded), against the golden output and against the cropped path. Measured
-    spread across kernel settings: first-4 patches within 9.6e-7 of the golden (bound 1e-5, 10x), the cropped path
-    within 1e-6 of the full-size one (bound 1e-5)."""
+    spread across kernel settings: first-4 patches within 9.6e-7 of the golden (bound 1e-5, 10x); the cropped path
+    within 1.9e-5 of the full-size one (ATEN_CPU_CAPABILITY=default, log scores up to ~60: 5 ulps; bound 1e-4 +
+    1e-5 relative, the cropped path's bound against the golden, >= 5x)."""
     d, full = _full_size_sinkhorn(golden_dir, state_dict)
     g = load_golden(golden_dir, "A")
     _check_sinkhorn(g, d["scores"], full)
@@ -258,7 +259,7 @@ def test_sinkhorn_full_size_path(golden_dir, state_dict):
     np.testing.assert_allclose(full[:4].numpy()[valid], golden[valid], atol=1e-5, rtol=0)
     both = (full > -1e6) & (d["log_scores"] > -1e6)
     assert torch.equal(full > -1e6, d["log_scores"] > -1e6)
-    np.testing.assert_allclose(full[both].numpy(), d["log_scores"][both].numpy(), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(full[both].numpy(), d["log_scores"][both].numpy(), atol=1e-4, rtol=1e-5)
 
 
 @requires_golden_kernels
