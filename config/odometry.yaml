@@ -10,6 +10,7 @@ odometry:
   voxel_size: 0.3                  # m: the KITTI preprocessing of RDMNet (0 = off)
   min_range: 0.0                   # m (0 = off)
   max_range: 0.0                   # m (0 = off)
+  max_abs_coordinate: 1000.0       # m: points beyond it are dropped and counted (finite garbage); 0 = only the voxel-key bound
   min_points: 100                  # after preprocessing; fewer -> skipped "too_few_points"
   prior_mode: auto                 # auto | pretransform | none
   min_inliers: 10
@@ -28,6 +29,16 @@ odometry:
   sigma_rotation_deg: 0.2
   min_quality: 0.05
   degraded_inflation: 100.0
+  deskew:                          # motion compensation of every scan (rdmnet_core.deskew); `deskew: false` = off
+    enabled: true
+    time_source: auto              # auto: the time field, else the azimuth (unless the source's scans are compensated) | field | azimuth | off
+    reference: middle              # pose instant within the sweep: start | middle | end (KITTI, the simulator: middle = the stamp)
+    sweep_period: 0.1              # s, for azimuth-derived times
+    rotation: cw                   # the head's turn seen from above (Velodyne, Ouster: cw)
+    start_angle_deg: 180.0         # azimuth where the sweep starts (behind the vehicle)
+    stamp_angle_deg: 0.0           # azimuth the head faces at the scan stamp
+    min_field_span: 0.0001         # s: a time field spanning less (zeros) or more is treated as absent
+    max_field_span: 1.0
   network_every_scan: false        # true: the network registers every scan (the v1 engine; GPUs that keep up)
   edge_mode: sync                 # sync: edges and recoveries in line (deterministic) | async: on a worker thread
   max_pending_jobs: 4              # async backlog bound; an edge beyond it keeps the tracking edge (counted)

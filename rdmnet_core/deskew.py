@@ -186,6 +186,8 @@ def sweep_timing(scan: Scan, config: DeskewConfig) -> SweepTiming:
             return _field_timing(scan, config)
         if mode == "field":
             return SweepTiming(None, SOURCE_OFF, 0.0, why)
+    if mode == "auto" and getattr(scan, "motion_compensated", False):
+        return SweepTiming(None, SOURCE_OFF, 0.0, "source scans are motion-compensated")
     timing = _azimuth_timing(scan, config)
     if why:
         timing.detail = f"{timing.detail} ({why})"

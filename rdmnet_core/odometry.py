@@ -30,12 +30,14 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
+import time
 from dataclasses import dataclass, field
-from typing import Any, Deque, Dict, Optional, Sequence, Tuple
+from typing import Any, Deque, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .deskew import DeskewConfig, DeskewStats, deskew_scan, sweep_timing
 from .fit import FitConfig, ReferenceFit
 from .geometry import from_quaternion_xyzw, inverse, make_transform, rotation_angle
 from .registrars import accepts_initial_guess
@@ -115,6 +117,11 @@ class OdometryConfig:
     # cloud, over a short step that also re-measures the velocity the prior runs on.
     degraded_reanchor_after: int = 3
     degraded_keyframe_stretch: float = 1.5
+    # Motion compensation of every scan before tracking and the network (rdmnet_core.deskew): per-point time from
+    # the message's time field, else from the beam azimuth; the pose is at the sweep's reference instant
+    # (``deskew.reference``: middle by default, where KITTI and the simulator stamp their scans). ``deskew: false``
+    # in YAML switches it off.
+    deskew: Union[DeskewConfig, bool] = field(default_factory=DeskewConfig)
     # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
     # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
     network_every_scan: bool = False
@@ -166,6 +173,8 @@ class OdometryConfig:
         if self.keyframe_buffer_size < 1:
             raise ValueError("keyframe_buffer_size must be >= 1")
         parse_extrinsic(self.extrinsic_base_lidar)  # validate early
+        if isinstance(self.deskew, bool):
+            self.deskew = DeskewConfig(enabled=self.deskew)
         if self.edge_mode not in EDGE_MODES:
             raise ValueError(f"edge_mode {self.edge_mode!r} not in {EDGE_MODES}")
         if self.max_prior_dt <= 0 or self.stamp_jump_back_s <= 0:
@@ -288,7 +297,7 @@ class Keyframe:
     stamp_ns: int
     pose: np.ndarray  # T_lidar0_lidar (LiDAR chain); corrected in place when a network edge wins late (async)
     covariance: np.ndarray  # 6x6, LiDAR chain, odom-frame perturbation
-    points: np.ndarray  # preprocessed cloud (never modified)
+    points: np.ndarray  # preprocessed cloud (replaced, never modified in place: the worker may hold it)
     fit: Optional[ReferenceFit] = None  # k-d tree of ``points`` for the measure of fit
     kf_id: int = -1  # running keyframe number (scan indices may be unknown, -1)
 
@@ -415,6 +424,8 @@ class OdometryEngine:
         self._recovery_pending = False
         self._last_tracked_stamp = -1
         self._recent_dt: Deque[float] = collections.deque(maxlen=9)  # stamp steps of the stream, for gaps
+        self._deskew_stats = DeskewStats(c.deskew)
+        self._bootstrap: Optional[Scan] = None  # the first scan, re-deskewed once the first velocity is known
         self._stats: Dict[str, Any] = {
             "processed": 0, "registered": 0, "degraded": 0, "keyframes": 0, "keyframe_resets": 0,
             "skipped": {}, "degraded_reasons": {}, "pose_sources": {},
@@ -439,6 +450,7 @@ class OdometryEngine:
         s = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self._stats.items()}
         s["skipped_total"] = sum(s["skipped"].values())
         s["pending_jobs"] = len(self._pending)
+        s["deskew"] = self._deskew_stats.as_dict()
         return s
 
     def keyframe_poses(self) -> np.ndarray:
@@ -462,16 +474,31 @@ class OdometryEngine:
         self._apply_finished_jobs()
         m = self._motion
         jump = ""
+        raw = scan
+        timing = None
+        if self.config.deskew.enabled:
+            # The pose belongs to the sweep's reference instant: every stamp below (order checks, dt, the output)
+            # is that instant's.
+            timing = sweep_timing(scan, self.config.deskew)
+            if timing.reference_offset_ns:
+                scan = dataclasses.replace(scan, stamp_ns=scan.stamp_ns + timing.reference_offset_ns)
         if m is not None and scan.stamp_ns <= m.stamp_ns:
             back = (m.stamp_ns - scan.stamp_ns) * 1e-9
             if back <= self.config.stamp_jump_back_s:
                 return self._skip(scan, SKIP_STAMP, f"stamp {scan.stamp_ns} <= last {m.stamp_ns}")
             jump = DEG_STAMP_JUMP  # a restarted stream (or a bogus earlier stamp): the time base starts again
+        if timing is not None:
+            t0 = time.perf_counter()
+            twist = m.velocity if m is not None and m.velocity_known else np.zeros(6)
+            scan, timing = deskew_scan(raw, twist, self.config.deskew, timing)
+            self._deskew_stats.update(timing, time.perf_counter() - t0)
         points, reason = self._preprocess(scan)
         if reason:
             return self._skip(scan, reason, f"{len(scan)} raw points")
         self._stats["processed"] += 1
         if m is None:
+            if timing is not None and timing.times is not None:
+                self._bootstrap = raw
             return ProcessResult(self._initialize(scan, points))
         if self._every_scan:
             return ProcessResult(self._track_every_scan(scan, points, m))
@@ -634,7 +661,22 @@ class OdometryEngine:
         self._motion = _Motion(stamp_ns=scan.stamp_ns, pose=pose, covariance=cov, base_pose=est.pose,
                                velocity=velocity, velocity_known=m.velocity_known or (dt_ok and not keep_velocity),
                                last_good_stamp_ns=scan.stamp_ns)
+        if self._bootstrap is not None and self._motion.velocity_known:
+            self._redeskew_first_keyframe(velocity)
         return est
+
+    def _redeskew_first_keyframe(self, velocity: np.ndarray) -> None:
+        """The first scan was deskewed with no velocity known; once one is, its keyframe cloud is deskewed again
+        (measured: half the residual drift of deskewed drives, tools/bench_deskew_drift.py)."""
+        raw, self._bootstrap = self._bootstrap, None
+        kf = next((k for k in self._keyframes if k.kf_id == 0), None)
+        if kf is None:
+            return
+        scan, _ = deskew_scan(raw, velocity, self.config.deskew)
+        points, reason = self._preprocess(scan)
+        if not reason:
+            kf.points = points
+            kf.fit = ReferenceFit(points, self._fit_config)
 
     def _track_every_scan(self, scan: Scan, points: np.ndarray, m: _Motion) -> OdometryEstimate:
         """network_every_scan: the registrar (network, refined) registers every scan against the keyframe."""

@@ -30,6 +30,9 @@ class Scan:
     ring: Optional[np.ndarray] = None
     frame_id: str = ""
     index: int = -1
+    # The source says the sweep is already motion-compensated (the KITTI odometry scans): no azimuth-derived
+    # deskewing (rdmnet_core.deskew); a per-point time field, when present, still wins.
+    motion_compensated: bool = False
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points)

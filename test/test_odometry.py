@@ -33,7 +33,8 @@ def kitti(kitti09):
     scans = []
     for k, frame in enumerate((kitti09 / "frames.txt").read_text().split()):
         pts = np.fromfile(kitti09 / "velodyne" / f"{frame}.bin", np.float32).reshape(-1, 4)[:, :3]
-        scans.append(Scan(int(round(times[k] * 1e9)), pts, frame_id="velodyne", index=k))
+        # KITTI odometry scans are distributed motion-compensated (KittiSource marks them so too).
+        scans.append(Scan(int(round(times[k] * 1e9)), pts, frame_id="velodyne", index=k, motion_compensated=True))
     return scans, gt
 
 

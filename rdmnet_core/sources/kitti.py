@@ -93,6 +93,19 @@ class KittiSource(ScanSource):
             self.stamps_ns = frames * KITTI_PERIOD_NS
             self.warnings.append(f"{self.root}: no times.txt; synthetic 10 Hz stamps")
 
+        # KITTI odometry scans are distributed motion-compensated (measured here on the real seq 00 scans:
+        # deskewing them again from the azimuth makes drift slightly worse). A folder written by `rdmnet simulate`
+        # says in simulation.yaml whether its scans carry motion distortion.
+        self.motion_compensated = True
+        sim_yaml = self.root / "simulation.yaml"
+        if sim_yaml.is_file():
+            import yaml
+
+            try:
+                self.motion_compensated = not bool((yaml.safe_load(sim_yaml.read_text()) or {}).get(
+                    "motion_distortion", False))
+            except (OSError, yaml.YAMLError) as exc:
+                self.warnings.append(f"{sim_yaml}: unreadable ({exc}); scans taken as motion-compensated")
         self.Tr = None
         if calib_path.exists():
             calib = read_kitti_calib(calib_path)
@@ -134,7 +147,7 @@ class KittiSource(ScanSource):
             finite = np.isfinite(data).all(axis=1)
             data = data[finite]
             yield Scan(stamp_ns=stamp, points=data[:, :3], intensity=np.ascontiguousarray(data[:, 3]),
-                       frame_id="velodyne", index=index)
+                       frame_id="velodyne", index=index, motion_compensated=self.motion_compensated)
 
 
 def is_kitti_folder(path) -> bool:
