@@ -803,7 +803,7 @@ class OdometryEngine:
         disagreement = False
         note = ""
         if cands:
-            net = cands[-1]
+            net = cands[0]  # the network's own answer (GICP from it may well fall back into the tracker's basin)
             d = inverse(tracking.transform) @ net.transform
             dt_m, dr = float(np.linalg.norm(d[:3, 3])), float(np.degrees(rotation_angle(d)))
             disagreement = dt_m > c.disagreement_m or dr > c.disagreement_deg
@@ -956,7 +956,7 @@ class OdometryEngine:
                 return self._accept(scan, points, m, rec.keyframe, rec.best, dt, SRC_RECOVERY,
                                     message=f"{reason}: {rec.note}", keep_velocity=gap, force_keyframe=True)
             self._stats["recoveries"]["failed"] += 1
-            if gap:  # the network found nothing: GICP from the seeds a gap allows, before giving up
+            if gap or reason == DEG_NO_PRIOR:  # the network found nothing: GICP from the seeds left, then give up
                 cand = self._track_over_gap(points, m, kf, dt, typical)
                 if cand is not None:
                     return self._accept(scan, points, m, kf, cand, dt, SRC_TRACKING, keep_velocity=True,

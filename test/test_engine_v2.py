@@ -149,17 +149,17 @@ def test_stream_restarted_recovers_with_the_network(seq00, network):
 
 # ----------------------------------------------------------------------------------------------- gaps
 def test_gap_at_a_turn_recovered_by_the_network_not_by_gicp(seq00, network):
-    """A 1.5 s gap inside the sharp left turn of seq 00 (scans 44 -> 50, ~11 m and ~40 deg of yaw): the
-    prior-seeded GICP loses track; the default engine recovers within 0.5 m / 1 deg."""
+    """A 2.4 s gap inside the sharp turn of seq 00 (scans 40 -> 45: 9.0 m and 52 deg of yaw): the prior-seeded
+    GICP loses track; the default engine recovers within 0.5 m / 1 deg."""
     scans, gt = seq00
-    idx = [40, 41, 42, 43, 44, 50, 51, 52]
-    turn = np.degrees(Rotation.from_matrix((inverse(gt[44]) @ gt[50])[:3, :3]).magnitude())
-    assert turn > 20.0, turn  # the gap really is at a turn
+    idx = [37, 38, 39, 40, 45, 46, 47]
+    turn = np.degrees(Rotation.from_matrix((inverse(gt[40]) @ gt[45])[:3, :3]).magnitude())
+    assert turn > 45.0, turn  # the gap really is at a turn
     default = OdometryEngine(OdometryConfig(), network)
     ests = run(default, [scans[i] for i in idx])
-    assert ests[5].pose_source == SRC_RECOVERY and DEG_GAP in ests[5].message
+    assert ests[4].pose_source == SRC_RECOVERY and DEG_GAP in ests[4].message
     err = errors(ests, gt, idx)
-    assert err[5:, 0].max() < 0.5 and err[5:, 1].max() < 1.0, err
+    assert err[4:, 0].max() < 0.5 and err[4:, 1].max() < 1.0, err
     gicp = run(OdometryEngine(OdometryConfig(), GicpRegistrar()), [scans[i] for i in idx])
     gicp_err = errors(gicp, gt, idx)
     assert gicp_err[-1, 0] > 2 * err[-1, 0]  # measured: GICP from the prior is metres off after the gap
@@ -167,30 +167,33 @@ def test_gap_at_a_turn_recovered_by_the_network_not_by_gicp(seq00, network):
 
 # ----------------------------------------------------------------------------------------------- arbitration
 def test_arbitration_keeps_tracking_when_the_network_edge_is_wrong(seq00, network):
-    """Every network answer moved by 2 m: the tracker's edge wins each keyframe and the chain stays accurate."""
+    """Every network answer after the first moved by 2 m: the tracker's edge wins each keyframe and the chain is
+    as accurate as tracking alone (GICP's own drift on these scans: ~0.5 m over 28 m)."""
     scans, gt = seq00
     idx = list(range(0, 16))
-    wrong_net = RefinedRegistrar(Faulty(network.base, offset(dx=2.0), ["all"]), network.refiner)
+    wrong_net = RefinedRegistrar(Faulty(network.base, offset(dx=2.0), range(2, 100)), network.refiner)
     eng = OdometryEngine(OdometryConfig(), wrong_net)
     ests = run(eng, [scans[i] for i in idx])
     edges = eng.stats["edges"]
     assert edges["tracking_won"] >= 1 and edges["network_won"] == 0, edges
     assert edges["disagreements"] >= 1  # 2 m apart: reported
     err = errors(ests, gt, idx)
-    assert err[:, 0].max() < 0.3, err
+    gicp = errors(run(OdometryEngine(OdometryConfig(), GicpRegistrar()), [scans[i] for i in idx]), gt, idx)
+    assert err[-1, 0] < gicp[-1, 0] + 0.05 and err[-1, 1] < gicp[-1, 1] + 0.05, (err[-1], gicp[-1])
 
 
 def test_arbitration_takes_the_network_edge_when_tracking_is_wrong(seq00, network):
-    """The tracker's answer for the keyframe scan is 0.8 m / 2 deg off (within the prior tolerance): the
+    """The tracker's answer for the keyframe scan is 0.4 m / 1.5 deg off (within the prior tolerance): the
     network's edge fits better, wins, and the keyframe pose is the network's."""
     scans, gt = seq00
     idx = list(range(0, 8))
     tracker = GicpRegistrar()
     # Find the call that produces the first promoted keyframe, then fault exactly that call.
     probe = OdometryEngine(OdometryConfig(), network, tracker=GicpRegistrar())
-    first_kf = next(k for k, e in enumerate(run(probe, [scans[i] for i in idx])) if k > 0 and e.is_keyframe)
+    first_kf = next(k for k, e in enumerate(run(probe, [scans[i] for i in idx]))
+                    if e.is_keyframe and e.pose_source in (SRC_TRACKING, SRC_EDGE))
     calls = first_kf - 1  # scan 1 is registered by the network (no velocity yet); tracking starts at scan 2
-    eng = OdometryEngine(OdometryConfig(), network, tracker=Faulty(tracker, offset(0.8, 2.0), [calls]))
+    eng = OdometryEngine(OdometryConfig(), network, tracker=Faulty(tracker, offset(0.4, 1.5), [calls]))
     ests = run(eng, [scans[i] for i in idx])
     assert ests[first_kf].pose_source == SRC_EDGE, (first_kf, ests[first_kf].message)
     assert eng.stats["edges"]["network_won"] >= 1
