@@ -44,7 +44,7 @@ odometry:
   max_pending_jobs: 4              # async backlog bound; an edge beyond it keeps the tracking edge (counted)
   fit_radius: 0.3                  # m: the measure of fit every candidate edge is scored by (rdmnet_core.fit)
   min_fit: 0.2                     # below it a registration is no alignment at all
-  edge_fit_margin: 0.01            # a network edge must fit this much better to replace the tracking edge
+  edge_fit_margin: 0.02            # a network edge must fit this much better to replace the tracking edge
   disagreement_m: 0.3              # tracking vs network edge beyond this: a counted disagreement
   disagreement_deg: 1.0
   recovery_max_correction_m: 1.0   # recovery: GICP from the network answer must agree within this

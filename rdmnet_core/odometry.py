@@ -131,8 +131,9 @@ class OdometryConfig:
     max_pending_jobs: int = 4  # async backlog bound; an edge beyond it keeps the tracking edge (counted)
     fit_radius: float = 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
     min_fit: float = 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)
-    # A network edge replaces the tracking edge only when it fits better by this much (noise of the score: ~0.005).
-    edge_fit_margin: float = 0.01
+    # A network edge replaces the tracking edge only when it fits better by this much (noise of the score between
+    # two answers in the same basin: ~0.005; on the real seq 00 scans a +0.013 win made the chain slightly worse).
+    edge_fit_margin: float = 0.02
     # Tracking and network edges further apart than this are a disagreement (counted and reported).
     disagreement_m: float = 0.3
     disagreement_deg: float = 1.0
@@ -175,6 +176,8 @@ class OdometryConfig:
         parse_extrinsic(self.extrinsic_base_lidar)  # validate early
         if isinstance(self.deskew, bool):
             self.deskew = DeskewConfig(enabled=self.deskew)
+        elif isinstance(self.deskew, dict):  # dataclasses.asdict() round trips
+            self.deskew = DeskewConfig(**self.deskew)
         if self.edge_mode not in EDGE_MODES:
             raise ValueError(f"edge_mode {self.edge_mode!r} not in {EDGE_MODES}")
         if self.max_prior_dt <= 0 or self.stamp_jump_back_s <= 0:
@@ -300,6 +303,8 @@ class Keyframe:
     points: np.ndarray  # preprocessed cloud (replaced, never modified in place: the worker may hold it)
     fit: Optional[ReferenceFit] = None  # k-d tree of ``points`` for the measure of fit
     kf_id: int = -1  # running keyframe number (scan indices may be unknown, -1)
+    # The raw scan, kept while the cloud was deskewed with no velocity known: deskewed again once one is.
+    raw: Optional[Scan] = None
 
 
 @dataclass
@@ -409,6 +414,11 @@ class OdometryEngine:
     def has_network(self) -> bool:
         return self._network is not None
 
+    @property
+    def deskew_stats(self) -> DeskewStats:
+        """Scans by deskewing time source since the last reset (summary.json, /diagnostics)."""
+        return self._deskew_stats
+
     # ------------------------------------------------------------------------------------------------ public API
     def reset(self) -> None:
         """Forget everything: the next scan starts a new trajectory at the origin (pending network jobs are
@@ -425,7 +435,7 @@ class OdometryEngine:
         self._last_tracked_stamp = -1
         self._recent_dt: Deque[float] = collections.deque(maxlen=9)  # stamp steps of the stream, for gaps
         self._deskew_stats = DeskewStats(c.deskew)
-        self._bootstrap: Optional[Scan] = None  # the first scan, re-deskewed once the first velocity is known
+        self._blind_raw: Optional[Scan] = None  # this scan, raw, when it was deskewed with no velocity known
         self._stats: Dict[str, Any] = {
             "processed": 0, "registered": 0, "degraded": 0, "keyframes": 0, "keyframe_resets": 0,
             "skipped": {}, "degraded_reasons": {}, "pose_sources": {},
@@ -487,9 +497,13 @@ class OdometryEngine:
             if back <= self.config.stamp_jump_back_s:
                 return self._skip(scan, SKIP_STAMP, f"stamp {scan.stamp_ns} <= last {m.stamp_ns}")
             jump = DEG_STAMP_JUMP  # a restarted stream (or a bogus earlier stamp): the time base starts again
+        self._blind_raw = None
         if timing is not None:
             t0 = time.perf_counter()
-            twist = m.velocity if m is not None and m.velocity_known else np.zeros(6)
+            known = m is not None and m.velocity_known
+            twist = m.velocity if known else np.zeros(6)
+            if not known and timing.times is not None:
+                self._blind_raw = raw
             scan, timing = deskew_scan(raw, twist, self.config.deskew, timing)
             self._deskew_stats.update(timing, time.perf_counter() - t0)
         points, reason = self._preprocess(scan)
@@ -497,8 +511,6 @@ class OdometryEngine:
             return self._skip(scan, reason, f"{len(scan)} raw points")
         self._stats["processed"] += 1
         if m is None:
-            if timing is not None and timing.times is not None:
-                self._bootstrap = raw
             return ProcessResult(self._initialize(scan, points))
         if self._every_scan:
             return ProcessResult(self._track_every_scan(scan, points, m))
@@ -661,22 +673,23 @@ class OdometryEngine:
         self._motion = _Motion(stamp_ns=scan.stamp_ns, pose=pose, covariance=cov, base_pose=est.pose,
                                velocity=velocity, velocity_known=m.velocity_known or (dt_ok and not keep_velocity),
                                last_good_stamp_ns=scan.stamp_ns)
-        if self._bootstrap is not None and self._motion.velocity_known:
-            self._redeskew_first_keyframe(velocity)
+        if self._motion.velocity_known:
+            self._redeskew_blind_keyframes(velocity)
         return est
 
-    def _redeskew_first_keyframe(self, velocity: np.ndarray) -> None:
-        """The first scan was deskewed with no velocity known; once one is, its keyframe cloud is deskewed again
+    def _redeskew_blind_keyframes(self, velocity: np.ndarray) -> None:
+        """Keyframes deskewed while no velocity was known (the first scan, a scan re-localised before the first
+        velocity) are deskewed again once one is: a distorted keyframe biases every scan tracked against it
         (measured: half the residual drift of deskewed drives, tools/bench_deskew_drift.py)."""
-        raw, self._bootstrap = self._bootstrap, None
-        kf = next((k for k in self._keyframes if k.kf_id == 0), None)
-        if kf is None:
-            return
-        scan, _ = deskew_scan(raw, velocity, self.config.deskew)
-        points, reason = self._preprocess(scan)
-        if not reason:
-            kf.points = points
-            kf.fit = ReferenceFit(points, self._fit_config)
+        for kf in self._keyframes:
+            if kf.raw is None:
+                continue
+            scan, _ = deskew_scan(kf.raw, velocity, self.config.deskew)
+            kf.raw = None
+            points, reason = self._preprocess(scan)
+            if not reason:
+                kf.points = points
+                kf.fit = ReferenceFit(points, self._fit_config)
 
     def _track_every_scan(self, scan: Scan, points: np.ndarray, m: _Motion) -> OdometryEstimate:
         """network_every_scan: the registrar (network, refined) registers every scan against the keyframe."""
@@ -948,6 +961,13 @@ class OdometryEngine:
                     self._stats["recoveries"]["attempted"] += 1
                     self._run_or_submit("recovery", self._recovery_job, scan, points, tuple(self._keyframes), reason,
                                         T_pred)
+                if gap or reason == DEG_NO_PRIOR:
+                    # Live, this scan cannot wait for the network: GICP from the seeds a gap allows answers it;
+                    # the network's re-localisation is applied only if tracking has not resumed by then.
+                    cand = self._track_over_gap(points, m, kf, dt, typical)
+                    if cand is not None:
+                        return self._accept(scan, points, m, kf, cand, dt, SRC_TRACKING, keep_velocity=gap,
+                                            message=f"{reason}: GICP while the network recovery runs")
                 return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note="network recovery queued")
             self._stats["recoveries"]["attempted"] += 1
             rec = self._recovery_job(scan, points, tuple(self._keyframes), reason, T_pred)
@@ -998,7 +1018,9 @@ class OdometryEngine:
     # ------------------------------------------------------------------------------------------------ bookkeeping
     def _push_keyframe(self, scan: Scan, pose: np.ndarray, cov: np.ndarray, points: np.ndarray) -> Keyframe:
         kf = Keyframe(scan.index, scan.stamp_ns, pose.copy(), cov.copy(), points,
-                      ReferenceFit(points, self._fit_config), kf_id=int(self._stats["keyframes"]))
+                      ReferenceFit(points, self._fit_config), kf_id=int(self._stats["keyframes"]),
+                      raw=self._blind_raw if self._blind_raw is not None and self._blind_raw.index == scan.index
+                      else None)
         self._keyframes.append(kf)
         self._keyframe_poses.append((kf.kf_id, self._to_base(pose)))
         self._stats["keyframes"] += 1

@@ -43,6 +43,7 @@ class RunSummary:
     edges: Dict[str, int] = field(default_factory=dict)
     recoveries: Dict[str, int] = field(default_factory=dict)
     stamp_jumps: Dict[str, int] = field(default_factory=dict)
+    deskew: Dict[str, Any] = field(default_factory=dict)  # time source per scan (field / azimuth / off), reference
     source_errors: List[str] = field(default_factory=list)  # damage to the recording (truncated, corrupt)
     # the source's own notes: synthetic stamps, ground truth unavailable or partial, message counts off the index
     source_warnings: List[str] = field(default_factory=list)
@@ -117,7 +118,7 @@ def run(source: Iterable, engine: Any, sinks: Iterable[Any] = (), progress: bool
     stats = engine.stats
     summary.keyframes = int(stats.get("keyframes", 0))
     summary.degraded_by_reason = dict(stats.get("degraded_reasons", {}))
-    for key in ("pose_sources", "edges", "recoveries", "stamp_jumps"):
+    for key in ("pose_sources", "edges", "recoveries", "stamp_jumps", "deskew"):
         setattr(summary, key, dict(stats.get(key, {})))
     return summary
 

@@ -367,6 +367,8 @@ class RdmnetNode(Node):
             for key, count in sorted(stats.get(group, {}).items()):
                 snap.extra[f"{group}.{key}"] = str(count)
         snap.extra["keyframe_jobs_pending"] = str(stats.get("pending_jobs", 0))
+        with self._engine_lock:
+            snap.extra.update(self.engine.deskew_stats.diagnostic_values())
         self.diag_pub.publish(
             diagnostic_array(snap, self.get_clock().now().to_msg(), f"{self.get_name()}: odometry",
                              self.config.input_topic)

@@ -66,6 +66,9 @@ def assert_same_results(ref, got):
         for k in TIMING_KEYS:
             d.pop(k)
         d["engine_stats"] = {k: v for k, v in d["engine_stats"].items() if "ms" not in k and "time" not in k}
+        for section in (d, d["engine_stats"]):  # the deskew section's mean_ms is a timing too
+            if isinstance(section.get("deskew"), dict):
+                section["deskew"].pop("mean_ms", None)
     assert a == b
     if (ref / "metrics.json").exists():
         assert (ref / "metrics.json").read_text() == (got / "metrics.json").read_text()

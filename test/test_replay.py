@@ -107,7 +107,8 @@ def test_bag_with_bad_messages_gives_the_same_poses(kitti_run, kitti09, tmp_path
 
     (The bag writer logs each message at its header stamp and bags are read in log-time order, so the old stamp
     arrives right after the first scan as a duplicate; stamps going backwards mid-stream are covered by
-    test_odometry.test_skip_reasons.)"""
+    test_odometry.test_skip_reasons. A KITTI folder says its scans are motion-compensated, a PointCloud2 without a
+    time field cannot, so the bag run switches azimuth deskewing off to process the very same clouds.)"""
     src = open_source(kitti09)
     scans = list(src)
     bad_empty = Scan(scans[1].stamp_ns + 10_000_000, np.zeros((0, 3), np.float32), frame_id="velodyne")
@@ -116,7 +117,10 @@ def test_bag_with_bad_messages_gives_the_same_poses(kitti_run, kitti09, tmp_path
     stream = [scans[0], scans[1], bad_empty, scans[2], bad_nan, scans[3], backwards, scans[4]]
     bag = write_pointcloud_bag(tmp_path / "bag", stream, topic="/velodyne_points", gt=src.ground_truth)
     out = tmp_path / "out"
-    assert replay(bag, "--output", out, "--registrar", "icp", "--gt-topic", "/ground_truth") == 4  # data lost
+    cfg = tmp_path / "no_deskew.yaml"
+    cfg.write_text("odometry:\n  deskew: false\n")
+    assert replay(bag, "--output", out, "--registrar", "icp", "--gt-topic", "/ground_truth",
+                  "--config", cfg) == 4  # data lost
     assert {p.name for p in out.iterdir()} == OUTPUTS
     np.testing.assert_array_equal(read_kitti_poses(out / "poses_kitti.txt"),
                                   read_kitti_poses(kitti_run / "poses_kitti.txt"))
