@@ -207,6 +207,7 @@ class RdmnetNode(Node):
         # rdmnet/keyframes as Pose messages, built once per keyframe (re-converting 10^4 poses per scan is not free).
         self._keyframe_msgs: Deque = collections.deque(maxlen=max(1, odom_cfg.keyframe_history))
         self._corrections_seen = 0
+        self._engine_snapshot: Tuple[Dict[str, Any], Dict[str, str]] = ({}, {})
         self._seen_cloud = False
         self._skip_log: Dict[str, Tuple[float, int]] = {}  # reason -> (last logged, suppressed since)
 
@@ -360,15 +361,15 @@ class RdmnetNode(Node):
             queued = len(self._queue)
         snap = self.health.snapshot(queue_size=queued)
         snap.extra["registrar"] = self._registrar_kind
-        with self._engine_lock:
-            stats = self.engine.stats
+        # The worker's last snapshot of the engine counters: this timer callback never waits for the engine lock
+        # (a scan's registration holds it), so the executor is never blocked behind the network.
+        stats, deskew = self._engine_snapshot
         # Which path produced the poses, the keyframe-edge arbitration and the recoveries (engine v2).
         for group in ("pose_sources", "edges", "recoveries", "stamp_jumps"):
             for key, count in sorted(stats.get(group, {}).items()):
                 snap.extra[f"{group}.{key}"] = str(count)
         snap.extra["keyframe_jobs_pending"] = str(stats.get("pending_jobs", 0))
-        with self._engine_lock:
-            snap.extra.update(self.engine.deskew_stats.diagnostic_values())
+        snap.extra.update(deskew)
         self.diag_pub.publish(
             diagnostic_array(snap, self.get_clock().now().to_msg(), f"{self.get_name()}: odometry",
                              self.config.input_topic)
@@ -420,6 +421,7 @@ class RdmnetNode(Node):
                 if est is not None:
                     self._publish(est)
                 engine_stats = self.engine.stats
+                self._engine_snapshot = (engine_stats, self.engine.deskew_stats.diagnostic_values())
         except Exception as err:  # noqa: BLE001 - one bad scan must not take the node down
             self.health.on_error(f"{type(err).__name__}: {err}")
             self._skip("error", f"stamp {scan.stamp_ns} ns: {type(err).__name__}: {err}", error=True)
