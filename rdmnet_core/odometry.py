@@ -62,7 +62,6 @@ DEG_SPEED = "implausible_speed"
 DEG_FIT = "poor_fit"
 DEG_GAP = "gap_in_data"
 DEG_STAMP_JUMP = "stamp_jump_back"
-DEG_RECOVERY = "recovery_pending"
 DEG_NO_PRIOR = "no_motion_prior"  # no velocity yet (second scan, after a reset): the network registers prior-free
 
 # Where a pose came from (OdometryEstimate.pose_source; counted in stats["pose_sources"]).
@@ -411,10 +410,6 @@ class OdometryEngine:
         self.reset()
 
     @property
-    def has_network(self) -> bool:
-        return self._network is not None
-
-    @property
     def deskew_stats(self) -> DeskewStats:
         """Scans by deskewing time source since the last reset (summary.json, /diagnostics)."""
         return self._deskew_stats
@@ -584,9 +579,8 @@ class OdometryEngine:
         gap = jump or (DEG_GAP if dt > max(c.gap_factor * typical, c.min_gap_s) or dt > c.max_prior_dt else "")
         if not gap:
             self._recent_dt.append(dt)
-        if gap:
-            self._stats["stamp_jumps"]["back" if jump else "gap"] += 1
         if gap:  # the prior is no guide over a gap: the network recovers without it (below), else GICP seeds
+            self._stats["stamp_jumps"]["back" if jump else "gap"] += 1
             reason, reg, cand = gap, None, None
             if self._network is None:
                 cand = self._track_over_gap(points, m, kf, dt, typical)
@@ -598,14 +592,9 @@ class OdometryEngine:
             reason, reg, cand = DEG_NO_PRIOR, None, None
         else:
             guess = rigid(inverse(kf.pose) @ T_pred) if self._use_prior else np.eye(4)
-            reg, error = self._register(self._tracker, self._use_initial_guess, points, kf.points, guess)
-            reason = error or self._reject_reason(reg, kf, T_pred, m, dt)
-            cand = None
-            if not reason:
-                T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
-                cand = _Candidate("tracking", T_rel, kf.fit.score(points, T_rel), reg)
-                if cand.fit < c.min_fit:
-                    reason = DEG_FIT
+            cand, reg, reason = self._seeded(self._tracker, "tracking", points, kf, guess, T_pred, m, dt)
+            if cand is not None and cand.fit < c.min_fit:
+                reason = DEG_FIT
         if gap and reason:  # degraded over a gap: one typical step of the prior, never a long extrapolation
             T_pred = self._prior(m, typical)
         if reason:
@@ -622,15 +611,23 @@ class OdometryEngine:
         steps = sorted({float(np.clip(dt, 0.0, c.max_prior_dt)), float(typical), 0.0})
         for step in steps:
             T_seed = self._prior(m, step)
-            guess = rigid(inverse(kf.pose) @ T_seed)
-            reg, error = self._register(self._tracker, self._use_initial_guess, points, kf.points, guess)
-            if error or self._reject_reason(reg, kf, T_seed, m, max(step, typical)):
-                continue
-            T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
-            cand = _Candidate("tracking", T_rel, kf.fit.score(points, T_rel), reg)
-            if cand.fit >= c.min_fit and (best is None or cand.fit > best.fit):
+            cand, _, _ = self._seeded(self._tracker, "tracking", points, kf, rigid(inverse(kf.pose) @ T_seed),
+                                      T_seed, m, max(step, typical))
+            if cand is not None and cand.fit >= c.min_fit and (best is None or cand.fit > best.fit):
                 best = cand
         return best
+
+    def _seeded(self, registrar: Any, name: str, points: np.ndarray, kf: Keyframe, guess: np.ndarray,
+                T_pred: np.ndarray, m: _Motion, dt: float) -> Tuple[Optional[_Candidate], Registration, str]:
+        """``registrar`` from ``guess`` (scan -> ``kf``), judged against the prior ``T_pred``: (the candidate with its
+        fit, or None; the registration; the rejection reason, "" when accepted)."""
+        # (_use_initial_guess is the tracker's, or the registrar's in network_every_scan mode: the one used here)
+        reg, error = self._register(registrar, self._use_initial_guess, points, kf.points, guess)
+        reason = error or self._reject_reason(reg, kf, T_pred, m, dt)
+        if reason:
+            return None, reg, reason
+        T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
+        return _Candidate(name, T_rel, kf.fit.score(points, T_rel), reg), reg, ""
 
     def _accept(self, scan: Scan, points: np.ndarray, m: _Motion, kf: Keyframe, cand: _Candidate, dt: float,
                 source: str, message: str = "", keep_velocity: bool = False,
@@ -697,22 +694,10 @@ class OdometryEngine:
         dt = (scan.stamp_ns - m.stamp_ns) * 1e-9
         T_pred = self._prior(m, dt)
         guess = rigid(inverse(kf.pose) @ T_pred) if self._use_prior else np.eye(4)
-        reg, error = self._register(self.registrar, self._use_initial_guess, points, kf.points, guess)
-        reason = error or self._reject_reason(reg, kf, T_pred, m, dt)
+        cand, reg, reason = self._seeded(self.registrar, "network", points, kf, guess, T_pred, m, dt)
         if reason:
             return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg)
-        T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
-        cand = _Candidate("network", T_rel, kf.fit.score(points, T_rel), reg)
-        return self._accept_plain(scan, points, m, kf, cand, dt)
-
-    def _accept_plain(self, scan, points, m, kf, cand, dt) -> OdometryEstimate:
-        """As ``_accept`` without edges (the every-scan network path)."""
-        net, self._network = self._network, None
-        try:
-            est = self._accept(scan, points, m, kf, cand, dt, SRC_NETWORK)
-        finally:
-            self._network = net
-        return est
+        return self._accept(scan, points, m, kf, cand, dt, SRC_NETWORK)  # no edge: the network made this one
 
     def _register(self, registrar: Any, use_guess: bool, points: np.ndarray, ref: np.ndarray,
                   guess: np.ndarray) -> Tuple[Registration, str]:

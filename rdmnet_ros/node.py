@@ -461,13 +461,17 @@ class RdmnetNode(Node):
             self._path.append(pose)
             self._path_dirty = True
         corrections = self.engine.stats["edges"].get("corrections_applied", 0)
-        if est.is_keyframe or corrections != self._corrections_seen:
-            # The keyframe chain as the engine now has it: a network edge that won arbitration after the fact
-            # moved its keyframe (and the ones after it); odom itself steps once by that correction.
+        if corrections != self._corrections_seen:
+            # A network edge that won arbitration after the fact moved its keyframe (and the ones after it): the
+            # chain is rebuilt from the engine's (odom itself steps once by that correction). Rare: otherwise the
+            # new keyframe's pose is appended, so a long drive costs nothing extra per keyframe.
             self._corrections_seen = corrections
-            self._keyframe_msgs = collections.deque(
-                (conversions.pose_stamped_msg(est.stamp_ns, p, cfg.odom_frame).pose
-                 for p in self.engine.keyframe_poses()[-cfg.path_max_poses:]), maxlen=self._keyframe_msgs.maxlen)
+            self._keyframe_msgs.clear()
+            self._keyframe_msgs.extend(conversions.pose_stamped_msg(est.stamp_ns, p, cfg.odom_frame).pose
+                                       for p in self.engine.keyframe_poses())
+            self._publish_keyframes(pose.header.stamp)
+        elif est.is_keyframe:  # this scan became a keyframe: its pose is the newest keyframe pose
+            self._keyframe_msgs.append(pose.pose)
             self._publish_keyframes(pose.header.stamp)
         if self.tf_broadcaster is not None:
             self.tf_broadcaster.sendTransform(transform_msg(est, cfg.odom_frame, cfg.base_frame, cfg.invert_tf))

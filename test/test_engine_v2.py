@@ -200,3 +200,15 @@ def test_arbitration_takes_the_network_edge_when_tracking_is_wrong(seq00, networ
     err = errors(ests, gt, idx)
     assert err[first_kf, 0] < 0.3 and err[first_kf, 1] < 0.5, err
     assert all(e.pose_source in (SRC_TRACKING, SRC_EDGE, SRC_RECOVERY, "init") for e in ests)
+
+
+def test_network_every_scan_keeps_the_v1_path(seq00, network):
+    """network_every_scan: the network (refined) registers every scan, as the v1 engine did; no keyframe edges."""
+    scans, gt = seq00
+    idx = list(range(0, 6))
+    eng = OdometryEngine(OdometryConfig(network_every_scan=True), network)
+    ests = run(eng, [scans[i] for i in idx])
+    assert [e.pose_source for e in ests[1:]] == ["network"] * 5
+    assert eng.stats["edges"]["network_won"] + eng.stats["edges"]["tracking_won"] == 0
+    err = errors(ests, gt, idx)
+    assert err[:, 0].max() < 0.3 and err[:, 1].max() < 0.5, err  # refined network on 1.8 m steps
