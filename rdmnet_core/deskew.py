@@ -67,6 +67,8 @@ class DeskewConfig:
     start_angle_deg:  azimuth (deg, counter-clockwise from x forward) where the sweep begins and ends.
     stamp_angle_deg:  azimuth the head faces at the scan stamp (azimuth-derived times only): 0 = KITTI, simulator.
     min_field_span / max_field_span: a time field whose max - min lies outside [min, max] seconds is not used.
+    refine:           after tracking, deskew the sweep again with its own tracked motion and track it once more
+                      (one more GICP per scan; the engine's tracking path only).
     """
 
     enabled: bool = True
@@ -78,6 +80,7 @@ class DeskewConfig:
     stamp_angle_deg: float = 0.0
     min_field_span: float = 1e-4
     max_field_span: float = 1.0
+    refine: bool = False
 
     def __post_init__(self) -> None:
         if self.time_source not in TIME_SOURCES:
@@ -94,6 +97,7 @@ class DeskewConfig:
         if not 0.0 <= float(self.min_field_span) < float(self.max_field_span):
             raise ValueError("deskew: need 0 <= min_field_span < max_field_span")
         self.enabled = bool(self.enabled)
+        self.refine = bool(self.refine)
 
     @property
     def active(self) -> bool:
@@ -298,6 +302,7 @@ class DeskewStats:
     last_detail: str = ""
     last_reference_offset_s: float = 0.0
     total_ms: float = 0.0
+    refined: int = 0  # scans deskewed a second time with their own tracked motion (``refine``)
 
     def update(self, timing: SweepTiming, elapsed_s: float = 0.0) -> None:
         self.counts[timing.source] = self.counts.get(timing.source, 0) + 1
@@ -308,6 +313,7 @@ class DeskewStats:
     def reset(self) -> None:
         self.counts = {k: 0 for k in self.counts}
         self.last_source, self.last_detail, self.last_reference_offset_s, self.total_ms = "", "", 0.0, 0.0
+        self.refined = 0
 
     def as_dict(self) -> Dict[str, object]:
         """summary.json ``deskew`` section."""
@@ -317,7 +323,7 @@ class DeskewStats:
                 "sweep_period_s": c.sweep_period, "rotation": c.rotation, "start_angle_deg": c.start_angle_deg,
                 "stamp_angle_deg": c.stamp_angle_deg, "scans_by_source": dict(self.counts),
                 "last_source": self.last_source, "last_detail": self.last_detail,
-                "reference_offset_s": self.last_reference_offset_s,
+                "reference_offset_s": self.last_reference_offset_s, "refine": c.refine, "refined": self.refined,
                 "mean_ms": self.total_ms / n if n else 0.0}
 
     def diagnostic_values(self) -> Dict[str, str]:

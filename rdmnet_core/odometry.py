@@ -431,6 +431,9 @@ class OdometryEngine:
         self._recent_dt: Deque[float] = collections.deque(maxlen=9)  # stamp steps of the stream, for gaps
         self._deskew_stats = DeskewStats(c.deskew)
         self._blind_raw: Optional[Scan] = None  # this scan, raw, when it was deskewed with no velocity known
+        # The last accepted scan when it is newer than the newest keyframe: the closest reference to a scan after
+        # a gap (a keyframe may be up to 10 m behind it), tried first by recovery. (scan, pose, cov, points)
+        self._last_accepted: Optional[Tuple[Scan, np.ndarray, np.ndarray, np.ndarray]] = None
         self._stats: Dict[str, Any] = {
             "processed": 0, "registered": 0, "degraded": 0, "keyframes": 0, "keyframe_resets": 0,
             "skipped": {}, "degraded_reasons": {}, "pose_sources": {},
@@ -493,6 +496,7 @@ class OdometryEngine:
                 return self._skip(scan, SKIP_STAMP, f"stamp {scan.stamp_ns} <= last {m.stamp_ns}")
             jump = DEG_STAMP_JUMP  # a restarted stream (or a bogus earlier stamp): the time base starts again
         self._blind_raw = None
+        self._sweep = None
         if timing is not None:
             t0 = time.perf_counter()
             known = m is not None and m.velocity_known
@@ -501,6 +505,8 @@ class OdometryEngine:
                 self._blind_raw = raw
             scan, timing = deskew_scan(raw, twist, self.config.deskew, timing)
             self._deskew_stats.update(timing, time.perf_counter() - t0)
+            if timing.times is not None:
+                self._sweep = (raw, timing)
         points, reason = self._preprocess(scan)
         if reason:
             return self._skip(scan, reason, f"{len(scan)} raw points")
@@ -593,6 +599,8 @@ class OdometryEngine:
         else:
             guess = rigid(inverse(kf.pose) @ T_pred) if self._use_prior else np.eye(4)
             cand, reg, reason = self._seeded(self._tracker, "tracking", points, kf, guess, T_pred, m, dt)
+            if cand is not None and c.deskew.refine and self._sweep is not None and m.velocity_known:
+                cand, points = self._refine_deskew(cand, points, kf, T_pred, m, dt)
             if cand is not None and cand.fit < c.min_fit:
                 reason = DEG_FIT
         if gap and reason:  # degraded over a gap: one typical step of the prior, never a long extrapolation
@@ -600,6 +608,25 @@ class OdometryEngine:
         if reason:
             return self._lost(scan, points, m, kf, T_pred, dt, reason, reg, gap=bool(gap), typical=typical)
         return self._accept(scan, points, m, kf, cand, dt, SRC_TRACKING, keep_velocity=bool(gap))
+
+    def _refine_deskew(self, cand: _Candidate, points: np.ndarray, kf: Keyframe, T_pred: np.ndarray, m: _Motion,
+                       dt: float) -> Tuple[_Candidate, np.ndarray]:
+        """Deskew the sweep again with its own motion (the tracked pose against the previous one, not the smoothed
+        prior velocity, which lags by about one step) and track it again from the first answer. Returns the first
+        answer when the second is rejected."""
+        raw, timing = self._sweep
+        t0 = time.perf_counter()
+        twist = se3_log(inverse(m.pose) @ rigid(kf.pose @ cand.transform)) / dt
+        scan, _ = deskew_scan(raw, twist, self.config.deskew, timing)
+        self._deskew_stats.total_ms += (time.perf_counter() - t0) * 1e3
+        pts, reason = self._preprocess(scan)
+        if reason:
+            return cand, points
+        again, _, reason = self._seeded(self._tracker, "tracking", pts, kf, cand.transform, T_pred, m, dt)
+        if again is None:
+            return cand, points
+        self._deskew_stats.refined += 1
+        return again, pts
 
     def _track_over_gap(self, points: np.ndarray, m: _Motion, kf: Keyframe, dt: float,
                         typical: float) -> Optional[_Candidate]:
@@ -670,6 +697,7 @@ class OdometryEngine:
         self._motion = _Motion(stamp_ns=scan.stamp_ns, pose=pose, covariance=cov, base_pose=est.pose,
                                velocity=velocity, velocity_known=m.velocity_known or (dt_ok and not keep_velocity),
                                last_good_stamp_ns=scan.stamp_ns)
+        self._last_accepted = None if is_kf else (scan, pose, cov, points)
         if self._motion.velocity_known:
             self._redeskew_blind_keyframes(velocity)
         return est
@@ -779,6 +807,11 @@ class OdometryEngine:
         T = np.asarray(reg.transform, dtype=np.float64)
         if not reg.success or not np.isfinite(T).all():
             return ()
+        # A calibrated model says when its answer is likely wrong (rdmnet_core.calibration): such an answer is
+        # never a candidate, however well GICP from it may then fit.
+        threshold = getattr(self._network, "confidence_threshold", None)
+        if threshold is not None and reg.confidence < threshold:
+            return ()
         T_net = rigid(inverse(rigid(T) @ A))
         # Registrations are logged scan -> keyframe, like the tracker's (registrations.csv, pair metrics).
         reg = dataclasses.replace(reg, transform=T_net)
@@ -796,6 +829,11 @@ class OdometryEngine:
         cands = self._network_candidates(keyframe.points, previous)
         best = tracking
         for cand in cands:
+            # An answer within the disagreement tolerance of the tracker's is the same solution up to registration
+            # noise: swapping it in would only trade one centimetre-level noise for another. The network changes
+            # the chain only when it found another basin that fits better.
+            if self._agrees(cand.transform, tracking.transform):
+                continue
             if cand.fit > best.fit + (c.edge_fit_margin if best is tracking else 0.0):
                 best = cand
         disagreement = False
@@ -804,13 +842,19 @@ class OdometryEngine:
             net = cands[0]  # the network's own answer (GICP from it may well fall back into the tracker's basin)
             d = inverse(tracking.transform) @ net.transform
             dt_m, dr = float(np.linalg.norm(d[:3, 3])), float(np.degrees(rotation_angle(d)))
-            disagreement = dt_m > c.disagreement_m or dr > c.disagreement_deg
+            disagreement = not self._agrees(net.transform, tracking.transform)
             note = (f"edge {previous.scan_index}->{keyframe.scan_index}: {best.name} won (fit tracking "
                     f"{tracking.fit:.3f}, " + ", ".join(f"{x.name} {x.fit:.3f}" for x in cands) +
                     (f"; disagreement {dt_m:.2f} m / {dr:.2f} deg" if disagreement else "") + ")")
         else:
             note = f"edge {previous.scan_index}->{keyframe.scan_index}: network failed, tracking kept"
         return _EdgeResult(previous, keyframe, tracking, best, cands, disagreement, note)
+
+    def _agrees(self, A: np.ndarray, B: np.ndarray) -> bool:
+        """Two answers for one pair within the disagreement tolerance (``disagreement_m`` / ``_deg``)."""
+        d = inverse(B) @ A
+        return bool(np.linalg.norm(d[:3, 3]) <= self.config.disagreement_m
+                    and np.degrees(rotation_angle(d)) <= self.config.disagreement_deg)
 
     def _apply_edge(self, edge: _EdgeResult, late: bool) -> bool:
         """Count the arbitration; when the network won, move the keyframe (and, if late, everything after it)."""
@@ -844,6 +888,19 @@ class OdometryEngine:
         if include_motion and m is not None:
             m.pose = rigid(delta @ m.pose)
             m.base_pose = self._to_base(m.pose)
+            if self._last_accepted is not None:  # it is newer than every keyframe: it moves with them
+                scan, pose, cov, points = self._last_accepted
+                self._last_accepted = (scan, rigid(delta @ pose), cov, points)
+
+    def _recovery_references(self) -> Tuple[Keyframe, ...]:
+        """What recovery registers against, oldest first: the buffered keyframes, then the last accepted scan
+        if it is newer (a reference that is not a keyframe: kf_id -1, not in the buffer)."""
+        refs = tuple(self._keyframes)
+        if self._last_accepted is not None:
+            scan, pose, cov, points = self._last_accepted
+            refs += (Keyframe(scan.index, scan.stamp_ns, pose.copy(), cov.copy(), points,
+                              ReferenceFit(points, self._fit_config)),)
+        return refs
 
     def _recovery_job(self, scan: Scan, points: np.ndarray, keyframes: Tuple[Keyframe, ...],
                       reason: str, T_pred: Optional[np.ndarray] = None) -> _RecoveryResult:
@@ -944,7 +1001,7 @@ class OdometryEngine:
             if self.config.edge_mode == "async":
                 if not self._recovery_pending:
                     self._stats["recoveries"]["attempted"] += 1
-                    self._run_or_submit("recovery", self._recovery_job, scan, points, tuple(self._keyframes), reason,
+                    self._run_or_submit("recovery", self._recovery_job, scan, points, self._recovery_references(), reason,
                                         T_pred)
                 if gap or reason == DEG_NO_PRIOR:
                     # Live, this scan cannot wait for the network: GICP from the seeds a gap allows answers it;
@@ -955,11 +1012,15 @@ class OdometryEngine:
                                             message=f"{reason}: GICP while the network recovery runs")
                 return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note="network recovery queued")
             self._stats["recoveries"]["attempted"] += 1
-            rec = self._recovery_job(scan, points, tuple(self._keyframes), reason, T_pred)
+            rec = self._recovery_job(scan, points, self._recovery_references(), reason, T_pred)
             if rec.best is not None:
                 self._stats["recoveries"]["succeeded"] += 1
+                # A re-localised scan anchors what follows, so it becomes a keyframe; the second scan of a stream
+                # (no velocity yet, registered against the first) only needs the usual promotion rule: forcing it
+                # would shift every later keyframe against the engine with GICP for no gain.
+                anchor = reason != DEG_NO_PRIOR or rec.keyframe is not self._keyframes[-1]
                 return self._accept(scan, points, m, rec.keyframe, rec.best, dt, SRC_RECOVERY,
-                                    message=f"{reason}: {rec.note}", keep_velocity=gap, force_keyframe=True)
+                                    message=f"{reason}: {rec.note}", keep_velocity=gap, force_keyframe=anchor)
             self._stats["recoveries"]["failed"] += 1
             if gap or reason == DEG_NO_PRIOR:  # the network found nothing: GICP from the seeds left, then give up
                 cand = self._track_over_gap(points, m, kf, dt, typical)

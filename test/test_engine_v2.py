@@ -67,10 +67,10 @@ def run(engine, scans):
 
 def errors(ests, gt, idx):
     """Pose error (m, deg) of each estimate against ground truth, both relative to the first scan given."""
-    g0 = inverse(gt[idx[0]])
+    g0, p0 = inverse(gt[idx[0]]), inverse(ests[0].pose)
     out = []
     for e, i in zip(ests, idx):
-        rre, rte = pose_error(e.pose, g0 @ gt[i])
+        rre, rte = pose_error(p0 @ e.pose, g0 @ gt[i])
         out.append((rte, rre))
     return np.array(out)
 
@@ -150,7 +150,8 @@ def test_stream_restarted_recovers_with_the_network(seq00, network):
 # ----------------------------------------------------------------------------------------------- gaps
 def test_gap_at_a_turn_recovered_by_the_network_not_by_gicp(seq00, network):
     """A 2.4 s gap inside the sharp turn of seq 00 (scans 40 -> 45: 9.0 m and 52 deg of yaw): the prior-seeded
-    GICP loses track; the default engine recovers within 0.5 m / 1 deg."""
+    GICP loses track; the default engine recovers within 0.5 m / 1 deg (the error of the relative pose across the
+    gap, from the last scan before it, as the gap suite of tools/bench_gaps.py measures)."""
     scans, gt = seq00
     idx = [37, 38, 39, 40, 45, 46, 47]
     turn = np.degrees(Rotation.from_matrix((inverse(gt[40]) @ gt[45])[:3, :3]).magnitude())
@@ -158,10 +159,10 @@ def test_gap_at_a_turn_recovered_by_the_network_not_by_gicp(seq00, network):
     default = OdometryEngine(OdometryConfig(), network)
     ests = run(default, [scans[i] for i in idx])
     assert ests[4].pose_source == SRC_RECOVERY and DEG_GAP in ests[4].message
-    err = errors(ests, gt, idx)
-    assert err[4:, 0].max() < 0.5 and err[4:, 1].max() < 1.0, err
+    err = errors(ests[3:], gt, idx[3:])  # relative to scan 40, the last before the gap
+    assert err[1:, 0].max() < 0.5 and err[1:, 1].max() < 1.0, err
     gicp = run(OdometryEngine(OdometryConfig(), GicpRegistrar()), [scans[i] for i in idx])
-    gicp_err = errors(gicp, gt, idx)
+    gicp_err = errors(gicp[3:], gt, idx[3:])
     assert gicp_err[-1, 0] > 2 * err[-1, 0]  # measured: GICP from the prior is metres off after the gap
 
 

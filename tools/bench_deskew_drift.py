@@ -39,38 +39,15 @@ from typing import Dict, List
 
 import numpy as np
 
-from rdmnet_core.deskew import DeskewConfig, DeskewStats, deskew_scan, sweep_timing
+from rdmnet_core.deskew import DeskewConfig
 from rdmnet_core.evaluation import trajectory_metrics
 from rdmnet_core.odometry import OdometryConfig, OdometryEngine
 from rdmnet_core.registrars import RegistrarConfig, make_registrar
-from rdmnet_core.types import EstimateStatus, Scan
+from rdmnet_core.types import Scan
 
 
-class DeskewingEngine:
-    """Stand-in for the engine's own deskewing until it is wired in: deskew, then ``OdometryEngine.process``.
-
-    The twist is the previous estimate's body twist (base frame = LiDAR frame: no extrinsic here); zero before the
-    second estimate. The deskewed scan carries the reference instant as its stamp."""
-
-    def __init__(self, engine: OdometryEngine, config: DeskewConfig) -> None:
-        self.engine, self.config = engine, config
-        self.stats = DeskewStats(config)
-        self.twist = np.zeros(6)
-
-    def process(self, scan: Scan):
-        t0 = time.process_time()
-        timing = sweep_timing(scan, self.config)
-        out, timing = deskew_scan(scan, self.twist, self.config, timing)
-        self.stats.update(timing, time.process_time() - t0)
-        res = self.engine.process(out)
-        # The first estimate (the origin) carries no velocity: keep the bootstrap twist until the second.
-        if res.estimate is not None and res.estimate.status != EstimateStatus.INITIALIZING:
-            self.twist = np.asarray(res.estimate.twist, float)
-        return res
-
-
-def _engine() -> OdometryEngine:
-    return OdometryEngine(OdometryConfig(), make_registrar(RegistrarConfig(kind="icp")))
+def _engine(deskew) -> OdometryEngine:
+    return OdometryEngine(OdometryConfig(deskew=deskew), make_registrar(RegistrarConfig(kind="icp")))
 
 
 def _drift(stamps, poses, gt_stamps, gt_poses) -> Dict[str, float]:
@@ -81,30 +58,20 @@ def _drift(stamps, poses, gt_stamps, gt_poses) -> Dict[str, float]:
             "path_m": m.get("path_length_m"), "poses": m.get("matched_poses")}
 
 
-def run_engine(scans: List[Scan], gt_stamps, gt_poses, deskew_cfg=None, bootstrap: bool = True) -> Dict[str, float]:
-    """``bootstrap``: the first scan (the first keyframe, reference of the next ~10 m) is deskewed with the twist of
-    the second scan's registration (found by a throw-away engine on the raw scans 0 and 1) instead of zero: what
-    the engine should do by re-deskewing its first keyframe once the first velocity is known."""
-    eng = _engine()
-    runner = DeskewingEngine(eng, deskew_cfg) if deskew_cfg is not None else eng
-    if deskew_cfg is not None and bootstrap and len(scans) > 1:
-        tmp = _engine()
-        tmp.process(scans[0])
-        first = tmp.process(scans[1])
-        if first.estimate is not None:
-            runner.twist = np.asarray(first.estimate.twist, float)
+def run_engine(scans: List[Scan], gt_stamps, gt_poses, deskew) -> Dict[str, float]:
+    """The engine with GICP and its own deskewing configured by ``deskew`` (a DeskewConfig, or False for none)."""
+    eng = _engine(deskew)
     stamps, poses = [], []
     c0 = time.process_time()
     for s in scans:
-        res = runner.process(s)
+        res = eng.process(s)
         if res.estimate is not None:
             stamps.append(res.estimate.stamp_ns)
             poses.append(res.estimate.pose)
     out = _drift(stamps, poses, gt_stamps, gt_poses)
     out["cpu_s_per_scan"] = (time.process_time() - c0) / len(scans)
     out["degraded"] = eng.stats["degraded"]
-    if deskew_cfg is not None:
-        out["deskew"] = runner.stats.as_dict()
+    out["deskew"] = eng.deskew_stats.as_dict()
     return out
 
 
@@ -175,11 +142,11 @@ def main() -> None:
             und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, a.seed, False) if need_und \
                 else (None, None, None)
             dis, st_d, gt_d = simulate(sensor, speed, a.scans, a.start_index, a.seed, True)
-            runs = {"undistorted": lambda: run_engine(und, st_u, gt_u),
-                    "distorted": lambda: run_engine(dis, st_d, gt_d),
+            # undistorted sweeps are marked motion-compensated by the simulator: the default does not deskew them
+            runs = {"undistorted": lambda: run_engine(und, st_u, gt_u, DeskewConfig()),
+                    "distorted": lambda: run_engine(dis, st_d, gt_d, False),
                     "distorted+deskew": lambda: run_engine(dis, st_d, gt_d, DeskewConfig()),
-                    "distorted+deskew no-bootstrap": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(),
-                                                                        bootstrap=False)}
+                    "distorted+deskew+refine": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(refine=True))}
             if not a.no_kiss:
                 runs.update({"kiss undistorted": lambda: run_kiss(und, st_u, gt_u, False),
                              "kiss distorted": lambda: run_kiss(dis, st_d, gt_d, False),
@@ -199,7 +166,8 @@ def main() -> None:
         src = KittiSource(a.kitti00)
         scans = list(src)
         gt = src.ground_truth
-        for label, cfg in (("none", None), ("azimuth deskew", DeskewConfig(time_source="azimuth"))):
+        for label, cfg in (("none", False), ("azimuth deskew", DeskewConfig(time_source="azimuth")),
+                           ("azimuth deskew+refine", DeskewConfig(time_source="azimuth", refine=True))):
             if a.only and f"kitti00 {label}" not in a.only:
                 continue
             r = run_engine(scans, gt.stamps_ns, gt.poses, cfg)

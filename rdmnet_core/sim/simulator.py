@@ -90,7 +90,9 @@ class Simulator:
         times = sensor.column_times()[col] if self.motion_distortion else None
         scan = Scan(stamp_ns=self.stamp0_ns + int(round(time_s * 1e9)), points=points,
                     intensity=np.clip(inten, 0.0, 1.0).astype(np.float32), time=times, ring=ring,
-                    frame_id=self.frame_id, index=index)
+                    frame_id=self.frame_id, index=index,
+                    # instantaneous sweeps must not be deskewed again from the azimuth
+                    motion_compensated=not self.motion_distortion)
         pose = self.trajectory.interpolate([time_s])[0]
         return SimScan(scan, pose, hits.label[ray], num_rays=B * C, num_pairs=hits.num_pairs)
 
