@@ -148,7 +148,7 @@ def read_checkpoint(path: Union[str, Path]) -> CheckpointFile:
     if "model" in obj and isinstance(obj["model"], Mapping):
         state_dict = obj["model"]
         config = obj.get("config") if isinstance(obj.get("config"), Mapping) else None
-        meta = {k: obj[k] for k in ("epoch", "iteration", "provenance") if k in obj}
+        meta = {k: obj[k] for k in ("epoch", "iteration", "provenance", "calibration") if k in obj}
     else:
         state_dict = obj
     non_tensors = [k for k, v in state_dict.items() if not isinstance(v, torch.Tensor)]

@@ -22,6 +22,8 @@ COMMANDS = {
     "simulate": ("rdmnet_core.commands.simulate", "simulate a LiDAR sequence with exact ground truth"),
     "train": ("rdmnet_core.commands.train", "train RDMNet on KITTI-layout or simulated sequences"),
     "export": ("rdmnet_core.commands.export", "turn a training snapshot into a deployable model file"),
+    "calibrate": ("rdmnet_core.commands.calibrate", "fit the network's confidence on held-out pairs, store it"),
+    "info": ("rdmnet_core.commands.info", "print a model file's architecture, provenance and calibration"),
     "evaluate": ("rdmnet_core.commands.evaluate", "trajectory and registration metrics against ground truth"),
     "benchmark": ("rdmnet_core.commands.benchmark", "latency / memory benchmarks of the network"),
     "compare": ("rdmnet_core.commands.compare", "benchmark against KISS-ICP on the same sequences; scaling sweeps"),

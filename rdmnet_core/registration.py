@@ -17,7 +17,10 @@ Confidence, in [0, 1]: with the final transform T, a fine correspondence (p_ref,
 ||T p_src - p_ref|| < ``inference.inlier_radius`` (0.6 m, the RDMNet acceptance radius). With n inliers out of C
 correspondences, confidence = (n / C) * (1 - exp(-n / confidence_count_scale)): the inlier ratio, discounted when it
 rests on few correspondences (n = 30 gives 63 % of the ratio, n = 100 gives 96 %). ``success`` additionally needs
-``n >= inference.min_inliers`` and a finite transform.
+``n >= inference.min_inliers`` and a finite transform. When the model file carries a confidence calibration
+(``rdmnet calibrate``, :mod:`rdmnet_core.calibration`), ``confidence`` is instead the calibrated probability that
+the answer is right, from the fit of the whole clouds and the inliers (``Registration.scores``), and
+``confidence_threshold`` says below which value an answer counts as wrong.
 """
 from __future__ import annotations
 
@@ -31,6 +34,8 @@ from typing import Dict, Iterator, Optional, Tuple, Union
 import numpy as np
 import torch
 
+from .calibration import ConfidenceCalibration, calibration_from_meta
+from .fit import FitConfig, ReferenceFit
 from .model.config import RDMNetConfig, load_rdmnet_config
 from .types import Registration
 
@@ -126,6 +131,14 @@ class Registrar:
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.checkpoint: Optional[Path] = None
+        # P(right) over the registration's quality features, when the model file carries one (rdmnet calibrate)
+        self.calibration: Optional[ConfidenceCalibration] = None
+        self._fit_config = FitConfig()
+
+    @property
+    def confidence_threshold(self) -> Optional[float]:
+        """The calibrated confidence below which an answer counts as wrong (None: not calibrated, no gate)."""
+        return None if self.calibration is None else float(self.calibration.threshold)
 
     # -- construction ------------------------------------------------------------------------------------------
     @classmethod
@@ -134,15 +147,20 @@ class Registrar:
         """Load weights (``path=None``: the shipped default model). Without ``config`` the architecture comes from
         the checkpoint itself (its stored config, a side-car file, or its tensor shapes); ``config`` is an
         ``RDMNetConfig`` or a YAML name/path. Raises ``CheckpointError`` with the reason and the fix."""
-        from .checkpoints import default_checkpoint_path, load_model
+        from .checkpoints import CheckpointError, default_checkpoint_path, load_model
 
         path = default_checkpoint_path() if path is None else Path(path)
         dev = resolve_device(device)
         model, cfg, meta = load_model(path, config=config, device=dev)
         reg = cls(model, cfg, dev)
         reg.checkpoint = Path(path)
-        log.info("RDMNet loaded from %s (init_dim %d, %s, %s)", path, cfg.model.backbone.init_dim, dev,
-                 ", ".join(f"{k} {v}" for k, v in meta.items()) or "no epoch info")
+        try:
+            reg.calibration = calibration_from_meta(meta)
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path}: invalid confidence calibration: {exc}") from exc
+        log.info("RDMNet loaded from %s (init_dim %d, %s, %s; confidence %s)", path, cfg.model.backbone.init_dim,
+                 dev, ", ".join(f"{k} {meta[k]}" for k in ("epoch", "iteration") if k in meta) or "no epoch info",
+                 "calibrated" if reg.calibration is not None else "not calibrated")
         return reg
 
     @classmethod
@@ -169,6 +187,7 @@ class Registrar:
         cfg = replace(self.config, inference=replace(self.config.inference, estimator=estimator)).validate()
         other = Registrar(self.model, cfg, self.device)
         other.checkpoint = self.checkpoint
+        other.calibration = self.calibration
         return other
 
     # -- inference ---------------------------------------------------------------------------------------------
@@ -259,10 +278,18 @@ class Registrar:
                     transform = np.eye(4)
         else:
             transform = outputs["estimated_transform"].detach().cpu().numpy().astype(np.float64)
-        timer.times["total"] = time.perf_counter() - t_start
-
         num_inliers, confidence = compute_confidence(ref_corr, src_corr, transform, inf.inlier_radius,
                                                      inf.confidence_count_scale)
+        quality: Dict[str, float] = {}
+        if np.all(np.isfinite(transform)):
+            with timer("confidence"):  # the features of rdmnet_core.calibration, on the network's own input clouds
+                ref_np, src_np = ref_t.cpu().numpy(), src_t.cpu().numpy()
+                quality = {"fit": ReferenceFit(ref_np, self._fit_config).score(src_np, transform),
+                           "inlier_ratio": num_inliers / max(1, len(ref_corr)),
+                           "log_inliers": float(np.log1p(num_inliers))}
+            if self.calibration is not None:
+                confidence = self.calibration.probability(quality)
+        timer.times["total"] = time.perf_counter() - t_start
         success = True
         if not np.all(np.isfinite(transform)):
             success = False
@@ -274,5 +301,6 @@ class Registrar:
                          f"{inf.min_inliers})")
         result = Registration(transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr,
                               corr_scores=scores, num_inliers=num_inliers, confidence=confidence,
-                              timings=dict(timer.times), success=success, message="; ".join(notes))
+                              timings=dict(timer.times), success=success, message="; ".join(notes),
+                              scores=quality)
         return result, outputs

@@ -73,6 +73,9 @@ class Registration:
     # Set by refinement (rdmnet_core.registrars.RefinedRegistrar): the registrar's own transform before refinement,
     # kept so that refined and unrefined accuracy can both be reported. None when no refinement ran.
     seed_transform: Optional[np.ndarray] = None
+    # The quality features the network's confidence is computed from (rdmnet_core.calibration: fit, inlier_ratio,
+    # log_inliers); empty for registrars that have none.
+    scores: Dict[str, float] = field(default_factory=dict)
 
     @property
     def num_correspondences(self) -> int:

@@ -19,6 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("output", type=Path, help="model file to write (e.g. rdmnet_core/weights/rdmnet_default.pth)")
     parser.add_argument("--note", default="", help="free text stored in the file's provenance")
     parser.add_argument("--half", action="store_true", help="store float16 weights (half the size)")
+    parser.add_argument("--recipe", type=Path, default=None,
+                        help="JSON file merged into the provenance (data recipe, seeds, real scans used)")
 
 
 def main(args) -> int:
@@ -26,10 +28,15 @@ def main(args) -> int:
     from ..registration import Registrar
     from ..train.export import export_model
 
+    import json
+
+    extra = {"note": args.note} if args.note else {}
     try:
-        out = export_model(args.checkpoint, args.output, {"note": args.note} if args.note else None, half=args.half)
+        if args.recipe is not None:
+            extra["recipe"] = json.loads(args.recipe.read_text())
+        out = export_model(args.checkpoint, args.output, extra or None, half=args.half)
         Registrar.from_checkpoint(out, device="cpu")  # the file must load as users will load it
-    except (FileNotFoundError, ValueError, CheckpointError, RuntimeError) as exc:
+    except (FileNotFoundError, ValueError, CheckpointError, RuntimeError, OSError) as exc:
         LOG.error("%s", exc)
         return 2
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")

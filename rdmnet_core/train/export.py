@@ -28,7 +28,14 @@ def export_model(checkpoint, output, provenance: Optional[Dict[str, Any]] = None
     train_cfg = ckpt.get("train_config") or {}
     prov = {"source_checkpoint": str(Path(checkpoint).name), "epoch": int(ckpt.get("epoch", 0)),
             "iteration": int(ckpt.get("iteration", 0)),
-            "train_sequences": [Path(p).name for p in (train_cfg.get("data") or {}).get("train", [])]}
+            "train_sequences": [Path(p).name for p in (train_cfg.get("data") or {}).get("train", [])],
+            "val_sequences": [Path(p).name for p in (train_cfg.get("data") or {}).get("val", [])],
+            # the whole training configuration and what the trainer recorded across resumed runs
+            "train_config": train_cfg, "elapsed_s": float(ckpt.get("elapsed_s", 0.0)),
+            "validations": list(ckpt.get("validations", [])), "code_commits": list(ckpt.get("code_commits", []))}
+    from ..provenance import git_commit
+
+    prov["export_commit"] = git_commit() or "unknown"
     prov.update(provenance or {})
     out = {"epoch": prov["epoch"], "iteration": prov["iteration"], "model": state, "config": ckpt["config"],
            "provenance": prov}

@@ -197,6 +197,15 @@ class Trainer:
                                                          gamma=cfg.optim.lr_decay)
         self.epoch, self.iteration, self.epoch_step = 0, 0, 0
         self.history: List[Dict[str, float]] = []
+        # Provenance carried by every snapshot (and from there into the exported model): training wall time summed
+        # over resumed runs, every validation, and the code commit of each run.
+        self.elapsed_s = 0.0
+        self.validations: List[Dict[str, float]] = []
+        from ..provenance import git_commit
+
+        self.code_commits: List[str] = [git_commit() or "unknown"]
+        self._run_start: Optional[float] = None
+        self._elapsed_before = 0.0
 
     @property
     def model(self) -> RDMNet:
@@ -207,7 +216,12 @@ class Trainer:
         return {"epoch": self.epoch, "iteration": self.iteration, "epoch_step": self.epoch_step,
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "config": config_to_dict(self.model_cfg),
-                "train_config": config_io.to_dict(self.cfg)}
+                "train_config": config_io.to_dict(self.cfg), "elapsed_s": self._elapsed(),
+                "validations": list(self.validations), "code_commits": list(self.code_commits)}
+
+    def _elapsed(self) -> float:
+        run = time.perf_counter() - self._run_start if self._run_start is not None else 0.0
+        return float(self._elapsed_before + run)
 
     def save_checkpoint(self, path: Optional[Path] = None) -> Optional[Path]:
         if not self.ctx.is_main:
@@ -235,6 +249,10 @@ class Trainer:
             self.scheduler.load_state_dict(ckpt["scheduler"])
         self.epoch, self.iteration = int(ckpt.get("epoch", 0)), int(ckpt.get("iteration", 0))
         self.epoch_step = int(ckpt.get("epoch_step", 0))
+        self._elapsed_before = float(ckpt.get("elapsed_s", 0.0))
+        self.validations = list(ckpt.get("validations", []))
+        earlier = [c for c in ckpt.get("code_commits", []) if c not in self.code_commits]
+        self.code_commits = earlier + self.code_commits
         LOG.info("resumed from %s: epoch %d, iteration %d", path, self.epoch, self.iteration)
 
     # ---- training ----------------------------------------------------------------------------------------------
@@ -279,6 +297,7 @@ class Trainer:
         max_steps = self.cfg.max_steps if max_steps is None else max_steps
         budget = self.cfg.time_budget_s if time_budget_s is None else time_budget_s
         t_start = time.perf_counter()
+        self._elapsed_before, self._run_start = self._elapsed(), t_start
         metrics = (self.out / "metrics.jsonl").open("a") if self.ctx.is_main else None
         stop_reason = "max_epochs"
         bar = None
@@ -363,6 +382,9 @@ class Trainer:
         LOG.info("validation at iteration %d: RR %.1f %%, RRE %.3f deg, RTE %.3f m, IR %.3f, FMR %.3f (%d pairs)",
                  self.iteration, 100 * res["rr"], res["rre_deg"], res["rte_m"], res["ir"], res["fmr"],
                  res["pairs"])
+        # plain floats: numpy scalars would not load with torch.load(weights_only=True)
+        self.validations.append({"iteration": float(self.iteration), **{k: float(v) for k, v in res.items()
+                                                                         if isinstance(v, (int, float))}})
         if metrics is not None:
             metrics.write(json.dumps({"iteration": self.iteration, "epoch": self.epoch,
                                       **{f"val_{k}": v for k, v in res.items()}}) + "\n")
