@@ -80,9 +80,9 @@ rdmnet_node:
         stamp_angle_deg: 0.0           # azimuth the head faces at the scan stamp
         min_field_span: 0.0001         # s: a time field spanning less (zeros) or more is treated as absent
         max_field_span: 1.0
-        refine: false                  # true: deskew again with the sweep's own tracked motion and track once more (+1 GICP)
+        refine: false                  # the node: off, so that tracking keeps the sensor rate on a CPU (replay: true)
       network_every_scan: false        # true: the network registers every scan (the v1 engine; GPUs that keep up)
-      edge_mode: async                # sync: edges and recoveries in line (deterministic) | async: on a worker thread
+      edge_mode: process              # sync: in line (deterministic) | async: worker thread | process: the network in its own process
       max_pending_jobs: 4              # async backlog bound; an edge beyond it keeps the tracking edge (counted)
       fit_radius: 0.3                  # m: the measure of fit every candidate edge is scored by (rdmnet_core.fit)
       min_fit: 0.2                     # below it a registration is no alignment at all

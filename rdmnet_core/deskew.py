@@ -80,7 +80,7 @@ class DeskewConfig:
     stamp_angle_deg: float = 0.0
     min_field_span: float = 1e-4
     max_field_span: float = 1.0
-    refine: bool = False
+    refine: bool = True
 
     def __post_init__(self) -> None:
         if self.time_source not in TIME_SOURCES:
@@ -330,7 +330,8 @@ class DeskewStats:
         """Key/value strings for a diagnostic_msgs/DiagnosticStatus."""
         d = {"deskew": "on" if self.config.active else "off", "deskew source": self.last_source or "none yet",
              "deskew reference": self.config.reference,
-             "deskew reference offset [ms]": f"{1e3 * self.last_reference_offset_s:.1f}"}
+             "deskew reference offset [ms]": f"{1e3 * self.last_reference_offset_s:.1f}",
+             "deskew refine": "on" if self.config.refine else "off", "deskew scans refined": str(self.refined)}
         for k, v in self.counts.items():
             d[f"deskew scans ({k})"] = str(v)
         return d

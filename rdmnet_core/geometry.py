@@ -25,6 +25,21 @@ def inverse(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def rigid(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected onto SO(3) (SVD).
+
+    Registrars hand back rotations that are orthonormal only to ~1e-6 (small_gicp also keeps whatever error its
+    initial guess had); chained through keyframes and exact-inverse formulas, such errors double at every keyframe.
+    Every transform entering the chain is therefore re-projected.
+    """
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    return make_transform(R, T[:3, 3])
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply 4x4 ``T`` to (N, 3) points; keeps the input dtype."""
     pts = np.asarray(points)

@@ -32,14 +32,16 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, Deque, Dict, Optional, Sequence, Tuple, Union
+from typing import Any, Deque, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .deskew import DeskewConfig, DeskewStats, deskew_scan, sweep_timing
 from .fit import FitConfig, ReferenceFit
-from .geometry import from_quaternion_xyzw, inverse, make_transform, rotation_angle
+from .geometry import from_quaternion_xyzw, inverse, make_transform, rigid, rotation_angle
+from .network_jobs import Candidate as _Candidate
+from .network_jobs import NetworkJobs, ProcessNetworkJobs, RecoverySettings
 from .registrars import accepts_initial_guess
 from .types import EstimateStatus, OdometryEstimate, Registration, Scan
 
@@ -73,7 +75,7 @@ SRC_PRIOR = "prior"  # degraded: the bounded motion prior
 SRC_REANCHOR = "reanchor"  # degraded, and the keyframe re-anchored on the prior (the last resort)
 SRC_NETWORK = "network"  # network_every_scan: the network registered the scan (the v1 engine)
 POSE_SOURCES = (SRC_INIT, SRC_TRACKING, SRC_EDGE, SRC_RECOVERY, SRC_PRIOR, SRC_REANCHOR, SRC_NETWORK)
-EDGE_MODES = ("sync", "async")
+EDGE_MODES = ("sync", "async", "process")
 
 PRIOR_MODES = ("auto", "pretransform", "none")
 
@@ -125,9 +127,10 @@ class OdometryConfig:
     # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
     network_every_scan: bool = False
     # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
-    # async: on a worker thread, applied when they finish (the live node: tracking never waits for the network).
+    # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
+    # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
     edge_mode: str = "sync"
-    max_pending_jobs: int = 4  # async backlog bound; an edge beyond it keeps the tracking edge (counted)
+    max_pending_jobs: int = 4  # async / process backlog bound; an edge beyond it keeps the tracking edge (counted)
     fit_radius: float = 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
     min_fit: float = 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)
     # A network edge replaces the tracking edge only when it fits better by this much (noise of the score between
@@ -243,21 +246,6 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return Ad
 
 
-def rigid(T: np.ndarray) -> np.ndarray:
-    """``T`` with its rotation projected onto SO(3) (SVD).
-
-    Registrars hand back rotations that are orthonormal only to ~1e-6 (small_gicp also keeps whatever error its
-    initial guess had); chained through keyframes and exact-inverse formulas, such errors double at every keyframe.
-    Every transform entering the chain is therefore re-projected.
-    """
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        U[:, -1] *= -1
-        R = U @ Vt
-    return make_transform(R, T[:3, 3])
-
-
 # ---------------------------------------------------------------------------------------------------- preprocessing
 # Largest |cell index| voxel_downsample accepts: cell indices and their per-axis ranges stay exact in int64
 # (and in float64), whatever the point coordinates.
@@ -287,8 +275,8 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     else:  # one int64 key per cell would overflow and merge distinct cells
         _, inverse_idx, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
         inverse_idx = inverse_idx.reshape(-1)
-    out = np.zeros((len(counts), 3))
-    np.add.at(out, inverse_idx, p)
+    # Per-cell sums by bincount: the same sequential float64 sums as np.add.at, about 10x faster.
+    out = np.stack([np.bincount(inverse_idx, weights=p[:, k], minlength=len(counts)) for k in range(3)], axis=1)
     return (out / counts[:, None]).astype(np.float32)
 
 
@@ -327,16 +315,6 @@ class _Motion:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(6))  # body twist per second, LiDAR frame
     velocity_known: bool = False
     last_good_stamp_ns: int = 0
-
-
-@dataclass
-class _Candidate:
-    """One answer for a (scan, keyframe) pair, scored by the shared measure of fit."""
-
-    name: str  # tracking | network | network+gicp
-    transform: np.ndarray  # scan -> keyframe LiDAR frame
-    fit: float
-    registration: Optional[Registration] = None
 
 
 @dataclass
@@ -391,7 +369,13 @@ class OdometryEngine:
             self._tracker = tracker if tracker is not None else GicpRegistrar(GicpConfig())
             gicp = registrar.refiner.config.gicp if isinstance(registrar, RefinedRegistrar) else RefineConfig().gicp
             self._refine_gicp = GicpRegistrar(gicp)  # its own instance: it may run on the worker thread
+            self._refine_gicp_config = gicp
         self._fit_config = FitConfig(radius=c.fit_radius)
+        self._recovery_settings = RecoverySettings(c.recovery_max_correction_m, c.recovery_max_correction_deg,
+                                                   c.min_fit)
+        self._jobs = None if self._network is None else \
+            NetworkJobs(self._network, self._refine_gicp, self._fit_config, self._recovery_settings)
+        self._remote: Optional[ProcessNetworkJobs] = None  # edge_mode process: started at the first job
         T_bl = parse_extrinsic(self.config.extrinsic_base_lidar) if extrinsic_base_lidar is None \
             else np.asarray(extrinsic_base_lidar, dtype=np.float64)
         self.extrinsic_base_lidar = parse_extrinsic(T_bl.ravel())  # validates rigidity
@@ -425,7 +409,7 @@ class OdometryEngine:
         self._poses: Deque[Tuple[int, np.ndarray]] = collections.deque(maxlen=max(1, c.pose_history))
         self._motion: Optional[_Motion] = None
         self._consecutive_degraded = 0
-        self._pending: list = []  # (generation, kind, future) of async jobs
+        self._pending: list = []  # (generation, kind, future, finish) of queued network jobs
         self._recovery_pending = False
         self._last_tracked_stamp = -1
         self._recent_dt: Deque[float] = collections.deque(maxlen=9)  # stamp steps of the stream, for gaps
@@ -448,6 +432,9 @@ class OdometryEngine:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None
+        if self._remote is not None:
+            self._remote.shutdown()
+            self._remote = None
 
     @property
     def stats(self) -> Dict[str, Any]:
@@ -683,7 +670,7 @@ class OdometryEngine:
         if is_kf:
             new_kf = self._push_keyframe(scan, pose, cov, points)
             if self._network is not None and source == SRC_TRACKING:
-                edge = self._run_or_submit("edge", self._edge_job, kf, new_kf, cand)
+                edge = self._edge_job(kf, new_kf, cand)
                 if edge is not None:  # sync: arbitrated now, before the pose is published
                     if self._apply_edge(edge, late=False):
                         source, pose, T_rel = SRC_EDGE, new_kf.pose.copy(), edge.best.transform
@@ -787,46 +774,17 @@ class OdometryEngine:
         return False
 
     # ------------------------------------------------------------------------------------------------ network jobs
-    def _network_candidates(self, points: np.ndarray, kf: Keyframe,
-                            rotation: Optional[np.ndarray] = None) -> Tuple[_Candidate, ...]:
-        """The network's answer for (scan, keyframe) and GICP refined from it, both scored by the fit.
+    def _edge_job(self, previous: Keyframe, keyframe: Keyframe, tracking: _Candidate) -> Any:
+        """The network's candidates for the edge previous -> keyframe: run now (sync) or queued (None)."""
+        return self._run_or_submit(
+            "edge", (self._jobs.candidates, keyframe.points, previous.points, previous.fit),
+            ("candidates", keyframe.points, previous.points),
+            lambda cands: self._arbitrate(previous, keyframe, tracking, cands))
 
-        The network registers the *keyframe onto the scan* (older onto newer: the direction of the KITTI training
-        pairs) with no prior; its answer is inverted into scan -> keyframe. ``rotation`` (3x3, keyframe -> scan
-        frame) pre-rotates the keyframe: a sharp turn then looks like the straight pairs the network was trained
-        on, while the translation (what the prior knows least over a gap) is still the network's alone."""
-        A = np.eye(4)
-        if rotation is not None:
-            A[:3, :3] = rotation
-        src = kf.points if rotation is None else (kf.points.astype(np.float64) @ A[:3, :3].T).astype(np.float32)
-        try:
-            reg = self._network.register(src, points)
-        except Exception as exc:  # noqa: BLE001 - a network fault costs one edge, never the stream
-            LOG.exception("network registration raised")
-            reg = Registration(transform=np.eye(4), success=False, message=repr(exc))
-        T = np.asarray(reg.transform, dtype=np.float64)
-        if not reg.success or not np.isfinite(T).all():
-            return ()
-        # A calibrated model says when its answer is likely wrong (rdmnet_core.calibration): such an answer is
-        # never a candidate, however well GICP from it may then fit.
-        threshold = getattr(self._network, "confidence_threshold", None)
-        if threshold is not None and reg.confidence < threshold:
-            return ()
-        T_net = rigid(inverse(rigid(T) @ A))
-        # Registrations are logged scan -> keyframe, like the tracker's (registrations.csv, pair metrics).
-        reg = dataclasses.replace(reg, transform=T_net)
-        out = [_Candidate("network", T_net, kf.fit.score(points, T_net), reg)]
-        ref = self._refine_gicp.register(points, kf.points, initial_guess=T_net)
-        if ref.success:
-            T_ref = rigid(np.asarray(ref.transform, dtype=np.float64))
-            refined = dataclasses.replace(reg, transform=T_ref, seed_transform=T_net)
-            out.append(_Candidate("network+gicp", T_ref, kf.fit.score(points, T_ref), refined))
-        return tuple(out)
-
-    def _edge_job(self, previous: Keyframe, keyframe: Keyframe, tracking: _Candidate) -> _EdgeResult:
+    def _arbitrate(self, previous: Keyframe, keyframe: Keyframe, tracking: _Candidate,
+                   cands: Tuple[_Candidate, ...]) -> _EdgeResult:
         """Arbitration of the edge previous -> keyframe between the tracker's and the network's answers."""
         c = self.config
-        cands = self._network_candidates(keyframe.points, previous)
         best = tracking
         for cand in cands:
             # An answer within the disagreement tolerance of the tracker's is the same solution up to registration
@@ -898,73 +856,100 @@ class OdometryEngine:
         refs = tuple(self._keyframes)
         if self._last_accepted is not None:
             scan, pose, cov, points = self._last_accepted
-            refs += (Keyframe(scan.index, scan.stamp_ns, pose.copy(), cov.copy(), points,
-                              ReferenceFit(points, self._fit_config)),)
+            refs += (Keyframe(scan.index, scan.stamp_ns, pose.copy(), cov.copy(), points),)  # fit built if tried
         return refs
 
     def _recovery_job(self, scan: Scan, points: np.ndarray, keyframes: Tuple[Keyframe, ...],
-                      reason: str, T_pred: Optional[np.ndarray] = None) -> _RecoveryResult:
-        """Re-localise the scan without the prior: the network against the newest buffered keyframe, then the
-        older ones; an answer counts when GICP from it agrees (small correction) and the fit is plausible. When
-        the plain pair fails, the same pair again with the keyframe pre-rotated by the prior's rotation."""
+                      reason: str, T_pred: Optional[np.ndarray] = None) -> Optional[_RecoveryResult]:
+        """Re-localise the scan without the prior: the network against the newest reference, then the older ones;
+        an answer counts when GICP from it agrees (small correction) and the fit is plausible. When the plain
+        pair fails, the same pair again with the reference pre-rotated by the prior's rotation; against the
+        newest, also the yaw hypotheses. Run now (sync: the result) or queued (None)."""
         c = self.config
-        out = _RecoveryResult(scan, points, reason)
-        for k, kf in enumerate(reversed(keyframes)):
-            rotations = [None]
+        hypotheses: List[Tuple[int, Optional[np.ndarray]]] = []
+        for k in reversed(range(len(keyframes))):
+            kf = keyframes[k]
+            hypotheses.append((k, None))
             if T_pred is not None:
-                R = inverse(inverse(kf.pose) @ T_pred)[:3, :3]  # keyframe -> scan, as the prior has it
+                R = inverse(inverse(kf.pose) @ T_pred)[:3, :3]  # reference -> scan, as the prior has it
                 if np.degrees(rotation_angle(make_transform(R, np.zeros(3)))) > 5.0:
-                    rotations.append(R)
-            if k == 0:  # a sharp turn the prior missed (50 deg within 9 m in KITTI 00): yaw hypotheses
-                rotations += [Rotation.from_euler("z", a, degrees=True).as_matrix()
-                              for a in c.recovery_yaw_hypotheses_deg]
-            for rotation in rotations:
-                out.tried += 1
-                cands = self._network_candidates(points, kf, rotation)
-                if len(cands) < 2:
-                    continue
-                net, refined = cands
-                corr = inverse(net.transform) @ refined.transform
-                agree = (np.linalg.norm(corr[:3, 3]) <= c.recovery_max_correction_m
-                         and np.degrees(rotation_angle(corr)) <= c.recovery_max_correction_deg)
-                if agree and refined.fit >= c.min_fit:
-                    out.keyframe, out.best = kf, refined
-                    out.note = (f"recovered against keyframe {kf.scan_index} (fit {refined.fit:.3f}, network "
-                                f"{net.fit:.3f}{', prior-rotated' if rotation is not None else ''}; "
-                                f"{out.tried} pair(s) tried)")
-                    return out
-        out.note = f"recovery failed ({out.tried} pair(s) tried)"
-        return out
+                    hypotheses.append((k, R))
+            if k == len(keyframes) - 1:  # a sharp turn the prior missed (50 deg within 9 m in KITTI 00)
+                hypotheses += [(k, Rotation.from_euler("z", a, degrees=True).as_matrix())
+                               for a in c.recovery_yaw_hypotheses_deg]
+        refs = [kf.points for kf in keyframes]
 
-    def _run_or_submit(self, kind: str, fn, *args):
-        """sync: run ``fn`` now and return its result; async: queue it on the worker (None)."""
-        if self.config.edge_mode == "sync":
-            return fn(*args)
+        def finish(found) -> _RecoveryResult:
+            out = _RecoveryResult(scan, points, reason, tried=found.tried)
+            if found.best is None:
+                out.note = f"recovery failed ({found.tried} pair(s) tried)"
+                return out
+            k, rotation = hypotheses[found.hypothesis]
+            out.keyframe, out.best = keyframes[k], found.best
+            what = "keyframe" if keyframes[k].kf_id >= 0 else "last scan"
+            out.note = (f"recovered against {what} {keyframes[k].scan_index} (fit {found.best.fit:.3f}, network "
+                        f"{found.network_fit:.3f}{', prior-rotated' if rotation is not None else ''}; "
+                        f"{found.tried} pair(s) tried)")
+            return out
+
+        return self._run_or_submit(
+            "recovery", (self._jobs.recover, points, refs, hypotheses, [kf.fit for kf in keyframes]),
+            ("recover", points, refs, hypotheses), finish)
+
+    def _run_or_submit(self, kind: str, local: tuple, remote: tuple, finish):
+        """One network job: ``local`` = (callable, *args) in this process, ``remote`` = (job name, *args) for the
+        child process; ``finish`` turns the job's output into the engine's result. sync: run now and return the
+        result; async / process: queue it (None), applied by _apply_finished_jobs."""
+        mode = self.config.edge_mode
+        if mode == "sync":
+            return finish(local[0](*local[1:]))
         if len(self._pending) >= self.config.max_pending_jobs:
             if kind == "edge":
                 self._stats["edges"]["skipped_backlog"] += 1
                 LOG.warning("keyframe worker backlog full (%d jobs): edge kept from tracking", len(self._pending))
             return None
-        if self._executor is None:
-            from concurrent.futures import ThreadPoolExecutor
+        if mode == "process":
+            if self._remote is None:
+                self._remote = ProcessNetworkJobs(self._network, self._refine_gicp_config, self._fit_config,
+                                                  self._recovery_settings)
+            name, *args = remote
+            fut = (self._remote.submit_candidates if name == "candidates" else self._remote.submit_recover)(*args)
+        else:
+            if self._executor is None:
+                from concurrent.futures import ThreadPoolExecutor
 
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdmnet-keyframes")
-        self._pending.append((self._generation, kind, self._executor.submit(fn, *args)))
+                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdmnet-keyframes")
+            fut = self._executor.submit(*local)
+        self._pending.append((self._generation, kind, fut, finish))
         self._stats["edges"]["max_backlog"] = max(self._stats["edges"]["max_backlog"], len(self._pending))
         if kind == "recovery":
             self._recovery_pending = True
         return None
 
+    def start_workers(self) -> None:
+        """Start the network's child process now (edge_mode process), not at the first keyframe: loading it
+        takes seconds. A no-op in the other modes."""
+        if self.config.edge_mode == "process" and self._network is not None and self._remote is None:
+            self._remote = ProcessNetworkJobs(self._network, self._refine_gicp_config, self._fit_config,
+                                              self._recovery_settings)
+
+    def drain(self, timeout: Optional[float] = None) -> None:
+        """async / process: wait for every queued network job and apply it (end of a stream, tests)."""
+        from concurrent.futures import wait
+
+        wait([p[2] for p in self._pending], timeout=timeout)
+        self._apply_finished_jobs()
+
     def _apply_finished_jobs(self) -> None:
-        """async: fold in the edges and recoveries that finished since the last scan, in submission order."""
+        """async / process: fold in the edges and recoveries that finished since the last scan, in order."""
         while self._pending and self._pending[0][2].done():
-            generation, kind, fut = self._pending.pop(0)
+            generation, kind, fut, finish = self._pending.pop(0)
             if kind == "recovery":
                 self._recovery_pending = False
             if generation != self._generation:
                 continue  # from before a reset
             try:
-                result = fut.result()
+                result = finish(fut.result())
             except Exception:  # noqa: BLE001
                 LOG.exception("keyframe worker job failed")
                 continue
@@ -998,11 +983,10 @@ class OdometryEngine:
               typical: float = 0.1) -> OdometryEstimate:
         """Tracking failed (rejected, poor fit, a gap, a stamp jump): recover with the network, else degrade."""
         if self._network is not None:
-            if self.config.edge_mode == "async":
+            if self.config.edge_mode != "sync":
                 if not self._recovery_pending:
                     self._stats["recoveries"]["attempted"] += 1
-                    self._run_or_submit("recovery", self._recovery_job, scan, points, self._recovery_references(), reason,
-                                        T_pred)
+                    self._recovery_job(scan, points, self._recovery_references(), reason, T_pred)
                 if gap or reason == DEG_NO_PRIOR:
                     # Live, this scan cannot wait for the network: GICP from the seeds a gap allows answers it;
                     # the network's re-localisation is applied only if tracking has not resumed by then.

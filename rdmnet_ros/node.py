@@ -44,6 +44,7 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from rdmnet_core.config_io import from_dict
+from rdmnet_core.deskew import DeskewConfig
 from rdmnet_core.geometry import inverse
 from rdmnet_core.odometry import SKIP_NON_FINITE, OdometryConfig, OdometryEngine, parse_extrinsic
 from rdmnet_core.pointcloud2 import PointCloud2Error
@@ -143,9 +144,11 @@ def default_parameters() -> Dict[str, Any]:
     params = {k: _param_value(v) for k, v in dataclasses.asdict(NodeConfig()).items()}
     for key, value in flatten_config(RegistrarConfig()).items():
         params[_REGISTRAR_RENAMES.get(key, key)] = value
-    # Live: keyframe edges and recoveries run on the engine's worker thread, so tracking never waits for the
-    # network (replay runs them in line: deterministic).
-    params.update(flatten_config(OdometryConfig(edge_mode="async"), "odometry."))
+    # Live: keyframe edges and recoveries run in a child process holding its own copy of the network, so tracking
+    # never waits for it, nor for the interpreter lock; deskew refinement (a second GICP per scan) is off, so that
+    # tracking keeps the sensor rate on a CPU (replay runs edges in line, deterministic, and refines).
+    params.update(flatten_config(OdometryConfig(edge_mode="process", deskew=DeskewConfig(refine=False)),
+                                 "odometry."))
     return params
 
 
@@ -194,6 +197,7 @@ class RdmnetNode(Node):
                 if reg_cfg.kind == "rdmnet" else ""
             raise RuntimeError(f"cannot create the {reg_cfg.kind!r} registrar: {err}{hint}") from err
         self.engine = OdometryEngine(odom_cfg, registrar, self.extrinsic)
+        self.engine.start_workers()  # the network's process loads now, not at the first keyframe
         self._registrar_kind = reg_cfg.kind
         self._engine_lock = threading.Lock()
 

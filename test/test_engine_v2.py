@@ -110,7 +110,9 @@ def test_wrong_tracking_answer_is_rejected_at_any_dt(seq00, dt):
     """A 3 m / 15 deg wrong answer on the 4th scan is rejected whatever the stamp spacing (v1 accepted it at 1 s)."""
     scans, gt = seq00
     sel = [Scan(int(1e9 + k * dt * 1e9), scans[i].points, index=k) for k, i in enumerate(range(0, 5))]
-    eng = OdometryEngine(OdometryConfig(min_gap_s=10.0), Faulty(GicpRegistrar(), offset(3.0, 15.0), [3]))
+    # (no deskewing: these re-stamped scans would be deskewed from the azimuth, and its refinement calls the
+    # registrar a second time per scan, which would move the injected fault to another scan)
+    eng = OdometryEngine(OdometryConfig(min_gap_s=10.0, deskew=False), Faulty(GicpRegistrar(), offset(3.0, 15.0), [3]))
     ests = run(eng, sel)
     assert ests[3].status == EstimateStatus.DEGRADED and ests[3].degraded_reason == DEG_PRIOR
     assert ests[4].status == EstimateStatus.OK
@@ -213,3 +215,25 @@ def test_network_every_scan_keeps_the_v1_path(seq00, network):
     assert eng.stats["edges"]["network_won"] + eng.stats["edges"]["tracking_won"] == 0
     err = errors(ests, gt, idx)
     assert err[:, 0].max() < 0.3 and err[:, 1].max() < 0.5, err  # refined network on 1.8 m steps
+
+
+@pytest.mark.parametrize("mode", ["async", "process"])
+def test_live_modes_recover_the_gap_late(seq00, network, mode):
+    """The node's modes: the scan after the gap cannot wait for the network, so tracking answers it (GICP from the
+    gap's seeds) or the prior does; the network's recovery, on a worker thread or in its own process (which loads
+    its own copy of the model), finishes later and is applied unless tracking already came back."""
+    scans, gt = seq00
+    idx = [20, 21, 22, 23, 24, 31, 32, 33]  # 7 scans dropped: 1.75 s, ~12 m
+    eng = OdometryEngine(OdometryConfig(edge_mode=mode), network)
+    try:
+        eng.start_workers()
+        ests = [eng.process(scans[i]).estimate for i in idx[:6]]
+        assert eng.stats["recoveries"]["attempted"] == 1 and eng.stats["pending_jobs"] >= 1
+        eng.drain(timeout=300)
+        rec = eng.stats["recoveries"]
+        assert rec["succeeded"] + rec["stale"] == 1, rec  # applied, or tracking had come back on its own
+        ests += [eng.process(scans[i]).estimate for i in idx[6:]]
+    finally:
+        eng.close()
+    err = errors(ests[4:], gt, idx[4:])  # relative to the last scan before the gap
+    assert err[:, 0].max() < 0.5 and err[:, 1].max() < 1.0, err

@@ -260,10 +260,14 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     assert 0.0 <= float(diag["stamp_age_ms"]) < 100.0
 
     # The same bag through the offline pipeline (`rdmnet replay`): identical poses.
-    out = tmp_path / "replay"
+    # (with the node's one engine setting that differs from replay's: no deskew refinement, which the node
+    # leaves off to keep the sensor rate; a diagnostic says so)
+    assert diag["deskew refine"] == "off"
+    out, live = tmp_path / "replay", tmp_path / "live_settings.yaml"
+    live.write_text("odometry:\n  deskew:\n    refine: false\n")
     replay = subprocess.run(
         [sys.executable, "-m", "rdmnet_core.cli", "replay", str(bag), "--output", str(out), "--registrar", "icp",
-         "--no-progress"], env=env, cwd=str(REPO), capture_output=True, text=True, timeout=60)
+         "--config", str(live), "--no-progress"], env=env, cwd=str(REPO), capture_output=True, text=True, timeout=60)
     assert replay.returncode == 0, replay.stderr
     from rdmnet_core.sinks.pose_files import read_tum_poses
 
