@@ -1,99 +1,141 @@
-# Parameters of rdmnet_node, every one with its default (ros2 run rdmnet_ros rdmnet_node --ros-args
-# --params-file config/rdmnet_ros.yaml). Units: metres, radians unless a name says _deg, seconds (REP-103).
-# Nested groups are dotted ROS parameter names: odometry.keyframe_distance, icp.max_iterations, ...
+# Parameters of rdmnet_node, every one with its default: `rdmnet config --node` prints this file,
+# generated from the code's dataclasses (`rdmnet config --write` rewrites it). Use:
+# ros2 run rdmnet_ros rdmnet_node --ros-args --params-file config/rdmnet_ros.yaml
+# Groups are dotted ROS names (odometry.keyframe_distance, registrar.icp.max_iterations, ...).
+# Units: metres, radians unless a name says _deg, seconds (REP-103).
 rdmnet_node:
   ros__parameters:
-    # --- topics and frames (REP-105) ---
-    input_topic: /points          # sensor_msgs/PointCloud2, sensor-data QoS (best effort)
-    odom_frame: odom              # parent frame of rdmnet/odometry and of the TF
-    base_frame: base_link         # child frame: the robot body
-    # T_base_lidar: [x, y, z, roll, pitch, yaw] (fixed axes XYZ), [x, y, z, qx, qy, qz, qw] or 16 row-major numbers
-    base_to_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    publish_tf: true              # broadcast odom -> base_link (needs tf2_ros; logged when absent)
-    invert_tf: false              # broadcast base_link -> odom instead (base_link already has a parent)
-    # --- live behaviour ---
-    queue_depth: 1                # scans waiting for inference; when full the oldest is dropped and counted
-    path_max_poses: 10000         # rdmnet/path keeps the newest N poses
-    path_period: 0.5              # s between rdmnet/path messages (when it changed; steady clock)
-    diagnostics_period: 1.0       # s between /diagnostics messages (steady clock, also under use_sim_time)
-    stale_timeout: 5.0            # s without a cloud before diagnostics report STALE
-    reset_on_time_jump: true      # use_sim_time: /clock jumping back (bag played again) resets the odometry
-    # --- registration ---
-    registrar: rdmnet             # rdmnet (learned network) | icp (small_gicp baseline, needs no weights)
-    checkpoint: ''                # RDMNet weights (.pth); empty = the shipped default model
-    model_config: ''              # RDMNet architecture YAML; empty = inferred from the checkpoint
-    device: auto                  # auto (CUDA when available) | cpu | cuda | cuda:N
-    icp:                          # the "icp" registrar
-      registration_type: GICP     # GICP | PLANE_ICP | ICP
-      downsampling_resolution: 0.3
-      max_correspondence_distance: 1.0
-      num_neighbors: 20
-      max_iterations: 50
-      num_threads: 1              # 1 = deterministic (fixed reduction order)
-    refine:                       # GICP refinement of each network registration (not of registrar icp)
-      enabled: true
-      gicp:
-        registration_type: GICP
-        downsampling_resolution: 0.3
-        max_correspondence_distance: 0.5
-        num_neighbors: 20
-        max_iterations: 30
-        num_threads: 1
-      max_correction_m: 1.0       # a larger correction left the seed's basin: the seed is kept
-      max_correction_deg: 5.0
-    # --- odometry engine (rdmnet_core.odometry.OdometryConfig) ---
+    input_topic: /points  # sensor_msgs/PointCloud2, sensor-data QoS (best effort)
+    odom_frame: odom  # REP-105 parent of the published pose and of the TF
+    base_frame: base_link  # REP-105 child: the robot body
+    publish_tf: true  # broadcast odom -> base_link on /tf (needs tf2_ros; logged when absent)
+    invert_tf: false  # broadcast base_link -> odom instead (when another node owns base_link's parent)
+    queue_depth: 1  # scans waiting for inference; when full the oldest is dropped and counted
+    path_max_poses: 10000  # rdmnet/path keeps the newest N poses
+    # s between rdmnet/path messages (steady clock; only when the path changed). A 10000-pose Path costs ~75 ms to
+    # build and serialize in Python, too much to repeat for every scan.
+    path_period: 0.5
+    diagnostics_period: 1.0  # s between /diagnostics messages (steady clock, also under use_sim_time)
+    stale_timeout: 5.0  # s without a cloud before diagnostics report STALE
+    # With use_sim_time: a /clock jump backwards (the bag is played again) resets the odometry, instead of every
+    # following scan being skipped as "stamp_not_increasing".
+    reset_on_time_jump: true
     odometry:
-      keyframe_distance: 10.0     # m: a scan this far from the keyframe becomes the next keyframe (paper: 10 m pairs)
+      # Keyframes
+      keyframe_distance: 10.0  # m (the paper's pair spacing)
       keyframe_rotation_deg: 30.0
-      keyframe_lookahead: true    # promote one scan early when the next would pass keyframe_distance
-      keyframe_buffer_size: 3
-      keyframe_history: 100000    # keyframe poses kept for rdmnet/keyframes
-      pose_history: 0
-      voxel_size: 0.3             # m, preprocessing of every scan; 0 = none
-      min_range: 0.0              # m; 0 = no near crop
-      max_range: 0.0              # m; 0 = no far crop
-      max_abs_coordinate: 1000.0       # m: points beyond it are dropped and counted (finite garbage); 0 = only the voxel-key bound
-      min_points: 100             # fewer after preprocessing -> skipped as too_few_points
-      prior_mode: auto            # auto | pretransform | none (constant-velocity motion prior)
+      keyframe_lookahead: true  # promote one scan early when the next would exceed the distance
+      keyframe_buffer_size: 3  # keyframe clouds kept (only the newest is registered against)
+      keyframe_history: 100000  # keyframe poses kept for keyframe_poses() (4x4 each; capped)
+      pose_history: 0  # scan poses kept for trajectory(); 0 = none (sinks stream them instead)
+      # Preprocessing of every scan before registration (the keyframe cloud is kept in this form)
+      voxel_size: 0.3  # m; 0 = no downsampling
+      min_range: 0.0  # m; 0 = no near crop
+      max_range: 0.0  # m; 0 = no far crop
+      # m; points with any |coordinate| beyond it are dropped (counted in stats "points_dropped") before the voxel
+      # filter: finite garbage (a corrupt driver packet, 3e38) must not reach the voxel keys or the registrar.
+      # 1000 m is 4x the range of any automotive LiDAR; 0 = no bound (except 1e12 m, which the voxel keys need).
+      max_abs_coordinate: 1000.0
+      min_points: 100  # after preprocessing; fewer -> skip "too_few_points"
+      # Motion prior
+      prior_mode: auto  # auto: initial_guess if the registrar takes it, else pretransform | pretransform | none
+      # Failure detection
       min_inliers: 10
-      min_confidence: 0.0
-      prior_translation_tolerance: 0.5  # m deviation from the constant-velocity prior ...
+      min_confidence: 0.0  # in [0, 1]
+      # Deviation from the prior allowed: tolerance (registration noise + velocity noise) plus what the vehicle can
+      # do on its own over the time t since the last good estimate, a t^2 / 2 (so recovery after a long degraded
+      # stretch, when the prior has drifted, is not itself rejected).
+      prior_translation_tolerance: 0.5  # m
       prior_rotation_tolerance_deg: 2.0
-      max_acceleration: 10.0      # ... plus a t^2 / 2 since the last good estimate (m/s^2)
+      max_acceleration: 10.0  # m/s^2 (~1 g)
       max_angular_acceleration_deg: 180.0  # deg/s^2
-      velocity_smoothing: 0.5     # prior velocity = s * previous + (1 - s) * latest; 0 = latest only
-      max_speed: 60.0             # m/s
-      max_angular_rate_deg: 180.0
-      degraded_reanchor_after: 3  # consecutive degraded scans before the keyframe is re-anchored on the prior
+      velocity_smoothing: 0.5  # prior velocity = s * previous + (1 - s) * latest pose delta; 0 = latest only
+      max_speed: 60.0  # m/s, physical plausibility check applied even before the prior is established
+      max_angular_rate_deg: 180.0  # deg/s
+      # While degraded, re-anchor the keyframe on the prior's pose after this many consecutive degraded scans, or
+      # once the prior is this x keyframe_distance from the keyframe: registration then resumes against a recent
+      # cloud, over a short step that also re-measures the velocity the prior runs on.
+      degraded_reanchor_after: 3
       degraded_keyframe_stretch: 1.5
-      sigma_translation: 0.05     # m, covariance of a registration at confidence 1
-      sigma_rotation_deg: 0.2
-      min_quality: 0.05
-      degraded_inflation: 100.0
-      deskew:                          # motion compensation of every scan (rdmnet_core.deskew); `deskew: false` = off
+      # Motion compensation of every scan before tracking and the network (rdmnet_core.deskew): per-point time from
+      # the message's time field, else from the beam azimuth; the pose is at the sweep's reference instant
+      # (``deskew.reference``: middle by default, where KITTI and the simulator stamp their scans). ``deskew: false``
+      # in YAML switches it off.
+      deskew:
         enabled: true
-        time_source: auto              # auto: the time field, else the azimuth (unless the source's scans are compensated) | field | azimuth | off
-        reference: middle              # pose instant within the sweep: start | middle | end (KITTI, the simulator: middle = the stamp)
-        sweep_period: 0.1              # s, for azimuth-derived times
-        rotation: cw                   # the head's turn seen from above (Velodyne, Ouster: cw)
-        start_angle_deg: 180.0         # azimuth where the sweep starts (behind the vehicle)
-        stamp_angle_deg: 0.0           # azimuth the head faces at the scan stamp
-        min_field_span: 0.0001         # s: a time field spanning less (zeros) or more is treated as absent
+        time_source: auto
+        reference: middle
+        sweep_period: 0.1
+        rotation: cw
+        start_angle_deg: 180.0
+        stamp_angle_deg: 0.0
+        min_field_span: 0.0001
         max_field_span: 1.0
-      network_every_scan: false        # true: the network registers every scan (the v1 engine; GPUs that keep up)
-      edge_mode: async                # sync: edges and recoveries in line (deterministic) | async: on a worker thread
-      max_pending_jobs: 4              # async backlog bound; an edge beyond it keeps the tracking edge (counted)
-      fit_radius: 0.3                  # m: the measure of fit every candidate edge is scored by (rdmnet_core.fit)
-      min_fit: 0.2                     # below it a registration is no alignment at all
-      edge_fit_margin: 0.02            # a network edge must fit this much better to replace the tracking edge
-      disagreement_m: 0.3              # tracking vs network edge beyond this: a counted disagreement
+      # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
+      # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
+      network_every_scan: false
+      # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
+      # async: on a worker thread, applied when they finish (the live node: tracking never waits for the network).
+      edge_mode: async
+      max_pending_jobs: 4  # async backlog bound; an edge beyond it keeps the tracking edge (counted)
+      fit_radius: 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
+      min_fit: 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)
+      # A network edge replaces the tracking edge only when it fits better by this much (noise of the score between
+      # two answers in the same basin: ~0.005; on the real seq 00 scans a +0.013 win made the chain slightly worse).
+      edge_fit_margin: 0.02
+      # Tracking and network edges further apart than this are a disagreement (counted and reported).
+      disagreement_m: 0.3
       disagreement_deg: 1.0
-      recovery_max_correction_m: 1.0   # recovery: GICP from the network answer must agree within this
+      # Recovery accepts a network answer only when GICP from it moves it less than this (two methods agree).
+      recovery_max_correction_m: 1.0
       recovery_max_correction_deg: 3.0
-      recovery_yaw_hypotheses_deg: [35.0, -35.0]  # recovery: yaw pre-rotations tried against the newest keyframe
-      gap_factor: 3.0                  # a stamp step over gap_factor x the stream's typical step (and min_gap_s) is a gap
-      min_gap_s: 0.5                   # s
-      max_prior_dt: 3.0                # s: the prior is never extrapolated further
-      stamp_jump_back_s: 1.0           # s: a stamp this far back is a restarted stream (recovery), less is skipped
-      prior_tolerance_cap_m: 1.5       # m: cap of the t^2 / 2 growth of the prior tolerance
+      # Against the newest keyframe, recovery also tries the keyframe pre-rotated by these yaws (deg): turns beyond
+      # the network's +-45 deg training range, one network call each.
+      recovery_yaw_hypotheses_deg: [35.0, -35.0]
+      # A gap in the data: a stamp step over gap_factor x the typical step of the stream (the median of the last
+      # steps; so a regular 1.25 Hz log is no gap) and over min_gap_s. Over a gap the network recovers without the
+      # prior. The prior is never extrapolated over more than max_prior_dt.
+      gap_factor: 3.0
+      min_gap_s: 0.5
+      max_prior_dt: 3.0  # s
+      # A stamp this far before the last one is a restarted stream (recovery); a smaller step back is out of order
+      # and skipped.
+      stamp_jump_back_s: 1.0
+      # The prior tolerance's growth with time (a t^2 / 2 term) is capped: a wrong answer of metres and tens of
+      # degrees never passes, whatever dt.
+      prior_tolerance_cap_m: 1.5
       prior_tolerance_cap_deg: 8.0
+      # Covariance model (registration of a scan against its keyframe at confidence 1)
+      sigma_translation: 0.05  # m
+      sigma_rotation_deg: 0.2
+      min_quality: 0.05  # floor of the quality factor (variance grows as 1 / quality)
+      degraded_inflation: 100.0  # variance factor of a degraded step
+      # T_base_lidar: [x, y, z, roll, pitch, yaw] (m, rad, fixed axes XYZ), [x, y, z, qx, qy, qz, qw] or 16 row-major
+      # numbers ([] is the identity too, but cannot be a ROS parameter)
+      extrinsic_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    registrar:
+      kind: rdmnet  # rdmnet | icp
+      checkpoint: ''  # RDMNet weights; empty = the shipped default model
+      model_config: ''  # RDMNet architecture YAML; empty = inferred from the checkpoint
+      device: auto  # auto | cpu | cuda | cuda:N (RDMNet only)
+      icp:
+        registration_type: GICP  # GICP | PLANE_ICP | ICP
+        downsampling_resolution: 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting
+        max_correspondence_distance: 1.0  # m
+        num_neighbors: 20  # for covariance / normal estimation
+        max_iterations: 50
+        # One thread keeps the optimisation's reductions in a fixed order: the engine is deterministic for a given input.
+        num_threads: 1
+      refine:
+        enabled: true
+        gicp:
+          registration_type: GICP  # GICP | PLANE_ICP | ICP
+          downsampling_resolution: 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting
+          max_correspondence_distance: 0.5  # m
+          num_neighbors: 20  # for covariance / normal estimation
+          max_iterations: 30
+          # One thread keeps the optimisation's reductions in a fixed order: the engine is deterministic for a given input.
+          num_threads: 1
+        # A refinement that moves the seed further than this did not converge to the same basin: keep the seed.
+        max_correction_m: 1.0
+        max_correction_deg: 5.0

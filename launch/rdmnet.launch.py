@@ -11,16 +11,17 @@ import os
 # launch argument -> node parameter it overrides; every name must be a parameter of rdmnet_node (tested).
 LAUNCH_PARAMETERS = {
     "input_topic": "input_topic",
-    "registrar": "registrar",
-    "checkpoint": "checkpoint",
-    "device": "device",
+    "registrar": "registrar.kind",
+    "checkpoint": "registrar.checkpoint",
+    "device": "registrar.device",
     "odom_frame": "odom_frame",
     "base_frame": "base_frame",
     "publish_tf": "publish_tf",
     "queue_depth": "queue_depth",
 }
 # Parameters of type string: passed through verbatim (a topic like "123" or a path must not become a number).
-STRING_PARAMETERS = ("input_topic", "registrar", "checkpoint", "device", "odom_frame", "base_frame")
+STRING_PARAMETERS = ("input_topic", "registrar.kind", "registrar.checkpoint", "registrar.device", "odom_frame",
+                     "base_frame")
 PACKAGE = "rdmnet_ros"
 EXECUTABLE = "rdmnet_node"
 NODE_NAME = "rdmnet_node"

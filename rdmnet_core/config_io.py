@@ -49,11 +49,15 @@ def check_value(hint: Any, value: Any, key: str) -> Any:
             if type(None) in args:
                 return None
             _fail(key, hint, value)
+        inner = None
         for arm in (a for a in args if a is not type(None)):
             try:
                 return check_value(arm, value, key)
-            except ConfigTypeError:
-                continue
+            except ConfigTypeError as exc:
+                if isinstance(value, dict) and dataclasses.is_dataclass(arm):
+                    inner = exc  # a mapping for the group arm: its error names the inner key that is wrong
+        if inner is not None:
+            raise inner
         _fail(key, hint, value)
     if origin is typing.Literal:
         if value not in args:

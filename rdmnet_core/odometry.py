@@ -160,8 +160,9 @@ class OdometryConfig:
     sigma_rotation_deg: float = 0.2
     min_quality: float = 0.05  # floor of the quality factor (variance grows as 1 / quality)
     degraded_inflation: float = 100.0  # variance factor of a degraded step
-    # base_link -> LiDAR extrinsic: [] identity, [x y z roll pitch yaw], [x y z qx qy qz qw] or 16 row-major values
-    extrinsic_base_lidar: Tuple[float, ...] = ()
+    # T_base_lidar: [x, y, z, roll, pitch, yaw] (m, rad, fixed axes XYZ), [x, y, z, qx, qy, qz, qw] or 16 row-major
+    # numbers ([] is the identity too, but cannot be a ROS parameter)
+    extrinsic_base_lidar: Tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.prior_mode not in PRIOR_MODES:
@@ -1043,19 +1044,3 @@ class OdometryEngine:
     def _record(self, est: OdometryEstimate) -> None:
         if self.config.pose_history > 0:
             self._poses.append((est.stamp_ns, est.pose.copy()))
-
-
-def load_engine_config(path: Optional[str] = None) -> Tuple[OdometryConfig, Any]:
-    """(OdometryConfig, RegistrarConfig) from the ``odometry:`` and ``registrar:`` sections of a YAML file
-    (default: the package's ``config/odometry.yaml``); missing keys keep their defaults."""
-    from .config_io import from_dict, load_yaml
-    from .registrars import RegistrarConfig
-    from .resources import config_path
-
-    p = config_path(path or "odometry.yaml")
-    data = load_yaml(p)
-    unknown = sorted(set(data) - {"odometry", "registrar"})
-    if unknown:
-        raise ValueError(f"{p}: unknown section(s) {unknown}; expected 'odometry' and 'registrar'")
-    return (from_dict(OdometryConfig, data.get("odometry") or {}, where=f"{p}:odometry"),
-            from_dict(RegistrarConfig, data.get("registrar") or {}, where=f"{p}:registrar"))

@@ -80,7 +80,8 @@ def parse_extrinsic_arg(text: Optional[str]) -> Optional[list]:
 
 def effective_config(args):
     """(OdometryConfig, RegistrarConfig) from ``--config`` and the overrides of :func:`add_config_arguments`."""
-    from .odometry import OdometryConfig, load_engine_config
+    from .odometry import OdometryConfig
+    from .settings import load_engine_config
 
     odom_cfg, reg_cfg = load_engine_config(args.config)
     if args.registrar:
@@ -127,7 +128,7 @@ def replay_metrics(out: Path, source, extrinsic: np.ndarray, frame_id: str) -> O
     """metrics.json of a results folder against the source's ground truth (None when it has none)."""
     from .evaluation import interpolate_poses, pair_metrics, trajectory_metrics
     from .geometry import inverse
-    from .pipeline import read_registration_log
+    from .sinks.registration_log import read_registration_log
     from .sinks.pose_files import read_tum_poses
 
     gt = source.ground_truth
@@ -184,13 +185,14 @@ def run_replay(source_path, output_dir, odom_cfg, reg_cfg, *, topic: Optional[st
     readable scans are processed and the damage is listed in ``summary.source_errors`` (the caller decides).
     ``on_scan`` is called once per processed scan; ``label`` names the source in the logs (default: its path).
     """
-    from .config_io import dump_yaml, to_dict
     from .odometry import OdometryEngine
-    from .pipeline import RegistrationLogSink, read_registration_log, run
+    from .pipeline import run
     from .registrars import make_registrar
+    from .settings import EngineSettings, ReplayRecord, to_yaml
     from .sinks.bag_writer import BagOdometrySink
     from .sinks.plot import plot_trajectory
     from .sinks.pose_files import KittiPoseSink, TumPoseSink, read_tum_poses
+    from .sinks.registration_log import RegistrationLogSink, read_registration_log
     from .sources import SourceError, open_source
 
     out = Path(output_dir)
@@ -208,9 +210,11 @@ def run_replay(source_path, output_dir, odom_cfg, reg_cfg, *, topic: Optional[st
                           "registrar") from exc
     engine = OdometryEngine(odom_cfg, registrar)
     out.mkdir(parents=True, exist_ok=True)
-    dump_yaml({"odometry": to_dict(odom_cfg), "registrar": to_dict(reg_cfg),
-               "replay": {"source": str(source_path), "topic": topic, "gt_topic": gt_topic,
-                          "max_scans": max_scans}}, out / "config.yaml")
+    # The effective tree, in the form `--config` reads back unchanged (test_replay checks the round trip).
+    effective = EngineSettings(odometry=odom_cfg, registrar=reg_cfg,
+                               replay=ReplayRecord(source=str(source_path), topic=topic, gt_topic=gt_topic,
+                                                   max_scans=max_scans))
+    (out / "config.yaml").write_text(to_yaml(effective), encoding="utf-8")
 
     sinks = [KittiPoseSink(out / "poses_kitti.txt"), TumPoseSink(out / "poses_tum.txt"),
              BagOdometrySink(out / "odometry"), RegistrationLogSink(out / "registrations.csv")]

@@ -1,8 +1,12 @@
-"""Where the package's own files live: YAML configs and the shipped default model.
+"""Where files live: the package's own (YAML configs, the shipped default model) and the project's shared data.
 
 Configs are ROS-style ``share/rdmnet_ros/config`` data files. They are found, in order, in the ament index (colcon
 workspace / full ROS install), in ``<sys.prefix>/share/rdmnet_ros`` (pip install into a venv) and in the source
 checkout (editable install, tests).
+
+The shared data folder (real KITTI frames, GT pose files, golden outputs; read-only, never in the package) is only
+ever located explicitly: a ``--shared DIR`` option or the ``RDMNET_SHARED`` variable (:func:`shared_dir`). It is
+never derived from where the package is installed (an installed package would point into site-packages).
 """
 from __future__ import annotations
 
@@ -44,3 +48,38 @@ def config_path(name: str) -> Path:
 def weights_dir() -> Path:
     """Folder of the shipped model weights (package data of rdmnet_core)."""
     return Path(__file__).resolve().parent / "weights"
+
+
+SHARED_ENV = "RDMNET_SHARED"
+
+
+class SharedDataError(FileNotFoundError):
+    """The shared data folder (or a data set in it) is not where the user said, or nobody said where it is."""
+
+
+def shared_dir(explicit: "str | os.PathLike[str] | None" = None) -> Path:
+    """The shared data folder: ``explicit`` (a ``--shared`` option), else ``$RDMNET_SHARED``; a clear
+    :class:`SharedDataError` when neither is given or the folder does not exist."""
+    given, origin = (explicit, "--shared") if explicit else (os.environ.get(SHARED_ENV), SHARED_ENV)
+    if not given:
+        raise SharedDataError(f"the shared data folder is not set: pass --shared DIR or set {SHARED_ENV}=DIR "
+                              f"(the folder holding data/, e.g. data/kitti_09_frames_0010-0014)")
+    path = Path(given).expanduser()
+    if not path.is_dir():
+        raise SharedDataError(f"shared data folder {path} (from {origin}) does not exist")
+    return path
+
+
+def shared_data(name: str, explicit: "str | os.PathLike[str] | None" = None) -> Path:
+    """``<shared>/data/<name>``, which must exist (see :func:`shared_dir`)."""
+    root = shared_dir(explicit)
+    path = root / "data" / name
+    if not path.exists():
+        raise SharedDataError(f"{path} not found in the shared data folder {root}")
+    return path
+
+
+def add_shared_argument(parser) -> None:
+    """The ``--shared DIR`` option of every command that reads the shared data."""
+    parser.add_argument("--shared", metavar="DIR", default=None,
+                        help=f"the shared data folder (holding data/); default ${SHARED_ENV}")

@@ -34,8 +34,8 @@ from typing import Any, Dict, List, Sequence
 
 import numpy as np
 
-_REPO = Path(__file__).resolve().parents[1]
-DEFAULT_PAIR_DIR = _REPO.parent / "shared" / "data" / "kitti_09_frames_0010-0014" / "velodyne"
+_REPO = Path(__file__).resolve().parents[1]  # the package root, put on the workers' PYTHONPATH
+PAIR_SET = "kitti_09_frames_0010-0014"  # in the shared data folder (--shared / RDMNET_SHARED)
 DEFAULT_PAIR = ("000010.bin", "000014.bin")  # (src, ref) as rdmnet benchmark
 
 
@@ -116,7 +116,7 @@ def _run_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
 # ------------------------------------------------------------------------------------------------- sweeps
 def points_sweep(counts: Sequence[int], methods: Sequence[str], *, runs: int = 3, device: str = "auto",
                  threads: int = 0, checkpoint: str = "", model_config: str = "rdmnet_kitti.yaml",
-                 pair_dir: Path = DEFAULT_PAIR_DIR, progress: bool = True) -> List[Dict[str, Any]]:
+                 pair_dir: Path, progress: bool = True) -> List[Dict[str, Any]]:
     """One row per (method, count): latency of one registration (median of ``runs``) and peak memory."""
     from .sources.kitti import read_velodyne_bin
 
@@ -152,7 +152,7 @@ def points_sweep(counts: Sequence[int], methods: Sequence[str], *, runs: int = 3
 
 
 def superpoint_sweep(targets: Sequence[int], *, runs: int = 3, device: str = "auto", threads: int = 0,
-                     checkpoint: str = "", model_config: str = "rdmnet_kitti.yaml", pair_dir: Path = DEFAULT_PAIR_DIR,
+                     checkpoint: str = "", model_config: str = "rdmnet_kitti.yaml", pair_dir: Path,
                      progress: bool = True) -> List[Dict[str, Any]]:
     rows = []
     it = targets
@@ -233,15 +233,18 @@ def run_scaling(args) -> int:
     ck = args.checkpoint or ""
     model = f"checkpoint {Path(ck).name}" if ck else f"{args.model_config}, random weights"
     threads = args.threads or 1  # single-core CPU time: comparable across machines and robust to sharing
+    from .resources import shared_data
+
+    pair_dir = shared_data(PAIR_SET, args.shared) / "velodyne"
     pts = points_sweep(args.points, args.scaling_methods, runs=max(1, args.runs), device=args.device,
-                       threads=threads, checkpoint=ck, model_config=args.model_config)
+                       threads=threads, checkpoint=ck, model_config=args.model_config, pair_dir=pair_dir)
     p1 = plot_sweep(pts, "raw_points", "raw points per scan", plot_dir / "scaling_points.png",
                     f"one registration, KITTI 09 frames 10->14 subsampled; RDMNet: {model}")
     print(format_rows(pts, "raw_points", "raw points per scan"))
     result: Dict[str, Any] = {"points": pts}
     if "rdmnet" in args.scaling_methods and args.superpoints:
         sps = superpoint_sweep(args.superpoints, runs=max(1, args.runs), device=args.device, threads=threads,
-                               checkpoint=ck, model_config=args.model_config)
+                               checkpoint=ck, model_config=args.model_config, pair_dir=pair_dir)
         p2 = plot_sweep(sps, "superpoints_mean", "superpoints per scan (mean of ref, src)",
                         plot_dir / "scaling_superpoints.png", f"RDMNet ({model}) vs superpoints")
         print(format_rows(sps, "superpoints_mean", "superpoints"))

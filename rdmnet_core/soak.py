@@ -159,7 +159,7 @@ def soak(num_scans: int = 5000, every: int = 250, output: Optional[Path] = None,
         from .sinks.pose_files import KittiPoseSink, TumPoseSink
 
         tmp = tempfile.TemporaryDirectory()
-        from .pipeline import RegistrationLogSink
+        from .sinks.registration_log import RegistrationLogSink
         from .sinks.bag_writer import BagOdometrySink
 
         d = Path(tmp.name)

@@ -6,6 +6,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("RDMNET_SHARED", REPO.parent / "shared")).resolve()
+# The library and the CLI never guess where the shared data is (--shared / RDMNET_SHARED only); the tests know it
+# from the checkout layout (CI: $d/main beside $d/shared) and say so to every command and subprocess they run.
+if SHARED.is_dir():
+    os.environ.setdefault("RDMNET_SHARED", str(SHARED))
 
 
 def _require(path: Path) -> Path:

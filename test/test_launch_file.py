@@ -56,10 +56,11 @@ def test_params_file_lists_every_parameter_with_its_default():
         assert listed[name] == default and type(listed[name]) is type(default), (name, listed[name], default)
     # The parameters, by name and default.
     for name, value in {"input_topic": "/points", "odom_frame": "odom", "base_frame": "base_link",
-                        "publish_tf": True, "invert_tf": False, "checkpoint": "", "device": "auto",
-                        "registrar": "rdmnet", "odometry.keyframe_distance": 10.0}.items():
+                        "publish_tf": True, "invert_tf": False, "registrar.checkpoint": "",
+                        "registrar.device": "auto", "registrar.kind": "rdmnet", "odometry.keyframe_distance": 10.0,
+                        "odometry.edge_mode": "async"}.items():
         assert declared[name] == value
-    assert "queue_depth" in declared and len(declared["base_to_lidar"]) == 6
+    assert "queue_depth" in declared and len(declared["odometry.extrinsic_base_lidar"]) == 6
 
 
 def test_launch_file_names_only_real_parameters_and_files():
@@ -109,7 +110,7 @@ def test_node_refuses_unknown_parameter(tmp_path):
     env["ROS_DOMAIN_ID"] = str(1 + (os.getpid() * 3 + 41) % 100)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     cmd = [sys.executable, "-m", "rdmnet_ros.node", "--ros-args", "--params-file", str(PARAMS),
-           "-p", "registrar:=icp", "-p", "keyframe_distance:=5.0"]
+           "-p", "registrar.kind:=icp", "-p", "keyframe_distance:=5.0"]
     done = subprocess.run(cmd, env=env, cwd=str(REPO), capture_output=True, text=True, timeout=60)
     assert done.returncode == 1
     assert "unknown parameter(s) ['keyframe_distance']" in done.stderr + done.stdout

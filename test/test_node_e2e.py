@@ -70,7 +70,7 @@ def start_node(env: Dict[str, str], log_path: Path, *params: str, registrar: Opt
     the params file's own registrar, the shipped network)."""
     cmd = [sys.executable, "-m", "rdmnet_ros.node", "--ros-args", "--params-file", str(PARAMS_FILE)]
     if registrar:
-        cmd += ["-p", f"registrar:={registrar}"]
+        cmd += ["-p", f"registrar.kind:={registrar}"]
     for p in params:
         cmd += ["-p", p]
     log = open(log_path, "w")
@@ -452,10 +452,10 @@ def test_parameters_reach_engine_and_registrar():
     xyzrpy = [1.2, 0.0, 1.73, 0.0, 0.02, -0.01]
     try:
         node = RdmnetNode(context=context, parameter_overrides=[
-            Parameter("registrar", value="icp"),
-            Parameter("base_to_lidar", value=xyzrpy),
+            Parameter("registrar.kind", value="icp"),
+            Parameter("odometry.extrinsic_base_lidar", value=xyzrpy),
             Parameter("odometry.keyframe_distance", value=5),  # an int where a float is declared: coerced
-            Parameter("icp.max_iterations", value=7),
+            Parameter("icp.max_iterations", value=7),  # the deprecated name of registrar.icp.max_iterations
             Parameter("queue_depth", value=3),
             Parameter("input_topic", value="/velodyne_points"),
         ])
@@ -467,14 +467,17 @@ def test_parameters_reach_engine_and_registrar():
             assert node.config.queue_depth == 3 and node.health.queue_depth == 3
             assert node.cloud_sub.topic_name == "/velodyne_points"
             assert node.tf_broadcaster is None  # tf2_ros is not on PyPI; the node says so and goes on
-            from rdmnet_ros.node import _coerce
-
-            with pytest.raises(ValueError, match="odometry.voxel_size must be a number"):
-                _coerce("odometry.voxel_size", "0.3m", 0.3)
-            with pytest.raises(ValueError, match="base_to_lidar must be a list of numbers"):
-                _coerce("base_to_lidar", 1.0, [0.0] * 6)
         finally:
             node.destroy_node()
+        # Wrong types are refused naming the parameter (float parameters are declared with dynamic typing, so
+        # this is the tree's check, not ROS').
+        from rdmnet_core.config_io import ConfigTypeError
+
+        for name, value in (("odometry.voxel_size", "0.3m"), ("odometry.extrinsic_base_lidar", 1.0),
+                            ("base_to_lidar", ["0", "0", "0", "0", "0", "0"])):  # deprecated name, checked alike
+            with pytest.raises(ConfigTypeError, match=r"odometry\.(voxel_size|extrinsic_base_lidar)"):
+                RdmnetNode(context=context, parameter_overrides=[Parameter("registrar.kind", value="icp"),
+                                                                 Parameter(name, value=value)])
     finally:
         rclpy.try_shutdown(context=context)
 

@@ -12,9 +12,10 @@ from rdmnet_core.evaluation import pose_error
 from rdmnet_core.geometry import inverse, make_transform
 from rdmnet_core.odometry import (DEG_CONFIDENCE, DEG_ERROR, DEG_FAILED, DEG_INLIERS, DEG_PRIOR, DEG_SPEED,
                                   SKIP_EMPTY, SKIP_NON_FINITE, SKIP_STAMP, SKIP_TOO_FEW, OdometryConfig,
-                                  OdometryEngine, load_engine_config, parse_extrinsic, se3_exp, se3_log,
+                                  OdometryEngine, parse_extrinsic, se3_exp, se3_log,
                                   voxel_downsample)
 from rdmnet_core.registrars import GicpConfig, GicpRegistrar, RegistrarConfig, make_registrar
+from rdmnet_core.settings import load_engine_config
 from rdmnet_core.soak import RingScene, ring_ground_truth, synthetic_scans
 from rdmnet_core.types import EstimateStatus, Scan
 from scipy.spatial.transform import Rotation

@@ -9,8 +9,8 @@ import yaml
 
 from rdmnet_core.cli import main as cli_main
 from rdmnet_core.evaluation import pose_error
-from rdmnet_core.odometry import load_engine_config
-from rdmnet_core.pipeline import read_registration_log
+from rdmnet_core.settings import EngineSettings, load_engine_config, load_settings
+from rdmnet_core.sinks.registration_log import read_registration_log
 from rdmnet_core.sinks import read_kitti_poses, read_tum_poses, write_pointcloud_bag
 from rdmnet_core.sources import open_source
 from rdmnet_core.types import Scan

@@ -31,12 +31,12 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+from ..resources import SharedDataError, add_shared_argument, shared_data
+
 STAGES = ["voxelize", "pyramid", "encoder", "roformer1", "decoder", "vote_nms", "roformer2", "point_to_node",
           "coarse_matching", "sinkhorn", "lgr", "ransac", "total"]
 DEFAULT_PAIR = ("000010", "000014")  # KITTI seq 09, 1.6 m apart
-# The project's shared real-data folder (next to the source checkout, or $RDMNET_SHARED as for the tests).
-_DEFAULT_DATA = (Path(os.environ.get("RDMNET_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
-                 / "data" / "kitti_09_frames_0010-0014")
+DEFAULT_PAIR_SET = "kitti_09_frames_0010-0014"  # in the shared data folder (--shared / RDMNET_SHARED)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also benchmark this checkpoint (architecture read from it; repeatable)")
     parser.add_argument("--scans", nargs=2, metavar=("SRC", "REF"), default=None,
                         help="two raw scans (.bin KITTI float32 x,y,z,i or .npy (N,3+)); default: KITTI seq 09 "
-                             f"frames {DEFAULT_PAIR[0]} -> {DEFAULT_PAIR[1]} from {_DEFAULT_DATA}")
+                             f"frames {DEFAULT_PAIR[0]} -> {DEFAULT_PAIR[1]} from data/{DEFAULT_PAIR_SET} of --shared")
+    add_shared_argument(parser)
     parser.add_argument("--runs", type=int, default=5, help="timed runs per configuration (median; default 5)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda[:N] (default auto)")
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch default)")
@@ -302,7 +303,12 @@ def main(args: argparse.Namespace) -> int:
 
     scans = args.scans
     if scans is None:
-        scans = [str(_DEFAULT_DATA / "velodyne" / f"{f}.bin") for f in DEFAULT_PAIR]
+        try:
+            folder = shared_data(DEFAULT_PAIR_SET, args.shared)
+        except SharedDataError as exc:
+            print(f"rdmnet benchmark: default scans: {exc} (or pass two scans with --scans SRC REF)", file=sys.stderr)
+            return 2
+        scans = [str(folder / "velodyne" / f"{f}.bin") for f in DEFAULT_PAIR]
     for s in scans:
         if not Path(s).is_file():
             print(f"scan not found: {s} (pass two scans with --scans SRC REF)", file=sys.stderr)

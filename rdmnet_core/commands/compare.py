@@ -35,12 +35,14 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from ..resources import SharedDataError, add_shared_argument, shared_data
+
 LOG = logging.getLogger("rdmnet.compare")
 
 METHODS = ("rdmnet", "icp", "kiss-icp")
 DEFAULT_SIMS = ("hdl64:kitti-00:500:1", "vlp16:kitti-05:500:2")
-_REPO = Path(__file__).resolve().parents[2]
-DEFAULT_REAL = _REPO.parent / "shared" / "data" / "kitti_09_frames_0010-0014"
+_REPO = Path(__file__).resolve().parents[2]  # the package root, put on the workers' PYTHONPATH
+REAL_SET = "kitti_09_frames_0010-0014"  # in the shared data folder (--shared / RDMNET_SHARED)
 
 
 @dataclass
@@ -76,7 +78,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequence", action="append", default=[], metavar="NAME=PATH",
                    help="also a recorded sequence with ground truth (KITTI folder, or bag with --gt-topic)")
     p.add_argument("--gt-topic", help="nav_msgs/Odometry ground-truth topic of bag sequences")
-    p.add_argument("--no-real", action="store_true", help=f"skip the real KITTI frames ({DEFAULT_REAL})")
+    p.add_argument("--no-real", action="store_true",
+                   help=f"skip the real KITTI frames (data/{REAL_SET} of the shared folder, which they need)")
+    add_shared_argument(p)
     p.add_argument("--work-dir", type=Path, default=Path("compare_work"),
                    help="simulated sequences and per-run poses (default ./compare_work)")
     p.add_argument("--max-scans", type=int, help="stop each run after this many scans")
@@ -149,7 +153,8 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
         info["device"] = _device_name("cpu")
         engine = None
     else:
-        from ..odometry import OdometryEngine, load_engine_config
+        from ..odometry import OdometryEngine
+        from ..settings import load_engine_config
         from ..registrars import make_registrar
 
         odom_cfg, reg_cfg = load_engine_config(spec.get("config"))
@@ -330,10 +335,11 @@ def run_compare(args) -> List[Dict[str, Any]]:
             raise ValueError(f"--sequence {text!r}: expected NAME=PATH")
         sequences.append((name, path))
     if not args.no_real:
-        if DEFAULT_REAL.is_dir():
-            sequences.append(("kitti09-frames10-14 (real)", str(DEFAULT_REAL)))
-        else:
-            LOG.warning("real KITTI frames not found at %s: skipped", DEFAULT_REAL)
+        try:
+            real = shared_data(REAL_SET, args.shared)
+        except SharedDataError as exc:
+            raise SharedDataError(f"the real KITTI frames: {exc} (or pass --no-real)") from exc
+        sequences.append(("kitti09-frames10-14 (real)", str(real)))
     rows: List[Dict[str, Any]] = []
     jobs = [(s, m) for s in sequences for m in args.methods]
     for (name, path), method in tqdm(jobs, desc="compare", unit="run"):
@@ -358,7 +364,11 @@ def main(args) -> int:
     if args.scaling:
         from ..scaling import run_scaling
 
-        return run_scaling(args)
+        try:
+            return run_scaling(args)
+        except SharedDataError as exc:
+            LOG.error("%s", exc)
+            return 2
     try:
         rows = run_compare(args)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..resources import add_shared_argument
+
 LOG = logging.getLogger("rdmnet.simulate")
 
 
@@ -32,7 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "or a KITTI pose file (default kitti-00; kitti-09 for --compare-real on the KITTI 09 "
                              "frames)")
     parser.add_argument("--trajectory-dir", type=Path, default=None,
-                        help="folder of the KITTI GT pose files (default: ../shared/data/kitti_odometry_gt_poses)")
+                        help="folder of the KITTI GT pose files (default: data/kitti_odometry_gt_poses in the shared "
+                             "data folder, see --shared)")
+    add_shared_argument(parser)
     parser.add_argument("--start-index", type=int, default=None,
                         help="first trajectory sample (default 0; the real folder's first frame with --compare-real)")
     parser.add_argument("--stride", type=int, default=1, help="trajectory samples per scan (default 1 = 10 Hz)")
@@ -84,7 +88,8 @@ def build(args, num_scans: int):
         raise ValueError("--scans and --stride must be >= 1, --start-index >= 0")
     sensor = get_sensor(args.sensor)
     need = args.start_index + (num_scans - 1) * args.stride + 1
-    traj = make_trajectory(args.trajectory, need, seed=args.seed, gt_dir=args.trajectory_dir, speed=args.speed)
+    traj = make_trajectory(args.trajectory, need, seed=args.seed, gt_dir=args.trajectory_dir, speed=args.speed,
+                           shared=args.shared)
     indices = traj.subset(args.start_index, num_scans, args.stride)
     # The world stays the trajectory's frame (the same seed gives the same streets for any start or length);
     # the writers express all poses relative to the first scan.

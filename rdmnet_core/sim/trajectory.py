@@ -123,15 +123,14 @@ def load_kitti_gt(path: Union[str, Path], Tr: np.ndarray = KITTI_TR, dt: float =
     return Trajectory(times, cam_to_lidar(P, Tr), name=Path(path).stem)
 
 
-def default_gt_dir() -> Path:
-    """Folder of the KITTI GT paths: $RDMNET_SHARED/data/... or ../shared/data/... next to the checkout."""
-    shared = os.environ.get("RDMNET_SHARED")
-    candidates = [Path(shared) / "data"] if shared else []
-    candidates += [Path.cwd().parent / "shared" / "data", Path(__file__).resolve().parents[3] / "shared" / "data"]
-    for c in candidates:
-        if (c / "kitti_odometry_gt_poses").is_dir():
-            return c / "kitti_odometry_gt_poses"
-    return candidates[0] / "kitti_odometry_gt_poses"
+def default_gt_dir(shared: Optional[Union[str, Path]] = None) -> Path:
+    """Folder of the KITTI GT paths in the shared data folder (``shared``, else $RDMNET_SHARED; never guessed)."""
+    from ..resources import SharedDataError, shared_data
+
+    try:
+        return shared_data("kitti_odometry_gt_poses", shared)
+    except SharedDataError as exc:
+        raise TrajectoryError(f"KITTI GT poses: {exc} (or pass --trajectory-dir)") from exc
 
 
 def _slope_profile(s: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -199,13 +198,14 @@ def loop_trajectory(num: int, dt: float = 0.1, speed: float = 8.0, seed: int = 0
 
 
 def make_trajectory(name: str, num_frames: int, seed: int = 0, gt_dir: Optional[Union[str, Path]] = None,
-                    speed: Optional[float] = None) -> Trajectory:
-    """``kitti-00`` .. ``kitti-10``, ``straight``, ``loop`` or a path to a KITTI pose file."""
+                    speed: Optional[float] = None, shared: Optional[Union[str, Path]] = None) -> Trajectory:
+    """``kitti-00`` .. ``kitti-10`` (from ``gt_dir``, else the shared data folder), ``straight``, ``loop`` or a path
+    to a KITTI pose file."""
     if name in KITTI_SEQUENCES:
-        d = Path(gt_dir) if gt_dir is not None else default_gt_dir()
+        d = Path(gt_dir) if gt_dir is not None else default_gt_dir(shared)
         path = d / f"{name[-2:]}.txt"
         if not path.is_file():
-            raise TrajectoryError(f"KITTI GT poses not found: {path} (set --trajectory-dir or RDMNET_SHARED)")
+            raise TrajectoryError(f"KITTI GT poses not found: {path} (set --trajectory-dir, --shared or RDMNET_SHARED)")
         return load_kitti_gt(path)
     if name == "straight":
         return straight_trajectory(max(num_frames, 2), speed=speed or 10.0, seed=seed)
