@@ -153,7 +153,7 @@ def log_status(result: Optional[Dict[str, Any]], error: Optional[str] = None) ->
         return "failed"
     from types import SimpleNamespace
 
-    from .commands.replay import EXIT_DATA_LOST, EXIT_OK, exit_status
+    from .replay_run import EXIT_DATA_LOST, EXIT_OK, exit_status
 
     code = exit_status(SimpleNamespace(interrupted=bool(result.get("interrupted")),
                                        registered=int(result.get("registered") or 0),

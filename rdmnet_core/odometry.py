@@ -2,8 +2,8 @@
 
 Each accepted scan is registered against the current keyframe; the registrar's src -> ref transform is the scan's
 pose in the keyframe's LiDAR frame, so ``pose = keyframe pose * registration``. The initial guess comes from a
-constant-velocity motion prior; registrars whose ``register`` takes ``initial_guess`` get it directly, the others
-(RDMNet) get the scan pre-transformed by the guess and their answer is composed with it.
+constant-velocity motion prior, given to the registrar as ``initial_guess`` (every registrar takes one:
+:mod:`rdmnet_core.registration.base`); ``prior_mode: pretransform`` moves the scan by it instead.
 
 A scan becomes the next keyframe once it is ``keyframe_distance`` (10 m, the spacing of the pairs RDMNet is trained
 on) or ``keyframe_rotation_deg`` away from the current keyframe. With ``keyframe_lookahead`` it is promoted one scan
@@ -40,8 +40,8 @@ from scipy.spatial.transform import Rotation
 from .deskew import DeskewConfig, DeskewStats, deskew_scan, sweep_timing
 from .fit import FitConfig, ReferenceFit
 from .geometry import from_quaternion_xyzw, inverse, make_transform, rotation_angle
-from .registrars import accepts_initial_guess
-from .types import EstimateStatus, OdometryEstimate, Registration, Scan
+from .registration.base import register_pretransformed
+from .types import EstimateStatus, FailureReason, OdometryEstimate, Registration, Scan
 
 LOG = logging.getLogger(__name__)
 
@@ -97,7 +97,7 @@ class OdometryConfig:
     max_abs_coordinate: float = 1000.0
     min_points: int = 100  # after preprocessing; fewer -> skip "too_few_points"
     # Motion prior
-    prior_mode: str = "auto"  # auto: initial_guess if the registrar takes it, else pretransform | pretransform | none
+    prior_mode: str = "auto"  # auto: the prior as initial_guess | pretransform: the scan moved by it | none
     # Failure detection
     min_inliers: int = 10
     min_confidence: float = 0.0  # in [0, 1]
@@ -366,9 +366,9 @@ class OdometryEngine:
     """Turns a stream of :class:`Scan` into :class:`OdometryEstimate` (see module docstring).
 
     ``registrar``: anything with ``register(src (N,3), ref (M,3)[, initial_guess]) -> Registration``. A classical
-    registrar (no ``is_learned`` attribute, e.g. :class:`~rdmnet_core.registrars.GicpRegistrar`) is itself the
+    registrar (no ``is_learned`` attribute, e.g. :class:`~rdmnet_core.registration.GicpRegistrar`) is itself the
     tracker and there is no network; a learned one (``is_learned = True``: the RDMNet ``Registrar``, or a
-    :class:`~rdmnet_core.registrars.RefinedRegistrar` around it, which brings its refiner's GICP) is the network.
+    :class:`~rdmnet_core.registration.RefinedRegistrar` around it, which brings its refiner's GICP) is the network.
     ``tracker``: the GICP that tracks every scan (default: small_gicp with the default GicpConfig).
     ``extrinsic_base_lidar``: 4x4 T_base_lidar; None takes ``config.extrinsic_base_lidar``.
     Not thread-safe: one engine per stream; in async mode it owns one worker thread (``close()`` stops it).
@@ -376,10 +376,10 @@ class OdometryEngine:
 
     def __init__(self, config: Optional[OdometryConfig] = None, registrar: Any = None,
                  extrinsic_base_lidar: Optional[np.ndarray] = None, tracker: Any = None) -> None:
-        from .registrars import GicpConfig, GicpRegistrar, RefineConfig, RefinedRegistrar  # noqa: F401
+        from .registration import GicpConfig, GicpRegistrar, RefineConfig, RefinedRegistrar  # noqa: F401
 
         if registrar is None:
-            raise ValueError("OdometryEngine needs a registrar (see rdmnet_core.registrars.make_registrar)")
+            raise ValueError("OdometryEngine needs a registrar (see rdmnet_core.registration.make_registrar)")
         self.config = config or OdometryConfig()
         self.registrar = registrar
         c = self.config
@@ -401,8 +401,7 @@ class OdometryEngine:
         mode = self.config.prior_mode
         every_scan = c.network_every_scan and self._network is not None
         self._every_scan = every_scan
-        self._use_initial_guess = mode == "auto" and accepts_initial_guess(registrar if every_scan else
-                                                                           self._tracker)
+        self._use_initial_guess = mode == "auto"  # every registrar takes a guess (registration.base)
         self._use_prior = mode != "none"
         var_t = c.sigma_translation**2
         var_r = np.radians(c.sigma_rotation_deg) ** 2
@@ -705,17 +704,12 @@ class OdometryEngine:
         """Registration of the scan in the keyframe frame (already composed with the guess)."""
         try:
             if use_guess:
-                reg = registrar.register(points, ref, initial_guess=guess)
-                return reg, ""
-            src = points if np.allclose(guess, np.eye(4)) else \
-                (points.astype(np.float64) @ guess[:3, :3].T + guess[:3, 3]).astype(np.float32)
-            reg = registrar.register(src, ref)
-            T = np.asarray(reg.transform, dtype=np.float64) @ guess
-            seed = None if reg.seed_transform is None else np.asarray(reg.seed_transform, np.float64) @ guess
-            return dataclasses.replace(reg, transform=T, seed_transform=seed), ""
+                return registrar.register(points, ref, initial_guess=guess), ""
+            return register_pretransformed(registrar.register, points, ref, guess), ""
         except Exception as exc:  # noqa: BLE001 - a registrar fault degrades one estimate, never the stream
             LOG.exception("registrar raised on scan registration")
-            return Registration(transform=guess.copy(), success=False, message=repr(exc)), DEG_ERROR
+            return Registration(transform=guess.copy(), success=False, failure=FailureReason.REGISTRAR_ERROR,
+                                message=repr(exc)), DEG_ERROR
 
     def _reject_reason(self, reg: Registration, kf: Keyframe, T_pred: np.ndarray, m: _Motion, dt: float) -> str:
         c = self.config
@@ -776,7 +770,8 @@ class OdometryEngine:
             reg = self._network.register(src, points)
         except Exception as exc:  # noqa: BLE001 - a network fault costs one edge, never the stream
             LOG.exception("network registration raised")
-            reg = Registration(transform=np.eye(4), success=False, message=repr(exc))
+            reg = Registration(transform=np.eye(4), success=False, failure=FailureReason.REGISTRAR_ERROR,
+                               message=repr(exc))
         T = np.asarray(reg.transform, dtype=np.float64)
         if not reg.success or not np.isfinite(T).all():
             return ()

@@ -10,12 +10,9 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional
 
-import numpy as np
-
-from .types import EstimateStatus, OdometryEstimate
+from .types import EstimateStatus
 
 LOG = logging.getLogger(__name__)
 

@@ -20,6 +20,31 @@ import numpy as np
 LOG = logging.getLogger("rdmnet.replay")
 
 
+# Exit status of `rdmnet replay`. Anything but 0 means the results folder does not cover every scan of the source.
+EXIT_OK = 0  # every scan of the source registered, no damage reported
+EXIT_NOTHING_REGISTERED = 1  # the source was read but no scan could be registered
+EXIT_USAGE = 2  # bad arguments / configuration, output folder not empty, source or registrar cannot be opened
+EXIT_DATA_LOST = 4  # results written, but data was lost: scans skipped (with reasons in summary.json) or the
+#                     recording is damaged (truncated / undecodable: summary.json "source_errors")
+EXIT_INTERRUPTED = 130  # Ctrl-C: results so far are written
+EXIT_CODES = {EXIT_OK: "every scan registered", EXIT_NOTHING_REGISTERED: "no scan registered",
+              EXIT_USAGE: "usage, configuration, output folder, source or registrar error (nothing run)",
+              EXIT_DATA_LOST: "results written, but scans were skipped or the recording is truncated / damaged "
+                              "(see summary.json: skipped, source_errors)",
+              EXIT_INTERRUPTED: "interrupted (Ctrl-C); partial results written"}
+
+
+def exit_status(summary) -> int:
+    """The exit status of a finished replay (EXIT_CODES)."""
+    if summary.interrupted:
+        return EXIT_INTERRUPTED
+    if summary.registered == 0:
+        return EXIT_NOTHING_REGISTERED
+    if summary.skipped_total or summary.source_errors:
+        return EXIT_DATA_LOST
+    return EXIT_OK
+
+
 class ReplayError(RuntimeError):
     """The replay could not start (output folder in use, source cannot be opened, registrar cannot be built).
 
@@ -187,7 +212,7 @@ def run_replay(source_path, output_dir, odom_cfg, reg_cfg, *, topic: Optional[st
     """
     from .odometry import OdometryEngine
     from .pipeline import run
-    from .registrars import make_registrar
+    from .registration import make_registrar
     from .settings import EngineSettings, ReplayRecord, to_yaml
     from .sinks.bag_writer import BagOdometrySink
     from .sinks.plot import plot_trajectory
@@ -258,5 +283,5 @@ def run_replay(source_path, output_dir, odom_cfg, reg_cfg, *, topic: Optional[st
                         has_ground_truth=source.ground_truth is not None)
 
 
-__all__ = ["run_replay", "ReplayResult", "ReplayError", "add_config_arguments", "effective_config",
+__all__ = ["run_replay", "ReplayResult", "ReplayError", "exit_status", "EXIT_CODES", "add_config_arguments", "effective_config",
            "parse_extrinsic_arg", "json_safe", "move_bag_file", "replay_metrics"]

@@ -83,3 +83,51 @@ def add_shared_argument(parser) -> None:
     """The ``--shared DIR`` option of every command that reads the shared data."""
     parser.add_argument("--shared", metavar="DIR", default=None,
                         help=f"the shared data folder (holding data/); default ${SHARED_ENV}")
+
+
+# ------------------------------------------------------------------------------------------------ measurement
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process since it was exec'd (MB): the one memory figure of the benchmarks.
+
+    Linux ``VmHWM`` (/proc/self/status) and not ``ru_maxrss``: the latter survives fork + exec, so a worker
+    started from a 300 MB parent would report at least 300 MB whatever it used itself.
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB; macOS: bytes (rough)
+
+
+class WorkerError(RuntimeError):
+    """A measurement subprocess failed; ``detail``: its last error line, ``stderr_tail``: the end of its stderr."""
+
+    def __init__(self, message: str, detail: str = "", stderr_tail: str = "") -> None:
+        super().__init__(message)
+        self.detail = detail
+        self.stderr_tail = stderr_tail
+
+
+def run_worker(module: str, spec: dict, label: str = "") -> dict:
+    """Run ``python -m <module> '<spec json>'`` in a fresh interpreter and return the JSON object it prints last.
+
+    The one subprocess runner of the benchmarks: a fresh process per measurement, so that its peak memory is its
+    own and a crash costs one measurement. The child imports this very package (its root goes first on PYTHONPATH:
+    code location, not data). Raises :class:`WorkerError` when it fails or prints no result.
+    """
+    import json
+    import subprocess
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(_SOURCE_ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.run([sys.executable, "-m", module, json.dumps(spec)], capture_output=True, text=True, env=env)
+    lines = proc.stdout.strip().splitlines()
+    if proc.returncode != 0 or not lines:
+        last = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}, no output"])[-1]
+        raise WorkerError(f"{label or module} failed: {last}", last, proc.stderr[-3000:])
+    return json.loads(lines[-1])

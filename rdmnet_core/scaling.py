@@ -11,8 +11,8 @@
   sets the stage-5 node count, NMS radius 1 mm so that every node is a superpoint).
 
 Every point is one fresh subprocess (peak memory of that configuration alone, ``VmHWM``). The RDMNet points run the
-worker of :mod:`rdmnet_core.commands.benchmark` inside that subprocess, with ``Registrar.register`` wrapped to also
-record the CPU time of each timed registration.
+benchmark's worker (:mod:`rdmnet_core.benchmarking`, which records the CPU time of each timed registration) inside
+that subprocess.
 
 Latency is reported twice: wall time (what a user waits on an otherwise idle machine) and CPU time of the process
 (all threads). On a shared machine wall time measures the neighbours as much as the method; with ``--threads 1``
@@ -23,9 +23,7 @@ KITTI architecture): latency and memory depend on the architecture and the point
 from __future__ import annotations
 
 import json
-import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,7 +32,8 @@ from typing import Any, Dict, List, Sequence
 
 import numpy as np
 
-_REPO = Path(__file__).resolve().parents[1]  # the package root, put on the workers' PYTHONPATH
+from .resources import peak_rss_mb, run_worker
+
 PAIR_SET = "kitti_09_frames_0010-0014"  # in the shared data folder (--shared / RDMNET_SHARED)
 DEFAULT_PAIR = ("000010.bin", "000014.bin")  # (src, ref) as rdmnet benchmark
 
@@ -58,32 +57,17 @@ def write_subsampled_pair(src: np.ndarray, ref: np.ndarray, n: int, folder: Path
 
 # ------------------------------------------------------------------------------------------------- ICP worker
 def rdmnet_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
-    """NET-ASSEMBLY's benchmark worker, plus the CPU time of each timed ``register`` call and ``VmHWM``."""
-    from .commands.benchmark import _worker
-    from .commands.compare import peak_rss_mb
-    from .registration import Registrar
+    """The benchmark's registration worker (it also records the CPU time of each timed registration) and
+    ``VmHWM``."""
+    from .benchmarking import registration_worker
 
-    cpu: List[float] = []
-    original = Registrar.register
-
-    def timed(self, *a, **k):
-        c0 = time.process_time()
-        try:
-            return original(self, *a, **k)
-        finally:
-            cpu.append(time.process_time() - c0)
-
-    Registrar.register = timed  # this subprocess exists only for this measurement
-    info = _worker(spec)
-    info["cpu_s_runs"] = cpu
-    info["cpu_s"] = statistics.median(cpu) if cpu else float("nan")
+    info = registration_worker(spec)
     info["vmhwm_mb"] = peak_rss_mb()
     return info
 
 
 def icp_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
-    from .commands.compare import peak_rss_mb
-    from .registrars import GicpConfig, GicpRegistrar
+    from .registration import GicpConfig, GicpRegistrar
 
     src = np.load(spec["scans"][0])
     ref = np.load(spec["scans"][1])
@@ -104,13 +88,7 @@ def icp_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
 
 
 def _run_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(_REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    proc = subprocess.run([sys.executable, "-m", "rdmnet_core.scaling", json.dumps(spec)], capture_output=True,
-                          text=True, env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"scaling worker failed ({spec.get('label', spec.get('kind'))}):\n{proc.stderr[-2000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_worker("rdmnet_core.scaling", spec, f"scaling worker ({spec.get('label', spec.get('kind'))})")
 
 
 # ------------------------------------------------------------------------------------------------- sweeps

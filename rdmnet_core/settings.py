@@ -1,7 +1,7 @@
 """The one configuration tree: every setting of the engine, the registrar, a replay and the ROS node.
 
 Defaults are written once, in the dataclasses (:class:`~rdmnet_core.odometry.OdometryConfig`,
-:class:`~rdmnet_core.registrars.RegistrarConfig`, :class:`NodeConfig`). Everything else is a view of them:
+:class:`~rdmnet_core.registration.RegistrarConfig`, :class:`NodeConfig`). Everything else is a view of them:
 
 - :class:`EngineSettings` (``odometry:``, ``registrar:``, ``replay:``) is what ``rdmnet replay --config`` reads and
   what a replay writes as ``config.yaml``; ``config/odometry.yaml`` is ``rdmnet config`` (its text is generated,
@@ -30,9 +30,9 @@ from typing import Any, Dict, Iterable, List, Optional, Tuple, Type, TypeVar, Un
 
 import yaml
 
-from .config_io import ConfigTypeError, from_dict, load_yaml, to_dict
+from .config_io import ConfigTypeError, from_dict, load_yaml
 from .odometry import OdometryConfig
-from .registrars import RegistrarConfig
+from .registration import RegistrarConfig
 
 T = TypeVar("T")
 

@@ -147,7 +147,7 @@ def soak(num_scans: int = 5000, every: int = 250, output: Optional[Path] = None,
          progress: bool = True) -> dict:
     from .odometry import OdometryConfig, OdometryEngine
     from .pipeline import run
-    from .registrars import GicpConfig, GicpRegistrar
+    from .registration import GicpConfig, GicpRegistrar
 
     scene = RingScene()
     engine = OdometryEngine(OdometryConfig(voxel_size=0.3, min_points=50),

@@ -54,25 +54,46 @@ class Scan:
         return self.stamp_ns * 1e-9
 
 
+class FailureReason(str, enum.Enum):
+    """Why a registration failed (``Registration.failure``); ``message`` adds the details."""
+
+    NO_POINTS = "no_points"  # a cloud has no finite point
+    TOO_FEW_POINTS = "too_few_points"  # after voxelization / downsampling
+    DEGENERATE = "degenerate"  # (nearly) collinear: the rotation about the line is free
+    OUT_OF_RANGE = "out_of_range"  # coordinates no LiDAR scan in metres has
+    TOO_FEW_NODES = "too_few_nodes"  # the clouds are too small in extent for the network's coarse stage
+    NON_FINITE = "non_finite"  # the estimated transform is not finite
+    TOO_FEW_INLIERS = "too_few_inliers"
+    REGISTRAR_ERROR = "registrar_error"  # the registrar raised
+
+
 @dataclass
 class Registration:
     """Result of registering a source cloud onto a reference cloud.
 
-    transform maps source to reference: p_ref = R p_src + t (4x4 float64).
+    transform maps source to reference: p_ref = R p_src + t (4x4 float64). ``success`` has no default: every
+    registrar says whether it succeeded, and a failure says why (``failure``).
     """
 
     transform: np.ndarray
+    success: bool
     ref_corr_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     src_corr_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     corr_scores: np.ndarray = field(default_factory=lambda: np.zeros((0,), np.float32))
     num_inliers: int = 0
     confidence: float = 0.0
     timings: Dict[str, float] = field(default_factory=dict)
-    success: bool = True
+    failure: Optional[FailureReason] = None  # set exactly when success is False
     message: str = ""
-    # Set by refinement (rdmnet_core.registrars.RefinedRegistrar): the registrar's own transform before refinement,
-    # kept so that refined and unrefined accuracy can both be reported. None when no refinement ran.
+    # Set by refinement (rdmnet_core.registration.refine.RefinedRegistrar): the registrar's own transform before
+    # refinement, kept so that refined and unrefined accuracy can both be reported. None when no refinement ran.
     seed_transform: Optional[np.ndarray] = None
+
+    def __post_init__(self) -> None:
+        if self.success and self.failure is not None:
+            raise ValueError(f"a successful registration has no failure reason (got {self.failure})")
+        if not self.success and not isinstance(self.failure, FailureReason):
+            raise ValueError("a failed registration needs its FailureReason (Registration.failure)")
 
     @property
     def num_correspondences(self) -> int:

@@ -45,7 +45,7 @@ from std_srvs.srv import Trigger
 from rdmnet_core.geometry import inverse
 from rdmnet_core.odometry import SKIP_NON_FINITE, OdometryEngine, parse_extrinsic
 from rdmnet_core.pointcloud2 import PointCloud2Error
-from rdmnet_core.registrars import make_registrar
+from rdmnet_core.registration import make_registrar
 from rdmnet_core.settings import (NodeConfig, NodeSettings, canonical_name, check_parameter_names, flatten,
                                   is_float_parameter, settings_from_dict)
 from rdmnet_core.types import EstimateStatus, OdometryEstimate

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from rdmnet_core.cli import main as cli_main
-from rdmnet_core.commands.compare import SimSpec, ensure_simulated, format_table, peak_rss_mb
+from rdmnet_core.commands.compare import SimSpec, ensure_simulated, format_table
+from rdmnet_core.resources import peak_rss_mb
 from rdmnet_core.evaluation import trajectory_metrics
 from rdmnet_core.sources import open_source
 
@@ -39,7 +40,7 @@ def test_peak_memory_is_the_workers_own_not_inherited_from_the_parent():
     """ru_maxrss survives fork + exec; the workers' VmHWM must not report the parent's 400 MB."""
     ballast = np.ones(400 * 2**20 // 8)  # 400 MB resident in this (parent) process
     ballast[::512] += 1.0
-    code = "from rdmnet_core.commands.compare import peak_rss_mb; print(peak_rss_mb())"
+    code = "from rdmnet_core.resources import peak_rss_mb; print(peak_rss_mb())"
     child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                  check=True).stdout)
     assert peak_rss_mb() > 400

@@ -49,7 +49,7 @@ def test_default_model_on_real_kitti_pairs(registrar, kitti09, shipped_model):
     """Every pair of the 5 real frames. The network alone stays well inside the RR criterion (measured: up to
     21 cm / 0.27 deg); the default registrar (network + GICP refinement, what replay and the node run) meets
     the issue's targets for real pairs: RTE <= 10 cm, RRE <= 0.3 deg."""
-    from rdmnet_core.registrars import RegistrarConfig, make_registrar
+    from rdmnet_core.registration import RegistrarConfig, make_registrar
     from rdmnet_core.sources import open_source
 
     source = open_source(kitti09)

@@ -16,7 +16,7 @@ from rdmnet_core.fit import FitConfig, ReferenceFit
 from rdmnet_core.geometry import inverse, make_transform
 from rdmnet_core.odometry import (DEG_GAP, DEG_PRIOR, DEG_STAMP_JUMP, SRC_EDGE, SRC_RECOVERY, SRC_TRACKING,
                                   OdometryConfig, OdometryEngine, voxel_downsample)
-from rdmnet_core.registrars import GicpConfig, GicpRegistrar, RefineConfig, Refiner, RefinedRegistrar
+from rdmnet_core.registration import GicpConfig, GicpRegistrar, RefineConfig, Refiner, RefinedRegistrar
 from rdmnet_core.sources.kitti import KittiSource
 from rdmnet_core.types import EstimateStatus, Scan
 from scipy.spatial.transform import Rotation

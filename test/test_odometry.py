@@ -14,10 +14,10 @@ from rdmnet_core.odometry import (DEG_CONFIDENCE, DEG_ERROR, DEG_FAILED, DEG_INL
                                   SKIP_EMPTY, SKIP_NON_FINITE, SKIP_STAMP, SKIP_TOO_FEW, OdometryConfig,
                                   OdometryEngine, parse_extrinsic, se3_exp, se3_log,
                                   voxel_downsample)
-from rdmnet_core.registrars import GicpConfig, GicpRegistrar, RegistrarConfig, make_registrar
+from rdmnet_core.registration import GicpConfig, GicpRegistrar, RegistrarConfig, make_registrar
 from rdmnet_core.settings import load_engine_config
 from rdmnet_core.soak import RingScene, ring_ground_truth, synthetic_scans
-from rdmnet_core.types import EstimateStatus, Scan
+from rdmnet_core.types import EstimateStatus, FailureReason, Scan
 from scipy.spatial.transform import Rotation
 
 
@@ -137,7 +137,8 @@ class FaultyRegistrar:
         reg = self.inner.register(src, ref, initial_guess=initial_guess)
         kind = self.faults.get(self.calls)
         if kind == "fail":
-            return dataclasses.replace(reg, success=False, message="injected failure")
+            return dataclasses.replace(reg, success=False, failure=FailureReason.TOO_FEW_INLIERS,
+                                       message="injected failure")
         if kind == "inliers":
             return dataclasses.replace(reg, num_inliers=3)
         if kind == "confidence":
@@ -321,7 +322,7 @@ def test_refinement_recovers_a_perturbed_seed(kitti):
     """A registrar whose answer is off by 0.3 m / 1 deg (the scale of learned-registration errors) is pulled back
     by the GICP refiner; both answers are kept (seed_transform)."""
     scans, gt = kitti
-    from rdmnet_core.registrars import Refiner, RefinedRegistrar, RefineConfig
+    from rdmnet_core.registration import Refiner, RefinedRegistrar, RefineConfig
 
     class Perturbed:  # the real GICP answer, then deliberately spoiled
         def __init__(self):
@@ -345,7 +346,7 @@ def test_engine_runs_the_rdmnet_registrar(kitti, shipped_model):
     """The engine with the shipped (trained) default network, refinement off, on real KITTI 09 frames 10 -> 11
     (0.4 m apart): the scan is registered (status OK, not a prior fallback) and the network's own pose is within
     the measured model-only error of this pair (README per-pair table, pair 0-1: 14.8 cm / 0.14 deg) x ~2."""
-    from rdmnet_core.registrars import RefineConfig
+    from rdmnet_core.registration import RefineConfig
 
     scans, gt = kitti
     registrar = make_registrar(RegistrarConfig(kind="rdmnet", checkpoint=str(shipped_model), device="cpu",

@@ -9,7 +9,7 @@ import yaml
 
 from rdmnet_core.cli import main as cli_main
 from rdmnet_core.evaluation import pose_error
-from rdmnet_core.settings import EngineSettings, load_engine_config, load_settings
+from rdmnet_core.settings import load_engine_config
 from rdmnet_core.sinks.registration_log import read_registration_log
 from rdmnet_core.sinks import read_kitti_poses, read_tum_poses, write_pointcloud_bag
 from rdmnet_core.sources import open_source
@@ -84,7 +84,7 @@ def test_kitti_folder_every_output(kitti_run, kitti09):
 
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["registrar"]["kind"] == "icp" and cfg["odometry"]["keyframe_distance"] == 10.0
-    odom_cfg, reg_cfg = load_engine_config(str(_strip_replay(out / "config.yaml", out.parent / "cfg.yaml")))
+    odom_cfg, reg_cfg = load_engine_config(str(out / "config.yaml"))
     assert reg_cfg.kind == "icp"  # the effective config is a valid --config for the next run
 
     log = read_registration_log(out / "registrations.csv")
@@ -92,13 +92,6 @@ def test_kitti_folder_every_output(kitti_run, kitti09):
 
     png = (out / "trajectory.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
-
-
-def _strip_replay(src, dst):
-    data = yaml.safe_load(src.read_text())
-    data.pop("replay")
-    dst.write_text(yaml.safe_dump(data))
-    return dst
 
 
 def test_bag_with_bad_messages_gives_the_same_poses(kitti_run, kitti09, tmp_path):

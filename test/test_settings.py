@@ -11,7 +11,7 @@ from rdmnet_core import settings as st
 from rdmnet_core.cli import main as cli_main
 from rdmnet_core.config_io import ConfigTypeError, load_yaml
 from rdmnet_core.odometry import OdometryConfig
-from rdmnet_core.registrars import RegistrarConfig
+from rdmnet_core.registration import RegistrarConfig
 from rdmnet_core.resources import SharedDataError, shared_data, shared_dir
 
 REPO = Path(__file__).resolve().parents[1]

@@ -42,7 +42,7 @@ import numpy as np
 from rdmnet_core.deskew import DeskewConfig, DeskewStats, deskew_scan, sweep_timing
 from rdmnet_core.evaluation import trajectory_metrics
 from rdmnet_core.odometry import OdometryConfig, OdometryEngine
-from rdmnet_core.registrars import RegistrarConfig, make_registrar
+from rdmnet_core.registration import RegistrarConfig, make_registrar
 from rdmnet_core.types import EstimateStatus, Scan
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from rdmnet_core.evaluation import pose_error
 from rdmnet_core.geometry import inverse
 from rdmnet_core.odometry import OdometryConfig, OdometryEngine
-from rdmnet_core.registrars import RegistrarConfig, make_registrar
+from rdmnet_core.registration import RegistrarConfig, make_registrar
 from rdmnet_core.sources.kitti import KittiSource
 from rdmnet_core.types import Scan
 from scipy.spatial.transform import Rotation

@@ -25,23 +25,19 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import subprocess
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from ..resources import SharedDataError, add_shared_argument, shared_data
+from ..comparison import evaluate_run, run_method  # noqa: F401 - the library side of this command
+from ..resources import SharedDataError, WorkerError, add_shared_argument, run_worker, shared_data
 
 LOG = logging.getLogger("rdmnet.compare")
 
 METHODS = ("rdmnet", "icp", "kiss-icp")
 DEFAULT_SIMS = ("hdl64:kitti-00:500:1", "vlp16:kitti-05:500:2")
-_REPO = Path(__file__).resolve().parents[2]  # the package root, put on the workers' PYTHONPATH
 REAL_SET = "kitti_09_frames_0010-0014"  # in the shared data folder (--shared / RDMNET_SHARED)
 
 
@@ -105,132 +101,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--plot-dir", type=Path, default=Path("."), help="where the two PNG plots go")
 
 
-# ------------------------------------------------------------------------------------------------------- worker
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process since it was exec'd (MB).
-
-    Linux ``VmHWM`` (/proc/self/status) and not ``ru_maxrss``: the latter survives fork + exec, so a worker
-    started from a 300 MB parent would report at least 300 MB whatever it used itself.
-    """
-    try:
-        with open("/proc/self/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0  # kB
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB; macOS: bytes (rough)
-
-
-def _device_name(device: str) -> str:
-    if device.startswith("cuda"):
-        import torch
-
-        idx = torch.device(device).index or 0
-        return f"{device} ({torch.cuda.get_device_name(idx)})"
-    import platform
-
-    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-
-
-def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
-    """Run one method over one sequence (in this process); write TUM poses to ``spec['poses']``; return timings."""
-    from ..sinks.pose_files import write_tum_poses
-    from ..sources import open_source
-
-    method = spec["method"]
-    threads = int(spec.get("threads") or 0)
-    source = open_source(spec["source"], gt_topic=spec.get("gt_topic"))
-    info: Dict[str, Any] = {"method": method, "threads": threads}
-    if method == "kiss-icp":
-        from ..peers import KissIcpConfig, KissIcpOdometry, kiss_icp_version
-
-        kiss = KissIcpOdometry(KissIcpConfig(max_num_threads=threads))
-        step = kiss.process
-        info["version"] = kiss_icp_version()
-        info["device"] = _device_name("cpu")
-        engine = None
-    else:
-        from ..odometry import OdometryEngine
-        from ..settings import load_engine_config
-        from ..registrars import make_registrar
-
-        odom_cfg, reg_cfg = load_engine_config(spec.get("config"))
-        reg_cfg.kind = method
-        if spec.get("checkpoint"):
-            reg_cfg.checkpoint = spec["checkpoint"]
-        reg_cfg.device = spec.get("device") or "auto"
-        if threads:
-            reg_cfg.icp.num_threads = threads
-            if method == "rdmnet":
-                import torch
-
-                torch.set_num_threads(threads)
-        registrar = make_registrar(reg_cfg)
-        engine = OdometryEngine(odom_cfg, registrar)
-        device = str(getattr(getattr(registrar, "base", registrar), "device", "cpu"))  # refinement wraps it
-        info["device"] = _device_name(device)
-        info["checkpoint"] = reg_cfg.checkpoint or ("(shipped default)" if method == "rdmnet" else None)
-        info["refine"] = reg_cfg.refines
-
-        T_bl = engine.extrinsic_base_lidar
-        T_lb = np.linalg.inv(T_bl)
-
-        def step(scan):
-            res = engine.process(scan)
-            # Ground truth is the LiDAR's motion (as KISS-ICP's poses): undo a configured base_link extrinsic.
-            return None if res.estimate is None else T_lb @ res.estimate.pose @ T_bl
-
-    baseline = peak_rss_mb()
-    stamps: List[int] = []
-    poses: List[np.ndarray] = []
-    busy = cpu = 0.0
-    max_scans = spec.get("max_scans")
-    n_in = 0
-    for scan in source:
-        if max_scans and n_in >= max_scans:
-            break
-        n_in += 1
-        t0, c0 = time.perf_counter(), time.process_time()
-        pose = step(scan)
-        busy += time.perf_counter() - t0
-        cpu += time.process_time() - c0
-        if pose is not None:
-            stamps.append(scan.stamp_ns)
-            poses.append(pose)
-    write_tum_poses(spec["poses"], np.asarray(stamps, np.int64), np.asarray(poses).reshape(-1, 4, 4))
-    info.update({"scans_in": n_in, "estimates": len(poses), "seconds": busy,
-                 "ms_per_scan": 1e3 * busy / max(1, n_in), "cpu_ms_per_scan": 1e3 * cpu / max(1, n_in),
-                 "scans_per_s": n_in / busy if busy > 0 else float("nan"),
-                 "peak_rss_mb": peak_rss_mb(), "baseline_rss_mb": baseline,
-                 "source_skipped": len(source.skipped)})
-    if engine is not None:
-        st = engine.stats
-        info.update({"degraded": int(st["degraded"]), "engine_skipped": int(st["skipped_total"]),
-                     "keyframes": int(st["keyframes"])})
-    return info
-
-
 def _run_subprocess(spec: Dict[str, Any]) -> Dict[str, Any]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(_REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    proc = subprocess.run([sys.executable, "-m", "rdmnet_core.commands.compare", json.dumps(spec)],
-                          capture_output=True, text=True, env=env)
-    lines = proc.stdout.strip().splitlines()
-    if proc.returncode != 0 or not lines:
-        err = (proc.stderr.strip().splitlines() or [f"exit status {proc.returncode}, no output"])[-1]
-        return {"method": spec["method"], "error": err, "stderr_tail": proc.stderr[-2000:]}
-    return json.loads(lines[-1])
+    """One (sequence, method) in its own process (rdmnet_core.comparison.run_method); a failure is a row."""
+    try:
+        return run_worker("rdmnet_core.comparison", spec, f"{spec['method']} on {spec['source']}")
+    except WorkerError as exc:
+        return {"method": spec["method"], "error": exc.detail, "stderr_tail": exc.stderr_tail}
 
 
-# ----------------------------------------------------------------------------------------------------- sequences
-def ensure_simulated(spec: SimSpec, work_dir: Path, progress: bool = True) -> Path:
-    """The KITTI-layout folder of ``spec`` under ``work_dir``, simulated unless an identical one exists."""
+def ensure_simulated(spec: SimSpec, work_dir: Path, progress: bool = True, shared: Optional[str] = None) -> Path:
+    """The KITTI-layout folder of ``spec`` under ``work_dir``, simulated unless an identical one exists
+    (``shared``: the shared data folder, for KITTI trajectories)."""
     import yaml
 
-    from . import simulate
+    from ..sim.sequence import SimulationRequest, write_sequence
 
     out = work_dir / spec.name
     meta_path = out / "simulation.yaml"
@@ -239,29 +123,13 @@ def ensure_simulated(spec: SimSpec, work_dir: Path, progress: bool = True) -> Pa
         if (meta.get("sensor"), meta.get("trajectory"), meta.get("num_scans"), meta.get("seed")) == \
                 (spec.sensor, spec.trajectory, spec.scans, spec.seed):
             return out
-    parser = argparse.ArgumentParser()
-    simulate.add_arguments(parser)
-    argv = ["--output", str(out), "--scans", str(spec.scans), "--sensor", spec.sensor, "--trajectory",
-            spec.trajectory, "--seed", str(spec.seed), "--no-bag", "--overwrite"]
-    if not progress:
-        argv.append("--no-progress")
-    rc = simulate.main(parser.parse_args(argv))
-    if rc != 0 or not meta_path.is_file():
-        raise RuntimeError(f"simulating {spec.name} failed (rdmnet simulate {' '.join(argv)})")
+    request = SimulationRequest(sensor=spec.sensor, trajectory=spec.trajectory, scans=spec.scans, seed=spec.seed,
+                                shared=shared)
+    try:
+        write_sequence(request, out, bag=False, overwrite=True, progress=progress)
+    except (ValueError, FileNotFoundError) as exc:  # TrajectoryError is a ValueError
+        raise RuntimeError(f"simulating {spec.name} failed: {exc}") from exc
     return out
-
-
-# ----------------------------------------------------------------------------------------------------- evaluation
-def evaluate_run(poses_path: Path, source_path: str, gt_topic: Optional[str] = None) -> Dict[str, Any]:
-    from ..evaluation import trajectory_metrics
-    from ..sinks.pose_files import read_tum_poses
-    from ..sources import open_source
-
-    gt = open_source(source_path, gt_topic=gt_topic).ground_truth
-    if gt is None:
-        return {"note": "sequence has no ground truth"}
-    stamps, poses = read_tum_poses(poses_path)
-    return trajectory_metrics(stamps, poses, gt.stamps_ns, gt.poses)
 
 
 def _fmt(v: Optional[float], spec: str) -> str:
@@ -328,7 +196,7 @@ def run_compare(args) -> List[Dict[str, Any]]:
     if not args.no_sim:
         for text in (args.sim or DEFAULT_SIMS):
             spec = SimSpec.parse(text)
-            sequences.append((spec.name, str(ensure_simulated(spec, work))))
+            sequences.append((spec.name, str(ensure_simulated(spec, work, shared=args.shared))))
     for text in args.sequence:
         name, sep, path = text.partition("=")
         if not sep or not path:
@@ -386,6 +254,3 @@ def main(args) -> int:
     return 0 if any("error" not in r for r in rows) else 1
 
 
-if __name__ == "__main__":  # worker entry: python -m rdmnet_core.commands.compare '<spec json>'
-    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
-    print(json.dumps(run_method(json.loads(sys.argv[1]))))

@@ -165,7 +165,7 @@ def evaluate_results_folder(folder: Path, gt: Optional[Path] = None, gt_topic=No
 
     from ..odometry import parse_extrinsic
     from ..sources import open_source
-    from .replay import _metrics
+    from ..replay_run import replay_metrics
 
     cfg_path = folder / "config.yaml"
     if not (folder / "poses_tum.txt").is_file():
@@ -185,7 +185,7 @@ def evaluate_results_folder(folder: Path, gt: Optional[Path] = None, gt_topic=No
     extrinsic = parse_extrinsic(((cfg.get("odometry") or {}).get("extrinsic_base_lidar")) or None)
     summary_path = folder / "summary.json"
     frame_id = json.loads(summary_path.read_text()).get("frame_id", "") if summary_path.is_file() else ""
-    metrics = _metrics(folder, source, extrinsic, frame_id)
+    metrics = replay_metrics(folder, source, extrinsic, frame_id)
     if metrics is None:
         raise EvaluationInputError(f"{folder}: nothing to evaluate (no poses or empty ground truth)")
     metrics.update({"estimate": str(folder), "ground_truth": str(gt)})
@@ -302,7 +302,7 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
 
 
 def _run_pairs(args) -> Dict[str, Any]:
-    from ..registrars import RegistrarConfig, make_registrar
+    from ..registration import RegistrarConfig, make_registrar
     from ..sources import open_source
 
     source = open_source(args.input, topic=args.topic, gt_topic=args.gt_topic)

@@ -20,37 +20,15 @@ import sys
 from pathlib import Path
 
 # The replay itself is a library call (rdmnet batch runs the same one per log); the old names stay importable.
-from ..replay_run import (ReplayError, add_config_arguments, effective_config, json_safe as _json_safe,  # noqa: F401
-                          move_bag_file as _move_bag_file, parse_extrinsic_arg, replay_metrics as _metrics,
-                          run_replay)
+from ..replay_run import (EXIT_CODES, EXIT_DATA_LOST, EXIT_INTERRUPTED, EXIT_NOTHING_REGISTERED,  # noqa: F401
+                          EXIT_OK, EXIT_USAGE, ReplayError, add_config_arguments, effective_config, exit_status,
+                          json_safe as _json_safe, move_bag_file as _move_bag_file, parse_extrinsic_arg,
+                          replay_metrics as _metrics, run_replay)
 
 LOG = logging.getLogger("rdmnet.replay")
 
-# Exit status of `rdmnet replay`. Anything but 0 means the results folder does not cover every scan of the source.
-EXIT_OK = 0  # every scan of the source registered, no damage reported
-EXIT_NOTHING_REGISTERED = 1  # the source was read but no scan could be registered
-EXIT_USAGE = 2  # bad arguments / configuration, output folder not empty, source or registrar cannot be opened
-EXIT_DATA_LOST = 4  # results written, but data was lost: scans skipped (with reasons in summary.json) or the
-#                     recording is damaged (truncated / undecodable: summary.json "source_errors")
-EXIT_INTERRUPTED = 130  # Ctrl-C: results so far are written
-EXIT_CODES = {EXIT_OK: "every scan registered", EXIT_NOTHING_REGISTERED: "no scan registered",
-              EXIT_USAGE: "usage, configuration, output folder, source or registrar error (nothing run)",
-              EXIT_DATA_LOST: "results written, but scans were skipped or the recording is truncated / damaged "
-                              "(see summary.json: skipped, source_errors)",
-              EXIT_INTERRUPTED: "interrupted (Ctrl-C); partial results written"}
 EPILOG = "exit status:\n" + "\n".join(f"  {code:<4} {text}" for code, text in EXIT_CODES.items()) + \
     "\n  (3 from `rdmnet` itself: an incomplete installation)"
-
-
-def exit_status(summary) -> int:
-    """The exit status of a finished replay (EXIT_CODES)."""
-    if summary.interrupted:
-        return EXIT_INTERRUPTED
-    if summary.registered == 0:
-        return EXIT_NOTHING_REGISTERED
-    if summary.skipped_total or summary.source_errors:
-        return EXIT_DATA_LOST
-    return EXIT_OK
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

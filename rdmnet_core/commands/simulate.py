@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..resources import add_shared_argument
+from ..sim.sequence import SimulationRequest, build_simulator, write_sequence
 
 LOG = logging.getLogger("rdmnet.simulate")
 
@@ -56,56 +57,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def scene_span(traj, indices, reach: float, margin: float = 30.0):
-    """(first, last) trajectory samples the scene must cover: every sample within ``reach`` (in the plane) of a
-    scan position, since a curving path comes back into view, plus ``margin`` of arc length either side.
-
-    Samples more than 1.5 m above or below the scan do not count: that is another level (a bridge) or, at the
-    loop closures of KITTI 09 and 00, ground-truth height drift; pulling them in would put a step into the road.
-    """
-    from scipy.spatial import cKDTree
-
-    xy, z = traj.poses[:, :2, 3], traj.poses[:, 2, 3]
-    idx = np.asarray(indices)
-    near = cKDTree(xy).query_ball_point(xy[idx], r=reach)
-    parts = [idx] + [np.asarray(n, dtype=np.int64)[np.abs(z[np.asarray(n, dtype=np.int64)] - z[i]) < 1.5]
-                     for i, n in zip(idx, near)]
-    hit = np.unique(np.concatenate(parts))
-    s = traj.arc_length()
-    a = int(np.searchsorted(s, s[hit[0]] - margin, side="left"))
-    b = int(np.searchsorted(s, s[hit[-1]] + margin, side="right")) - 1
-    return max(0, a), min(len(s) - 1, max(b, int(hit[-1])))
+def request_from_args(args, num_scans: int) -> SimulationRequest:
+    return SimulationRequest(sensor=args.sensor, trajectory=args.trajectory, scans=num_scans, seed=args.seed,
+                             start_index=args.start_index, stride=args.stride, speed=args.speed,
+                             motion_distortion=bool(args.motion_distortion), moving_cars_per_km=float(args.moving_cars),
+                             frame_id=args.frame_id, trajectory_dir=args.trajectory_dir, shared=args.shared)
 
 
 def build(args, num_scans: int):
     """(simulator, scan indices into its trajectory) from the parsed options."""
-    from ..sim.scene import SceneConfig
-    from ..sim.sensors import get_sensor
-    from ..sim.simulator import Simulator
-    from ..sim.trajectory import make_trajectory
-
-    if num_scans < 1 or args.stride < 1 or args.start_index < 0:
-        raise ValueError("--scans and --stride must be >= 1, --start-index >= 0")
-    sensor = get_sensor(args.sensor)
-    need = args.start_index + (num_scans - 1) * args.stride + 1
-    traj = make_trajectory(args.trajectory, need, seed=args.seed, gt_dir=args.trajectory_dir, speed=args.speed,
-                           shared=args.shared)
-    indices = traj.subset(args.start_index, num_scans, args.stride)
-    # The world stays the trajectory's frame (the same seed gives the same streets for any start or length);
-    # the writers express all poses relative to the first scan.
-    span = scene_span(traj, indices, sensor.max_range + 60.0)
-    config = SceneConfig(moving_cars_per_km=float(getattr(args, "moving_cars", 0.0)))
-    sim = Simulator(traj, sensor, seed=args.seed, scene_config=config,
-                    motion_distortion=args.motion_distortion, frame_id=args.frame_id, scene_span=span)
-    return sim, indices
-
-
-def _progress(iterable, total, enabled, desc):
-    if not enabled:
-        return iterable
-    from tqdm import tqdm
-
-    return tqdm(iterable, total=total, desc=desc, unit="scan")
+    return build_simulator(request_from_args(args, num_scans))
 
 
 def run_benchmark(args) -> int:
@@ -156,7 +117,6 @@ def run_compare(args) -> int:
 
 def main(args) -> int:
     from ..sim.trajectory import TrajectoryError
-    from ..sim.writer import SequenceWriter
     from ..sources.base import SourceError
 
     if args.compare_real is None:
@@ -171,24 +131,17 @@ def main(args) -> int:
         if args.output is None:
             LOG.error("--output is required (or use --benchmark / --compare-real)")
             return 2
-        sim, indices = build(args, args.scans)
+        request = request_from_args(args, args.scans)
+        built = build_simulator(request)
     except (TrajectoryError, ValueError, FileNotFoundError, SourceError) as exc:
         LOG.error("%s", exc)
         return 2
-    meta = {"sensor": args.sensor, "seed": args.seed, "trajectory": args.trajectory, "start_index": args.start_index,
-            "stride": args.stride, "motion_distortion": bool(args.motion_distortion), "frame_id": args.frame_id,
-            "moving_cars_per_km": float(args.moving_cars),
-            "scene_primitives": sim.scene.num_primitives}
     try:
-        writer = SequenceWriter(args.output, bag=not args.no_bag, overwrite=args.overwrite, metadata=meta)
+        n, dt, bag_path = write_sequence(request, args.output, bag=not args.no_bag, overwrite=args.overwrite,
+                                         progress=not args.no_progress, prebuilt=built)
     except FileExistsError as exc:
         LOG.error("%s", exc)
         return 2
-    t0 = time.perf_counter()
-    with writer:
-        for s in _progress(sim.run(indices), len(indices), not args.no_progress, "simulate"):
-            writer.write(s)
-    dt = time.perf_counter() - t0
-    LOG.info("%d scans in %.1f s (%.2f scans/s) -> %s%s", len(indices), dt, len(indices) / dt, args.output,
-             f" and {writer.bag_path}" if writer.bag_path else "")
+    LOG.info("%d scans in %.1f s (%.2f scans/s) -> %s%s", n, dt, n / dt, args.output,
+             f" and {bag_path}" if bag_path else "")
     return 0

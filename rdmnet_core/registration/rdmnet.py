@@ -11,7 +11,9 @@ pose estimator (the network's LGR, or RANSAC over the same fine correspondences)
 Input problems split in two kinds: arrays that are not point clouds at all (wrong rank, fewer than 3 columns, not
 numeric) raise :class:`RegistrationInputError`; data that is valid but unusable (too few points after removing
 non-finite rows and voxelization, collinear clouds, too few coarse nodes) return a result with ``success=False``, an
-identity transform and a message saying why. Nothing reaches the network that it cannot handle.
+identity transform, a :class:`~rdmnet_core.types.FailureReason` and a message. Nothing reaches the network that it
+cannot handle. An ``initial_guess`` is applied by moving ``src`` (the network is global: it needs none, but takes it
+like every registrar, :mod:`rdmnet_core.registration.base`).
 
 Confidence, in [0, 1]: with the final transform T, a fine correspondence (p_ref, p_src) is an inlier if
 ||T p_src - p_ref|| < ``inference.inlier_radius`` (0.6 m, the RDMNet acceptance radius). With n inliers out of C
@@ -31,8 +33,9 @@ from typing import Dict, Iterator, Optional, Tuple, Union
 import numpy as np
 import torch
 
-from .model.config import RDMNetConfig, load_rdmnet_config
-from .types import Registration
+from ..model.config import RDMNetConfig, load_rdmnet_config
+from ..types import FailureReason, Registration
+from .base import register_pretransformed
 
 __all__ = ["Registrar", "RegistrationInputError", "resolve_device", "compute_confidence"]
 
@@ -134,7 +137,7 @@ class Registrar:
         """Load weights (``path=None``: the shipped default model). Without ``config`` the architecture comes from
         the checkpoint itself (its stored config, a side-car file, or its tensor shapes); ``config`` is an
         ``RDMNetConfig`` or a YAML name/path. Raises ``CheckpointError`` with the reason and the fix."""
-        from .checkpoints import default_checkpoint_path, load_model
+        from ..checkpoints import default_checkpoint_path, load_model
 
         path = default_checkpoint_path() if path is None else Path(path)
         dev = resolve_device(device)
@@ -149,7 +152,7 @@ class Registrar:
     def from_config(cls, config: Union[str, Path, RDMNetConfig] = "rdmnet_kitti.yaml",
                     device: Union[str, torch.device] = "auto", seed: int = 0) -> "Registrar":
         """Randomly initialised network of a given architecture (benchmarks, tests; NOT for real registration)."""
-        from .model.rdmnet import RDMNet
+        from ..model.rdmnet import RDMNet
 
         cfg = config if isinstance(config, RDMNetConfig) else load_rdmnet_config(config)
         cfg.validate()
@@ -172,11 +175,15 @@ class Registrar:
         return other
 
     # -- inference ---------------------------------------------------------------------------------------------
-    def register(self, src, ref, voxelize: bool = True) -> Registration:
+    def register(self, src, ref, initial_guess: Optional[np.ndarray] = None, voxelize: bool = True) -> Registration:
         """Register ``src`` onto ``ref`` (both (N, 3+) arrays in their own sensor frames; columns beyond xyz are
-        ignored). ``voxelize=True`` applies the initial voxelization (``config.input_voxel_size``, 0.3 m for KITTI)
-        that the network was trained on; ``voxelize=False`` feeds the points to the first stage as given."""
-        return self.register_with_outputs(src, ref, voxelize)[0]
+        ignored), ``src`` moved by ``initial_guess`` first. ``voxelize=True`` applies the initial voxelization
+        (``config.input_voxel_size``, 0.3 m for KITTI) that the network was trained on; ``voxelize=False`` feeds the
+        points to the first stage as given."""
+        if initial_guess is None:
+            return self.register_with_outputs(src, ref, voxelize)[0]
+        return register_pretransformed(lambda s, r: self.register_with_outputs(s, r, voxelize)[0], src, ref,
+                                       initial_guess)
 
     def register_with_outputs(self, src, ref, voxelize: bool = True, timer=None
                               ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
@@ -185,13 +192,14 @@ class Registrar:
         with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
             return self._register(src, ref, voxelize, timer)
 
-    def _failed(self, message: str, timings: Dict[str, float]) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+    def _failed(self, failure: FailureReason, message: str, timings: Dict[str, float]
+                ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
         log.warning("registration failed: %s", message)
-        return Registration(transform=np.eye(4), timings=timings, success=False, message=message), {}
+        return Registration(transform=np.eye(4), timings=timings, success=False, failure=failure, message=message), {}
 
     def _register(self, src, ref, voxelize: bool, timer=None) -> Tuple[Registration, Dict[str, torch.Tensor]]:
-        from .model.rdmnet import StageTimer
-        from .ops import build_pyramid, grid_subsample
+        from ..model.rdmnet import StageTimer
+        from ..ops import build_pyramid, grid_subsample
 
         inf = self.config.inference
         bb = self.config.model.backbone
@@ -206,7 +214,8 @@ class Registrar:
 
         for name, cloud in (("ref", ref_xyz), ("src", src_xyz)):
             if cloud.size and float(np.abs(cloud).max()) > MAX_COORDINATE:
-                return self._failed(f"{name} has coordinates beyond {MAX_COORDINATE:g} m (max |x| "
+                return self._failed(FailureReason.OUT_OF_RANGE,
+                                    f"{name} has coordinates beyond {MAX_COORDINATE:g} m (max |x| "
                                     f"{float(np.abs(cloud).max()):.3g}): not a LiDAR scan in metres",
                                     dict(timer.times))
 
@@ -216,25 +225,28 @@ class Registrar:
             if voxelize:
                 for name, cloud in (("ref", ref_t), ("src", src_t)):
                     if cloud.shape[0] == 0:
-                        return self._failed(f"{name} has no finite points", dict(timer.times))
+                        return self._failed(FailureReason.NO_POINTS, f"{name} has no finite points",
+                                            dict(timer.times))
                 lengths = torch.tensor([ref_t.shape[0], src_t.shape[0]], dtype=torch.int64, device=self.device)
                 pts, lens = grid_subsample(torch.cat([ref_t, src_t], 0), lengths, self.config.input_voxel_size)
                 n_ref = int(lens[0])
                 ref_t, src_t = pts[:n_ref], pts[n_ref:]
         for name, cloud in (("ref", ref_t), ("src", src_t)):
             if cloud.shape[0] < inf.min_points:
-                return self._failed(f"{name} has {cloud.shape[0]} points after voxelization, fewer than "
+                return self._failed(FailureReason.TOO_FEW_POINTS,
+                                    f"{name} has {cloud.shape[0]} points after voxelization, fewer than "
                                     f"inference.min_points={inf.min_points}", dict(timer.times))
             why = _degeneracy(cloud.cpu().numpy())
             if why:
-                return self._failed(f"{name} is degenerate: {why}", dict(timer.times))
+                return self._failed(FailureReason.DEGENERATE, f"{name} is degenerate: {why}", dict(timer.times))
 
         with timer("pyramid"):
             pyramid = build_pyramid(ref_t, src_t, bb.num_stages, bb.init_voxel_size, bb.init_radius,
                                     list(bb.neighbor_limits))
         nodes = [int(x) for x in pyramid.lengths[-1].tolist()]
         if min(nodes) < inf.min_nodes:
-            return self._failed(f"too few coarse nodes (ref {nodes[0]}, src {nodes[1]}; need "
+            return self._failed(FailureReason.TOO_FEW_NODES,
+                                f"too few coarse nodes (ref {nodes[0]}, src {nodes[1]}; need "
                                 f"inference.min_nodes={inf.min_nodes}): the clouds are too small in extent",
                                 dict(timer.times))
 
@@ -247,7 +259,7 @@ class Registrar:
         scores = outputs["fine_corr_scores"].detach().cpu().numpy()
 
         if inf.estimator == "ransac":
-            from .model.ransac import ransac_transform
+            from ..model.ransac import ransac_transform
 
             with timer("ransac"):
                 if len(ref_corr) >= inf.ransac.num_points:
@@ -263,16 +275,17 @@ class Registrar:
 
         num_inliers, confidence = compute_confidence(ref_corr, src_corr, transform, inf.inlier_radius,
                                                      inf.confidence_count_scale)
-        success = True
+        failure = None
         if not np.all(np.isfinite(transform)):
-            success = False
+            failure = FailureReason.NON_FINITE
             notes.append("the estimated transform is not finite")
             transform = np.eye(4)
         elif num_inliers < inf.min_inliers:
-            success = False
+            failure = FailureReason.TOO_FEW_INLIERS
             notes.append(f"{num_inliers} inlier correspondences of {len(ref_corr)} (< inference.min_inliers="
                          f"{inf.min_inliers})")
         result = Registration(transform=transform, ref_corr_points=ref_corr, src_corr_points=src_corr,
                               corr_scores=scores, num_inliers=num_inliers, confidence=confidence,
-                              timings=dict(timer.times), success=success, message="; ".join(notes))
+                              timings=dict(timer.times), success=failure is None, failure=failure,
+                              message="; ".join(notes))
         return result, outputs
