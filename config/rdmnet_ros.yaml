@@ -38,7 +38,7 @@ rdmnet_node:
       max_abs_coordinate: 1000.0
       min_points: 100  # after preprocessing; fewer -> skip "too_few_points"
       # Motion prior
-      prior_mode: auto  # auto: initial_guess if the registrar takes it, else pretransform | pretransform | none
+      prior_mode: auto  # auto: the prior as initial_guess | pretransform: the scan moved by it | none
       # Failure detection
       min_inliers: 10
       min_confidence: 0.0  # in [0, 1]

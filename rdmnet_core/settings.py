@@ -316,9 +316,10 @@ def to_yaml(obj: Any, header: str = "", indent: int = 0, skip: Iterable[str] = (
     return "\n".join(lines) + "\n"
 
 
-ENGINE_HEADER = ("Engine and registrar defaults: `rdmnet config` prints this file, generated from the code's dataclasses\n"
-                 "(edit those, then `rdmnet config --write`). `rdmnet replay --config FILE` reads these sections; a\n"
-                 "replay writes its effective tree as config.yaml (a valid --config). Unknown keys, wrong types: errors.")
+ENGINE_HEADER = ("Engine and registrar defaults: `rdmnet config` prints this file, generated from the code's "
+                 "dataclasses\n(edit those, then `rdmnet config --write`). `rdmnet replay --config FILE` reads these "
+                 "sections; a\nreplay writes its effective tree as config.yaml (a valid --config). Unknown keys, "
+                 "wrong types: errors.")
 NODE_HEADER = ("Parameters of rdmnet_node, every one with its default: `rdmnet config --node` prints this file,\n"
                "generated from the code's dataclasses (`rdmnet config --write` rewrites it). Use:\n"
                "ros2 run rdmnet_ros rdmnet_node --ros-args --params-file config/rdmnet_ros.yaml\n"
@@ -339,6 +340,7 @@ def node_yaml(settings: Optional[NodeSettings] = None, node_name: str = "rdmnet_
 
 
 __all__ = ["NodeConfig", "NodeSettings", "EngineSettings", "ReplayRecord", "DEPRECATED_ALIASES",
-           "settings_from_dict", "load_settings", "load_engine_config", "flatten", "unflatten", "flatten_mapping", "resolve_aliases",
+           "settings_from_dict", "load_settings", "load_engine_config", "flatten", "unflatten", "flatten_mapping",
+           "resolve_aliases",
            "canonical_name", "check_parameter_names", "is_float_parameter", "to_yaml", "engine_yaml", "node_yaml",
            "ConfigTypeError"]

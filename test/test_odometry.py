@@ -325,11 +325,13 @@ def test_refinement_recovers_a_perturbed_seed(kitti):
     from rdmnet_core.registration import Refiner, RefinedRegistrar, RefineConfig
 
     class Perturbed:  # the real GICP answer, then deliberately spoiled
+        is_learned = False
+
         def __init__(self):
             self.inner = GicpRegistrar()
 
-        def register(self, src, ref):
-            reg = self.inner.register(src, ref)
+        def register(self, src, ref, initial_guess=None):
+            reg = self.inner.register(src, ref, initial_guess=initial_guess)
             err = make_transform(Rotation.from_euler("z", 1.0, degrees=True).as_matrix(), [0.3, 0.1, 0.0])
             return dataclasses.replace(reg, transform=reg.transform @ err)
 

@@ -76,7 +76,8 @@ def test_unknown_keys_and_bad_values_are_rejected():
 def test_deprecated_names_load_with_a_warning_and_clash_with_the_new_ones():
     old = {"registrar": "icp", "icp": {"max_iterations": 7}, "base_to_lidar": [1.0, 0, 0, 0, 0, 0],
            "device": "cpu"}
-    with pytest.warns(DeprecationWarning, match="'icp.max_iterations' is deprecated; use 'registrar.icp.max_iterations'"):
+    with pytest.warns(DeprecationWarning,
+                      match="'icp.max_iterations' is deprecated; use 'registrar.icp.max_iterations'"):
         tree = st.settings_from_dict(st.NodeSettings, old)
     assert tree.registrar.kind == "icp" and tree.registrar.icp.max_iterations == 7 and tree.registrar.device == "cpu"
     assert tree.odometry.extrinsic_base_lidar == (1.0, 0.0, 0.0, 0.0, 0.0, 0.0)

@@ -1,5 +1,4 @@
 """LiDAR simulator: sensor geometry, exactness of the culled ray casting, ground truth, outputs, realism vs KITTI."""
-import argparse
 from dataclasses import replace
 
 import numpy as np
@@ -7,7 +6,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from rdmnet_core import cli
-from rdmnet_core.commands.simulate import build
+from rdmnet_core.sim.sequence import SimulationRequest, build_simulator
 from rdmnet_core.geometry import inverse, relative_errors, transform_points
 from rdmnet_core.sim.compare import RANGE_BINS, estimate_rings, scan_stats
 from rdmnet_core.sim.ground import Ground
@@ -18,11 +17,10 @@ from rdmnet_core.sim.simulator import Simulator
 from rdmnet_core.sim.trajectory import KITTI_TR, Trajectory, TrajectoryError, load_kitti_gt, make_trajectory
 
 
-def _args(**kw):
-    base = dict(sensor="hdl64", trajectory="kitti-09", trajectory_dir=None, start_index=10, stride=1, seed=0,
-                speed=None, motion_distortion=False, frame_id="lidar")
+def _request(scans, **kw):
+    base = dict(sensor="hdl64", trajectory="kitti-09", start_index=10, stride=1, seed=0)
     base.update(kw)
-    return argparse.Namespace(**base)
+    return SimulationRequest(scans=scans, **base)
 
 
 def _ideal(sensor):
@@ -111,7 +109,7 @@ def test_culled_casting_equals_brute_force():
     """Angular culling must never lose a hit: same ranges and labels as testing every (primitive, ray) pair."""
     from rdmnet_core.sim.raycast import RayCaster
 
-    sim, idx = build(_args(trajectory="kitti-00", start_index=120), 3)
+    sim, idx = build_simulator(_request(3, trajectory="kitti-00", start_index=120))
     sim.sensor = get_sensor("hdl64").reduced(4, 16)
     sim.caster = RayCaster(sim.scene, sim.sensor)
     for distortion in (False, True):
@@ -152,7 +150,7 @@ def _point_to_plane(ref, src_in_ref):
 def test_ground_truth_aligns_consecutive_scans_to_noise_level():
     import small_gicp
 
-    sim, idx = build(_args(stride=5), 2)  # full HDL-64E, ~2 m apart on KITTI 09
+    sim, idx = build_simulator(_request(2, stride=5))  # full HDL-64E, ~2 m apart on KITTI 09
     a, b = list(sim.run(idx))
     T_ab = inverse(a.pose) @ b.pose
     assert np.linalg.norm(T_ab[:3, 3]) > 1.0
@@ -230,8 +228,8 @@ def test_driven_corridor_is_free_of_obstacles():
 def test_moving_cars_move_between_scans():
     from rdmnet_core.sim.primitives import MOVING_CAR
 
-    sim, idx = build(_args(trajectory="straight", start_index=0, stride=10, moving_cars=60.0, seed=3,
-                           sensor="vlp16"), 2)
+    sim, idx = build_simulator(_request(2, trajectory="straight", start_index=0, stride=10, moving_cars_per_km=60.0,
+                                        seed=3, sensor="vlp16"))
     movers = sim.scene.movers
     assert len(movers.s0) > 5 and np.all(movers.speed < 0)
     path = sim.scene.path
@@ -264,8 +262,8 @@ def test_same_seed_same_scans_other_seed_other_scene():
 
 def test_world_does_not_depend_on_the_simulated_span():
     """Same seed: a short run from frame 40 and a long run from frame 0 see the very same scan at frame 40."""
-    short, i_short = build(_args(sensor="vlp16", start_index=40, trajectory="kitti-07"), 1)
-    long, i_long = build(_args(sensor="vlp16", start_index=0, stride=20, trajectory="kitti-07"), 4)
+    short, i_short = build_simulator(_request(1, sensor="vlp16", start_index=40, trajectory="kitti-07"))
+    long, i_long = build_simulator(_request(4, sensor="vlp16", start_index=0, stride=20, trajectory="kitti-07"))
     assert i_short[0] == i_long[2] == 40
     a = short.scan_at(float(short.trajectory.times[40]))
     b = long.scan_at(float(long.trajectory.times[40]))
@@ -304,7 +302,7 @@ def test_cli_writes_kitti_layout_and_bag(tmp_path):
 def test_sim_source_feeds_the_odometry_pipeline_with_exact_gt():
     from rdmnet_core.sim.source import SimSource
 
-    sim, idx = build(_args(sensor="vlp16", stride=3), 3)
+    sim, idx = build_simulator(_request(3, sensor="vlp16", stride=3))
     src = SimSource(sim, idx)
     scans = list(src)
     assert len(scans) == src.num_scans == 3
@@ -334,7 +332,7 @@ def test_simulated_hdl64_resembles_real_kitti_scans(kitti09, seed):
     from rdmnet_core.sources.kitti import KittiSource
 
     real = [s.points for s in KittiSource(kitti09)][:2]
-    sim, idx = build(_args(seed=seed), 2)
+    sim, idx = build_simulator(_request(2, seed=seed))
     fake = [s.scan.points for s in sim.run(idx)]
     sensor = get_sensor("hdl64")
     a, b = scan_stats(real, sensor), scan_stats(fake, sensor)

@@ -6,6 +6,7 @@
 set -euo pipefail
 OUT=${1:?usage: bench_engine.sh OUT [SHARED]}
 SHARED=${2:-$(cd "$(dirname "$0")/.." && pwd)/../shared}
+export RDMNET_SHARED="$SHARED"  # the commands locate the shared data only through it (or --shared)
 HERE=$(cd "$(dirname "$0")" && pwd)
 mkdir -p "$OUT/seq"
 sim() {  # name, simulate args...

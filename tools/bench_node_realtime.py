@@ -43,7 +43,7 @@ def main() -> int:
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(a.domain), PYTHONUNBUFFERED="1")
     node = subprocess.Popen([sys.executable, "-m", "rdmnet_ros.node", "--ros-args", "--params-file",
-                             str(REPO / "config" / "rdmnet_ros.yaml"), "-p", f"registrar:={a.registrar}",
+                             str(REPO / "config" / "rdmnet_ros.yaml"), "-p", f"registrar.kind:={a.registrar}",
                              "-p", f"input_topic:={a.topic}"], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.STDOUT)
     ctx = rclpy.Context()

@@ -14,6 +14,7 @@ WORK=${1:?usage: make_default_model.sh WORK_DIR [TIME_BUDGET_S]}
 BUDGET=${2:-7200}
 HERE=$(cd "$(dirname "$0")/.." && pwd)
 SHARED=${RDMNET_SHARED:-$HERE/../shared}
+export RDMNET_SHARED="$SHARED"  # rdmnet simulate finds the KITTI GT paths through it
 RDMNET=${RDMNET:-rdmnet}
 THREADS=${THREADS:-1}
 DEVICE=${DEVICE:-auto}
