@@ -4,7 +4,7 @@ Examples::
 
     rdmnet simulate --output sim/kitti00 --scans 500 --sensor hdl64 --trajectory kitti-00 --seed 1
     rdmnet simulate --benchmark --scans 10                       # HDL-64E scans per second on this machine
-    rdmnet simulate --compare-real ../shared/data/kitti_09_frames_0010-0014 --plot docs/img/sim_vs_real.png
+    rdmnet simulate --shared ../shared --compare-real ../shared/data/kitti_09_frames_0010-0014 --plot real.png
 """
 from __future__ import annotations
 
