@@ -86,22 +86,33 @@ def add_shared_argument(parser) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ measurement
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process since it was exec'd (MB): the one memory figure of the benchmarks.
-
-    Linux ``VmHWM`` (/proc/self/status) and not ``ru_maxrss``: the latter survives fork + exec, so a worker
-    started from a 300 MB parent would report at least 300 MB whatever it used itself.
-    """
+def _status_mb(key: str) -> float:
+    """A memory line of /proc/self/status in MB (Linux); elsewhere the peak from ``resource`` (rough)."""
     try:
         with open("/proc/self/status", encoding="ascii") as fh:
             for line in fh:
-                if line.startswith("VmHWM:"):
+                if line.startswith(key + ":"):
                     return int(line.split()[1]) / 1024.0  # kB
     except OSError:
         pass
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB; macOS: bytes (rough)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process since it was exec'd (MB): the one memory figure of the benchmarks.
+
+    Linux ``VmHWM`` and not ``ru_maxrss``: the latter survives fork + exec, so a worker started from a 300 MB
+    parent would report at least 300 MB whatever it used itself.
+    """
+    return _status_mb("VmHWM")
+
+
+def rss_mib() -> float:
+    """Current resident memory of this process (MiB, ``VmRSS``): the growth measure of the soak tests, where the
+    peak (:func:`peak_rss_mb`) would hide memory given back."""
+    return _status_mb("VmRSS")
 
 
 class WorkerError(RuntimeError):

@@ -23,21 +23,8 @@ from typing import Iterator, List, Optional
 import numpy as np
 
 from .geometry import inverse, make_transform
+from .resources import rss_mib
 from .types import Scan
-
-
-def rss_mib() -> float:
-    """Resident set size of this process (Linux /proc; falls back to the peak RSS from resource)."""
-    try:
-        with open("/proc/self/status", "r", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 class RingScene:
