@@ -26,7 +26,7 @@ import numpy as np
 
 from .fit import FitConfig, ReferenceFit
 from .geometry import inverse, rigid, rotation_angle
-from .types import Registration
+from .types import FailureReason, Registration
 
 LOG = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ class Recovered:
 
 class NetworkJobs:
     """The jobs, run in the calling process. ``network``: the RDMNet ``Registrar`` (not refined: the refinement
-    here is ``refine_gicp``, a :class:`~rdmnet_core.registrars.GicpRegistrar` of its own)."""
+    here is ``refine_gicp``, a :class:`~rdmnet_core.registration.GicpRegistrar` of its own)."""
 
     def __init__(self, network: Any, refine_gicp: Any, fit_config: FitConfig, recovery: RecoverySettings) -> None:
         self.network, self.refine_gicp = network, refine_gicp
@@ -86,7 +86,8 @@ class NetworkJobs:
             reg = self.network.register(src, points)
         except Exception as exc:  # noqa: BLE001 - a network fault costs one edge, never the stream
             LOG.exception("network registration raised")
-            reg = Registration(transform=np.eye(4), success=False, message=repr(exc))
+            reg = Registration(transform=np.eye(4), success=False, failure=FailureReason.REGISTRAR_ERROR,
+                               message=repr(exc))
         T = np.asarray(reg.transform, dtype=np.float64)
         if not reg.success or not np.isfinite(T).all():
             return ()
@@ -138,7 +139,7 @@ _CHILD: Optional[NetworkJobs] = None
 
 def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings) -> None:
     global _CHILD
-    from .registrars import GicpRegistrar
+    from .registration import GicpRegistrar
 
     _CHILD = NetworkJobs(network, GicpRegistrar(gicp_config), fit_config, recovery)
 

@@ -2,8 +2,8 @@
 
 Each accepted scan is registered against the current keyframe; the registrar's src -> ref transform is the scan's
 pose in the keyframe's LiDAR frame, so ``pose = keyframe pose * registration``. The initial guess comes from a
-constant-velocity motion prior; registrars whose ``register`` takes ``initial_guess`` get it directly, the others
-(RDMNet) get the scan pre-transformed by the guess and their answer is composed with it.
+constant-velocity motion prior, given to the registrar as ``initial_guess`` (every registrar takes one:
+:mod:`rdmnet_core.registration.base`); ``prior_mode: pretransform`` moves the scan by it instead.
 
 A scan becomes the next keyframe once it is ``keyframe_distance`` (10 m, the spacing of the pairs RDMNet is trained
 on) or ``keyframe_rotation_deg`` away from the current keyframe. With ``keyframe_lookahead`` it is promoted one scan
@@ -42,8 +42,8 @@ from .fit import FitConfig, ReferenceFit
 from .geometry import from_quaternion_xyzw, inverse, make_transform, rigid, rotation_angle
 from .network_jobs import Candidate as _Candidate
 from .network_jobs import NetworkJobs, ProcessNetworkJobs, RecoverySettings
-from .registrars import accepts_initial_guess
-from .types import EstimateStatus, OdometryEstimate, Registration, Scan
+from .registration.base import register_pretransformed
+from .types import EstimateStatus, FailureReason, OdometryEstimate, Registration, Scan
 
 LOG = logging.getLogger(__name__)
 
@@ -99,7 +99,7 @@ class OdometryConfig:
     max_abs_coordinate: float = 1000.0
     min_points: int = 100  # after preprocessing; fewer -> skip "too_few_points"
     # Motion prior
-    prior_mode: str = "auto"  # auto: initial_guess if the registrar takes it, else pretransform | pretransform | none
+    prior_mode: str = "auto"  # auto: the prior as initial_guess | pretransform: the scan moved by it | none
     # Failure detection
     min_inliers: int = 10
     min_confidence: float = 0.0  # in [0, 1]
@@ -163,8 +163,9 @@ class OdometryConfig:
     sigma_rotation_deg: float = 0.2
     min_quality: float = 0.05  # floor of the quality factor (variance grows as 1 / quality)
     degraded_inflation: float = 100.0  # variance factor of a degraded step
-    # base_link -> LiDAR extrinsic: [] identity, [x y z roll pitch yaw], [x y z qx qy qz qw] or 16 row-major values
-    extrinsic_base_lidar: Tuple[float, ...] = ()
+    # T_base_lidar: [x, y, z, roll, pitch, yaw] (m, rad, fixed axes XYZ), [x, y, z, qx, qy, qz, qw] or 16 row-major
+    # numbers ([] is the identity too, but cannot be a ROS parameter)
+    extrinsic_base_lidar: Tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.prior_mode not in PRIOR_MODES:
@@ -343,9 +344,9 @@ class OdometryEngine:
     """Turns a stream of :class:`Scan` into :class:`OdometryEstimate` (see module docstring).
 
     ``registrar``: anything with ``register(src (N,3), ref (M,3)[, initial_guess]) -> Registration``. A classical
-    registrar (no ``is_learned`` attribute, e.g. :class:`~rdmnet_core.registrars.GicpRegistrar`) is itself the
+    registrar (no ``is_learned`` attribute, e.g. :class:`~rdmnet_core.registration.GicpRegistrar`) is itself the
     tracker and there is no network; a learned one (``is_learned = True``: the RDMNet ``Registrar``, or a
-    :class:`~rdmnet_core.registrars.RefinedRegistrar` around it, which brings its refiner's GICP) is the network.
+    :class:`~rdmnet_core.registration.RefinedRegistrar` around it, which brings its refiner's GICP) is the network.
     ``tracker``: the GICP that tracks every scan (default: small_gicp with the default GicpConfig).
     ``extrinsic_base_lidar``: 4x4 T_base_lidar; None takes ``config.extrinsic_base_lidar``.
     Not thread-safe: one engine per stream; in async mode it owns one worker thread (``close()`` stops it).
@@ -353,10 +354,10 @@ class OdometryEngine:
 
     def __init__(self, config: Optional[OdometryConfig] = None, registrar: Any = None,
                  extrinsic_base_lidar: Optional[np.ndarray] = None, tracker: Any = None) -> None:
-        from .registrars import GicpConfig, GicpRegistrar, RefineConfig, RefinedRegistrar  # noqa: F401
+        from .registration import GicpConfig, GicpRegistrar, RefineConfig, RefinedRegistrar  # noqa: F401
 
         if registrar is None:
-            raise ValueError("OdometryEngine needs a registrar (see rdmnet_core.registrars.make_registrar)")
+            raise ValueError("OdometryEngine needs a registrar (see rdmnet_core.registration.make_registrar)")
         self.config = config or OdometryConfig()
         self.registrar = registrar
         c = self.config
@@ -384,8 +385,7 @@ class OdometryEngine:
         mode = self.config.prior_mode
         every_scan = c.network_every_scan and self._network is not None
         self._every_scan = every_scan
-        self._use_initial_guess = mode == "auto" and accepts_initial_guess(registrar if every_scan else
-                                                                           self._tracker)
+        self._use_initial_guess = mode == "auto"  # every registrar takes a guess (registration.base)
         self._use_prior = mode != "none"
         var_t = c.sigma_translation**2
         var_r = np.radians(c.sigma_rotation_deg) ** 2
@@ -719,17 +719,12 @@ class OdometryEngine:
         """Registration of the scan in the keyframe frame (already composed with the guess)."""
         try:
             if use_guess:
-                reg = registrar.register(points, ref, initial_guess=guess)
-                return reg, ""
-            src = points if np.allclose(guess, np.eye(4)) else \
-                (points.astype(np.float64) @ guess[:3, :3].T + guess[:3, 3]).astype(np.float32)
-            reg = registrar.register(src, ref)
-            T = np.asarray(reg.transform, dtype=np.float64) @ guess
-            seed = None if reg.seed_transform is None else np.asarray(reg.seed_transform, np.float64) @ guess
-            return dataclasses.replace(reg, transform=T, seed_transform=seed), ""
+                return registrar.register(points, ref, initial_guess=guess), ""
+            return register_pretransformed(registrar.register, points, ref, guess), ""
         except Exception as exc:  # noqa: BLE001 - a registrar fault degrades one estimate, never the stream
             LOG.exception("registrar raised on scan registration")
-            return Registration(transform=guess.copy(), success=False, message=repr(exc)), DEG_ERROR
+            return Registration(transform=guess.copy(), success=False, failure=FailureReason.REGISTRAR_ERROR,
+                                message=repr(exc)), DEG_ERROR
 
     def _reject_reason(self, reg: Registration, kf: Keyframe, T_pred: np.ndarray, m: _Motion, dt: float) -> str:
         c = self.config
@@ -1088,19 +1083,3 @@ class OdometryEngine:
     def _record(self, est: OdometryEstimate) -> None:
         if self.config.pose_history > 0:
             self._poses.append((est.stamp_ns, est.pose.copy()))
-
-
-def load_engine_config(path: Optional[str] = None) -> Tuple[OdometryConfig, Any]:
-    """(OdometryConfig, RegistrarConfig) from the ``odometry:`` and ``registrar:`` sections of a YAML file
-    (default: the package's ``config/odometry.yaml``); missing keys keep their defaults."""
-    from .config_io import from_dict, load_yaml
-    from .registrars import RegistrarConfig
-    from .resources import config_path
-
-    p = config_path(path or "odometry.yaml")
-    data = load_yaml(p)
-    unknown = sorted(set(data) - {"odometry", "registrar"})
-    if unknown:
-        raise ValueError(f"{p}: unknown section(s) {unknown}; expected 'odometry' and 'registrar'")
-    return (from_dict(OdometryConfig, data.get("odometry") or {}, where=f"{p}:odometry"),
-            from_dict(RegistrarConfig, data.get("registrar") or {}, where=f"{p}:registrar"))

@@ -23,21 +23,8 @@ from typing import Iterator, List, Optional
 import numpy as np
 
 from .geometry import inverse, make_transform
+from .resources import rss_mib
 from .types import Scan
-
-
-def rss_mib() -> float:
-    """Resident set size of this process (Linux /proc; falls back to the peak RSS from resource)."""
-    try:
-        with open("/proc/self/status", "r", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 class RingScene:
@@ -147,7 +134,7 @@ def soak(num_scans: int = 5000, every: int = 250, output: Optional[Path] = None,
          progress: bool = True) -> dict:
     from .odometry import OdometryConfig, OdometryEngine
     from .pipeline import run
-    from .registrars import GicpConfig, GicpRegistrar
+    from .registration import GicpConfig, GicpRegistrar
 
     scene = RingScene()
     engine = OdometryEngine(OdometryConfig(voxel_size=0.3, min_points=50),
@@ -159,7 +146,7 @@ def soak(num_scans: int = 5000, every: int = 250, output: Optional[Path] = None,
         from .sinks.pose_files import KittiPoseSink, TumPoseSink
 
         tmp = tempfile.TemporaryDirectory()
-        from .pipeline import RegistrationLogSink
+        from .sinks.registration_log import RegistrationLogSink
         from .sinks.bag_writer import BagOdometrySink
 
         d = Path(tmp.name)

@@ -103,7 +103,7 @@ def test_engine_gates_network_answers_on_the_calibrated_threshold(real00_stretch
     answer passes the threshold; with a threshold no answer can reach, no network answer is used (counted)."""
     from rdmnet_core.odometry import SRC_RECOVERY, OdometryConfig, OdometryEngine
     from rdmnet_core.registration import Registrar
-    from rdmnet_core.registrars import RefineConfig, RefinedRegistrar, Refiner
+    from rdmnet_core.registration import RefineConfig, RefinedRegistrar, Refiner
     from rdmnet_core.sources.kitti import KittiSource
 
     scans = list(KittiSource(real00_stretch))
