@@ -25,6 +25,7 @@ COMMANDS = {
     "evaluate": ("rdmnet_core.commands.evaluate", "trajectory and registration metrics against ground truth"),
     "benchmark": ("rdmnet_core.commands.benchmark", "latency / memory benchmarks of the network"),
     "compare": ("rdmnet_core.commands.compare", "benchmark against KISS-ICP on the same sequences; scaling sweeps"),
+    "report": ("rdmnet_core.commands.report", "regenerate the README / BENCHMARKS tables from docs/results/*.json"),
 }
 
 

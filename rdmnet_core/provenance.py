@@ -1,0 +1,117 @@
+"""Provenance of a benchmark result: what produced the figures, where and when.
+
+Every benchmark command that writes a JSON result puts :func:`provenance` under the key ``"provenance"`` (see
+:func:`with_provenance`), so a figure in the README can be traced to the command line, the package version and
+commit, the machine and the date that produced it.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+_REPO = Path(__file__).resolve().parents[1]
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what :mod:`platform` knows."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def git_commit(repo: Path = _REPO) -> Optional[str]:
+    """Commit of the checkout the package runs from (with ``-dirty`` when it has uncommitted changes); None
+    outside a git checkout (an installed wheel)."""
+    try:
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+        return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def package_version() -> Optional[str]:
+    try:
+        from importlib.metadata import version
+
+        return version("rdmnet_ros")
+    except Exception:  # noqa: BLE001 - not installed (source checkout on PYTHONPATH)
+        return None
+
+
+def _device_info(device: Optional[str]) -> Dict[str, Any]:
+    out: Dict[str, Any] = {"device": device or "cpu"}
+    if device and device.startswith("cuda"):
+        try:
+            import torch
+
+            idx = torch.device(device).index or 0
+            out["gpu"] = torch.cuda.get_device_name(idx)
+            out["cuda"] = torch.version.cuda
+        except Exception as exc:  # noqa: BLE001 - report, do not fail a benchmark over its label
+            out["gpu"] = f"unknown ({exc})"
+    return out
+
+
+def provenance(argv: Optional[List[str]] = None, device: Optional[str] = None,
+               threads: Optional[int] = None, **extra: Any) -> Dict[str, Any]:
+    """The provenance block: command line, package version and commit, machine (CPU model, cores, torch threads,
+    device), Python / torch versions, UTC date. ``extra`` keys are added as given."""
+    torch_threads = threads
+    torch_version = None
+    if "torch" in sys.modules or threads is None:
+        try:
+            import torch
+
+            torch_version = torch.__version__
+            if torch_threads is None:
+                torch_threads = torch.get_num_threads()
+        except ImportError:
+            pass
+    cmd = list(sys.argv if argv is None else argv)
+    if cmd:
+        cmd[0] = os.path.basename(cmd[0])
+    block = {
+        "command": " ".join(cmd),
+        "package_version": package_version(),
+        "git_commit": git_commit(),
+        "date_utc": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
+        "machine": {"cpu_model": cpu_model(), "cores": os.cpu_count(), "arch": platform.machine(),
+                    "torch_threads": torch_threads, **_device_info(device)},
+        "python": platform.python_version(),
+        "torch": torch_version,
+    }
+    block.update(extra)
+    return block
+
+
+def with_provenance(result: Any, **kwargs: Any) -> Dict[str, Any]:
+    """``{"provenance": ..., **result}`` for a dict result, ``{"provenance": ..., "rows": result}`` for a list."""
+    prov = provenance(**kwargs)
+    if isinstance(result, dict):
+        return {"provenance": prov, **result}
+    return {"provenance": prov, "rows": result}
+
+
+def result_rows(data: Any) -> List[Dict[str, Any]]:
+    """The rows of a result file written with or without :func:`with_provenance` (older files are bare lists)."""
+    if isinstance(data, list):
+        return data
+    return list(data.get("rows", []))
+
+
+__all__ = ["cpu_model", "git_commit", "package_version", "provenance", "result_rows", "with_provenance"]

@@ -1,0 +1,87 @@
+"""`rdmnet report`: the committed README / BENCHMARKS tables are what the committed JSON gives; a changed figure
+in a result file changes the table, a hand-edited table fails the check, and the provenance block is real."""
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from rdmnet_core.cli import main as cli_main
+from rdmnet_core.provenance import provenance, result_rows, with_provenance
+from rdmnet_core.report import DOCS, RESULTS, ReportError, regenerate, run_report
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_committed_markdown_matches_committed_results(capsys):
+    assert cli_main(["report", "--check"]) == 0
+    out = capsys.readouterr().out
+    for rel in DOCS:
+        assert f"{rel}: " in out and "up to date" in out
+    # The README really has generated blocks (the check is not vacuous).
+    _, names = regenerate((REPO / "README.md").read_text(), REPO / RESULTS)
+    assert {"engine_v2_compare", "engine_v2_gaps", "node_realtime"} <= set(names)
+
+
+@pytest.fixture()
+def copy_root(tmp_path):
+    for rel in DOCS:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(REPO / rel, tmp_path / rel)
+    shutil.copytree(REPO / RESULTS, tmp_path / RESULTS)
+    return tmp_path
+
+
+def test_a_changed_result_changes_only_its_table(copy_root, capsys):
+    path = copy_root / RESULTS / "engine_v2_compare.json"
+    data = json.loads(path.read_text())
+    rows = result_rows(data)
+    row = next(r for r in rows if r["sequence"] == "k06_10hz" and r["method"] == "icp")
+    row["metrics"]["ate"]["rmse_m"] = 9.8765
+    path.write_text(json.dumps(data))
+    before = (copy_root / "README.md").read_text()
+    assert "9.877" not in before
+
+    assert cli_main(["report", "--check", "--root", str(copy_root)]) == 1
+    assert "+| KITTI 06 path, 10 Hz" in capsys.readouterr().out  # the diff shows the new line
+
+    assert cli_main(["report", "--root", str(copy_root)]) == 0
+    after = (copy_root / "README.md").read_text()
+    assert "| 0.037 | 9.877 |" in after
+    changed = [(a, b) for a, b in zip(before.splitlines(), after.splitlines()) if a != b]
+    assert len(changed) == 1 and changed[0][0].startswith("| KITTI 06 path, 10 Hz")  # nothing else moved
+    assert cli_main(["report", "--check", "--root", str(copy_root)]) == 0
+
+
+def test_a_hand_edited_table_fails_the_check(copy_root):
+    readme = copy_root / "README.md"
+    text = readme.read_text()
+    assert "| 100 %, 2.2 cm / 0.08 deg |" in text
+    readme.write_text(text.replace("| 100 %, 2.2 cm / 0.08 deg |", "| 100 %, 1.0 cm / 0.08 deg |"))
+    ok, msgs = run_report(copy_root, ["README.md"], check=True)
+    assert not ok and "-  | all: recovered, median error | 100 %, 1.0 cm" in msgs[0]
+    assert readme.read_text() != text  # --check wrote nothing
+
+
+def test_bad_blocks_are_refused(tmp_path):
+    with pytest.raises(ReportError, match="unknown report block 'nope'"):
+        regenerate("a\n<!-- report:nope -->\nx\n<!-- /report -->\n", tmp_path)
+    with pytest.raises(ReportError, match="closed"):
+        regenerate("a\n<!-- report:engine_v2_gaps -->\nx\n", REPO / RESULTS)
+    with pytest.raises(ReportError, match="missing"):
+        regenerate("<!-- report:engine_v2_gaps -->\n<!-- /report -->\n", tmp_path)
+
+
+def test_provenance_names_this_checkout_and_machine():
+    prov = provenance(["rdmnet", "compare", "--suite", "hard"], device="cpu", threads=1)
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:
+        assert prov["git_commit"].split("-")[0] == head.stdout.strip()
+    assert prov["command"] == "rdmnet compare --suite hard"
+    m = prov["machine"]
+    assert m["cores"] == os.cpu_count() and m["torch_threads"] == 1 and m["device"] == "cpu" and m["cpu_model"]
+    wrapped = with_provenance([{"a": 1}])
+    assert result_rows(wrapped) == [{"a": 1}] and result_rows([{"a": 1}]) == [{"a": 1}]
+    assert with_provenance({"x": 2})["x"] == 2
