@@ -3,6 +3,10 @@
 KISS-ICP (Vizzo et al., RA-L 2023; ``pip install kiss-icp``, the reference ROS 2 LiDAR odometry) is driven through
 its Python API (``kiss_icp.kiss_icp.KissICP``), scan by scan, exactly as its own pipeline does: the pose it returns
 after ``register_frame`` is the LiDAR pose in the frame of the first scan, which is what our ground truth describes.
+
+GenZ-ICP (Lee et al., RA-L 2025; ``pip install genz-icp``, point-to-plane / point-to-point ICP weighted by
+planarity, built on KISS-ICP) is driven the same way (``genz_icp.genz_icp.GenZICP``), with the settings of its
+documented KITTI preset (``genz_icp/config/pretuned/kitti.yaml``) unless another preset or YAML file is named.
 """
 from __future__ import annotations
 
@@ -63,16 +67,65 @@ class KissIcpOdometry:
 
     def process(self, scan: Scan) -> np.ndarray:
         points = np.asarray(scan.points, np.float64)
-        if self.config.deskew and scan.time is not None and len(scan):
-            # KISS-ICP expects per-point stamps normalised to [0, 1] over the sweep.
-            t = np.asarray(scan.time, np.float64)
-            span = float(t.max() - t.min())
-            stamps = (t - t.min()) / span if span > 0 else np.zeros(len(t))
-        else:
-            stamps = np.zeros(len(points))
-        self._kiss.register_frame(points, stamps)
+        self._kiss.register_frame(points, _sweep_stamps(scan, self.config.deskew))
         self.processed += 1
         return np.array(self._kiss.last_pose, dtype=np.float64)
 
 
-__all__ = ["KissIcpConfig", "KissIcpOdometry", "PeerUnavailableError", "kiss_icp_version"]
+def _sweep_stamps(scan: Scan, deskew: bool) -> np.ndarray:
+    """Per-point stamps normalised to [0, 1] over the sweep (what KISS-ICP and GenZ-ICP expect); zeros without
+    deskewing or without a time field."""
+    if deskew and scan.time is not None and len(scan):
+        t = np.asarray(scan.time, np.float64)
+        span = float(t.max() - t.min())
+        return (t - t.min()) / span if span > 0 else np.zeros(len(t))
+    return np.zeros(len(scan.points))
+
+
+def genz_icp_version() -> Optional[str]:
+    try:
+        from importlib.metadata import version
+
+        return version("genz-icp")
+    except Exception:  # noqa: BLE001 - not installed
+        return None
+
+
+@dataclass
+class GenZIcpConfig:
+    """GenZ-ICP settings: a preset of the package (``kitti``, ``outdoor``, ...) or a YAML path; deskew and thread
+    count as for KISS-ICP (the scans given here are motion-compensated unless they carry per-point time)."""
+
+    preset: str = "kitti"
+    deskew: bool = False
+
+
+class GenZIcpOdometry:
+    """GenZ-ICP over a stream of :class:`Scan`: ``process(scan) -> 4x4`` LiDAR pose relative to the first scan."""
+
+    def __init__(self, config: Optional[GenZIcpConfig] = None) -> None:
+        try:
+            from genz_icp.config import load_config
+            from genz_icp.genz_icp import GenZICP
+        except ImportError as exc:
+            raise PeerUnavailableError("GenZ-ICP is not installed: pip install genz-icp (or the [bench] extra)") \
+                from exc
+        from pathlib import Path
+
+        self.config = config or GenZIcpConfig()
+        gc = load_config(Path(self.config.preset))  # a package preset name resolves to its pretuned YAML
+        gc.data.deskew = self.config.deskew
+        self.settings = gc.model_dump()
+        self._genz = GenZICP(gc)
+        self.processed = 0
+
+    def process(self, scan: Scan) -> np.ndarray:
+        points = np.asarray(scan.points, np.float64)
+        stamps = _sweep_stamps(scan, self.config.deskew) if self.config.deskew else None
+        self._genz.register_frame(points, stamps)
+        self.processed += 1
+        return np.array(self._genz.last_pose, dtype=np.float64)
+
+
+__all__ = ["GenZIcpConfig", "GenZIcpOdometry", "KissIcpConfig", "KissIcpOdometry", "PeerUnavailableError",
+           "genz_icp_version", "kiss_icp_version"]

@@ -66,7 +66,10 @@ def compare_run(kiss, kitti09, tmp_path_factory):
     rc = cli_main(["compare", "--sim", "vlp16:kitti-00:12:3", "--methods", "icp", "kiss-icp", "rdmnet",
                    "--checkpoint", str(work / "missing.pth"), "--work-dir", str(work), "--json", str(out),
                    "--markdown", str(md)])
-    return rc, json.loads(out.read_text()), md.read_text(), work
+    data = json.loads(out.read_text())
+    prov = data["provenance"]  # the result file says what produced it
+    assert prov["command"].split()[:1] and prov["machine"]["cores"] >= 1 and prov["date_utc"].startswith("20")
+    return rc, data["rows"], md.read_text(), work
 
 
 def test_compare_table_rows_and_metrics(compare_run, capsys):
@@ -159,7 +162,7 @@ def test_compare_runs_the_product_rdmnet_method(kitti09, tmp_path, shipped_model
     rc = cli_main(["compare", "--no-sim", "--methods", "rdmnet", "--work-dir", str(tmp_path / "w"),
                    "--json", str(out), "--threads", "1"])
     assert rc == 0
-    rows = json.loads(out.read_text())
+    rows = json.loads(out.read_text())["rows"]
     assert [r["method"] for r in rows] == ["rdmnet"]
     r = rows[0]
     assert "error" not in r, r.get("error")

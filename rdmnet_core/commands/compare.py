@@ -37,7 +37,7 @@ import numpy as np
 
 LOG = logging.getLogger("rdmnet.compare")
 
-METHODS = ("rdmnet", "icp", "kiss-icp")
+METHODS = ("rdmnet", "icp", "kiss-icp", "genz-icp")
 DEFAULT_SIMS = ("hdl64:kitti-00:500:1", "vlp16:kitti-05:500:2")
 _REPO = Path(__file__).resolve().parents[2]
 DEFAULT_REAL = _REPO.parent / "shared" / "data" / "kitti_09_frames_0010-0014"
@@ -68,8 +68,10 @@ class SimSpec:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
-                   help="methods to run (default: all)")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=None,
+                   help="methods to run (default: all but genz-icp; --suite hard: all)")
+    p.add_argument("--suite", choices=("hard",), help="run a named suite of sequences instead (hard: low rate, "
+                   "gaps at turns, highway, sharp turns, VLP-16, restarted stream; rdmnet_core.suites)")
     p.add_argument("--sim", action="append", default=None, metavar="SENSOR:TRAJECTORY:SCANS[:SEED]",
                    help=f"simulated sequence (repeatable; default {' and '.join(DEFAULT_SIMS)})")
     p.add_argument("--no-sim", action="store_true", help="no simulated sequences")
@@ -146,6 +148,14 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
         kiss = KissIcpOdometry(KissIcpConfig(max_num_threads=threads))
         step = kiss.process
         info["version"] = kiss_icp_version()
+        info["device"] = _device_name("cpu")
+        engine = None
+    elif method == "genz-icp":
+        from ..peers import GenZIcpOdometry, genz_icp_version
+
+        genz = GenZIcpOdometry()
+        step = genz.process
+        info["version"] = genz_icp_version()
         info["device"] = _device_name("cpu")
         engine = None
     else:
@@ -308,8 +318,10 @@ def method_label(method: str, checkpoint: Optional[str], refine: bool = False) -
         return label + (" + GICP refine" if refine else "")
     if method == "icp":
         return "icp (this engine + GICP)"
-    from ..peers import kiss_icp_version
+    from ..peers import genz_icp_version, kiss_icp_version
 
+    if method == "genz-icp":
+        return f"genz-icp {genz_icp_version() or '(not installed)'}"
     return f"kiss-icp {kiss_icp_version() or '(not installed)'}"
 
 
@@ -355,6 +367,12 @@ def run_compare(args) -> List[Dict[str, Any]]:
 
 
 def main(args) -> int:
+    if args.suite:
+        from ..suites import run_suite_command
+
+        return run_suite_command(args)
+    if args.methods is None:
+        args.methods = [m for m in METHODS if m != "genz-icp"]
     if args.scaling:
         from ..scaling import run_scaling
 
@@ -371,7 +389,10 @@ def main(args) -> int:
         args.markdown.write_text(format_table(rows, markdown=True))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=1, default=str))
+        from ..provenance import with_provenance
+
+        args.json.write_text(json.dumps(with_provenance(rows, device=args.device, threads=args.threads or None),
+                                        indent=1, default=str))
         print(f"rows written to {args.json}")
     return 0 if any("error" not in r for r in rows) else 1
 

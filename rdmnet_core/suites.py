@@ -1,0 +1,257 @@
+"""Benchmark suites with exact ground truth: the streams where a motion prior fails (``rdmnet compare --suite``).
+
+Two building blocks, shared by ``rdmnet compare --suite hard`` and ``tools/bench_gaps.py``:
+
+* **Odometry sequences** simulated with ``rdmnet simulate`` and run through ``rdmnet compare`` (every method in its
+  own subprocess, on the same scans): low-rate logs (1-2.5 Hz, 5-10 m between scans) on sharp-turn stretches of
+  the KITTI 00 / 05 paths, a highway stretch of the KITTI 01 path, and a sparse VLP-16.
+* **Gap streams** built from a 10 Hz sequence (:func:`build_stream`): 1-2 s of scans removed at the sharpest turns
+  (``gap``), every later stamp moved 100 s forward (``jump_forward``), or the stamps restarting from the first one
+  mid-drive (``restart``, a restarted driver). For every gap the error is that of the relative pose from the last
+  scan before the gap to the scan ``after`` scans after it; "recovered" means within 0.5 m / 1 deg.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+LOG = logging.getLogger("rdmnet.suites")
+
+RECOVERED_M, RECOVERED_DEG = 0.5, 1.0
+ALL_METHODS = ("rdmnet", "icp", "kiss-icp", "genz-icp")
+
+
+# ------------------------------------------------------------------------------------------------- gap streams
+def turn_indices(poses: np.ndarray, count: int, window: int, margin: int) -> List[int]:
+    """Indices where the yaw over the next ``window`` scans is largest, at least 2 windows apart."""
+    from scipy.spatial.transform import Rotation
+
+    from .geometry import inverse
+
+    yaw = np.array([Rotation.from_matrix((inverse(poses[i]) @ poses[min(i + window, len(poses) - 1)])[:3, :3])
+                    .magnitude() for i in range(len(poses))])
+    out: List[int] = []
+    for i in np.argsort(-yaw):
+        if i < margin or i + window + margin >= len(poses):
+            continue
+        if all(abs(i - j) > 2 * window + margin for j in out):
+            out.append(int(i))
+        if len(out) == count:
+            break
+    return sorted(out)
+
+
+def build_stream(scans, kind: str, starts: Sequence[int], gap_scans: int):
+    """(stream of (original index, Scan), [(index before gap, index after gap)]) for ``kind`` gap / jump_forward /
+    restart with ``gap_scans`` scans removed after each of ``starts``."""
+    from .types import Scan
+
+    removed, events = set(), []
+    for s in starts:
+        removed.update(range(s + 1, s + 1 + gap_scans))
+        events.append((s, s + 1 + gap_scans))
+    out, shift = [], 0
+    first = scans[0].stamp_ns
+    for i, sc in enumerate(scans):
+        if i in removed:
+            continue
+        for _s, after in events:
+            if i == after:
+                if kind == "jump_forward":
+                    shift += 100 * 10**9
+                elif kind == "restart":
+                    shift = first - sc.stamp_ns  # stamps restart from the first one
+        out.append((i, Scan(sc.stamp_ns + shift, sc.points, frame_id=sc.frame_id, index=i)))
+    return out, events
+
+
+def run_stream(method: str, stream, registrar_cache: dict, threads: int = 0) -> Tuple[Dict[int, np.ndarray], float]:
+    """Poses by original index of ``method`` over ``stream`` (in this process) and its CPU seconds."""
+    poses: Dict[int, np.ndarray] = {}
+    if method in ("kiss-icp", "genz-icp"):
+        from .peers import GenZIcpOdometry, KissIcpConfig, KissIcpOdometry
+
+        odo = KissIcpOdometry(KissIcpConfig(max_num_threads=threads)) if method == "kiss-icp" else GenZIcpOdometry()
+        t0 = time.process_time()
+        for i, sc in stream:
+            poses[i] = odo.process(sc)
+        return poses, time.process_time() - t0
+    from .odometry import OdometryConfig, OdometryEngine
+    from .registrars import RegistrarConfig, make_registrar
+
+    if method not in registrar_cache:
+        cfg = RegistrarConfig(kind=method, device="cpu")
+        if threads:
+            cfg.icp.num_threads = threads
+        registrar_cache[method] = make_registrar(cfg)
+    eng = OdometryEngine(OdometryConfig(), registrar_cache[method])
+    t0 = time.process_time()
+    for i, sc in stream:
+        res = eng.process(sc)
+        if res.estimate is not None:
+            poses[i] = res.estimate.pose
+    return poses, time.process_time() - t0
+
+
+def gap_rows(path: str, kinds: Sequence[str], methods: Sequence[str], gaps: int, gap_s: Sequence[float],
+             after: int, threads: int = 0, name: Optional[str] = None) -> List[Dict[str, Any]]:
+    """One row per (stream kind, gap length, method, gap) of the KITTI-layout sequence at ``path``."""
+    from scipy.spatial.transform import Rotation
+
+    from .evaluation import pose_error
+    from .geometry import inverse
+    from .sources.kitti import KittiSource
+
+    src = KittiSource(path)
+    scans = list(src)
+    gt = src.ground_truth.poses
+    period = np.median(np.diff([s.stamp_ns for s in scans])) * 1e-9
+    rows, cache = [], {}
+    for kind in kinds:
+        for g in gap_s:
+            gap_scans = max(1, int(round(g / period)))
+            starts = turn_indices(gt, gaps, gap_scans, after + 3)
+            stream, events = build_stream(scans, kind, starts, gap_scans)
+            for method in methods:
+                poses, cpu = run_stream(method, stream, cache, threads)
+                for before, aft in events:
+                    k = aft + after
+                    ok = before in poses and k in poses
+                    rre, rte = (pose_error(inverse(poses[before]) @ poses[k], inverse(gt[before]) @ gt[k])
+                                if ok else (float("nan"), float("nan")))
+                    turn = float(np.degrees(Rotation.from_matrix((inverse(gt[before]) @ gt[aft])[:3, :3])
+                                            .magnitude()))
+                    row = dict(sequence=name or path, kind=kind, gap_s=g, method=method, before=before, after=aft,
+                               turn_deg=turn, rte_m=rte, rre_deg=rre,
+                               recovered=bool(ok and rte <= RECOVERED_M and rre <= RECOVERED_DEG), cpu_s=cpu)
+                    rows.append(row)
+                    LOG.info("%s", json.dumps(row))
+    return rows
+
+
+def gap_summary(rows: List[Dict[str, Any]], methods: Sequence[str]) -> Dict[str, Dict[str, Any]]:
+    """Per method: gaps, recovered (count and %), median RTE / RRE over all its gaps."""
+    out = {}
+    for method in methods:
+        mine = [r for r in rows if r["method"] == method]
+        rec = sum(r["recovered"] for r in mine)
+        out[method] = {"gaps": len(mine), "recovered": rec, "recovered_pct": 100.0 * rec / max(1, len(mine)),
+                       "median_rte_m": float(np.nanmedian([r["rte_m"] for r in mine])) if mine else None,
+                       "median_rre_deg": float(np.nanmedian([r["rre_deg"] for r in mine])) if mine else None}
+    return out
+
+
+# ------------------------------------------------------------------------------------------------- the hard suite
+@dataclass
+class SuiteSequence:
+    """A simulated sequence of a suite: ``rdmnet simulate`` arguments (with --motion-distortion) and what it tests."""
+
+    name: str
+    description: str
+    simulate: List[str]
+    gaps: bool = False  # a gap-stream source (10 Hz) rather than an odometry sequence
+    extra: Dict[str, Any] = field(default_factory=dict)
+
+
+# Short stretches chosen from the KITTI ground-truth paths: frames 380-620 of KITTI 00 hold two 90 deg corners,
+# frames 1180-1330 of KITTI 05 a 125 deg bend, KITTI 01 is the highway (~25 m/s).
+HARD_SUITE: List[SuiteSequence] = [
+    SuiteSequence("k00_1hz_turns", "KITTI 00 path, two 90 deg corners, 1 Hz (~8 m between scans)",
+                  ["--trajectory", "kitti-00", "--start-index", "380", "--stride", "10", "--scans", "24",
+                   "--seed", "1600"]),
+    SuiteSequence("k05_2hz_sharp", "KITTI 05 path, 125 deg bend, 2 Hz (~4-5 m between scans)",
+                  ["--trajectory", "kitti-05", "--start-index", "1180", "--stride", "5", "--scans", "30",
+                   "--seed", "1605"]),
+    SuiteSequence("k01_2.5hz_highway", "KITTI 01 highway, 2.5 Hz (~10 m between scans)",
+                  ["--trajectory", "kitti-01", "--start-index", "100", "--stride", "4", "--scans", "30",
+                   "--seed", "1601"]),
+    SuiteSequence("k00_1.25hz_vlp16", "KITTI 00 path, corners, 1.25 Hz, sparse VLP-16",
+                  ["--trajectory", "kitti-00", "--start-index", "380", "--stride", "8", "--scans", "30",
+                   "--seed", "1616", "--sensor", "vlp16"]),
+    SuiteSequence("k00_10hz_turns", "KITTI 00 path at 10 Hz: gaps of 1 and 2 s at its sharpest turns, plain and "
+                  "with the stream restarted", ["--trajectory", "kitti-00", "--start-index", "390", "--scans", "130",
+                                                "--seed", "1610"],
+                  gaps=True, extra={"kinds": ["gap", "restart"], "gap_s": [1.0, 2.0], "gaps": 2, "after": 5}),
+]
+SUITES = {"hard": HARD_SUITE}
+
+
+def simulate_sequence(seq: SuiteSequence, work_dir: Path, progress: bool = False) -> Path:
+    """The KITTI-layout folder of ``seq`` under ``work_dir``; simulated unless it was made with the same arguments."""
+    from .commands import simulate
+
+    out = work_dir / "seq" / seq.name
+    argv = ["--output", str(out), "--motion-distortion", "--no-bag", "--overwrite"] + list(seq.simulate)
+    stamp = out / "suite_args.json"
+    if stamp.is_file() and json.loads(stamp.read_text()) == argv and (out / "poses.txt").is_file():
+        return out
+    parser = argparse.ArgumentParser()
+    simulate.add_arguments(parser)
+    rc = simulate.main(parser.parse_args(argv + ([] if progress else ["--no-progress"])))
+    if rc != 0:
+        raise RuntimeError(f"simulating {seq.name} failed (rdmnet simulate {' '.join(argv)})")
+    stamp.write_text(json.dumps(argv))
+    return out
+
+
+def run_suite(name: str, args) -> Dict[str, Any]:
+    """Every sequence of suite ``name``, every method on the same scans: compare rows and gap rows."""
+    from .commands.compare import run_compare
+
+    methods = list(args.methods or ALL_METHODS)
+    work = Path(args.work_dir)
+    t0 = time.perf_counter()
+    seqs = SUITES[name]
+    paths = {s.name: simulate_sequence(s, work) for s in seqs}
+    cargs = copy.copy(args)
+    cargs.no_sim, cargs.no_real, cargs.methods = True, True, methods
+    cargs.sequence = [f"{s.name}={paths[s.name]}" for s in seqs if not s.gaps]
+    rows = run_compare(cargs)
+    gaps: List[Dict[str, Any]] = []
+    for s in seqs:
+        if s.gaps:
+            e = s.extra
+            gaps += gap_rows(str(paths[s.name]), e["kinds"], methods, e["gaps"], e["gap_s"], e["after"],
+                             threads=args.threads, name=s.name)
+    return {"suite": name, "methods": methods,
+            "sequences": [{"name": s.name, "description": s.description, "gaps": s.gaps,
+                           "simulate": ["rdmnet", "simulate", "--motion-distortion"] + s.simulate, **s.extra}
+                          for s in seqs],
+            "rows": rows, "gap_rows": gaps, "gap_summary": gap_summary(gaps, methods),
+            "wall_s": time.perf_counter() - t0}
+
+
+def run_suite_command(args) -> int:
+    """``rdmnet compare --suite NAME``: run it, print both tables, write the JSON (with provenance)."""
+    from .commands.compare import format_table
+    from .provenance import with_provenance
+
+    try:
+        result = run_suite(args.suite, args)
+    except (ValueError, RuntimeError, FileNotFoundError) as exc:
+        LOG.error("%s", exc)
+        return 2
+    print()
+    print(format_table(result["rows"]))
+    print(json.dumps(result["gap_summary"], indent=1))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(with_provenance(result, device=args.device, threads=args.threads or None),
+                                        indent=1, default=str))
+        print(f"suite written to {args.json}")
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(format_table(result["rows"], markdown=True))
+    return 0 if any("error" not in r for r in result["rows"]) else 1
+
+
+__all__ = ["ALL_METHODS", "HARD_SUITE", "SUITES", "SuiteSequence", "build_stream", "gap_rows", "gap_summary",
+           "run_stream", "run_suite", "run_suite_command", "simulate_sequence", "turn_indices"]
