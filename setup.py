@@ -37,11 +37,11 @@ setup(
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
-        # The peer LiDAR odometry that `rdmnet compare` benchmarks against.
-        "bench": ["kiss-icp>=1.3"],
+        # The peer LiDAR odometries that `rdmnet compare` benchmarks against.
+        "bench": ["kiss-icp>=1.3", "genz-icp>=0.3"],
         # `rdmnet batch --ray / --ray-address`: fleet replay on a local Ray or a Ray cluster.
         "fleet": ["ray>=2.9"],
-        "test": ["pytest>=7", "pyarrow>=12", "kiss-icp>=1.3", "evo>=1.30", "ray>=2.9"],
+        "test": ["pytest>=7", "pyarrow>=12", "kiss-icp>=1.3", "genz-icp>=0.3", "evo>=1.30", "ray>=2.9"],
     },
     zip_safe=True,
     maintainer="rdmnet_ros developers",

@@ -74,6 +74,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    from .provenance import set_command
+
+    set_command(["rdmnet"] + list(sys.argv[1:] if argv is None else argv))  # what result files say produced them
     return int(importlib.import_module(args._module).main(args) or 0)
 
 

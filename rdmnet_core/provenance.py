@@ -15,6 +15,14 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 _REPO = Path(__file__).resolve().parents[1]
+_COMMAND: Optional[List[str]] = None  # the ``rdmnet ...`` command line being run (set by rdmnet_core.cli.main)
+
+
+def set_command(argv: Optional[List[str]]) -> None:
+    """Record the command line that :func:`provenance` reports (``rdmnet`` calls it with its own arguments, so a
+    command run in-process, e.g. from a test, names itself and not the host program)."""
+    global _COMMAND
+    _COMMAND = None if argv is None else list(argv)
 
 
 def cpu_model() -> str:
@@ -53,8 +61,23 @@ def package_version() -> Optional[str]:
         return None
 
 
+def _load_avg() -> Optional[float]:
+    """1-minute load average when the result was taken: other work on the machine slows wall-clock figures."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
 def _device_info(device: Optional[str]) -> Dict[str, Any]:
-    out: Dict[str, Any] = {"device": device or "cpu"}
+    if device in (None, "", "auto"):  # what ``--device auto`` picks
+        try:
+            import torch
+
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        except ImportError:
+            device = "cpu"
+    out: Dict[str, Any] = {"device": device}
     if device and device.startswith("cuda"):
         try:
             import torch
@@ -82,7 +105,7 @@ def provenance(argv: Optional[List[str]] = None, device: Optional[str] = None,
                 torch_threads = torch.get_num_threads()
         except ImportError:
             pass
-    cmd = list(sys.argv if argv is None else argv)
+    cmd = list(argv if argv is not None else _COMMAND if _COMMAND is not None else sys.argv)
     if cmd:
         cmd[0] = os.path.basename(cmd[0])
     block = {
@@ -91,7 +114,7 @@ def provenance(argv: Optional[List[str]] = None, device: Optional[str] = None,
         "git_commit": git_commit(),
         "date_utc": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
         "machine": {"cpu_model": cpu_model(), "cores": os.cpu_count(), "arch": platform.machine(),
-                    "torch_threads": torch_threads, **_device_info(device)},
+                    "torch_threads": torch_threads, "load_avg_1m": _load_avg(), **_device_info(device)},
         "python": platform.python_version(),
         "torch": torch_version,
     }
@@ -99,9 +122,10 @@ def provenance(argv: Optional[List[str]] = None, device: Optional[str] = None,
     return block
 
 
-def with_provenance(result: Any, **kwargs: Any) -> Dict[str, Any]:
-    """``{"provenance": ..., **result}`` for a dict result, ``{"provenance": ..., "rows": result}`` for a list."""
-    prov = provenance(**kwargs)
+def with_provenance(result: Any, prov: Optional[Dict[str, Any]] = None, **kwargs: Any) -> Dict[str, Any]:
+    """``{"provenance": ..., **result}`` for a dict result, ``{"provenance": ..., "rows": result}`` for a list.
+    ``prov``: a block taken when the run started (the commit and date of the code that ran); else one made now."""
+    prov = prov if prov is not None else provenance(**kwargs)
     if isinstance(result, dict):
         return {"provenance": prov, **result}
     return {"provenance": prov, "rows": result}
@@ -114,4 +138,5 @@ def result_rows(data: Any) -> List[Dict[str, Any]]:
     return list(data.get("rows", []))
 
 
-__all__ = ["cpu_model", "git_commit", "package_version", "provenance", "result_rows", "with_provenance"]
+__all__ = ["cpu_model", "git_commit", "package_version", "provenance", "result_rows", "set_command",
+           "with_provenance"]

@@ -149,6 +149,44 @@ def gap_summary(rows: List[Dict[str, Any]], methods: Sequence[str]) -> Dict[str,
     return out
 
 
+# ------------------------------------------------------------------------------------------------- same-set pairs
+# (label, registrar, refine, which metrics: the refined run also gives the model-only answers of the same call)
+PAIR_REGISTRARS = (("RDMNet (shipped model) + GICP refine", "rdmnet", True, None),
+                   ("RDMNet (shipped model) only", "rdmnet", True, "unrefined"),
+                   ("GICP from the identity", "icp", False, None))
+
+
+def same_set_pairs(path: str, name: str, description: str, distance: float = 10.0, device: str = "cpu",
+                   progress: bool = False) -> Dict[str, Any]:
+    """Every registrar of :data:`PAIR_REGISTRARS` on the very same raw pairs of ``path`` (KITTI pair rule at
+    ``distance`` on the ground truth, no initial guess), through ``rdmnet evaluate --pairs``'s own code."""
+    from .commands import evaluate
+
+    runs: Dict[Tuple[str, bool], Dict[str, Any]] = {}
+    for _, kind, refine, _ in PAIR_REGISTRARS:
+        if (kind, refine) in runs:
+            continue
+        parser = argparse.ArgumentParser()
+        evaluate.add_arguments(parser)
+        argv = [path, "--pairs", "--registrar", kind, "--pair-distance", str(distance), "--device", device]
+        args = parser.parse_args(argv + (["--refine"] if refine else []) + ([] if progress else ["--no-progress"]))
+        runs[(kind, refine)] = evaluate._run_pairs(args)
+    pair_sets = {json.dumps(m["pair_indices"]) for m in runs.values()}
+    if len(pair_sets) != 1:
+        raise RuntimeError(f"{name}: the registrars were scored on different pairs")
+    regs = []
+    for label, kind, refine, part in PAIR_REGISTRARS:
+        full = runs[(kind, refine)]
+        m = full[part] if part else full
+        regs.append({"label": label, "registrar": kind, "pairs": m["pairs"], "rr_pct": 100.0 * m["rr"],
+                     "rre_deg": m["rre_deg"], "rte_m": m["rte_m"], "median_rte_all_m": m["rte_median_m"],
+                     "median_rre_all_deg": m["rre_median_deg"], "ir": m.get("ir"), "fmr": m.get("fmr"),
+                     "median_wall_s": full["seconds_per_pair"] if part is None else None})
+    first = next(iter(runs.values()))
+    return {"name": name, "description": description, "sequence": path, "rule": first["rule"],
+            "pair_indices": first["pair_indices"], "registrars": regs}
+
+
 # ------------------------------------------------------------------------------------------------- the hard suite
 @dataclass
 class SuiteSequence:
@@ -161,27 +199,46 @@ class SuiteSequence:
     extra: Dict[str, Any] = field(default_factory=dict)
 
 
-# Short stretches chosen from the KITTI ground-truth paths: frames 380-620 of KITTI 00 hold two 90 deg corners,
-# frames 1180-1330 of KITTI 05 a 125 deg bend, KITTI 01 is the highway (~25 m/s).
+# Short stretches chosen from the KITTI ground-truth paths (heading change over 100 frames): KITTI 00 frames 400-600
+# and KITTI 05 from 1180 hold the sharpest corners,
+# KITTI 01 is the highway (~25 m/s). The spacing and turns each stretch really has are in the result (sequence_stats).
 HARD_SUITE: List[SuiteSequence] = [
-    SuiteSequence("k00_1hz_turns", "KITTI 00 path, two 90 deg corners, 1 Hz (~8 m between scans)",
+    SuiteSequence("k00_1hz_turns", "KITTI 00 path through its corners, 1 Hz",
                   ["--trajectory", "kitti-00", "--start-index", "380", "--stride", "10", "--scans", "24",
                    "--seed", "1600"]),
-    SuiteSequence("k05_2hz_sharp", "KITTI 05 path, 125 deg bend, 2 Hz (~4-5 m between scans)",
+    SuiteSequence("k05_2hz_sharp", "KITTI 05 path, its sharpest bend, 2 Hz",
                   ["--trajectory", "kitti-05", "--start-index", "1180", "--stride", "5", "--scans", "30",
                    "--seed", "1605"]),
-    SuiteSequence("k01_2.5hz_highway", "KITTI 01 highway, 2.5 Hz (~10 m between scans)",
+    SuiteSequence("k01_2.5hz_highway", "KITTI 01 highway, 2.5 Hz",
                   ["--trajectory", "kitti-01", "--start-index", "100", "--stride", "4", "--scans", "30",
                    "--seed", "1601"]),
-    SuiteSequence("k00_1.25hz_vlp16", "KITTI 00 path, corners, 1.25 Hz, sparse VLP-16",
+    SuiteSequence("k00_1.25hz_vlp16", "KITTI 00 path through its corners, 1.25 Hz, sparse VLP-16",
                   ["--trajectory", "kitti-00", "--start-index", "380", "--stride", "8", "--scans", "30",
                    "--seed", "1616", "--sensor", "vlp16"]),
-    SuiteSequence("k00_10hz_turns", "KITTI 00 path at 10 Hz: gaps of 1 and 2 s at its sharpest turns, plain and "
-                  "with the stream restarted", ["--trajectory", "kitti-00", "--start-index", "390", "--scans", "130",
+    SuiteSequence("k00_10hz_turns", "KITTI 00 path at 10 Hz through a corner: gaps of 1 and 2 s at its two "
+                  "sharpest turns, plain and with the stream restarted", ["--trajectory", "kitti-00", "--start-index", "390", "--scans", "130",
                                                 "--seed", "1610"],
                   gaps=True, extra={"kinds": ["gap", "restart"], "gap_s": [1.0, 2.0], "gaps": 2, "after": 5}),
 ]
 SUITES = {"hard": HARD_SUITE}
+
+
+def sequence_stats(path: str) -> Dict[str, Any]:
+    """What a sequence's ground truth holds: scans, path length, spacing, heading change (all and worst step)."""
+    from scipy.spatial.transform import Rotation
+
+    from .geometry import inverse
+    from .sources.kitti import KittiSource
+
+    src = KittiSource(path)
+    gt = src.ground_truth.poses
+    steps = [inverse(a) @ b for a, b in zip(gt[:-1], gt[1:])]
+    dist = np.array([np.linalg.norm(T[:3, 3]) for T in steps])
+    yaw = np.array([np.degrees(Rotation.from_matrix(T[:3, :3]).magnitude()) for T in steps])
+    stamps = np.asarray(src.ground_truth.stamps_ns, np.float64) * 1e-9
+    return {"scans": len(gt), "path_m": float(dist.sum()), "median_spacing_m": float(np.median(dist)),
+            "max_spacing_m": float(dist.max()), "rate_hz": float(1.0 / np.median(np.diff(stamps))),
+            "turn_total_deg": float(yaw.sum()), "max_turn_between_scans_deg": float(yaw.max())}
 
 
 def simulate_sequence(seq: SuiteSequence, work_dir: Path, progress: bool = False) -> Path:
@@ -223,8 +280,8 @@ def run_suite(name: str, args) -> Dict[str, Any]:
                              threads=args.threads, name=s.name)
     return {"suite": name, "methods": methods,
             "sequences": [{"name": s.name, "description": s.description, "gaps": s.gaps,
-                           "simulate": ["rdmnet", "simulate", "--motion-distortion"] + s.simulate, **s.extra}
-                          for s in seqs],
+                           "simulate": ["rdmnet", "simulate", "--motion-distortion"] + s.simulate,
+                           "stats": sequence_stats(str(paths[s.name])), **s.extra} for s in seqs],
             "rows": rows, "gap_rows": gaps, "gap_summary": gap_summary(gaps, methods),
             "wall_s": time.perf_counter() - t0}
 
@@ -232,8 +289,9 @@ def run_suite(name: str, args) -> Dict[str, Any]:
 def run_suite_command(args) -> int:
     """``rdmnet compare --suite NAME``: run it, print both tables, write the JSON (with provenance)."""
     from .commands.compare import format_table
-    from .provenance import with_provenance
+    from .provenance import provenance, with_provenance
 
+    prov = provenance(device=args.device, threads=args.threads or None)  # the code and time of this run
     try:
         result = run_suite(args.suite, args)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
@@ -244,8 +302,7 @@ def run_suite_command(args) -> int:
     print(json.dumps(result["gap_summary"], indent=1))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(with_provenance(result, device=args.device, threads=args.threads or None),
-                                        indent=1, default=str))
+        args.json.write_text(json.dumps(with_provenance(result, prov), indent=1, default=str))
         print(f"suite written to {args.json}")
     if args.markdown:
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
@@ -253,5 +310,5 @@ def run_suite_command(args) -> int:
     return 0 if any("error" not in r for r in result["rows"]) else 1
 
 
-__all__ = ["ALL_METHODS", "HARD_SUITE", "SUITES", "SuiteSequence", "build_stream", "gap_rows", "gap_summary",
-           "run_stream", "run_suite", "run_suite_command", "simulate_sequence", "turn_indices"]
+__all__ = ["ALL_METHODS", "HARD_SUITE", "PAIR_REGISTRARS", "same_set_pairs", "SUITES", "SuiteSequence", "build_stream", "gap_rows", "gap_summary",
+           "run_stream", "run_suite", "run_suite_command", "sequence_stats", "simulate_sequence", "turn_indices"]

@@ -6,6 +6,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("RDMNET_SHARED", REPO.parent / "shared")).resolve()
+# Device of the golden end-to-end network checks: cpu unless RDMNET_TEST_DEVICE says otherwise (tools/gpu_check.sh
+# sets cuda). A requested device that is absent fails the run: it is never silently replaced by the CPU.
+TEST_DEVICE = os.environ.get("RDMNET_TEST_DEVICE", "cpu")
 
 
 def _require(path: Path) -> Path:
@@ -44,3 +47,13 @@ def shipped_model() -> Path:
         if os.environ.get("CI"):
             pytest.fail(str(exc))
         pytest.skip(str(exc))
+
+
+@pytest.fixture(scope="session")
+def test_device() -> str:
+    if TEST_DEVICE.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            pytest.fail(f"RDMNET_TEST_DEVICE={TEST_DEVICE} but torch sees no CUDA device")
+    return TEST_DEVICE

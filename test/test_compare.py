@@ -68,7 +68,8 @@ def compare_run(kiss, kitti09, tmp_path_factory):
                    "--markdown", str(md)])
     data = json.loads(out.read_text())
     prov = data["provenance"]  # the result file says what produced it
-    assert prov["command"].split()[:1] and prov["machine"]["cores"] >= 1 and prov["date_utc"].startswith("20")
+    assert prov["command"].startswith("rdmnet compare --sim vlp16:kitti-00:12:3")
+    assert prov["machine"]["cores"] >= 1 and prov["date_utc"].startswith("20")
     return rc, data["rows"], md.read_text(), work
 
 

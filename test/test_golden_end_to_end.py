@@ -80,7 +80,7 @@ def assert_patches_equal(side, out, g):
 
 
 @pytest.fixture(scope="module")
-def registrar(golden_dir):
+def registrar(golden_dir, test_device):
     """The network in the official operation order (`set_exact_arithmetic`): the fast defaults are within float32
     rounding of it (test_backbone_golden, test_heads_golden); on the golden machine's kernels the official order
     also reproduces the degenerate A/C transforms, which are rounding noise of the official run.
@@ -90,7 +90,7 @@ def registrar(golden_dir):
     1e-6) and leaves every decision and the A/C transforms bit-identical (measured), while the full 129x129 loop
     costs 4-6x the Sinkhorn time (~20 s per pair on the loaded CI box). test_heads_golden's
     test_sinkhorn_full_size_path checks the uncropped exact loop bit for bit."""
-    reg = Registrar.from_checkpoint(golden_dir / "rdmnet_reduced_seed0.pth.tar", device="cpu")
+    reg = Registrar.from_checkpoint(golden_dir / "rdmnet_reduced_seed0.pth.tar", device=test_device)
     set_exact_arithmetic(reg.model, True)
     reg.model.optimal_transport.crop = True
     return reg
@@ -108,6 +108,7 @@ def runs(golden_dir, registrar):
             pts = np.array(g["points_s1"])
             n_ref = int(g["lengths_s1"][0])
             result, outputs = registrar.register_with_outputs(pts[n_ref:], pts[:n_ref], voxelize=False)
+            outputs = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in outputs.items()}  # CUDA runs
             out[pair] = (g, result, outputs)
         return out
     finally:

@@ -2,7 +2,8 @@
 
 Every measurement runs in a fresh Python subprocess, so that the peak memory of one configuration is not hidden by
 an earlier one (``ru_maxrss`` never decreases; ``tracemalloc`` does not see torch's allocations). Memory figures:
-  * CPU: peak resident set size of the worker (``getrusage(RUSAGE_SELF).ru_maxrss``) and its increase over the
+  * CPU: peak resident set size of the worker itself (``VmHWM``, as ``rdmnet compare`` measures it; not
+    ``ru_maxrss``, which a child inherits from the parent across fork + exec) and its increase over the
     resident size after loading the model and the scans (= what the registration itself needs);
   * CUDA: ``torch.cuda.max_memory_allocated`` during the timed runs.
 
@@ -73,9 +74,9 @@ def _load_scan(path: str):
 
 
 def _maxrss_mb() -> float:
-    import resource
+    from .compare import peak_rss_mb  # the one sampler of the benchmarks: this process's own VmHWM
 
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+    return peak_rss_mb()
 
 
 def _scale_for_nodes(ref, src, target: int, cfg) -> float:
@@ -312,7 +313,10 @@ def main(args: argparse.Namespace) -> int:
     jobs += [(f"checkpoint {c}", {"checkpoint": c}) for c in args.checkpoint]
     base = {"scans": scans, "runs": max(1, args.runs), "device": args.device, "threads": args.threads,
             "estimator": args.estimator, "profile": args.profile}
-    results: Dict[str, Any] = {"scans": scans, "latency": {}, "sweep": {}}
+    from ..provenance import provenance
+
+    results: Dict[str, Any] = {"provenance": provenance(device=args.device, threads=args.threads or None),
+                               "scans": scans, "latency": {}, "sweep": {}}
     if not args.sweep:
         for label, extra in tqdm(jobs, desc="benchmark", unit="config"):
             info = _run_worker({**base, **extra, "label": label})

@@ -16,7 +16,8 @@ both methods are timed on the same work. Metrics come from :mod:`rdmnet_core.eva
 ground truth (LiDAR frame): KITTI drift over 100..800 m segments, ATE after SE(3) alignment, end-pose error.
 
 Methods: ``rdmnet`` (the product: RDMNet keyframe registration, needs a checkpoint; default the shipped model),
-``icp`` (the same odometry engine with the small_gicp GICP registrar, the classical baseline), ``kiss-icp``.
+``icp`` (the same odometry engine with the small_gicp GICP registrar, the classical baseline), ``kiss-icp``,
+``genz-icp`` (its KITTI preset). ``--suite hard`` runs the hard-case suite of :mod:`rdmnet_core.suites` instead.
 Simulated sequences are written once into ``--work-dir`` with ``rdmnet simulate`` and reused when their
 parameters match.
 """
@@ -69,7 +70,7 @@ class SimSpec:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--methods", nargs="+", choices=METHODS, default=None,
-                   help="methods to run (default: all but genz-icp; --suite hard: all)")
+                   help="methods to run (default: all)")
     p.add_argument("--suite", choices=("hard",), help="run a named suite of sequences instead (hard: low rate, "
                    "gaps at turns, highway, sharp turns, VLP-16, restarted stream; rdmnet_core.suites)")
     p.add_argument("--sim", action="append", default=None, metavar="SENSOR:TRAJECTORY:SCANS[:SEED]",
@@ -372,11 +373,14 @@ def main(args) -> int:
 
         return run_suite_command(args)
     if args.methods is None:
-        args.methods = [m for m in METHODS if m != "genz-icp"]
+        args.methods = list(METHODS)
     if args.scaling:
         from ..scaling import run_scaling
 
         return run_scaling(args)
+    from ..provenance import provenance
+
+    prov = provenance(device=args.device, threads=args.threads or None)  # the code and time of this run
     try:
         rows = run_compare(args)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
@@ -391,8 +395,7 @@ def main(args) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         from ..provenance import with_provenance
 
-        args.json.write_text(json.dumps(with_provenance(rows, device=args.device, threads=args.threads or None),
-                                        indent=1, default=str))
+        args.json.write_text(json.dumps(with_provenance(rows, prov), indent=1, default=str))
         print(f"rows written to {args.json}")
     return 0 if any("error" not in r for r in rows) else 1
 
