@@ -279,42 +279,7 @@ def render_pairs_same_set(results: Path) -> List[str]:
          "RTE cm (successful)", "median RTE all pairs m", "IR / FMR", "median wall s/pair"], out)
 
 
-# ------------------------------------------------------------------------------------------------- network latency
-BENCH_STAGES = (("voxelize",), ("pyramid",), ("encoder",), ("roformer1", "decoder"), ("vote_nms", "roformer2"),
-                ("point_to_node", "coarse_matching"), ("sinkhorn", "lgr"))
-BENCH_STAGE_TITLES = ("voxelize", "pyramid (grid subsampling + radius neighbours)", "encoder (KPConv)",
-                      "3D-RoFormer #1 / decoder", "vote + NMS / 3D-RoFormer #2", "point-to-node / coarse matching",
-                      "Sinkhorn / LGR")
-
-
-def _bench_title(label: str, info: Dict[str, Any]) -> str:
-    params = info.get("parameters")
-    name = label.replace("config ", "`").replace(" (random weights)", "` (random weights)")
-    if label.startswith("checkpoint "):
-        name = f"`{Path(label.split(' ', 1)[1]).name}` (trained)"
-    return f"{name}, {params / 1e6:.1f} M params" if params else name
-
-
-def render_network_benchmark(results: Path) -> List[str]:
-    data = load(results, "network_benchmark.json")
-    lat = data["latency"]
-    labels = list(lat)
-    rows = []
-    for keys, title in zip(BENCH_STAGES, BENCH_STAGE_TITLES):
-        rows.append([title] + [" / ".join(fmt(1e3 * lat[lb]["timings_median_s"].get(k, float("nan")), ".0f")
-                                          for k in keys) for lb in labels])
-    rows.append(["**total**"] + [f"**{1e3 * lat[lb]['timings_median_s']['total']:.0f}**" for lb in labels])
-    rows.append(["peak RSS of the worker (`VmHWM`) / after loading"] +
-                [f"{lat[lb]['peak_rss_mb']:.0f} / {lat[lb]['baseline_rss_mb']:.0f} MB" for lb in labels])
-    runs = {len(lat[lb].get("timings_runs_s", [])) for lb in labels}
-    dev = {f"{lat[lb].get('device')}, {lat[lb].get('threads')} threads" for lb in labels}
-    return [source_line(["network_benchmark.json"], [data]) + f" Median of {'/'.join(map(str, sorted(runs)))} runs; "
-            f"{'; '.join(sorted(dev))}.", ""] + md_table(["stage (ms)"] + [_bench_title(lb, lat[lb]) for lb in labels],
-                                                         rows)
-
-
 RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
-    "network_benchmark": render_network_benchmark,
     "engine_v2_compare": render_engine_v2_compare,
     "engine_v2_gaps": render_engine_v2_gaps,
     "node_realtime": render_node_realtime,
