@@ -10,7 +10,8 @@
 #      drive, through rdmnet compare (scans/s, CPU ms/scan, drift, peak memory);
 #   4. OUT/gpu_check.json: provenance, each step's exit status and wall time, the headline figures.
 # Env: PYTHON (default python3), RDMNET_SHARED (default ../shared beside the checkout: data/ and golden/),
-#      SCANS (replay length, default 150; QUICK 8), RUNS (benchmark runs, default 5; QUICK 1).
+#      SCANS (replay length, default 150; QUICK 8), RUNS (benchmark runs, default 5; QUICK 1),
+#      LIMIT_SCALE (multiplies the step limits; default 1 on CUDA, 3 on the CPU).
 set -uo pipefail
 OUT=${1:?usage: tools/gpu_check.sh OUT_DIR}
 DEVICE=${DEVICE:-cuda}
@@ -19,13 +20,15 @@ PY=${PYTHON:-python3}
 REPO=$(cd "$(dirname "$0")/.." && pwd)
 export RDMNET_SHARED=${RDMNET_SHARED:-$REPO/../shared}
 if [ "$QUICK" = 1 ]; then SCANS=${SCANS:-8}; RUNS=${RUNS:-1}; else SCANS=${SCANS:-150}; RUNS=${RUNS:-5}; fi
+# Step limits add up to 450 s on CUDA (the 8-minute budget, with room for start-up); the CPU dry run gets 3x.
+if [ "$DEVICE" = cpu ]; then SCALE=${LIMIT_SCALE:-3}; else SCALE=${LIMIT_SCALE:-1}; fi
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
 cd "$REPO"
 STEPS="$OUT/steps.tsv"
 : > "$STEPS"
 step() {  # name, time limit in s, command...
-  local name=$1 limit=$2; shift 2
+  local name=$1 limit=$(($2 * SCALE)); shift 2
   local t0=$SECONDS
   echo "== $name (limit ${limit}s)"
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
@@ -36,19 +39,19 @@ step() {  # name, time limit in s, command...
 }
 command -v nvidia-smi > /dev/null && nvidia-smi > "$OUT/nvidia_smi.txt" 2>&1
 
-step golden 180 env RDMNET_TEST_DEVICE="$DEVICE" "$PY" -m pytest -q -ra test/test_golden_end_to_end.py \
+step golden 150 env RDMNET_TEST_DEVICE="$DEVICE" "$PY" -m pytest -q -ra test/test_golden_end_to_end.py \
   --junitxml "$OUT/golden_junit.xml"
 
 CONFIGS=(--config rdmnet_kitti.yaml --config rdmnet_small.yaml --checkpoint rdmnet_core/weights/rdmnet_default.pth)
 [ "$QUICK" = 1 ] && CONFIGS=(--config rdmnet_small.yaml)
-step benchmark 150 "$PY" -m rdmnet_core.cli benchmark --device "$DEVICE" "${CONFIGS[@]}" --runs "$RUNS" \
+step benchmark 120 "$PY" -m rdmnet_core.cli benchmark --device "$DEVICE" "${CONFIGS[@]}" --runs "$RUNS" \
   --json "$OUT/benchmark.json"
 
 SIM="$OUT/work/sim10hz"
 printf 'odometry:\n  network_every_scan: true\n' > "$OUT/network_every_scan.yaml"
-step simulate 90 "$PY" -m rdmnet_core.cli simulate --output "$SIM" --trajectory kitti-06 --seed 6606 \
+step simulate 60 "$PY" -m rdmnet_core.cli simulate --output "$SIM" --trajectory kitti-06 --seed 6606 \
   --scans "$SCANS" --motion-distortion --no-bag --overwrite --no-progress
-step replay_every_scan 150 "$PY" -m rdmnet_core.cli compare --no-sim --no-real --sequence "k06_10hz=$SIM" \
+step replay_every_scan 120 "$PY" -m rdmnet_core.cli compare --no-sim --no-real --sequence "k06_10hz=$SIM" \
   --methods rdmnet --config "$OUT/network_every_scan.yaml" --device "$DEVICE" --work-dir "$OUT/work/compare" \
   --json "$OUT/replay_every_scan.json"
 
