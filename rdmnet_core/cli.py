@@ -28,6 +28,7 @@ COMMANDS = {
     "benchmark": ("rdmnet_core.commands.benchmark", "latency / memory benchmarks of the network"),
     "compare": ("rdmnet_core.commands.compare", "benchmark against KISS-ICP on the same sequences; scaling sweeps"),
     "config": ("rdmnet_core.commands.config", "print the configuration defaults or a file's effective tree"),
+    "report": ("rdmnet_core.commands.report", "regenerate the README / BENCHMARKS tables from docs/results/*.json"),
 }
 
 
@@ -76,6 +77,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    from .provenance import set_command
+
+    set_command(["rdmnet"] + list(sys.argv[1:] if argv is None else argv))  # what result files say produced them
     return int(importlib.import_module(args._module).main(args) or 0)
 
 

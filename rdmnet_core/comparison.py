@@ -47,6 +47,14 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
         info["version"] = kiss_icp_version()
         info["device"] = _device_name("cpu")
         engine = None
+    elif method == "genz-icp":
+        from .peers import GenZIcpOdometry, genz_icp_version
+
+        genz = GenZIcpOdometry()
+        step = genz.process
+        info["version"] = genz_icp_version()
+        info["device"] = _device_name("cpu")
+        engine = None
     else:
         from .odometry import OdometryEngine
         from .settings import load_engine_config

@@ -10,6 +10,9 @@ SHARED = Path(os.environ.get("RDMNET_SHARED", REPO.parent / "shared")).resolve()
 # from the checkout layout (CI: $d/main beside $d/shared) and say so to every command and subprocess they run.
 if SHARED.is_dir():
     os.environ.setdefault("RDMNET_SHARED", str(SHARED))
+# Device of the golden end-to-end network checks: cpu unless RDMNET_TEST_DEVICE says otherwise (tools/gpu_check.sh
+# sets cuda). A requested device that is absent fails the run: it is never silently replaced by the CPU.
+TEST_DEVICE = os.environ.get("RDMNET_TEST_DEVICE", "cpu")
 
 
 def _require(path: Path) -> Path:
@@ -48,3 +51,13 @@ def shipped_model() -> Path:
         if os.environ.get("CI"):
             pytest.fail(str(exc))
         pytest.skip(str(exc))
+
+
+@pytest.fixture(scope="session")
+def test_device() -> str:
+    if TEST_DEVICE.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            pytest.fail(f"RDMNET_TEST_DEVICE={TEST_DEVICE} but torch sees no CUDA device")
+    return TEST_DEVICE

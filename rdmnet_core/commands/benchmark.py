@@ -107,7 +107,10 @@ def main(args: argparse.Namespace) -> int:
     jobs += [(f"checkpoint {c}", {"checkpoint": c}) for c in args.checkpoint]
     base = {"scans": scans, "runs": max(1, args.runs), "device": args.device, "threads": args.threads,
             "estimator": args.estimator, "profile": args.profile}
-    results: Dict[str, Any] = {"scans": scans, "latency": {}, "sweep": {}}
+    from ..provenance import provenance
+
+    results: Dict[str, Any] = {"provenance": provenance(device=args.device, threads=args.threads or None),
+                               "scans": scans, "latency": {}, "sweep": {}}
     if not args.sweep:
         for label, extra in tqdm(jobs, desc="benchmark", unit="config"):
             info = _run_worker({**base, **extra, "label": label})

@@ -16,7 +16,8 @@ both methods are timed on the same work. Metrics come from :mod:`rdmnet_core.eva
 ground truth (LiDAR frame): KITTI drift over 100..800 m segments, ATE after SE(3) alignment, end-pose error.
 
 Methods: ``rdmnet`` (the product: RDMNet keyframe registration, needs a checkpoint; default the shipped model),
-``icp`` (the same odometry engine with the small_gicp GICP registrar, the classical baseline), ``kiss-icp``.
+``icp`` (the same odometry engine with the small_gicp GICP registrar, the classical baseline), ``kiss-icp``,
+``genz-icp`` (its KITTI preset). ``--suite hard`` runs the hard-case suite of :mod:`rdmnet_core.commands.suites` instead.
 Simulated sequences are written once into ``--work-dir`` with ``rdmnet simulate`` and reused when their
 parameters match.
 """
@@ -36,7 +37,7 @@ from ..resources import SharedDataError, WorkerError, add_shared_argument, run_w
 
 LOG = logging.getLogger("rdmnet.compare")
 
-METHODS = ("rdmnet", "icp", "kiss-icp")
+METHODS = ("rdmnet", "icp", "kiss-icp", "genz-icp")
 DEFAULT_SIMS = ("hdl64:kitti-00:500:1", "vlp16:kitti-05:500:2")
 REAL_SET = "kitti_09_frames_0010-0014"  # in the shared data folder (--shared / RDMNET_SHARED)
 
@@ -66,8 +67,10 @@ class SimSpec:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS),
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=None,
                    help="methods to run (default: all)")
+    p.add_argument("--suite", choices=("hard",), help="run a named suite of sequences instead (hard: low rate, "
+                   "gaps at turns, highway, sharp turns, VLP-16, restarted stream; rdmnet_core.commands.suites)")
     p.add_argument("--sim", action="append", default=None, metavar="SENSOR:TRAJECTORY:SCANS[:SEED]",
                    help=f"simulated sequence (repeatable; default {' and '.join(DEFAULT_SIMS)})")
     p.add_argument("--no-sim", action="store_true", help="no simulated sequences")
@@ -181,8 +184,10 @@ def method_label(method: str, checkpoint: Optional[str], refine: bool = False) -
         return label + (" + GICP refine" if refine else "")
     if method == "icp":
         return "icp (this engine + GICP)"
-    from ..peers import kiss_icp_version
+    from ..peers import genz_icp_version, kiss_icp_version
 
+    if method == "genz-icp":
+        return f"genz-icp {genz_icp_version() or '(not installed)'}"
     return f"kiss-icp {kiss_icp_version() or '(not installed)'}"
 
 
@@ -229,6 +234,12 @@ def run_compare(args) -> List[Dict[str, Any]]:
 
 
 def main(args) -> int:
+    if args.suite:
+        from .suites import run_suite_command
+
+        return run_suite_command(args, run_compare, format_table)
+    if args.methods is None:
+        args.methods = list(METHODS)
     if args.scaling:
         from ..scaling import run_scaling
 
@@ -237,6 +248,9 @@ def main(args) -> int:
         except SharedDataError as exc:
             LOG.error("%s", exc)
             return 2
+    from ..provenance import provenance
+
+    prov = provenance(device=args.device, threads=args.threads or None)  # the code and time of this run
     try:
         rows = run_compare(args)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
@@ -249,7 +263,9 @@ def main(args) -> int:
         args.markdown.write_text(format_table(rows, markdown=True))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=1, default=str))
+        from ..provenance import with_provenance
+
+        args.json.write_text(json.dumps(with_provenance(rows, prov), indent=1, default=str))
         print(f"rows written to {args.json}")
     return 0 if any("error" not in r for r in rows) else 1
 
