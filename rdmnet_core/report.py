@@ -147,6 +147,72 @@ def render_engine_v2_compare(results: Path) -> List[str]:
         odometry_table(result_rows(data), ENGINE_V2_LABELS, methods, [METHOD_TITLES[m] for m in methods])
 
 
+def render_engine_v3_compare(results: Path) -> List[str]:
+    data = load(results, "engine_v3_compare.json")
+    methods = ["rdmnet", "icp", "kiss-icp"]
+    return [source_line(["engine_v3_compare.json"], [data]), ""] + \
+        odometry_table(result_rows(data), ENGINE_V2_LABELS, methods, [METHOD_TITLES[m] for m in methods])
+
+
+# ------------------------------------------------------------------------------------------------- deskewing
+DESKEW_RUNS = ("undistorted", "distorted", "distorted+deskew", "distorted+deskew+refine")
+
+
+def render_deskew(results: Path) -> List[str]:
+    """tools/bench_deskew_drift.py: per drive, the engine with GICP on undistorted / distorted sweeps, deskewed
+    (constant velocity) and deskewed + refined, KISS-ICP beside it; drift % (deg/100 m)."""
+    files = ["deskew_drift_10.json", "deskew_drift_25.json"]
+    data = [load(results, f) for f in files]
+    runs: Dict[str, Dict[str, Any]] = {}
+    for d in data:
+        runs.update({k: v for k, v in d.items() if k != "provenance"})
+    drives = []
+    for key in runs:
+        drive = key.split(" ")[0]
+        if "@" in drive and drive not in drives:
+            drives.append(drive)
+
+    def cell(r: Optional[Dict[str, Any]]) -> str:
+        return "-" if not r else f"{r['trans_percent']:.3f} ({r['rot_deg_per_100m']:.3f})"
+
+    out = []
+    for drive in drives:
+        r = {k: runs.get(f"{drive} {k}") for k in DESKEW_RUNS}
+        und = (r["undistorted"] or {}).get("trans_percent")
+        ratio = [fmt(r[k]["trans_percent"] / und, ".2f") + "x" if r[k] and und else "-"
+                 for k in ("distorted+deskew", "distorted+deskew+refine")]
+        kiss = [runs.get(f"{drive} kiss {k}") for k in ("undistorted", "distorted", "distorted+deskew")]
+        out.append([drive.replace("@", " @ ")] + [cell(r[k]) for k in DESKEW_RUNS] + ratio +
+                   [" / ".join(fmt(k["trans_percent"], ".3f") if k else "-" for k in kiss),
+                    fmt(1e3 * r["distorted+deskew"]["cpu_s_per_scan"], ".0f") + " / " +
+                    fmt(1e3 * r["distorted+deskew+refine"]["cpu_s_per_scan"], ".0f")])
+    real = [(k.split(" ", 1)[1], v) for k, v in runs.items() if k.startswith("kitti00 ")]
+    for label, v in real:
+        out.append([f"real KITTI 00 ({label})", cell(v) if label == "none" else "-", "-",
+                    cell(v) if label != "none" else "-", "-", "-", "-", "-",
+                    fmt(1e3 * v["cpu_s_per_scan"], ".0f")])
+    return [source_line(files, data), ""] + md_table(
+        ["drive (sensor @ speed)", "undistorted", "distorted, no deskew", "deskewed", "deskewed + refined",
+         "deskewed / undistorted", "refined / undistorted", "KISS-ICP undist. / dist. / its deskew",
+         "CPU ms/scan deskewed / refined"], out)
+
+
+# ------------------------------------------------------------------------------------------------- calibration
+def render_calibration(results: Path) -> List[str]:
+    """rdmnet calibrate on the shipped model: RR per set and direction, the confidence's AUROC and threshold."""
+    data = load(results, "calibration.json")
+    cal, summary = data["calibration"], data["summary"]
+    rows = [[k, str(m["pairs"]), fmt(100 * m["rr"], ".1f") + " %", fmt(m["rre_deg"], ".3f"),
+             fmt(100 * m["rte_m"], ".1f")] for k, m in summary.items() if m.get("pairs")]
+    fa = ", ".join(f"{k} {v:.3f}" for k, v in cal["feature_auroc"].items())
+    return [source_line(["calibration.json"], [data]), ""] + md_table(
+        ["pairs (10 m, no initial guess)", "pairs", "RR", "RRE deg", "RTE cm"], rows) + [
+        "", f"Confidence AUROC **{cal['auroc']:.3f}** (5-fold cross-validated; in-sample {cal['auroc_in_sample']:.3f}; "
+        f"the raw inlier score alone {data['raw_confidence_auroc']:.3f}; each feature: {fa}). Threshold "
+        f"{cal['threshold']:.3f}: keeps {100 * data['gate']['kept_right']:.1f} % of the right answers and passes "
+        f"{100 * data['gate']['wrong_passed']:.1f} % of the wrong ones ({cal['pairs']} pairs, {cal['right']} right)."]
+
+
 # ------------------------------------------------------------------------------------------------- gap tables
 KIND_TITLES = {"gap": "gap", "jump_forward": "stamp jump forward", "restart": "stream restarted"}
 
@@ -281,6 +347,9 @@ def render_pairs_same_set(results: Path) -> List[str]:
 
 RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "engine_v2_compare": render_engine_v2_compare,
+    "engine_v3_compare": render_engine_v3_compare,
+    "deskew": render_deskew,
+    "calibration": render_calibration,
     "engine_v2_gaps": render_engine_v2_gaps,
     "node_realtime": render_node_realtime,
     "hard_suite": render_hard_suite,

@@ -124,6 +124,10 @@ def main() -> None:
     a = ap.parse_args()
     results: Dict[str, Dict] = {}
 
+    from rdmnet_core.provenance import provenance
+
+    results["provenance"] = provenance(threads=1)
+
     def save():
         if a.output:
             Path(a.output).parent.mkdir(parents=True, exist_ok=True)

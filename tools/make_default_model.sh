@@ -3,7 +3,8 @@
 #   1. simulate the training and validation sequences (fixed paths, sensors and seeds);
 #   2. expand the real KITTI seq 00 scans of ../shared/data (scans 0-69 train, 70-99 validate only);
 #   3. fine-tune rdmnet_small from the previous default (config/train_default.yaml), resumable;
-#   4. export the deployable file with its provenance.
+#   4. export the deployable file with its provenance (training config, commits, data recipe, wall time, validations);
+#   5. calibrate the network's confidence on held-out pairs (rdmnet calibrate) into the final file.
 #
 #   tools/make_default_model.sh WORK_DIR [TIME_BUDGET_S]      # rerun the same line to resume where it stopped
 #
@@ -52,5 +53,28 @@ START=(--init-weights "$INIT")
 [ -f "$WORK/run/checkpoints/last.pth" ] && START=(--resume)
 "$RDMNET" train --config train_default.yaml --output "$WORK/run" --train $TRAIN --val $VAL \
   --threads "$THREADS" --workers 1 --device "$DEVICE" --time-budget "$BUDGET" --no-progress "${START[@]}"
-"$RDMNET" export "$WORK/run/checkpoints/last.pth" "$WORK/rdmnet_default.pth"
+# 5. Held-out calibration set with failures among them: a VLP-16 drive on a path and seed never trained on.
+cal=$WORK/data/cal_vlp08
+if [ ! -f "$cal/poses.txt" ]; then
+  rm -rf "$cal.tmp"
+  "$RDMNET" simulate --output "$cal.tmp" --trajectory kitti-08 --seed 808 --sensor vlp16 --scans 60 --stride 2 \
+    --motion-distortion --no-bag --no-progress
+  mv "$cal.tmp" "$cal"
+fi
+# The data recipe goes into the model file's provenance (rdmnet info prints it).
+python3 - "$WORK/recipe.json" "$SIMS" <<'PY'
+import json, sys
+sims = [dict(zip(("name", "trajectory", "seed", "sensor"), s.split(":"))) for s in sys.argv[2].split()]
+json.dump({"command": "tools/make_default_model.sh", "simulated": sims,
+           "simulate_options": "--scans 300 (val07 120, kitti-04 135) --stride 2 --motion-distortion, "
+                               "--moving-cars 8 for even seeds",
+           "real_scans": {"source": "shared/data/kitti00_keyframes_000-099 (KITTI seq 00 frames 15-264)",
+                          "train": "scans 0-69 (listed 3x)", "validation_only": "scans 70-99"},
+           "calibration_sets": ["real00_val", "val07", "cal_vlp08 (kitti-08, seed 808, vlp16, 60 scans)"]},
+          open(sys.argv[1], "w"), indent=1)
+PY
+"$RDMNET" export "$WORK/run/checkpoints/last.pth" "$WORK/rdmnet_uncalibrated.pth" --recipe "$WORK/recipe.json"
+"$RDMNET" calibrate "$WORK/rdmnet_uncalibrated.pth" --output "$WORK/rdmnet_default.pth" --json "$WORK/calibration.json" \
+  --sequence "$WORK/data/real00_val" --sequence "$WORK/data/val07" --sequence "$cal" --stride 2 --no-progress
+"$RDMNET" info "$WORK/rdmnet_default.pth"
 echo "model: $WORK/rdmnet_default.pth (copy to rdmnet_core/weights/ to ship it)"
