@@ -1,5 +1,7 @@
 """Shared fixtures: the real recordings in ../shared/data (read-only; never copied into the repo)."""
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -37,6 +39,24 @@ def golden_dir() -> Path:
 @pytest.fixture(scope="session")
 def kitti09(shared_data) -> Path:
     return _require(shared_data / "kitti_09_frames_0010-0014")
+
+
+@pytest.fixture(scope="session")
+def kitti00(shared_data, tmp_path_factory):
+    """``kitti00(first=0, count=0)``: the real KITTI seq 00 scans of the shared data written as a KITTI folder
+    (its expand.py; count 0 = all), once per stretch and session, under a temporary folder."""
+    folder = _require(shared_data / "kitti00_keyframes_000-099")
+    made = {}
+
+    def expand(first: int = 0, count: int = 0) -> Path:
+        if (first, count) not in made:
+            dest = tmp_path_factory.mktemp(f"kitti00_{first}_{count}")
+            subprocess.run([sys.executable, str(folder / "expand.py"), str(dest), "--first", str(first),
+                            "--count", str(count)], check=True, capture_output=True)
+            made[first, count] = dest
+        return made[first, count]
+
+    return expand
 
 
 @pytest.fixture(scope="session")

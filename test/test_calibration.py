@@ -56,14 +56,8 @@ def test_overlapping_pairs_follow_the_kitti_rule():
 
 
 @pytest.fixture(scope="module")
-def real00_stretch(shared_data, tmp_path_factory):
-    folder = shared_data / "kitti00_keyframes_000-099"
-    if not folder.exists():
-        pytest.skip(f"shared data not available: {folder}")
-    dest = tmp_path_factory.mktemp("real00_70")
-    subprocess.run([sys.executable, str(folder / "expand.py"), str(dest), "--first", "70", "--count", "30"],
-                   check=True, capture_output=True)
-    return dest
+def real00_stretch(kitti00):
+    return kitti00(70, 30)
 
 
 def test_calibrate_and_info_on_real_pairs(real00_stretch, shipped_model, tmp_path):

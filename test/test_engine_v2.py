@@ -5,8 +5,6 @@ Faults are injected into the real registrars (the real small_gicp and the shippe
 here is a mock. The scans are ~1.8 m / 0.25 s apart (174 m in all); keyframes every 10 m as in the product.
 """
 import dataclasses
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -23,14 +21,9 @@ from scipy.spatial.transform import Rotation
 
 
 @pytest.fixture(scope="module")
-def seq00(shared_data, tmp_path_factory):
+def seq00(kitti00):
     """The 100 real seq 00 scans as Scans with the LiDAR-frame ground truth (relative to scan 0)."""
-    folder = shared_data / "kitti00_keyframes_000-099"
-    if not folder.exists():
-        pytest.skip(f"shared data not available: {folder}")
-    dest = tmp_path_factory.mktemp("kitti00")
-    subprocess.run([sys.executable, str(folder / "expand.py"), str(dest)], check=True, capture_output=True)
-    src = KittiSource(dest)
+    src = KittiSource(kitti00())
     return list(src), src.ground_truth.poses
 
 
