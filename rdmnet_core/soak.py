@@ -84,7 +84,9 @@ def synthetic_scans(num_scans: int, *, speed: float = 10.0, rate_hz: float = 10.
     for i in range(num_scans):
         rng = np.random.default_rng([seed, i])
         pts = scene.scan(scene.pose(speed * i / rate_hz), rng, points_per_scan, max_range)
-        yield Scan(stamp_ns=int(1e9 + i * 1e9 / rate_hz), points=pts, frame_id="lidar", index=i)
+        # Each scan is sampled at one pose (an instantaneous sweep): nothing to deskew.
+        yield Scan(stamp_ns=int(1e9 + i * 1e9 / rate_hz), points=pts, frame_id="lidar", index=i,
+                   motion_compensated=True)
 
 
 def ring_ground_truth(num_scans: int, *, speed: float = 10.0, rate_hz: float = 10.0,
