@@ -78,7 +78,7 @@ rdmnet_node:
       # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
       # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
       # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
-      edge_mode: process
+      edge_mode: async
       max_pending_jobs: 4  # async / process backlog bound; an edge beyond it keeps the tracking edge (counted)
       fit_radius: 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
       min_fit: 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)

@@ -139,7 +139,16 @@ _CHILD: Optional[NetworkJobs] = None
 
 def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings) -> None:
     global _CHILD
+    import os
+
+    import torch
+
     from .registration import GicpRegistrar
+
+    # One core stays with tracking: torch would otherwise spread the network over every core, and the tracker,
+    # which must keep the sensor rate, would wait for it after all (the registrar's own inference.num_threads,
+    # when set, still applies per call).
+    torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
 
     _CHILD = NetworkJobs(network, GicpRegistrar(gicp_config), fit_config, recovery)
 

@@ -264,6 +264,7 @@ def render_engine_v2_gaps(results: Path) -> List[str]:
 # ------------------------------------------------------------------------------------------------- node realtime
 def render_node_realtime(results: Path) -> List[str]:
     files = [("node_realtime_default.json", "default (network on the worker thread)"),
+             ("node_realtime_process.json", "`odometry.edge_mode:=process` (network in its own process)"),
              ("node_realtime_icp.json", "`registrar:=icp` (tracking only)")]
     data = [load(results, f) for f, _ in files]
     out = []

@@ -89,7 +89,7 @@ class RdmnetNode(Node):
                 if reg_cfg.kind == "rdmnet" else ""
             raise RuntimeError(f"cannot create the {reg_cfg.kind!r} registrar: {err}{hint}") from err
         self.engine = OdometryEngine(odom_cfg, registrar, self.extrinsic)
-        self.engine.start_workers()  # the network's process loads now, not at the first keyframe
+        self.engine.start_workers()  # edge_mode process: the network's process loads now, not at the first keyframe
         self._registrar_kind = reg_cfg.kind
         self._engine_lock = threading.Lock()
 

@@ -98,6 +98,10 @@ def main() -> int:
                               "p95": float(np.percentile(lat, 95)) if len(lat) else None,
                               "max": float(lat.max()) if len(lat) else None},
                "diagnostics": diags[-1] if diags else {}}
+    sys.path.insert(0, str(REPO))
+    from rdmnet_core.provenance import provenance
+
+    out = {"provenance": provenance(), **out}
     print(json.dumps(out, indent=1))
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
