@@ -46,7 +46,7 @@ def _format(info: Dict[str, Any]) -> str:
              f"sha256       {info['sha256']}",
              f"architecture init_dim {a['init_dim']}, {a['num_stages']} stages, input voxel {a['input_voxel_size_m']} m",
              f"trained      epoch {info['epoch']}, iteration {info['iteration']}"]
-    prov = dict(info["provenance"])
+    prov = {k: v for k, v in info["provenance"].items() if k not in ("epoch", "iteration")}  # printed above
     for key in ("note", "trained_from", "code_commits", "elapsed_s", "train_sequences", "real_scans", "recipe"):
         if key in prov:
             lines.append(f"{key:12s} {json.dumps(prov.pop(key))}")
