@@ -8,7 +8,7 @@ Two jobs, both pure functions of point arrays (so that they can run anywhere):
 * ``recover(points, refs, hypotheses)``: recovery's search, hypothesis by hypothesis (a reference, optionally
   pre-rotated), until one is accepted: GICP from the network's answer moves it little and the fit is plausible.
 
-Why a process of its own (``OdometryConfig.edge_mode: process``, the node's default): on a CPU the network takes
+Why a process of its own (``OdometryConfig.edge_mode: process``): on a CPU the network takes
 about a second per keyframe edge. On a thread of the engine's process it competes with tracking for the
 interpreter lock (small_gicp's bindings and parts of numpy hold it), so tracking, which must keep the sensor rate,
 waits for the network. In a child process the OS runs the two on different cores. The child receives the network
@@ -153,12 +153,15 @@ def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery:
     _CHILD = NetworkJobs(network, GicpRegistrar(gicp_config), fit_config, recovery)
 
 
-def _child_candidates(points, ref_points, rotation):
+def _child_candidates(points, ref_points, rotation=None):
     return _CHILD.candidates(points, ref_points, None, rotation)
 
 
 def _child_recover(points, refs, hypotheses):
-    return _CHILD.recover(points, refs, hypotheses)
+    return _CHILD.recover(points, list(refs), list(hypotheses))
+
+
+_CHILD_JOBS = {"candidates": _child_candidates, "recover": _child_recover}
 
 
 def _child_ready() -> bool:
@@ -178,11 +181,10 @@ class ProcessNetworkJobs:
         # Start the child now (model transfer, imports: seconds), not at the first keyframe edge.
         self._ready: Future = self._pool.submit(_child_ready)
 
-    def submit_candidates(self, points, ref_points, rotation=None) -> Future:
-        return self._pool.submit(_child_candidates, points, ref_points, rotation)
-
-    def submit_recover(self, points, refs, hypotheses) -> Future:
-        return self._pool.submit(_child_recover, points, list(refs), list(hypotheses))
+    def submit(self, job: str, *args) -> Future:
+        """Queue job ``candidates`` (points, ref_points[, rotation]) or ``recover`` (points, refs, hypotheses):
+        the :class:`NetworkJobs` method of that name, without the reference fits (the child builds them)."""
+        return self._pool.submit(_CHILD_JOBS[job], *args)
 
     def shutdown(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -904,11 +904,8 @@ class OdometryEngine:
                 LOG.warning("keyframe worker backlog full (%d jobs): edge kept from tracking", len(self._pending))
             return None
         if mode == "process":
-            if self._remote is None:
-                self._remote = ProcessNetworkJobs(self._network, self._refine_gicp_config, self._fit_config,
-                                                  self._recovery_settings)
-            name, *args = remote
-            fut = (self._remote.submit_candidates if name == "candidates" else self._remote.submit_recover)(*args)
+            self.start_workers()
+            fut = self._remote.submit(*remote)
         else:
             if self._executor is None:
                 from concurrent.futures import ThreadPoolExecutor

@@ -15,6 +15,7 @@ from typing import Optional
 
 import numpy as np
 
+from .provenance import distribution_version
 from .types import Scan
 
 
@@ -37,12 +38,7 @@ class KissIcpConfig:
 
 
 def kiss_icp_version() -> Optional[str]:
-    try:
-        from importlib.metadata import version
-
-        return version("kiss-icp")
-    except Exception:  # noqa: BLE001 - not installed
-        return None
+    return distribution_version("kiss-icp")
 
 
 class KissIcpOdometry:
@@ -83,12 +79,7 @@ def _sweep_stamps(scan: Scan, deskew: bool) -> np.ndarray:
 
 
 def genz_icp_version() -> Optional[str]:
-    try:
-        from importlib.metadata import version
-
-        return version("genz-icp")
-    except Exception:  # noqa: BLE001 - not installed
-        return None
+    return distribution_version("genz-icp")
 
 
 @dataclass

@@ -52,13 +52,19 @@ def git_commit(repo: Path = _REPO) -> Optional[str]:
         return None
 
 
-def package_version() -> Optional[str]:
+def distribution_version(name: str) -> Optional[str]:
+    """Installed version of the distribution ``name``; None when it is not installed (or a source checkout on
+    PYTHONPATH)."""
     try:
         from importlib.metadata import version
 
-        return version("rdmnet_ros")
-    except Exception:  # noqa: BLE001 - not installed (source checkout on PYTHONPATH)
+        return version(name)
+    except Exception:  # noqa: BLE001 - not installed
         return None
+
+
+def package_version() -> Optional[str]:
+    return distribution_version("rdmnet_ros")
 
 
 def _load_avg() -> Optional[float]:
@@ -138,5 +144,5 @@ def result_rows(data: Any) -> List[Dict[str, Any]]:
     return list(data.get("rows", []))
 
 
-__all__ = ["cpu_model", "git_commit", "package_version", "provenance", "result_rows", "set_command",
+__all__ = ["cpu_model", "distribution_version", "git_commit", "package_version", "provenance", "result_rows", "set_command",
            "with_provenance"]
