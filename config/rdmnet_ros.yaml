@@ -78,8 +78,13 @@ rdmnet_node:
       # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
       # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
       # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
-      edge_mode: async
+      edge_mode: process
       max_pending_jobs: 4  # async / process backlog bound; an edge beyond it keeps the tracking edge (counted)
+      # async / process: niceness (0-19) of the network's thread or process. Tracking is the real-time path and gets
+      # the CPU first; the network takes what is left (on a CPU that is short of cores, edges then lag or are skipped,
+      # counted, instead of every scan waiting). 0 = the engine's own priority. Live node on the 2-core CPU measured:
+      # 65 % of the scans answered at 0, 78 % at 10, 89 % at 19 (README, "Live node at sensor rate").
+      network_niceness: 19
       fit_radius: 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
       min_fit: 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)
       # A network edge replaces the tracking edge only when it fits better by this much (noise of the score between
@@ -120,24 +125,40 @@ rdmnet_node:
       checkpoint: ''  # RDMNet weights; empty = the shipped default model
       model_config: ''  # RDMNet architecture YAML; empty = inferred from the checkpoint
       device: auto  # auto | cpu | cuda | cuda:N (RDMNet only)
+      # The GICP that tracks every scan (make_tracker), and the registrar itself when kind: icp. Its source is
+      # downsampled to 1 m (26k points at 0.3 m, 5.8k at 1 m: ~110 -> ~35 ms per HDL-64E scan on the 2-core CPU
+      # measured); the engine registers each new keyframe's edge again at full resolution, and only those edges
+      # chain, so the drift stays that of full-resolution tracking (README, "Tracking at sensor rate").
       icp:
         registration_type: GICP  # GICP | PLANE_ICP | ICP
         downsampling_resolution: 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting
+        source_resolution: 1.0  # m; a source coarser than the reference (0: the same; see registrar.icp)
         max_correspondence_distance: 1.0  # m
         num_neighbors: 20  # for covariance / normal estimation
         max_iterations: 50
         # One thread keeps the optimisation's reductions in a fixed order: the engine is deterministic for a given input.
         num_threads: 1
+        # Threads of the k-d tree and the per-point covariances (0 = every core). Each point's covariance is computed on
+        # its own, so the result is the same for any count (tested); the downsampling, whose point order would change,
+        # always runs on one thread. One by default: on the 2-core CPU measured, with the player and the network busy,
+        # two OpenMP threads made the live node's tracking slower (p50 73 -> 120 ms), not faster.
+        preprocess_threads: 1
       refine:
         enabled: true
         gicp:
           registration_type: GICP  # GICP | PLANE_ICP | ICP
           downsampling_resolution: 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting
+          source_resolution: 0.0  # m; a source coarser than the reference (0: the same; see registrar.icp)
           max_correspondence_distance: 0.5  # m
           num_neighbors: 20  # for covariance / normal estimation
           max_iterations: 30
           # One thread keeps the optimisation's reductions in a fixed order: the engine is deterministic for a given input.
           num_threads: 1
+          # Threads of the k-d tree and the per-point covariances (0 = every core). Each point's covariance is computed on
+          # its own, so the result is the same for any count (tested); the downsampling, whose point order would change,
+          # always runs on one thread. One by default: on the 2-core CPU measured, with the player and the network busy,
+          # two OpenMP threads made the live node's tracking slower (p50 73 -> 120 ms), not faster.
+          preprocess_threads: 1
         # A refinement that moves the seed further than this did not converge to the same basin: keep the seed.
         max_correction_m: 1.0
         max_correction_deg: 5.0

@@ -58,7 +58,7 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
     else:
         from .odometry import OdometryEngine
         from .settings import load_engine_config
-        from .registration import make_registrar
+        from .registration import make_registrar, make_tracker
 
         odom_cfg, reg_cfg = load_engine_config(spec.get("config"))
         reg_cfg.kind = method
@@ -66,13 +66,13 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
             reg_cfg.checkpoint = spec["checkpoint"]
         reg_cfg.device = spec.get("device") or "auto"
         if threads:
-            reg_cfg.icp.num_threads = threads
+            reg_cfg.limit_threads(threads)
             if method == "rdmnet":
                 import torch
 
                 torch.set_num_threads(threads)
         registrar = make_registrar(reg_cfg)
-        engine = OdometryEngine(odom_cfg, registrar)
+        engine = OdometryEngine(odom_cfg, registrar, tracker=make_tracker(reg_cfg))
         device = str(getattr(getattr(registrar, "base", registrar), "device", "cpu"))  # refinement wraps it
         info["device"] = _device_name(device)
         info["checkpoint"] = reg_cfg.checkpoint or ("(shipped default)" if method == "rdmnet" else None)

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import threading
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any, List, Optional, Sequence, Tuple
@@ -137,11 +139,25 @@ class NetworkJobs:
 _CHILD: Optional[NetworkJobs] = None
 
 
-def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings) -> None:
+def lower_priority(niceness: int) -> None:
+    """Raise the calling thread's niceness by ``niceness`` (Linux: per thread; elsewhere the process). Only ever
+    lowers the priority, which needs no privilege; a platform without it keeps the priority (logged)."""
+    if niceness <= 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                       min(19, os.getpriority(os.PRIO_PROCESS, 0) + niceness))
+    except (AttributeError, OSError) as exc:
+        LOG.info("network priority unchanged: %s", exc)
+
+
+def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings,
+                niceness: int = 0) -> None:
     global _CHILD
-    import os
 
     import torch
+
+    lower_priority(niceness)
 
     from .registration import GicpRegistrar
 
@@ -172,12 +188,13 @@ class ProcessNetworkJobs:
     """The same jobs in one child process (spawned: no fork of a process holding torch / DDS threads). The network
     is sent once; ``submit_*`` return futures. Jobs run one at a time, in submission order."""
 
-    def __init__(self, network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings) -> None:
+    def __init__(self, network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings,
+                 niceness: int = 0) -> None:
         import multiprocessing
 
         self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
                                          initializer=_child_init,
-                                         initargs=(network, gicp_config, fit_config, recovery))
+                                         initargs=(network, gicp_config, fit_config, recovery, niceness))
         # Start the child now (model transfer, imports: seconds), not at the first keyframe edge.
         self._ready: Future = self._pool.submit(_child_ready)
 

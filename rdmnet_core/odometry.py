@@ -32,16 +32,17 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, Deque, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .arrays import column_max, column_min, rows_all
 from .deskew import DeskewConfig, DeskewStats, deskew_scan, sweep_timing
 from .fit import FitConfig, ReferenceFit
 from .geometry import from_quaternion_xyzw, inverse, make_transform, rigid, rotation_angle
 from .network_jobs import Candidate as _Candidate
-from .network_jobs import NetworkJobs, ProcessNetworkJobs, RecoverySettings
+from .network_jobs import NetworkJobs, ProcessNetworkJobs, RecoverySettings, lower_priority
 from .registration.base import register_pretransformed
 from .types import EstimateStatus, FailureReason, OdometryEstimate, Registration, Scan
 
@@ -131,6 +132,11 @@ class OdometryConfig:
     # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
     edge_mode: str = "sync"
     max_pending_jobs: int = 4  # async / process backlog bound; an edge beyond it keeps the tracking edge (counted)
+    # async / process: niceness (0-19) of the network's thread or process. Tracking is the real-time path and gets
+    # the CPU first; the network takes what is left (on a CPU that is short of cores, edges then lag or are skipped,
+    # counted, instead of every scan waiting). 0 = the engine's own priority. Live node on the 2-core CPU measured:
+    # 65 % of the scans answered at 0, 78 % at 10, 89 % at 19 (README, "Live node at sensor rate").
+    network_niceness: int = 19
     fit_radius: float = 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
     min_fit: float = 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)
     # A network edge replaces the tracking edge only when it fits better by this much (noise of the score between
@@ -185,6 +191,8 @@ class OdometryConfig:
             raise ValueError(f"edge_mode {self.edge_mode!r} not in {EDGE_MODES}")
         if self.max_prior_dt <= 0 or self.stamp_jump_back_s <= 0:
             raise ValueError("max_prior_dt and stamp_jump_back_s must be > 0")
+        if not 0 <= self.network_niceness <= 19:
+            raise ValueError(f"network_niceness must be in [0, 19], got {self.network_niceness}")
 
 
 def parse_extrinsic(values: Optional[Sequence[float]]) -> np.ndarray:
@@ -268,8 +276,8 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
         raise ValueError(f"voxel_downsample: {bad} of {len(p)} points are non-finite or beyond "
                          f"{_MAX_CELL_INDEX * voxel:.3g} m (voxel {voxel} m); drop them first")
     cells = np.floor(scaled).astype(np.int64)
-    cells -= cells.min(axis=0)
-    dims = cells.max(axis=0) + 1
+    cells -= column_min(cells)
+    dims = column_max(cells) + 1
     if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
         keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
         _, inverse_idx, counts = np.unique(keys, return_inverse=True, return_counts=True)
@@ -279,6 +287,10 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     # Per-cell sums by bincount: the same sequential float64 sums as np.add.at, about 10x faster.
     out = np.stack([np.bincount(inverse_idx, weights=p[:, k], minlength=len(counts)) for k in range(3)], axis=1)
     return (out / counts[:, None]).astype(np.float32)
+
+
+# Noise of the fit score between two answers in the same basin (rdmnet_core.fit; see edge_fit_margin).
+_SAME_BASIN_FIT_NOISE = 0.005
 
 
 # ---------------------------------------------------------------------------------------------------- state
@@ -330,6 +342,18 @@ class _EdgeResult:
 
 
 @dataclass
+class _DeferredEdge:
+    """A new keyframe's edge work, left for after its pose is published (OdometryEngine.run_deferred)."""
+
+    previous: "Keyframe"
+    keyframe: "Keyframe"
+    tracking: _Candidate
+    points: np.ndarray
+    coarse: bool  # the tracker's source is coarse: the edge is registered again at full resolution
+    prepared: bool = False  # the keyframe's full-resolution preprocessing is done
+
+
+@dataclass
 class _RecoveryResult:
     scan: Scan
     points: np.ndarray
@@ -347,14 +371,14 @@ class OdometryEngine:
     registrar (no ``is_learned`` attribute, e.g. :class:`~rdmnet_core.registration.GicpRegistrar`) is itself the
     tracker and there is no network; a learned one (``is_learned = True``: the RDMNet ``Registrar``, or a
     :class:`~rdmnet_core.registration.RefinedRegistrar` around it, which brings its refiner's GICP) is the network.
-    ``tracker``: the GICP that tracks every scan (default: small_gicp with the default GicpConfig).
+    ``tracker``: the GICP that tracks every scan (default: ``make_tracker()``, the default ``registrar.icp``).
     ``extrinsic_base_lidar``: 4x4 T_base_lidar; None takes ``config.extrinsic_base_lidar``.
     Not thread-safe: one engine per stream; in async mode it owns one worker thread (``close()`` stops it).
     """
 
     def __init__(self, config: Optional[OdometryConfig] = None, registrar: Any = None,
                  extrinsic_base_lidar: Optional[np.ndarray] = None, tracker: Any = None) -> None:
-        from .registration import GicpConfig, GicpRegistrar, RefineConfig, RefinedRegistrar  # noqa: F401
+        from .registration import GicpRegistrar, RefineConfig, RefinedRegistrar, make_tracker
 
         if registrar is None:
             raise ValueError("OdometryEngine needs a registrar (see rdmnet_core.registration.make_registrar)")
@@ -367,7 +391,7 @@ class OdometryEngine:
         else:
             base = registrar.base if isinstance(registrar, RefinedRegistrar) else registrar
             self._network = base
-            self._tracker = tracker if tracker is not None else GicpRegistrar(GicpConfig())
+            self._tracker = tracker if tracker is not None else make_tracker()
             gicp = registrar.refiner.config.gicp if isinstance(registrar, RefinedRegistrar) else RefineConfig().gicp
             self._refine_gicp = GicpRegistrar(gicp)  # its own instance: it may run on the worker thread
             self._refine_gicp_config = gicp
@@ -411,6 +435,7 @@ class OdometryEngine:
         self._consecutive_degraded = 0
         self._pending: list = []  # (generation, kind, future, finish) of queued network jobs
         self._recovery_pending = False
+        self._deferred_edge: Optional[_DeferredEdge] = None
         self._last_tracked_stamp = -1
         self._recent_dt: Deque[float] = collections.deque(maxlen=9)  # stamp steps of the stream, for gaps
         self._deskew_stats = DeskewStats(c.deskew)
@@ -422,7 +447,8 @@ class OdometryEngine:
             "processed": 0, "registered": 0, "degraded": 0, "keyframes": 0, "keyframe_resets": 0,
             "skipped": {}, "degraded_reasons": {}, "pose_sources": {},
             "edges": {"network_won": 0, "tracking_won": 0, "disagreements": 0, "network_failed": 0,
-                      "skipped_backlog": 0, "corrections_applied": 0, "max_backlog": 0},
+                      "skipped_backlog": 0, "corrections_applied": 0, "max_backlog": 0,
+                      "full_resolution": 0, "full_resolution_kept_tracked": 0},
             "recoveries": {"attempted": 0, "succeeded": 0, "failed": 0, "stale": 0},
             "stamp_jumps": {"gap": 0, "back": 0},
         }
@@ -514,7 +540,7 @@ class OdometryEngine:
         pts = scan.points
         if len(pts) == 0:
             return None, SKIP_EMPTY
-        finite = np.isfinite(pts).all(axis=1)
+        finite = rows_all(np.isfinite(pts))
         if not finite.any():
             return None, SKIP_NON_FINITE
         dropped = self._stats.setdefault("points_dropped", {"non_finite": 0, "out_of_bounds": 0})
@@ -522,7 +548,7 @@ class OdometryEngine:
             dropped["non_finite"] += int(len(pts) - finite.sum())
             pts = pts[finite]
         bound = c.max_abs_coordinate if c.max_abs_coordinate > 0 else 1e12  # 0: only what the voxel keys need
-        inside = (np.abs(pts[:, :3]) <= bound).all(axis=1)
+        inside = rows_all(np.abs(pts[:, :3]) <= bound)
         if not inside.all():
             dropped["out_of_bounds"] += int(len(pts) - inside.sum())
             pts = pts[inside]
@@ -648,9 +674,28 @@ class OdometryEngine:
                 force_keyframe: bool = False) -> OdometryEstimate:
         """A pose from ``cand`` (scan -> ``kf``) is accepted: update the chain, promote, arbitrate the edge."""
         c = self.config
+        dt_ok = 0.0 < dt <= c.max_prior_dt
+
+        def velocity_at(pose: np.ndarray) -> np.ndarray:
+            if dt_ok and not keep_velocity:
+                v = se3_log(inverse(m.pose) @ pose) / dt
+                if m.velocity_known:  # average out registration noise; a lag of ~dt at the smoothing 0.5 default
+                    v = c.velocity_smoothing * m.velocity + (1.0 - c.velocity_smoothing) * v
+                return v
+            return m.velocity  # after a gap or a stamp jump the last known velocity is the best guess of the next step
+
+        pose = rigid(kf.pose @ cand.transform)
+        velocity = velocity_at(pose)
+        is_kf = force_keyframe or self._should_promote(cand.transform, velocity, dt if dt_ok else 0.1)
+        coarse = getattr(self._tracker, "coarse_source", False)
+        # Live (async / process), a new keyframe's edge work waits until its pose is out (run_deferred).
+        defer = is_kf and source == SRC_TRACKING and c.edge_mode != "sync" and (coarse or self._network is not None)
+        if is_kf and source == SRC_TRACKING and coarse and not defer:
+            cand = self._full_resolution_edge(points, kf, cand)
+            pose = rigid(kf.pose @ cand.transform)
+            velocity = velocity_at(pose)
         reg = cand.registration
         T_rel = cand.transform
-        pose = rigid(kf.pose @ T_rel)
         confidence = reg.confidence if reg is not None else cand.fit
         quality = float(np.clip(confidence, c.min_quality, 1.0))
         rel_cov = self._nominal_cov / quality
@@ -658,18 +703,13 @@ class OdometryEngine:
         self._stats["registered"] += 1
         self._consecutive_degraded = 0
         self._last_tracked_stamp = scan.stamp_ns
-        dt_ok = 0.0 < dt <= c.max_prior_dt
-        if dt_ok and not keep_velocity:
-            velocity = se3_log(inverse(m.pose) @ pose) / dt
-            if m.velocity_known:  # average out registration noise; a lag of ~dt at the smoothing 0.5 default
-                velocity = c.velocity_smoothing * m.velocity + (1.0 - c.velocity_smoothing) * velocity
-        else:  # after a gap or a stamp jump the last known velocity is the best guess of the next step
-            velocity = m.velocity
-        is_kf = force_keyframe or self._should_promote(T_rel, velocity, dt if dt_ok else 0.1)
         edge_note = ""
         if is_kf:
             new_kf = self._push_keyframe(scan, pose, cov, points)
-            if self._network is not None and source == SRC_TRACKING:
+            if defer:
+                self.run_deferred()  # the previous keyframe's, if scans kept arriving since (it comes first)
+                self._deferred_edge = _DeferredEdge(kf, new_kf, cand, points, coarse)
+            elif self._network is not None and source == SRC_TRACKING:
                 edge = self._edge_job(kf, new_kf, cand)
                 if edge is not None:  # sync: arbitrated now, before the pose is published
                     if self._apply_edge(edge, late=False):
@@ -688,6 +728,56 @@ class OdometryEngine:
         if self._motion.velocity_known:
             self._redeskew_blind_keyframes(velocity)
         return est
+
+    def run_deferred(self, yield_to: Optional[Callable[[], bool]] = None) -> bool:
+        """Live modes (async / process): the work a new keyframe left for after its pose was published, so that it
+        never delays an odometry message: its full-resolution edge (which moves the keyframe, and the motion state,
+        by the refinement: centimetres; odom steps once) and the submission of its network edge. Two steps (the
+        keyframe's full-resolution preprocessing, then the edge); between them it stops when ``yield_to()`` says a
+        scan is waiting, and goes on at the next call (the scans in between are tracked against the keyframe where
+        it is, and move with it). The node calls it after publishing; the next keyframe and ``drain`` finish it
+        otherwise. Returns whether the newest keyframe moved."""
+        d = self._deferred_edge
+        if d is None:
+            return False
+        if d.coarse and not d.prepared:
+            self._tracker.prepare_reference(d.keyframe.points)  # the reference of the next scans, and the edge's source
+            d.prepared = True
+            if yield_to is not None and yield_to():
+                return False
+        self._deferred_edge = None
+        moved = False
+        cand = d.tracking
+        if d.coarse:
+            refined = self._full_resolution_edge(d.points, d.previous, cand)
+            if refined is not cand:
+                delta = rigid(d.previous.pose @ refined.transform) @ inverse(d.keyframe.pose)
+                self._correct_after(d.keyframe.kf_id, delta, include_motion=True)
+                cand, moved = refined, True
+        if self._network is not None:
+            self._edge_job(d.previous, d.keyframe, cand)  # queued: applied when it finishes
+        return moved
+
+    def _full_resolution_edge(self, points: np.ndarray, kf: Keyframe, cand: _Candidate) -> _Candidate:
+        """The edge of a scan that becomes a keyframe, registered again with the source at full resolution from the
+        tracked answer. Tracking downsamples the source coarser to keep the sensor rate, but only keyframe edges
+        chain (every other scan is registered to its keyframe and forgotten), so the drift is theirs alone. The
+        full-resolution answer replaces the tracked one unless it fits worse (by more than the score's noise between
+        two answers in one basin, ~0.005): on the real seq 00 scans it moved one coarse edge 1.3 m off by 0.8 m
+        towards the truth, so its correction is not bounded by a distance (counted either way)."""
+        e = self._stats["edges"]
+        try:
+            reg = self._tracker.register(points, kf.points, initial_guess=cand.transform, full_resolution=True)
+        except Exception:  # noqa: BLE001 - the tracked edge stands
+            LOG.exception("full-resolution keyframe edge raised")
+            reg = None
+        T = None if reg is None or not reg.success else rigid(np.asarray(reg.transform, dtype=np.float64))
+        fit = kf.fit.score(points, T) if T is not None else 0.0
+        if T is None or fit < cand.fit - _SAME_BASIN_FIT_NOISE:
+            e["full_resolution_kept_tracked"] += 1
+            return cand
+        e["full_resolution"] += 1
+        return _Candidate(cand.name, T, fit, reg)
 
     def _redeskew_blind_keyframes(self, velocity: np.ndarray) -> None:
         """Keyframes deskewed while no velocity was known (the first scan, a scan re-localised before the first
@@ -895,7 +985,8 @@ class OdometryEngine:
         """One network job: ``local`` = (callable, *args) in this process, ``remote`` = (job name, *args) for the
         child process; ``finish`` turns the job's output into the engine's result. sync: run now and return the
         result; async / process: queue it (None), applied by _apply_finished_jobs."""
-        mode = self.config.edge_mode
+        c = self.config
+        mode = c.edge_mode
         if mode == "sync":
             return finish(local[0](*local[1:]))
         if len(self._pending) >= self.config.max_pending_jobs:
@@ -910,7 +1001,8 @@ class OdometryEngine:
             if self._executor is None:
                 from concurrent.futures import ThreadPoolExecutor
 
-                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdmnet-keyframes")
+                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdmnet-keyframes",
+                                                    initializer=lower_priority, initargs=(c.network_niceness,))
             fut = self._executor.submit(*local)
         self._pending.append((self._generation, kind, fut, finish))
         self._stats["edges"]["max_backlog"] = max(self._stats["edges"]["max_backlog"], len(self._pending))
@@ -923,12 +1015,13 @@ class OdometryEngine:
         takes seconds. A no-op in the other modes."""
         if self.config.edge_mode == "process" and self._network is not None and self._remote is None:
             self._remote = ProcessNetworkJobs(self._network, self._refine_gicp_config, self._fit_config,
-                                              self._recovery_settings)
+                                              self._recovery_settings, niceness=self.config.network_niceness)
 
     def drain(self, timeout: Optional[float] = None) -> None:
         """async / process: wait for every queued network job and apply it (end of a stream, tests)."""
         from concurrent.futures import wait
 
+        self.run_deferred()
         wait([p[2] for p in self._pending], timeout=timeout)
         self._apply_finished_jobs()
 

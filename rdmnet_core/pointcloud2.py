@@ -34,6 +34,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from .arrays import rows_all
 from .types import Scan
 
 LOG = logging.getLogger(__name__)
@@ -323,7 +324,7 @@ def _decode_values(msg, raw, specs, stamp_ns, intensity_name, time_name, ring_na
 
     points = np.stack([first(raw[c]).astype(np.float32) for c in ("x", "y", "z")], axis=1)
     num_raw = points.shape[0]
-    keep = np.isfinite(points).all(axis=1)
+    keep = rows_all(np.isfinite(points))
 
     intensity = first(raw[intensity_name]).astype(np.float32) if intensity_name else None
     time, time_mode = None, None

@@ -212,7 +212,7 @@ def run_replay(source_path, output_dir, odom_cfg, reg_cfg, *, topic: Optional[st
     """
     from .odometry import OdometryEngine
     from .pipeline import run
-    from .registration import make_registrar
+    from .registration import make_registrar, make_tracker
     from .settings import EngineSettings, ReplayRecord, to_yaml
     from .sinks.bag_writer import BagOdometrySink
     from .sinks.plot import plot_trajectory
@@ -233,7 +233,7 @@ def run_replay(source_path, output_dir, odom_cfg, reg_cfg, *, topic: Optional[st
         raise ReplayError(f"cannot build the {reg_cfg.kind} registrar: {exc}"
                           f"{' (try --registrar icp for the classical baseline)' if reg_cfg.kind == 'rdmnet' else ''}",
                           "registrar") from exc
-    engine = OdometryEngine(odom_cfg, registrar)
+    engine = OdometryEngine(odom_cfg, registrar, tracker=make_tracker(reg_cfg))
     out.mkdir(parents=True, exist_ok=True)
     # The effective tree, in the form `--config` reads back unchanged (test_replay checks the round trip).
     effective = EngineSettings(odometry=odom_cfg, registrar=reg_cfg,

@@ -79,12 +79,13 @@ class NodeConfig:
 
 
 def _live_odometry() -> OdometryConfig:
-    # The two defaults where the node differs from a replay. Live, keyframe edges and recoveries run on the
-    # engine's worker thread, so tracking never waits for them (a replay runs them in line: deterministic);
-    # `edge_mode: process` runs them in a child process with its own copy of the network instead, for machines with
-    # cores to spare (on the 2-core CPU measured, it answered no more scans and costs a second copy in memory).
-    # And the deskew refinement (a second GICP per scan) is off, so that tracking keeps the sensor rate on a CPU.
-    return OdometryConfig(edge_mode="async", deskew=DeskewConfig(refine=False))
+    # The two defaults where the node differs from a replay. Live, keyframe edges and recoveries run in a child
+    # process holding its own copy of the network, at a lower priority, so tracking never waits for them (a replay
+    # runs them in line: deterministic). Not on a thread of the node (`edge_mode: async`): small_gicp and parts of
+    # numpy hold the interpreter lock, so a network thread stalls tracking (measured on the 2-core CPU: README,
+    # "Live node at sensor rate"). And the deskew refinement (a second GICP per scan) is off, so that tracking keeps
+    # the sensor rate on a CPU.
+    return OdometryConfig(edge_mode="process", deskew=DeskewConfig(refine=False))
 
 
 @dataclass

@@ -30,7 +30,7 @@ import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType, JumpThreshold
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -45,7 +45,7 @@ from std_srvs.srv import Trigger
 from rdmnet_core.geometry import inverse
 from rdmnet_core.odometry import SKIP_NON_FINITE, OdometryEngine, parse_extrinsic
 from rdmnet_core.pointcloud2 import PointCloud2Error
-from rdmnet_core.registration import make_registrar
+from rdmnet_core.registration import make_registrar, make_tracker
 from rdmnet_core.settings import (NodeConfig, NodeSettings, canonical_name, check_parameter_names, flatten,
                                   is_float_parameter, settings_from_dict)
 from rdmnet_core.types import EstimateStatus, OdometryEstimate
@@ -88,7 +88,7 @@ class RdmnetNode(Node):
             hint = " (set -p registrar.checkpoint:=<weights.pth>, or -p registrar.kind:=icp to run without weights)" \
                 if reg_cfg.kind == "rdmnet" else ""
             raise RuntimeError(f"cannot create the {reg_cfg.kind!r} registrar: {err}{hint}") from err
-        self.engine = OdometryEngine(odom_cfg, registrar, self.extrinsic)
+        self.engine = OdometryEngine(odom_cfg, registrar, self.extrinsic, tracker=make_tracker(reg_cfg))
         self.engine.start_workers()  # edge_mode process: the network's process loads now, not at the first keyframe
         self._registrar_kind = reg_cfg.kind
         self._engine_lock = threading.Lock()
@@ -127,8 +127,7 @@ class RdmnetNode(Node):
         self.reset_srv = self.create_service(
             Trigger, SERVICE_RESET, self._on_reset, callback_group=MutuallyExclusiveCallbackGroup()
         )
-        # Steady clock: diagnostics keep coming when sim time stands still (paused bag, no /clock yet). Own
-        # callback group: a long path message never delays the cloud callback.
+        # Steady clock: diagnostics keep coming when sim time stands still (paused bag, no /clock yet).
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         timers = MutuallyExclusiveCallbackGroup()
         self.diag_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, timers, clock=steady)
@@ -268,6 +267,10 @@ class RdmnetNode(Node):
                 self.health.on_error(f"{type(err).__name__}: {err}")
                 self._skip("error", f"{type(err).__name__}: {err}", error=True)
 
+    def _scan_waiting(self) -> bool:
+        with self._queue_cv:
+            return bool(self._queue)
+
     def _process(self, msg: PointCloud2, received_at: float) -> None:
         log = self.get_logger()
         try:
@@ -294,6 +297,11 @@ class RdmnetNode(Node):
                 est = result.estimate
                 if est is not None:
                     self._publish(est)
+                moved = self.engine.run_deferred(yield_to=self._scan_waiting)
+                if moved and est is not None and self._keyframe_msgs:
+                    # The new keyframe's full-resolution edge moved it (centimetres) after its pose went out.
+                    self._keyframe_msgs[-1] = conversions.pose_to_msg(self.engine.keyframe_poses()[-1])
+                    self._publish_keyframes(conversions.ns_to_stamp(est.stamp_ns))
                 engine_stats = self.engine.stats
                 self._engine_snapshot = (engine_stats, self.engine.deskew_stats.diagnostic_values())
         except Exception as err:  # noqa: BLE001 - one bad scan must not take the node down
@@ -404,7 +412,10 @@ def main(args: Optional[List[str]] = None) -> int:
         rclpy.logging.get_logger(NODE_NAME).fatal(f"cannot start: {type(err).__name__}: {err}")
         rclpy.try_shutdown()
         return 1
-    executor = MultiThreadedExecutor(num_threads=2)
+    # One executor thread: the callbacks only queue a cloud, answer a reset or publish path and diagnostics (the
+    # work is on the node's worker thread). rclpy's MultiThreadedExecutor re-polls callbacks that its pool has not
+    # started yet (ros2/rclpy#1452): measured here, its spin thread took half a core while the node fell behind.
+    executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
         executor.spin()

@@ -111,6 +111,64 @@ def test_wrong_tracking_answer_is_rejected_at_any_dt(seq00, dt):
     assert ests[4].status == EstimateStatus.OK
 
 
+def keyframe_edge_errors(ests, gt):
+    """Translation error (m) of each edge between consecutive keyframes against ground truth."""
+    kf = [i for i, e in enumerate(ests) if e.is_keyframe]
+    return np.array([pose_error(inverse(ests[a].pose) @ ests[b].pose, inverse(gt[a]) @ gt[b])[1]
+                     for a, b in zip(kf[:-1], kf[1:])])
+
+
+def test_coarse_tracking_chains_full_resolution_keyframe_edges(seq00):
+    """Tracking with a 1 m source (cheap enough for the sensor rate) registers each new keyframe's edge again at
+    full resolution: the keyframe chain, which is the drift, is as accurate as with full-resolution tracking.
+    Real seq 00, first 40 scans (70 m, 9 keyframes). Measured edge errors: full-resolution tracking mean 0.136 m,
+    worst 0.29 m; coarse tracking with these edges the same to 1 mm; the coarse edges alone mean 0.173 m, worst
+    0.47 m (the bounds: 1 cm on the mean, 5 cm on the worst)."""
+    scans, gt = seq00
+    sel = scans[:40]
+    full_tracking = run(OdometryEngine(OdometryConfig(), GicpRegistrar()), sel)
+    eng = OdometryEngine(OdometryConfig(), GicpRegistrar(GicpConfig(source_resolution=1.0)))
+    coarse_tracking = run(eng, sel)
+    assert all(e.status == EstimateStatus.OK for e in coarse_tracking[1:])
+    edges = eng.stats["edges"]
+    assert edges["full_resolution"] + edges["full_resolution_kept_tracked"] == eng.stats["keyframes"] - 1
+    assert edges["full_resolution"] >= eng.stats["keyframes"] - 2
+    reference, ours = keyframe_edge_errors(full_tracking, gt), keyframe_edge_errors(coarse_tracking, gt)
+    assert ours.mean() <= reference.mean() + 0.01, (ours, reference)
+    assert ours.max() <= reference.max() + 0.05, (ours, reference)
+
+
+def test_live_modes_defer_the_keyframe_edge_until_the_pose_is_out(seq00):
+    """Live (async), a new keyframe's full-resolution edge runs after its estimate is returned (``run_deferred``,
+    as the node calls it after publishing): the estimate is the tracked one, then the keyframe moves by the
+    refinement. The chain ends where the in-line (replay) one does, also when the second step keeps yielding to
+    waiting scans and is finished by the next keyframe."""
+    scans, gt = seq00
+    sel = scans[:40]
+    tracker = GicpConfig(source_resolution=1.0)
+    sync = OdometryEngine(OdometryConfig(), GicpRegistrar(tracker))
+    run(sync, sel)
+    for yield_to in (None, lambda: True):
+        live = OdometryEngine(OdometryConfig(edge_mode="async"), GicpRegistrar(tracker))
+        moved = 0
+        for sc in sel:
+            est = live.process(sc).estimate
+            if est.is_keyframe and live.stats["keyframes"] > 1:
+                published = est.pose.copy()
+                if live.run_deferred(yield_to=yield_to):
+                    moved += 1
+                    assert not np.array_equal(live.keyframe_poses()[-1], published)
+            else:
+                live.run_deferred(yield_to=yield_to)
+        live.drain()
+        assert live.stats["keyframes"] == sync.stats["keyframes"]
+        assert live.stats["edges"]["full_resolution"] == sync.stats["edges"]["full_resolution"]
+        if yield_to is None:
+            assert moved == live.stats["edges"]["full_resolution"]
+        rre, rte = pose_error(live.keyframe_poses()[-1], sync.keyframe_poses()[-1])
+        assert rte < 0.02 and rre < 0.05, (rte, rre)
+
+
 # ----------------------------------------------------------------------------------------------- stamps
 def test_stamp_far_in_the_future_does_not_poison_the_state(seq00):
     """One stamp 1e10 s ahead, then the stream goes on: no runaway pose, no later scan skipped (GICP only)."""

@@ -58,7 +58,7 @@ def test_params_file_lists_every_parameter_with_its_default():
     for name, value in {"input_topic": "/points", "odom_frame": "odom", "base_frame": "base_link",
                         "publish_tf": True, "invert_tf": False, "registrar.checkpoint": "",
                         "registrar.device": "auto", "registrar.kind": "rdmnet", "odometry.keyframe_distance": 10.0,
-                        "odometry.edge_mode": "async", "odometry.deskew.refine": False}.items():
+                        "odometry.edge_mode": "process", "odometry.deskew.refine": False}.items():
         assert declared[name] == value
     assert "queue_depth" in declared and len(declared["odometry.extrinsic_base_lidar"]) == 6
 

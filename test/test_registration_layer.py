@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from rdmnet_core.geometry import make_transform
-from rdmnet_core.registration import (FailureReason, GicpRegistrar, PairRegistrar, RefineConfig, RefinedRegistrar,
-                                      Refiner, Registration, RegistrarConfig, make_registrar, register_pretransformed)
+from rdmnet_core.registration import (FailureReason, GicpConfig, GicpRegistrar, PairRegistrar, RefineConfig,
+                                      RefinedRegistrar, Refiner, Registration, RegistrarConfig, make_registrar, register_pretransformed)
 from rdmnet_core.registration.base import moved
 from rdmnet_core.sources.kitti import read_velodyne_bin
 from scipy.spatial.transform import Rotation
@@ -67,3 +67,43 @@ def test_gicp_takes_the_guess_natively_and_refinement_passes_it_on(pair):
     # pretransform: the same alignment reached from the moved points (a local method: close, not bit-identical)
     pre = register_pretransformed(gicp.register, src, ref, T)
     assert np.abs(pre.transform[:3, 3] - native.transform[:3, 3]).max() < 0.02
+
+
+def test_coarse_source_tracks_and_a_full_resolution_edge_is_the_full_registration(pair):
+    """``source_resolution``: the source downsampled coarser (fewer points, close answer); ``full_resolution=True``
+    is the registration of a tracker without it, bit for bit, and leaves the source preprocessed as the next
+    reference (reused, not recomputed)."""
+    src, ref = pair
+    T = make_transform(np.eye(3), [0.9, 0.0, 0.0])
+    full = GicpRegistrar().register(src, ref, initial_guess=T)
+    coarse_tracker = GicpRegistrar(GicpConfig(source_resolution=1.0))
+    assert coarse_tracker.coarse_source and not GicpRegistrar().coarse_source
+    coarse = coarse_tracker.register(src, ref, initial_guess=T)
+    assert coarse.success and np.abs(coarse.transform[:3, 3] - full.transform[:3, 3]).max() < 0.05
+    # Ground truth of frames 10 -> 11 is ~0.9 m forward; the coarse source lands within centimetres of the full one
+    # but not on it (a different cloud), so the two are told apart.
+    assert not np.array_equal(coarse.transform, full.transform)
+    edge = coarse_tracker.register(src, ref, initial_guess=coarse.transform, full_resolution=True)
+    again = GicpRegistrar().register(src, ref, initial_guess=coarse.transform)
+    np.testing.assert_array_equal(edge.transform, again.transform)
+    # The edge's source is now a cached reference: registering onto it preprocesses nothing at full resolution.
+    resolutions = []
+    preprocess = coarse_tracker._preprocess
+    coarse_tracker._preprocess = lambda points, resolution: (resolutions.append(resolution),
+                                                             preprocess(points, resolution))[1]
+    onto_new = coarse_tracker.register(ref, src, initial_guess=np.linalg.inv(edge.transform))
+    assert onto_new.success and resolutions == [1.0]
+
+
+def test_gicp_preprocessing_is_the_same_on_any_number_of_threads(pair):
+    """The k-d tree and covariances run on every core; the result is bit-identical to one thread (so the engine
+    stays deterministic across machines with different core counts)."""
+    src, ref = pair
+    T = make_transform(np.eye(3), [0.9, 0.0, 0.0])
+    one = GicpRegistrar(GicpConfig(preprocess_threads=1)).register(src, ref, initial_guess=T)
+    two = GicpRegistrar(GicpConfig(preprocess_threads=2)).register(src, ref, initial_guess=T)
+    np.testing.assert_array_equal(one.transform, two.transform)
+    a, _ = GicpRegistrar(GicpConfig(preprocess_threads=1))._preprocess(ref, 0.3)
+    b, _ = GicpRegistrar(GicpConfig(preprocess_threads=2))._preprocess(ref, 0.3)
+    np.testing.assert_array_equal(a.covs(), b.covs())
+    np.testing.assert_array_equal(a.normals(), b.normals())

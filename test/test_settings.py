@@ -35,7 +35,7 @@ def test_every_leaf_of_the_node_tree_is_a_ros_parameter():
     nested = st.flatten_mapping(dataclasses.asdict(st.NodeSettings()))
     assert sorted(flat) == sorted(nested)  # no setting left out of the parameters
     # the node's two overrides: edges on the worker thread, no deskew refinement
-    assert flat["odometry.edge_mode"] == "async" and OdometryConfig().edge_mode == "sync"
+    assert flat["odometry.edge_mode"] == "process" and OdometryConfig().edge_mode == "sync"
     assert flat["odometry.deskew.refine"] is False and OdometryConfig().deskew.refine is True
     assert flat["registrar.kind"] == "rdmnet" and flat["odometry.extrinsic_base_lidar"] == [0.0] * 6
     assert st.is_float_parameter(flat["odometry.recovery_yaw_hypotheses_deg"])

@@ -5,7 +5,7 @@ Measures, from one observer process that sees both topics: the share of input cl
 message, the latency from a cloud's arrival to its odometry's arrival (p50 / p95 / max, wall clock), and the
 node's final /diagnostics (dropped scans, keyframe-edge arbitration, worker backlog).
 
-    python tools/bench_node_realtime.py BAG [--topic /points] [--registrar rdmnet] [--json out.json]
+    python tools/bench_node_realtime.py BAG [--topic /points] [--registrar rdmnet] [-p NAME:=VALUE] [--json out.json]
 
 BAG: e.g. ``rdmnet simulate --output sim --scans 300 --motion-distortion`` (its mcap bag, 10 Hz HDL-64E).
 """
@@ -33,6 +33,8 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1.0)
     ap.add_argument("--domain", type=int, default=77)
     ap.add_argument("--json", default="")
+    ap.add_argument("--param", "-p", action="append", default=[], metavar="NAME:=VALUE",
+                    help="extra node parameter, e.g. odometry.edge_mode:=process (repeatable)")
     a = ap.parse_args()
 
     import rclpy
@@ -44,7 +46,7 @@ def main() -> int:
     env = dict(os.environ, ROS_DOMAIN_ID=str(a.domain), PYTHONUNBUFFERED="1")
     node = subprocess.Popen([sys.executable, "-m", "rdmnet_ros.node", "--ros-args", "--params-file",
                              str(REPO / "config" / "rdmnet_ros.yaml"), "-p", f"registrar.kind:={a.registrar}",
-                             "-p", f"input_topic:={a.topic}"], env=env, stdout=subprocess.DEVNULL,
+                             "-p", f"input_topic:={a.topic}", *[x for p in a.param for x in ("-p", p)]], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.STDOUT)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=a.domain)

@@ -325,6 +325,7 @@ def _run_pairs(args) -> Dict[str, Any]:
                                    f"{args.pair_distance:g} m within 100 frames; use --pair-gap on short sequences)")
     cfg = RegistrarConfig(kind=args.registrar, checkpoint=args.checkpoint or "", device=args.device)
     cfg.refine.enabled = bool(args.refine)
+    cfg.icp.source_resolution = 0.0  # single pairs: plain GICP (the tracker's coarse source is for the sensor rate)
     registrar = make_registrar(cfg)
     metrics = evaluate_registration_set(source, registrar, pairs, args.ir_radius, progress=not args.no_progress)
     metrics.update({"sequence": str(args.input), "registrar": args.registrar, "refine": cfg.refines,

@@ -85,14 +85,14 @@ def run_stream(method: str, stream, registrar_cache: dict, threads: int = 0) -> 
             poses[i] = odo.process(sc)
         return poses, time.process_time() - t0
     from ..odometry import OdometryConfig, OdometryEngine
-    from ..registration import RegistrarConfig, make_registrar
+    from ..registration import RegistrarConfig, make_registrar, make_tracker
 
+    cfg = RegistrarConfig(kind=method, device="cpu")
+    if threads:
+        cfg.limit_threads(threads)
     if method not in registrar_cache:
-        cfg = RegistrarConfig(kind=method, device="cpu")
-        if threads:
-            cfg.icp.num_threads = threads
         registrar_cache[method] = make_registrar(cfg)
-    eng = OdometryEngine(OdometryConfig(), registrar_cache[method])
+    eng = OdometryEngine(OdometryConfig(), registrar_cache[method], tracker=make_tracker(cfg))
     t0 = time.process_time()
     for i, sc in stream:
         res = eng.process(sc)

@@ -12,13 +12,13 @@ Results are :class:`rdmnet_core.types.Registration`; a failure carries a :class:
 """
 from ..types import FailureReason, Registration
 from .base import PairRegistrar, register_pretransformed
-from .factory import REGISTRAR_KINDS, RegistrarConfig, make_registrar
+from .factory import REGISTRAR_KINDS, RegistrarConfig, make_registrar, make_tracker
 from .gicp import GICP_TYPES, GicpConfig, GicpRegistrar
 from .refine import RefineConfig, RefinedRegistrar, Refiner
 
 _RDMNET_NAMES = ("Registrar", "RegistrationInputError", "resolve_device", "compute_confidence", "MAX_COORDINATE")
 
-__all__ = ["PairRegistrar", "register_pretransformed", "RegistrarConfig", "make_registrar", "REGISTRAR_KINDS",
+__all__ = ["PairRegistrar", "register_pretransformed", "RegistrarConfig", "make_registrar", "make_tracker", "REGISTRAR_KINDS",
            "GicpConfig", "GicpRegistrar", "GICP_TYPES", "RefineConfig", "Refiner", "RefinedRegistrar",
            "Registration", "FailureReason", *_RDMNET_NAMES]
 

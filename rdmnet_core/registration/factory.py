@@ -17,13 +17,23 @@ class RegistrarConfig:
     checkpoint: str = ""  # RDMNet weights; empty = the shipped default model
     model_config: str = ""  # RDMNet architecture YAML; empty = inferred from the checkpoint
     device: str = "auto"  # auto | cpu | cuda | cuda:N (RDMNet only)
-    icp: GicpConfig = field(default_factory=GicpConfig)
+    # The GICP that tracks every scan (make_tracker), and the registrar itself when kind: icp. Its source is
+    # downsampled to 1 m (26k points at 0.3 m, 5.8k at 1 m: ~110 -> ~35 ms per HDL-64E scan on the 2-core CPU
+    # measured); the engine registers each new keyframe's edge again at full resolution, and only those edges
+    # chain, so the drift stays that of full-resolution tracking (README, "Tracking at sensor rate").
+    icp: GicpConfig = field(default_factory=lambda: GicpConfig(source_resolution=1.0))
     refine: RefineConfig = field(default_factory=RefineConfig)
 
     @property
     def refines(self) -> bool:
         """Whether registrations get refined: ``refine.enabled`` and a network registrar."""
         return bool(self.refine.enabled) and self.kind == "rdmnet"
+
+    def limit_threads(self, threads: int) -> None:
+        """Every GICP (tracking, refinement) on at most ``threads`` threads (benchmarks pin one per method)."""
+        for gicp in (self.icp, self.refine.gicp):
+            gicp.num_threads = min(gicp.num_threads, threads)
+            gicp.preprocess_threads = threads
 
     def __post_init__(self) -> None:
         if self.kind not in REGISTRAR_KINDS:
@@ -44,3 +54,8 @@ def make_registrar(config: Optional[RegistrarConfig] = None) -> PairRegistrar:
     if config.refines:
         registrar = RefinedRegistrar(registrar, Refiner(config.refine))
     return registrar
+
+
+def make_tracker(config: Optional[RegistrarConfig] = None) -> GicpRegistrar:
+    """The engine's per-scan tracker: GICP with ``config.icp`` (for kind icp, the registrar is the tracker)."""
+    return GicpRegistrar((config or RegistrarConfig()).icp)

@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Any, Optional, Tuple
 
 import numpy as np
 
@@ -20,11 +22,17 @@ class GicpConfig:
 
     registration_type: str = "GICP"  # GICP | PLANE_ICP | ICP
     downsampling_resolution: float = 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting
+    source_resolution: float = 0.0  # m; a source coarser than the reference (0: the same; see registrar.icp)
     max_correspondence_distance: float = 1.0  # m
     num_neighbors: int = 20  # for covariance / normal estimation
     max_iterations: int = 50
     # One thread keeps the optimisation's reductions in a fixed order: the engine is deterministic for a given input.
     num_threads: int = 1
+    # Threads of the k-d tree and the per-point covariances (0 = every core). Each point's covariance is computed on
+    # its own, so the result is the same for any count (tested); the downsampling, whose point order would change,
+    # always runs on one thread. One by default: on the 2-core CPU measured, with the player and the network busy,
+    # two OpenMP threads made the live node's tracking slower (p50 73 -> 120 ms), not faster.
+    preprocess_threads: int = 1
 
 
 def _content_key(points: np.ndarray) -> Tuple[Tuple[int, ...], bytes]:
@@ -49,34 +57,59 @@ class GicpRegistrar:
         self.config = config or GicpConfig()
         if self.config.registration_type not in GICP_TYPES:
             raise ValueError(f"registration_type {self.config.registration_type!r} not in {GICP_TYPES}")
-        self._ref_key = None
-        self._ref_cache = None
+        # Preprocessed clouds by content: the keyframe being tracked against, and the newest cloud preprocessed at
+        # full resolution as a source (a keyframe edge), which is the next reference. Two entries, bounded.
+        self._cache: "OrderedDict[Tuple[Tuple[int, ...], bytes], Any]" = OrderedDict()
 
-    def _preprocess(self, points: np.ndarray):
+    def _preprocess(self, points: np.ndarray, resolution: float):
+        """(cloud with normals and covariances, k-d tree): small_gicp.preprocess_points, with the downsampling on
+        one thread (a fixed point order) and the rest on ``preprocess_threads``."""
         import small_gicp
 
         c = self.config
-        return small_gicp.preprocess_points(
-            np.asarray(points[:, :3], dtype=np.float64),
-            downsampling_resolution=c.downsampling_resolution,
-            num_neighbors=c.num_neighbors,
-            num_threads=c.num_threads,
-        )
+        threads = c.preprocess_threads or os.cpu_count() or 1
+        cloud = small_gicp.voxelgrid_sampling(np.asarray(points[:, :3], dtype=np.float64), resolution, num_threads=1)
+        tree = small_gicp.KdTree(cloud, num_threads=threads)
+        small_gicp.estimate_normals_covariances(cloud, tree, num_neighbors=c.num_neighbors, num_threads=threads)
+        return cloud, tree
 
-    def _reference(self, ref: np.ndarray):
-        key = _content_key(ref)
-        if key != self._ref_key:
-            self._ref_cache = self._preprocess(ref)
-            self._ref_key = key
-        return self._ref_cache
+    @property
+    def coarse_source(self) -> bool:
+        """Whether sources are downsampled coarser than references (the engine then registers keyframe edges again
+        at full resolution: ``register(..., full_resolution=True)``)."""
+        c = self.config
+        return c.source_resolution > c.downsampling_resolution
 
-    def register(self, src: np.ndarray, ref: np.ndarray, initial_guess: Optional[np.ndarray] = None) -> Registration:
+    def prepare_reference(self, points: np.ndarray) -> None:
+        """Preprocess ``points`` as a reference now (cached), so that the next registration onto it, or of it at
+        full resolution, does not."""
+        self._full(points)
+
+    def _full(self, points: np.ndarray):
+        """``points`` at the reference resolution, cached: a reference (or an edge's source that becomes one)."""
+        key = _content_key(points)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+        else:
+            self._cache[key] = self._preprocess(points, self.config.downsampling_resolution)
+            while len(self._cache) > 2:
+                self._cache.popitem(last=False)
+        return self._cache[key]
+
+    def register(self, src: np.ndarray, ref: np.ndarray, initial_guess: Optional[np.ndarray] = None, *,
+                 full_resolution: bool = False) -> Registration:
+        """``src`` onto ``ref`` from ``initial_guess``; ``full_resolution``: the source at the reference resolution
+        even when ``source_resolution`` is coarser (and kept in the cache: a keyframe edge's source is the next
+        reference)."""
         import small_gicp
 
         c = self.config
         t0 = time.perf_counter()
-        ref_cloud, ref_tree = self._reference(ref)
-        src_cloud, _ = self._preprocess(src)
+        ref_cloud, ref_tree = self._full(ref)
+        if full_resolution or not self.coarse_source:
+            src_cloud = self._full(src)[0] if full_resolution else self._preprocess(src, c.downsampling_resolution)[0]
+        else:
+            src_cloud, _ = self._preprocess(src, c.source_resolution)
         t1 = time.perf_counter()
         guess = as_guess(initial_guess)
         if src_cloud.size() < 3 or ref_cloud.size() < 3:
