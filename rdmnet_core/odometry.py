@@ -492,6 +492,7 @@ class OdometryEngine:
 
     def process(self, scan: Scan) -> ProcessResult:
         """Register one scan; returns its estimate, or the reason it was skipped (counted in ``stats``)."""
+        self.run_deferred()  # what the last keyframe left, if run_deferred yielded to this scan: state first
         self._apply_finished_jobs()
         m = self._motion
         jump = ""
@@ -707,7 +708,6 @@ class OdometryEngine:
         if is_kf:
             new_kf = self._push_keyframe(scan, pose, cov, points)
             if defer:
-                self.run_deferred()  # the previous keyframe's, if scans kept arriving since (it comes first)
                 self._deferred_edge = _DeferredEdge(kf, new_kf, cand, points, coarse)
             elif self._network is not None and source == SRC_TRACKING:
                 edge = self._edge_job(kf, new_kf, cand)
@@ -734,8 +734,8 @@ class OdometryEngine:
         never delays an odometry message: its full-resolution edge (which moves the keyframe, and the motion state,
         by the refinement: centimetres; odom steps once) and the submission of its network edge. Two steps (the
         keyframe's full-resolution preprocessing, then the edge); between them it stops when ``yield_to()`` says a
-        scan is waiting, and goes on at the next call (the scans in between are tracked against the keyframe where
-        it is, and move with it). The node calls it after publishing; the next keyframe and ``drain`` finish it
+        scan is waiting (the rest then runs at the start of that scan's ``process``: the keyframe's preprocessing,
+        the larger step, is then done). The node calls it after publishing; ``process`` and ``drain`` finish it
         otherwise. Returns whether the newest keyframe moved."""
         d = self._deferred_edge
         if d is None:

@@ -263,19 +263,23 @@ def render_engine_v2_gaps(results: Path) -> List[str]:
 
 # ------------------------------------------------------------------------------------------------- node realtime
 def render_node_realtime(results: Path) -> List[str]:
-    files = [("node_realtime_default.json", "default (network on the worker thread)"),
-             ("node_realtime_process.json", "`odometry.edge_mode:=process` (network in its own process)"),
-             ("node_realtime_icp.json", "`registrar:=icp` (tracking only)")]
+    files = [("node_realtime_default.json", "default (network in its own process, niceness 19)"),
+             ("node_realtime_async.json", "`odometry.edge_mode:=async` (network on a thread, niceness 19)"),
+             ("node_realtime_icp.json", "`registrar.kind:=icp` (tracking only)")]
     data = [load(results, f) for f, _ in files]
     out = []
     for (_, title), d in zip(files, data):
         lat = d.get("latency_ms") or {}
         diag = d.get("diagnostics") or {}
+        done = sum(int(diag.get(f"edges.{k}", 0)) for k in ("tracking_won", "network_won", "network_failed"))
+        edges = f"{done} / {diag.get('edges.skipped_backlog', '?')}" if "edges.skipped_backlog" in diag else "?"
         out.append([title, f"{d['answered_pct']:.1f} % ({d['answered']} of {d['clouds_seen']})",
                     f"{fmt(lat.get('p50'), '.0f')} / {fmt(lat.get('p95'), '.0f')} ms",
-                    f"{diag.get('dropped', '?')} of {diag.get('received', '?')} received"])
+                    f"{diag.get('dropped', '?')} of {diag.get('received', '?')} received",
+                    edges if "icp" not in title else "-"])
     return [source_line([f for f, _ in files], data), ""] + md_table(
-        ["node", "clouds answered", "latency cloud -> odometry p50 / p95", "dropped (queue depth 1)"], out)
+        ["node", "clouds answered", "latency cloud -> odometry p50 / p95", "dropped (queue depth 1)",
+         "network keyframe edges done / skipped (backlog)"], out)
 
 
 # ------------------------------------------------------------------------------------------------- hard suite
