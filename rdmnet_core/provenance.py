@@ -101,7 +101,8 @@ def provenance(argv: Optional[List[str]] = None, device: Optional[str] = None,
     """The provenance block: command line, package version and commit, machine (CPU model, cores, torch threads,
     device), Python / torch versions, UTC date. ``extra`` keys are added as given."""
     torch_threads = threads
-    torch_version = None
+    # From the installed metadata: the results may come from worker processes, this one need not import torch.
+    torch_version = distribution_version("torch")
     if "torch" in sys.modules or threads is None:
         try:
             import torch

@@ -282,6 +282,25 @@ def render_node_realtime(results: Path) -> List[str]:
          "network keyframe edges done / skipped (backlog)"], out)
 
 
+NETWORK_STAGES = ("voxelize", "pyramid", "encoder", "roformer1", "decoder", "vote_nms", "roformer2",
+                  "point_to_node", "coarse_matching", "sinkhorn", "lgr")
+
+
+def render_network_latency(results: Path) -> List[str]:
+    """``rdmnet benchmark --json``: per-stage median latency (ms) of one raw pair per configuration, peak RSS."""
+    d = load(results, "network_latency.json")
+    configs = list(d["latency"].items())
+    rows = []
+    for stage in NETWORK_STAGES + ("total",):
+        cells = [fmt(1e3 * c["timings_median_s"].get(stage, float("nan")), ".0f") for _, c in configs]
+        rows.append([f"**{stage}**" if stage == "total" else stage] + (
+            [f"**{x}**" for x in cells] if stage == "total" else cells))
+    rows.append(["peak RSS (process)"] + [f"{c['peak_rss_mb']:.0f} MB" for _, c in configs])
+    header = ["stage (ms)"] + [f"{name} ({c['parameters'] / 1e6:.2f} M params, {c['threads']} threads)"
+                               for name, c in configs]
+    return [source_line(["network_latency.json"], [d]), ""] + md_table(header, rows)
+
+
 # ------------------------------------------------------------------------------------------------- hard suite
 def hard_table(data: Dict[str, Any], methods: Sequence[str], titles: Sequence[str]) -> List[str]:
     """Per odometry sequence of a suite: what it holds (rate, spacing, turns), then each method's drift % and ATE
@@ -357,6 +376,7 @@ RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "calibration": render_calibration,
     "engine_v2_gaps": render_engine_v2_gaps,
     "node_realtime": render_node_realtime,
+    "network_latency": render_network_latency,
     "hard_suite": render_hard_suite,
     "pairs_same_set": render_pairs_same_set,
 }
