@@ -58,10 +58,13 @@ def test_a_changed_result_changes_only_its_table(copy_root, capsys):
 def test_a_hand_edited_table_fails_the_check(copy_root):
     readme = copy_root / "README.md"
     text = readme.read_text()
-    assert "| 100 %, 2.2 cm / 0.08 deg |" in text
-    readme.write_text(text.replace("| 100 %, 2.2 cm / 0.08 deg |", "| 100 %, 1.0 cm / 0.08 deg |"))
+    # A generated row (the gap suite's summary), edited by hand: one figure changed.
+    row = next(line for line in text.splitlines() if line.lstrip().startswith("| all: recovered, median error |"))
+    edited = row.replace("|", "| 0.1 cm,", 2).replace("| 0.1 cm,", "|", 1)
+    assert edited != row
+    readme.write_text(text.replace(row, edited))
     ok, msgs = run_report(copy_root, ["README.md"], check=True)
-    assert not ok and "-  | all: recovered, median error | 100 %, 1.0 cm" in msgs[0]
+    assert not ok and edited.strip() in msgs[0]  # the diff shows the hand-edited line
     assert readme.read_text() != text  # --check wrote nothing
 
 
