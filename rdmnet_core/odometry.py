@@ -492,7 +492,6 @@ class OdometryEngine:
 
     def process(self, scan: Scan) -> ProcessResult:
         """Register one scan; returns its estimate, or the reason it was skipped (counted in ``stats``)."""
-        self.run_deferred()  # what the last keyframe left, if run_deferred yielded to this scan: state first
         self._apply_finished_jobs()
         m = self._motion
         jump = ""
@@ -691,6 +690,12 @@ class OdometryEngine:
         coarse = getattr(self._tracker, "coarse_source", False)
         # Live (async / process), a new keyframe's edge work waits until its pose is out (run_deferred).
         defer = is_kf and source == SRC_TRACKING and c.edge_mode != "sync" and (coarse or self._network is not None)
+        if is_kf and self._deferred_edge is not None:
+            # The last keyframe's edge is still pending (run_deferred kept yielding to arriving scans): it comes
+            # first, and it moves ``kf``, to which this scan's pose is relative.
+            self.run_deferred()
+            pose = rigid(kf.pose @ cand.transform)
+            velocity = velocity_at(pose)
         if is_kf and source == SRC_TRACKING and coarse and not defer:
             cand = self._full_resolution_edge(points, kf, cand)
             pose = rigid(kf.pose @ cand.transform)
@@ -733,18 +738,19 @@ class OdometryEngine:
         """Live modes (async / process): the work a new keyframe left for after its pose was published, so that it
         never delays an odometry message: its full-resolution edge (which moves the keyframe, and the motion state,
         by the refinement: centimetres; odom steps once) and the submission of its network edge. Two steps (the
-        keyframe's full-resolution preprocessing, then the edge); between them it stops when ``yield_to()`` says a
-        scan is waiting (the rest then runs at the start of that scan's ``process``: the keyframe's preprocessing,
-        the larger step, is then done). The node calls it after publishing; ``process`` and ``drain`` finish it
-        otherwise. Returns whether the newest keyframe moved."""
+        keyframe's full-resolution preprocessing, then the edge); before the second it stops whenever ``yield_to()``
+        says a scan is waiting, and goes on at the next call: the scans tracked in between are relative to the
+        keyframe and move with it (the correction moves the keyframe, later ones and the motion state). The node
+        calls it after each publish; the next keyframe and ``drain`` finish it otherwise. Returns whether the
+        newest keyframe moved."""
         d = self._deferred_edge
         if d is None:
             return False
         if d.coarse and not d.prepared:
             self._tracker.prepare_reference(d.keyframe.points)  # the reference of the next scans, and the edge's source
             d.prepared = True
-            if yield_to is not None and yield_to():
-                return False
+        if yield_to is not None and yield_to():
+            return False
         self._deferred_edge = None
         moved = False
         cand = d.tracking

@@ -141,8 +141,8 @@ def test_coarse_tracking_chains_full_resolution_keyframe_edges(seq00):
 def test_live_modes_defer_the_keyframe_edge_until_the_pose_is_out(seq00):
     """Live (async), a new keyframe's full-resolution edge runs after its estimate is returned (``run_deferred``,
     as the node calls it after publishing): the estimate is the tracked one, then the keyframe moves by the
-    refinement. The chain ends where the in-line (replay) one does, also when the second step yields to a
-    waiting scan and is finished at the start of that scan."""
+    refinement. The chain ends where the in-line (replay) one does, also when the second step keeps yielding to
+    arriving scans and is finished by the next keyframe (the scans in between move with their keyframe)."""
     scans, gt = seq00
     sel = scans[:40]
     tracker = GicpConfig(source_resolution=1.0)
