@@ -67,8 +67,10 @@ def test_finite_garbage_coordinates_are_dropped_and_counted(kitti09, tmp_path, c
     assert summary["registered"] == 5 and summary["skipped_total"] == 0
     assert summary["engine_stats"]["points_dropped"]["out_of_bounds"] == n_garbage
     poses, clean = read_kitti_poses(out / "poses_kitti.txt"), read_kitti_poses(clean_run / "poses_kitti.txt")
-    # 2 % of the points fewer: the same poses within GICP's convergence (measured 1.3 mm / 0.002 deg)
-    assert np.abs(poses[:, :3, 3] - clean[:, :3, 3]).max() < 0.01
+    # 2 % of the points fewer: the same poses within the tracker's noise. These five scans (1.6 m) are tracked
+    # against the first one from the 1 m source (no keyframe edge yet): measured 2.6 cm (1.3 mm when the source
+    # was at full resolution); a garbage point that reached GICP would move them metres.
+    assert np.abs(poses[:, :3, 3] - clean[:, :3, 3]).max() < 0.05
 
 
 def test_a_scan_of_garbage_is_a_counted_skip_with_its_reason():
