@@ -349,7 +349,6 @@ class _DeferredEdge:
     keyframe: "Keyframe"
     tracking: _Candidate
     points: np.ndarray
-    coarse: bool  # the tracker's source is coarse: the edge is registered again at full resolution
     prepared: bool = False  # the keyframe's full-resolution preprocessing is done
 
 
@@ -395,6 +394,8 @@ class OdometryEngine:
             gicp = registrar.refiner.config.gicp if isinstance(registrar, RefinedRegistrar) else RefineConfig().gicp
             self._refine_gicp = GicpRegistrar(gicp)  # its own instance: it may run on the worker thread
             self._refine_gicp_config = gicp
+        # The tracker's source is coarser than its references: keyframe edges are registered again at full resolution.
+        self._coarse_tracker = bool(getattr(self._tracker, "coarse_source", False))
         self._fit_config = FitConfig(radius=c.fit_radius)
         self._recovery_settings = RecoverySettings(c.recovery_max_correction_m, c.recovery_max_correction_deg,
                                                    c.min_fit)
@@ -479,6 +480,10 @@ class OdometryEngine:
         if not self._keyframe_poses:
             return np.zeros((0, 4, 4))
         return np.stack([p for _, p in self._keyframe_poses])
+
+    def newest_keyframe_pose(self) -> Optional[np.ndarray]:
+        """Base-frame pose of the newest keyframe (without stacking the whole history as keyframe_poses does)."""
+        return self._keyframe_poses[-1][1].copy() if self._keyframe_poses else None
 
     def trajectory(self) -> Tuple[np.ndarray, np.ndarray]:
         """(stamps_ns, (N,4,4) base poses) of the last ``pose_history`` estimates; empty when history is off."""
@@ -684,22 +689,19 @@ class OdometryEngine:
                 return v
             return m.velocity  # after a gap or a stamp jump the last known velocity is the best guess of the next step
 
-        pose = rigid(kf.pose @ cand.transform)
-        velocity = velocity_at(pose)
+        velocity = velocity_at(rigid(kf.pose @ cand.transform))
         is_kf = force_keyframe or self._should_promote(cand.transform, velocity, dt if dt_ok else 0.1)
-        coarse = getattr(self._tracker, "coarse_source", False)
+        coarse = self._coarse_tracker
         # Live (async / process), a new keyframe's edge work waits until its pose is out (run_deferred).
         defer = is_kf and source == SRC_TRACKING and c.edge_mode != "sync" and (coarse or self._network is not None)
         if is_kf and self._deferred_edge is not None:
             # The last keyframe's edge is still pending (run_deferred kept yielding to arriving scans): it comes
             # first, and it moves ``kf``, to which this scan's pose is relative.
             self.run_deferred()
-            pose = rigid(kf.pose @ cand.transform)
-            velocity = velocity_at(pose)
         if is_kf and source == SRC_TRACKING and coarse and not defer:
             cand = self._full_resolution_edge(points, kf, cand)
-            pose = rigid(kf.pose @ cand.transform)
-            velocity = velocity_at(pose)
+        pose = rigid(kf.pose @ cand.transform)  # kf or cand may have changed above
+        velocity = velocity_at(pose)
         reg = cand.registration
         T_rel = cand.transform
         confidence = reg.confidence if reg is not None else cand.fit
@@ -713,7 +715,7 @@ class OdometryEngine:
         if is_kf:
             new_kf = self._push_keyframe(scan, pose, cov, points)
             if defer:
-                self._deferred_edge = _DeferredEdge(kf, new_kf, cand, points, coarse)
+                self._deferred_edge = _DeferredEdge(kf, new_kf, cand, points)
             elif self._network is not None and source == SRC_TRACKING:
                 edge = self._edge_job(kf, new_kf, cand)
                 if edge is not None:  # sync: arbitrated now, before the pose is published
@@ -746,7 +748,7 @@ class OdometryEngine:
         d = self._deferred_edge
         if d is None:
             return False
-        if d.coarse and not d.prepared:
+        if self._coarse_tracker and not d.prepared:
             self._tracker.prepare_reference(d.keyframe.points)  # the reference of the next scans, and the edge's source
             d.prepared = True
         if yield_to is not None and yield_to():
@@ -754,7 +756,7 @@ class OdometryEngine:
         self._deferred_edge = None
         moved = False
         cand = d.tracking
-        if d.coarse:
+        if self._coarse_tracker:
             refined = self._full_resolution_edge(d.points, d.previous, cand)
             if refined is not cand:
                 delta = rigid(d.previous.pose @ refined.transform) @ inverse(d.keyframe.pose)
@@ -995,7 +997,7 @@ class OdometryEngine:
         mode = c.edge_mode
         if mode == "sync":
             return finish(local[0](*local[1:]))
-        if len(self._pending) >= self.config.max_pending_jobs:
+        if len(self._pending) >= c.max_pending_jobs:
             if kind == "edge":
                 self._stats["edges"]["skipped_backlog"] += 1
                 LOG.warning("keyframe worker backlog full (%d jobs): edge kept from tracking", len(self._pending))

@@ -276,7 +276,7 @@ def render_node_realtime(results: Path) -> List[str]:
         out.append([title, f"{d['answered_pct']:.1f} % ({d['answered']} of {d['clouds_seen']})",
                     f"{fmt(lat.get('p50'), '.0f')} / {fmt(lat.get('p95'), '.0f')} ms",
                     f"{diag.get('dropped', '?')} of {diag.get('received', '?')} received",
-                    edges if "icp" not in title else "-"])
+                    "-" if diag.get("registrar") == "icp" else edges])
     return [source_line([f for f, _ in files], data), ""] + md_table(
         ["node", "clouds answered", "latency cloud -> odometry p50 / p95", "dropped (queue depth 1)",
          "network keyframe edges done / skipped (backlog)"], out)

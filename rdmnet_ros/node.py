@@ -27,7 +27,6 @@ import warnings
 from typing import Any, Deque, Dict, List, Optional, Tuple
 
 import rclpy
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType, JumpThreshold
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -124,14 +123,11 @@ class RdmnetNode(Node):
             PointCloud2, cfg.input_topic, self._on_cloud, qos_profile_sensor_data,
             qos_overriding_options=QoSOverridingOptions.with_default_policies(),
         )
-        self.reset_srv = self.create_service(
-            Trigger, SERVICE_RESET, self._on_reset, callback_group=MutuallyExclusiveCallbackGroup()
-        )
+        self.reset_srv = self.create_service(Trigger, SERVICE_RESET, self._on_reset)
         # Steady clock: diagnostics keep coming when sim time stands still (paused bag, no /clock yet).
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        timers = MutuallyExclusiveCallbackGroup()
-        self.diag_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, timers, clock=steady)
-        self.path_timer = self.create_timer(cfg.path_period, self._publish_path, timers, clock=steady)
+        self.diag_timer = self.create_timer(cfg.diagnostics_period, self._publish_diagnostics, clock=steady)
+        self.path_timer = self.create_timer(cfg.path_period, self._publish_path, clock=steady)
         self._reset_pending = threading.Event()
         self._jump_handle = None
         if cfg.reset_on_time_jump:
@@ -300,7 +296,7 @@ class RdmnetNode(Node):
                 moved = self.engine.run_deferred(yield_to=self._scan_waiting)
                 if moved and est is not None and self._keyframe_msgs:
                     # The new keyframe's full-resolution edge moved it (centimetres) after its pose went out.
-                    self._keyframe_msgs[-1] = conversions.pose_to_msg(self.engine.keyframe_poses()[-1])
+                    self._keyframe_msgs[-1] = conversions.pose_to_msg(self.engine.newest_keyframe_pose())
                     self._publish_keyframes(conversions.ns_to_stamp(est.stamp_ns))
                 engine_stats = self.engine.stats
                 self._engine_snapshot = (engine_stats, self.engine.deskew_stats.diagnostic_values())

@@ -106,10 +106,11 @@ class GicpRegistrar:
         c = self.config
         t0 = time.perf_counter()
         ref_cloud, ref_tree = self._full(ref)
-        if full_resolution or not self.coarse_source:
-            src_cloud = self._full(src)[0] if full_resolution else self._preprocess(src, c.downsampling_resolution)[0]
+        if full_resolution:
+            src_cloud = self._full(src)[0]
         else:
-            src_cloud, _ = self._preprocess(src, c.source_resolution)
+            resolution = c.source_resolution if self.coarse_source else c.downsampling_resolution
+            src_cloud = self._preprocess(src, resolution)[0]
         t1 = time.perf_counter()
         guess = as_guess(initial_guess)
         if src_cloud.size() < 3 or ref_cloud.size() < 3:
