@@ -157,9 +157,10 @@ PAIR_REGISTRARS = (("RDMNet (shipped model) + GICP refine", "rdmnet", True, None
 
 
 def same_set_pairs(path: str, name: str, description: str, distance: float = 10.0, device: str = "cpu",
-                   progress: bool = False) -> Dict[str, Any]:
+                   progress: bool = False, all_pairs: bool = False) -> Dict[str, Any]:
     """Every registrar of :data:`PAIR_REGISTRARS` on the very same raw pairs of ``path`` (KITTI pair rule at
-    ``distance`` on the ground truth, no initial guess), through ``rdmnet evaluate --pairs``'s own code."""
+    ``distance`` on the ground truth, or with ``all_pairs`` every (i, j > i) pair of a short sequence; no initial
+    guess), through ``rdmnet evaluate --pairs``'s own code."""
     from . import evaluate
 
     runs: Dict[Tuple[str, bool], Dict[str, Any]] = {}
@@ -169,7 +170,8 @@ def same_set_pairs(path: str, name: str, description: str, distance: float = 10.
         parser = argparse.ArgumentParser()
         evaluate.add_arguments(parser)
         argv = [path, "--pairs", "--registrar", kind, "--pair-distance", str(distance), "--device", device]
-        args = parser.parse_args(argv + (["--refine"] if refine else []) + ([] if progress else ["--no-progress"]))
+        args = parser.parse_args(argv + (["--refine"] if refine else []) + ([] if progress else ["--no-progress"])
+                                 + (["--all-pairs"] if all_pairs else []))
         runs[(kind, refine)] = evaluate._run_pairs(args)
     pair_sets = {json.dumps(m["pair_indices"]) for m in runs.values()}
     if len(pair_sets) != 1:
