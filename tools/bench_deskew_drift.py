@@ -9,25 +9,18 @@ scans from ``--start-index``; each drive is simulated twice with the same seed: 
 ``--motion-distortion`` (each column from its own pose, per-point time field, stamp = head facing forward).
 
 Runs per drive (KITTI drift over 100 m+ segments, lidar frame, against the exact ground truth):
-  undistorted           the engine with GICP (--registrar icp) on instantaneous sweeps (the target),
-  distorted             the same engine on the distorted sweeps, no deskewing,
-  distorted+deskew      the engine with rdmnet_core.deskew applied before it (this script's wrapper: each scan
-                        deskewed with the twist of the engine's previous estimate, constant velocity),
-  kiss-*                KISS-ICP (1 thread) on the same three inputs, its own deskewing for the last.
+  undistorted              the engine with GICP (--registrar icp) on instantaneous sweeps (the target),
+  distorted                the same engine on the distorted sweeps, no deskewing,
+  distorted+deskew         the engine's own deskewing, constant velocity only (``deskew.refine: false``),
+  distorted+deskew+refine  the same, each sweep deskewed again with its own tracked motion (``deskew.refine``),
+  kiss-*                   KISS-ICP (1 thread) on the same three inputs, its own deskewing for the last.
+``--seeds A B ...``: each drive simulated with every seed (other scenes on the same path); the result keys are then
+``SENSOR@SPEEDm/s:sSEED LABEL`` and the README table adds the mean over the seeds (drift is noisy on a 110-scan
+drive with ten 100 m segments).
 ``--kitti00 DIR``: a KITTI folder written by ../shared/data/kitti00_keyframes_000-099/expand.py (no time field):
-the engine with GICP, azimuth-derived deskewing vs none.
+the engine with GICP, azimuth-derived deskewing (with and without refinement) vs none.
 
-Measured (2-core VM shared with a training job; engine 1f1657a, GICP; KISS-ICP 1.3.0, 1 thread; 110 scans from
-KITTI 01 pose 0, seed 101; KITTI drift t_err % / r_err deg per 100 m; 10 m/s = 109 m, one 100 m segment;
-25 m/s = 272 m, 10 segments):
-
-    drive        undistorted   distorted     +deskew        +deskew w/o bootstrap  KISS undist / dist / +its deskew
-    hdl64 10     0.068/0.050   0.814/0.540   0.086/0.071    0.173/0.124            0.212 / 0.810 / 0.534
-    hdl64 25     0.081/0.084   1.245/0.668   0.124/0.086    0.379/0.223            0.146 / 0.865 / 1.626
-    os1-64 10    0.009/0.061   1.109/0.987   0.073/0.078    0.211/0.179            0.599 / 1.376 / 0.686
-    os1-64 25    0.026/0.050   1.720/0.981   0.162/0.103    0.333/0.186            0.171 / 1.183 / 1.661
-    KITTI seq 00 (100 real scans, 174 m, 4 segments): none 0.848/1.180 (ATE 0.200 m), azimuth deskew 0.887/1.194
-    (ATE 0.148 m).
+Results: docs/results/deskew_drift_{10,25}.json, the README's "Motion compensation" table (``rdmnet report``).
 """
 from __future__ import annotations
 
@@ -117,6 +110,8 @@ def main() -> None:
     ap.add_argument("--speeds", nargs="+", type=float, default=[10.0, 25.0])
     ap.add_argument("--start-index", type=int, default=0, help="first KITTI 01 pose of the drive")
     ap.add_argument("--seed", type=int, default=101)
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="several scene seeds per drive (keys SENSOR@SPEEDm/s:sSEED); overrides --seed")
     ap.add_argument("--no-kiss", action="store_true")
     ap.add_argument("--kitti00", default=None)
     ap.add_argument("--output", default=None)
@@ -139,30 +134,30 @@ def main() -> None:
         print(f"{key:42s} t_err {f(r['trans_percent'])} %  r_err {f(r['rot_deg_per_100m'])} deg/100m"
               f"  ATE {f(r['ate_rmse_m'])} m  ({r['cpu_s_per_scan'] * 1e3:.0f} ms CPU/scan)", flush=True)
 
-    for sensor in a.sensors:
-        for speed in a.speeds:
-            name = f"{sensor}@{speed:g}m/s"
-            need_und = not a.only or any("undistorted" in o for o in a.only)
-            und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, a.seed, False) if need_und \
-                else (None, None, None)
-            dis, st_d, gt_d = simulate(sensor, speed, a.scans, a.start_index, a.seed, True)
-            # undistorted sweeps are marked motion-compensated by the simulator: the default does not deskew them
-            runs = {"undistorted": lambda: run_engine(und, st_u, gt_u, DeskewConfig()),
-                    "distorted": lambda: run_engine(dis, st_d, gt_d, False),
-                    "distorted+deskew": lambda: run_engine(dis, st_d, gt_d, DeskewConfig()),
-                    "distorted+deskew+refine": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(refine=True))}
-            if not a.no_kiss:
-                runs.update({"kiss undistorted": lambda: run_kiss(und, st_u, gt_u, False),
-                             "kiss distorted": lambda: run_kiss(dis, st_d, gt_d, False),
-                             "kiss distorted+deskew": lambda: run_kiss(dis, st_d, gt_d, True)})
-            for label, fn in runs.items():
-                if a.only and label not in a.only:
-                    continue
-                r = fn()
-                results[f"{name} {label}"] = r
-                show(f"{name} {label}", r)
-                save()
-            del und, dis
+    seeds = a.seeds or [a.seed]
+    for sensor, speed, seed in [(se, sp, sd) for se in a.sensors for sp in a.speeds for sd in seeds]:
+        name = f"{sensor}@{speed:g}m/s" + (f":s{seed}" if a.seeds else "")
+        need_und = not a.only or any("undistorted" in o for o in a.only)
+        und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, seed, False) if need_und \
+            else (None, None, None)
+        dis, st_d, gt_d = simulate(sensor, speed, a.scans, a.start_index, seed, True)
+        # undistorted sweeps are marked motion-compensated by the simulator: the default does not deskew them
+        runs = {"undistorted": lambda: run_engine(und, st_u, gt_u, DeskewConfig()),
+                "distorted": lambda: run_engine(dis, st_d, gt_d, False),
+                "distorted+deskew": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(refine=False)),
+                "distorted+deskew+refine": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(refine=True))}
+        if not a.no_kiss:
+            runs.update({"kiss undistorted": lambda: run_kiss(und, st_u, gt_u, False),
+                         "kiss distorted": lambda: run_kiss(dis, st_d, gt_d, False),
+                         "kiss distorted+deskew": lambda: run_kiss(dis, st_d, gt_d, True)})
+        for label, fn in runs.items():
+            if a.only and label not in a.only:
+                continue
+            r = fn()
+            results[f"{name} {label}"] = r
+            show(f"{name} {label}", r)
+            save()
+        del und, dis
 
     if a.kitti00:
         from rdmnet_core.sources.kitti import KittiSource
@@ -170,7 +165,7 @@ def main() -> None:
         src = KittiSource(a.kitti00)
         scans = list(src)
         gt = src.ground_truth
-        for label, cfg in (("none", False), ("azimuth deskew", DeskewConfig(time_source="azimuth")),
+        for label, cfg in (("none", False), ("azimuth deskew", DeskewConfig(time_source="azimuth", refine=False)),
                            ("azimuth deskew+refine", DeskewConfig(time_source="azimuth", refine=True))):
             if a.only and f"kitti00 {label}" not in a.only:
                 continue
