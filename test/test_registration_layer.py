@@ -95,6 +95,14 @@ def test_coarse_source_tracks_and_a_full_resolution_edge_is_the_full_registratio
     assert onto_new.success and resolutions == [1.0]
 
 
+@pytest.mark.parametrize("resolution", [0.2, 0.3, -1.0])
+def test_a_source_resolution_not_coarser_than_the_reference_is_refused(resolution):
+    """0 means the reference's voxels; anything else must be coarser, else it would be ignored without a word."""
+    with pytest.raises(ValueError, match="source_resolution"):
+        GicpRegistrar(GicpConfig(downsampling_resolution=0.3, source_resolution=resolution))
+    assert not GicpRegistrar(GicpConfig(downsampling_resolution=0.3, source_resolution=0.0)).coarse_source
+
+
 def test_gicp_preprocessing_is_the_same_on_any_number_of_threads(pair):
     """The k-d tree and covariances run on every core; the result is bit-identical to one thread (so the engine
     stays deterministic across machines with different core counts)."""

@@ -57,6 +57,10 @@ class GicpRegistrar:
         self.config = config or GicpConfig()
         if self.config.registration_type not in GICP_TYPES:
             raise ValueError(f"registration_type {self.config.registration_type!r} not in {GICP_TYPES}")
+        src, ref = self.config.source_resolution, self.config.downsampling_resolution
+        if src != 0.0 and not src > ref:  # a finer source would silently fall back to the reference's voxels
+            raise ValueError(f"source_resolution {src} m must be 0 (the reference's {ref} m) or coarser than "
+                             f"downsampling_resolution {ref} m")
         # Preprocessed clouds by content: the keyframe being tracked against, and the newest cloud preprocessed at
         # full resolution as a source (a keyframe edge), which is the next reference. Two entries, bounded.
         self._cache: "OrderedDict[Tuple[Tuple[int, ...], bytes], Any]" = OrderedDict()
