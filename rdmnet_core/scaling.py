@@ -211,7 +211,10 @@ def run_scaling(args) -> int:
     ck = args.checkpoint or ""
     model = f"checkpoint {Path(ck).name}" if ck else f"{args.model_config}, random weights"
     threads = args.threads or 1  # single-core CPU time: comparable across machines and robust to sharing
+    from .provenance import provenance, with_provenance
     from .resources import shared_data
+
+    prov = provenance(device=args.device, threads=threads, model=model, runs=max(1, args.runs))  # the code that ran
 
     pair_dir = shared_data(PAIR_SET, args.shared) / "velodyne"
     pts = points_sweep(args.points, args.scaling_methods, runs=max(1, args.runs), device=args.device,
@@ -232,7 +235,7 @@ def run_scaling(args) -> int:
         print(f"plot: {p1}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
+        args.json.write_text(json.dumps(with_provenance(result, prov), indent=1))
     if args.markdown:
         text = "### points per scan\n\n" + format_rows(pts, "raw_points", "raw points per scan")
         if "superpoints" in result:

@@ -88,3 +88,44 @@ def test_provenance_names_this_checkout_and_machine():
     wrapped = with_provenance([{"a": 1}])
     assert result_rows(wrapped) == [{"a": 1}] and result_rows([{"a": 1}]) == [{"a": 1}]
     assert with_provenance({"x": 2})["x"] == 2
+
+
+def test_scaling_and_fleet_blocks_come_from_their_json(copy_root):
+    """The scaling tables and the fleet throughput table, its costs and the on-paper arithmetic are generated from
+    docs/results/scaling.json and fleet_throughput.json, both with a provenance block naming the command."""
+    _, bench = regenerate((REPO / "docs/BENCHMARKS.md").read_text(), REPO / RESULTS)
+    _, readme = regenerate((REPO / "README.md").read_text(), REPO / RESULTS)
+    assert {"scaling_points", "scaling_superpoints"} <= set(bench)
+    assert {"fleet_throughput", "fleet_on_paper"} <= set(readme)
+    scaling = json.loads((REPO / RESULTS / "scaling.json").read_text())
+    fleet_data = json.loads((REPO / RESULTS / "fleet_throughput.json").read_text())
+    assert scaling["provenance"]["command"].startswith("rdmnet compare --scaling")
+    assert fleet_data["provenance"]["command"].startswith("python tools/bench_fleet.py")
+
+    # A changed CPU time of a middle point of the sweep changes that line of BENCHMARKS.md and nothing else.
+    path = copy_root / RESULTS / "scaling.json"
+    data = json.loads(path.read_text())
+    row = next(r for r in data["points"] if r["method"] == "rdmnet" and r["raw_points"] == 30000)
+    row["cpu_ms"] = 98765.4
+    path.write_text(json.dumps(data))
+    before = (copy_root / "docs/BENCHMARKS.md").read_text()
+    assert run_report(copy_root, ["docs/BENCHMARKS.md"])[0] is False  # rewritten
+    after = (copy_root / "docs/BENCHMARKS.md").read_text()
+    changed = [(a, b) for a, b in zip(before.splitlines(), after.splitlines()) if a != b]
+    assert len(changed) == 1 and changed[0][1].startswith("| rdmnet | 30000 ") and "| 98765 |" in changed[0][1]
+
+    # The fleet: the per-scan ICP cost is the slope between the 20-scan and the 5-scan logs, and the on-paper
+    # arithmetic follows it (6,000 scans of a 10-minute log, 300 logs a day on 128 tasks).
+    path = copy_root / RESULTS / "fleet_throughput.json"
+    data = json.loads(path.read_text())
+    rows = {r["id"]: r for r in data["rows"]}
+    full, short = rows["icp_w1"]["summary"]["totals"], rows["icp_w1_5scans"]["summary"]["totals"]
+    assert (full["processed_logs"], full["processed_scans"], short["processed_scans"]) == (4, 80, 20)
+    full["cpu_s"] = short["cpu_s"] + 4 * 15 * 0.5  # 0.5 s per scan
+    path.write_text(json.dumps(data))
+    assert run_report(copy_root, ["README.md"])[0] is False
+    text = (copy_root / "README.md").read_text()
+    assert f"| {full['cpu_s']:.1f} s | {full['cpu_s'] / 4:.1f} s |" in text
+    assert "so about 0.50 s of CPU per HDL-64E scan" in text
+    assert "With ICP it costs about 50 CPU-minutes." in text  # 6000 x 0.5 s
+    assert f"with ICP it takes about {300 * 50 / 128:.0f} min" in text
