@@ -34,6 +34,8 @@ setup(
         "rosbags>=0.11",
         "mcap>=1.1",
         "small-gicp>=1.0",
+        # numpy's OpenBLAS on one thread in the engine's processes (rdmnet_core/threads.py)
+        "threadpoolctl>=3.1",
     ],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],

@@ -20,6 +20,10 @@ rdmnet_node:
     # With use_sim_time: a /clock jump backwards (the bag is played again) resets the odometry, instead of every
     # following scan being skipped as "stamp_not_increasing".
     reset_on_time_jump: true
+    # numpy / scipy OpenBLAS threads of the node process (0: the library default, every core). The per-scan math is
+    # small and OpenBLAS's idle workers spin: 144 -> 71 ms of CPU per scan with 1, the same wall time
+    # (rdmnet_core/threads.py); that spinning core is the one the network's process and the driver need.
+    blas_threads: 1
     odometry:
       # Keyframes
       keyframe_distance: 10.0  # m (the paper's pair spacing)

@@ -35,8 +35,11 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
     from .sinks.pose_files import write_tum_poses
     from .sources import open_source
 
+    from .threads import limit_blas_threads
+
     method = spec["method"]
     threads = int(spec.get("threads") or 0)
+    limit_blas_threads(1)  # every method alike: the CPU per scan is the method's, not OpenBLAS's spinning workers
     source = open_source(spec["source"], gt_topic=spec.get("gt_topic"))
     info: Dict[str, Any] = {"method": method, "threads": threads}
     if method == "kiss-icp":

@@ -202,6 +202,9 @@ def _set_threads(threads: int) -> None:
         os.environ[var] = str(threads)
     import torch
 
+    from .threads import limit_blas_threads
+
+    limit_blas_threads(1)  # set after numpy was imported, the variables above no longer reach OpenBLAS
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
 

@@ -165,6 +165,9 @@ def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery:
     # which must keep the sensor rate, would wait for it after all (the registrar's own inference.num_threads,
     # when set, still applies per call).
     torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
+    from .threads import limit_blas_threads
+
+    limit_blas_threads(1)  # its numpy (GICP refinement, fits) is small too: no spinning OpenBLAS workers
 
     _CHILD = NetworkJobs(network, GicpRegistrar(gicp_config), fit_config, recovery)
 

@@ -67,8 +67,14 @@ class NodeConfig:
     # With use_sim_time: a /clock jump backwards (the bag is played again) resets the odometry, instead of every
     # following scan being skipped as "stamp_not_increasing".
     reset_on_time_jump: bool = True
+    # numpy / scipy OpenBLAS threads of the node process (0: the library default, every core). The per-scan math is
+    # small and OpenBLAS's idle workers spin: 144 -> 71 ms of CPU per scan with 1, the same wall time
+    # (rdmnet_core/threads.py); that spinning core is the one the network's process and the driver need.
+    blas_threads: int = 1
 
     def __post_init__(self) -> None:
+        if self.blas_threads < 0:
+            raise ValueError(f"blas_threads must be >= 0, got {self.blas_threads}")
         if self.queue_depth < 1:
             raise ValueError(f"queue_depth must be >= 1, got {self.queue_depth}")
         if self.path_max_poses < 1:

@@ -45,6 +45,7 @@ from rdmnet_core.geometry import inverse
 from rdmnet_core.odometry import SKIP_NON_FINITE, OdometryEngine, parse_extrinsic
 from rdmnet_core.pointcloud2 import PointCloud2Error
 from rdmnet_core.registration import make_registrar, make_tracker
+from rdmnet_core.threads import limit_blas_threads
 from rdmnet_core.settings import (NodeConfig, NodeSettings, canonical_name, check_parameter_names, flatten,
                                   is_float_parameter, settings_from_dict)
 from rdmnet_core.types import EstimateStatus, OdometryEstimate
@@ -79,6 +80,7 @@ class RdmnetNode(Node):
         settings = self._declare_parameters()
         self.config: NodeConfig = settings.node
         cfg, odom_cfg, reg_cfg = self.config, settings.odometry, settings.registrar
+        limit_blas_threads(cfg.blas_threads)
         self.extrinsic = parse_extrinsic(odom_cfg.extrinsic_base_lidar)
         self.get_logger().info(f"registrar {reg_cfg.kind!r} (device {reg_cfg.device!r})")
         try:

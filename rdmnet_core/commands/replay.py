@@ -51,6 +51,9 @@ def main(args) -> int:
     except (ValueError, FileNotFoundError) as exc:
         LOG.error("configuration: %s", exc)
         return EXIT_USAGE
+    from ..threads import limit_blas_threads
+
+    limit_blas_threads(1)  # the engine's numpy math is small: spinning OpenBLAS workers only cost CPU
     try:
         run = run_replay(args.source, out, odom_cfg, reg_cfg, topic=args.topic, gt_topic=args.gt_topic,
                          max_scans=args.max_scans, progress=not args.no_progress)
