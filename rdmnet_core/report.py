@@ -334,6 +334,21 @@ def render_network_latency(results: Path) -> List[str]:
 
 
 # ------------------------------------------------------------------------------------------------- hard suite
+def render_training_validation(results: Path) -> List[str]:
+    """tools/train_validation.py: a training run's validation figures by step, and the baseline (the shipped
+    model) on the same pairs."""
+    data = load(results, "training_validation.json")
+
+    def row(name: str, v: Dict[str, Any]) -> List[str]:
+        return [name, str(v["pairs"]), f"{100 * v['rr']:.1f} %", fmt(v.get("rre_deg"), ".2f"),
+                fmt(None if v.get("rte_m") is None else 100 * v["rte_m"], ".1f")]
+
+    rows = [row(f"step {h['iteration']}", h) for h in data["history"]]
+    rows.append(row(f"shipped model ({Path(data['baseline']['model']).name})", data["baseline"]))
+    return [source_line(["training_validation.json"], [data]), ""] + md_table(
+        ["model", "pairs", "RR", "RRE deg", "RTE cm"], rows)
+
+
 def render_cpu_budget(results: Path) -> List[str]:
     """tools/bench_cpu_budget.py: median CPU per part of the node's engine, and the CPU seconds one second of data
     costs at the sequence's scan and keyframe rates (the cores the node needs, player and DDS not counted)."""
@@ -610,6 +625,7 @@ RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "node_realtime": render_node_realtime,
     "network_latency": render_network_latency,
     "cpu_budget": render_cpu_budget,
+    "training_validation": render_training_validation,
     "hard_suite": render_hard_suite,
     "pairs_same_set": render_pairs_same_set,
     "scaling_points": render_scaling_points,
