@@ -156,6 +156,7 @@ def render_engine_v3_compare(results: Path) -> List[str]:
 
 # ------------------------------------------------------------------------------------------------- deskewing
 DESKEW_RUNS = ("undistorted", "distorted", "distorted+deskew", "distorted+deskew+refine")
+DESKEW_ORACLES = ("oracle exact deskew", "oracle true twist")
 
 
 def _mean_runs(runs: List[Optional[Dict[str, Any]]]) -> Optional[Dict[str, Any]]:
@@ -166,13 +167,14 @@ def _mean_runs(runs: List[Optional[Dict[str, Any]]]) -> Optional[Dict[str, Any]]
     return {k: sum(r[k] for r in runs) / len(runs) for k in keys if all(r.get(k) is not None for r in runs)}
 
 
-def render_deskew(results: Path) -> List[str]:
+def deskew_table(results: Path, files: Sequence[str], optional: Sequence[str] = ()) -> List[str]:
     """tools/bench_deskew_drift.py: per drive, the engine with GICP on undistorted / distorted sweeps, deskewed
-    (constant velocity) and deskewed + refined, KISS-ICP beside it; drift % (deg/100 m). Drives run with several
-    scene seeds (keys ``SENSOR@SPEED:sSEED``) get one line per seed and one for the mean over the seeds, whose
-    ratio is the mean deskewed drift over the mean undistorted drift."""
-    files = ["deskew_drift_10.json", "deskew_drift_25.json"]
-    data = [load(results, f) for f in files]
+    (constant velocity) and deskewed + refined, the simulator-motion oracles when run (``--oracle``), KISS-ICP
+    beside them; drift % (deg/100 m) and each deskewing's drift over the undistorted drive's. Drives run with
+    several scene seeds (keys ``SENSOR@SPEED:sSEED``) get one line per seed and one for the mean over the seeds,
+    whose ratios are the mean drift over the mean undistorted drift. ``optional`` files are read when present."""
+    names = list(files) + [f for f in optional if (results / f).is_file()]
+    data = [load(results, f) for f in names]
     runs: Dict[str, Dict[str, Any]] = {}
     for d in data:
         runs.update({k: v for k, v in d.items() if k != "provenance"})
@@ -185,6 +187,8 @@ def render_deskew(results: Path) -> List[str]:
     for drive in drives:
         if ":s" in drive:
             seeded.setdefault(drive.split(":s")[0], []).append(drive)
+    oracle = any(k.endswith("oracle exact deskew") for k in runs)
+    kinds = DESKEW_RUNS + (DESKEW_ORACLES if oracle else ())
 
     def cell(r: Optional[Dict[str, Any]]) -> str:
         return "-" if not r else f"{r['trans_percent']:.3f} ({r['rot_deg_per_100m']:.3f})"
@@ -192,7 +196,7 @@ def render_deskew(results: Path) -> List[str]:
     def line(title: str, r: Dict[str, Optional[Dict[str, Any]]], kiss: List[Optional[Dict[str, Any]]]) -> List[str]:
         und = (r["undistorted"] or {}).get("trans_percent")
         ratio = [fmt(r[k]["trans_percent"] / und, ".2f") + "x" if r[k] and und else "-"
-                 for k in ("distorted+deskew", "distorted+deskew+refine")]
+                 for k in ("distorted+deskew", "distorted+deskew+refine") + (DESKEW_ORACLES if oracle else ())]
         cpu = [fmt(1e3 * r[k]["cpu_s_per_scan"], ".0f") if r[k] else "-"
                for k in ("distorted+deskew", "distorted+deskew+refine")]
         return [title] + [cell(r[k]) for k in DESKEW_RUNS] + ratio + \
@@ -211,22 +215,34 @@ def render_deskew(results: Path) -> List[str]:
             continue
         for d in group:
             done.add(d)
-            out.append(line(title(d), {k: runs.get(f"{d} {k}") for k in DESKEW_RUNS},
+            out.append(line(title(d), {k: runs.get(f"{d} {k}") for k in kinds},
                             [runs.get(f"{d} kiss {k}") for k in kiss_runs]))
         if len(group) > 1:
             out.append(line(f"**{base.replace('@', ' @ ')}, mean of {len(group)} seeds**",
-                            {k: _mean_runs([runs.get(f"{d} {k}") for d in group]) for k in DESKEW_RUNS},
+                            {k: _mean_runs([runs.get(f"{d} {k}") for d in group]) for k in kinds},
                             [_mean_runs([runs.get(f"{d} kiss {k}") for d in group]) for k in kiss_runs]))
     real = [(k.split(" ", 1)[1], v) for k, v in runs.items() if k.startswith("kitti00 ")]
+    blank = ["-"] * (2 if oracle else 0)
     for label, v in real:
         out.append([f"real KITTI 00 ({label})", cell(v) if label == "none" else "-", "-",
                     cell(v) if label == "azimuth deskew" else "-",
-                    cell(v) if label == "azimuth deskew+refine" else "-", "-", "-", "-",
-                    fmt(1e3 * v["cpu_s_per_scan"], ".0f")])
-    return [source_line(files, data), ""] + md_table(
+                    cell(v) if label == "azimuth deskew+refine" else "-", "-", "-"] + blank +
+                   ["-", fmt(1e3 * v["cpu_s_per_scan"], ".0f")])
+    oracle_cols = ["exact deskew (oracle) / undistorted", "true twist (oracle) / undistorted"] if oracle else []
+    return [source_line(names, data), ""] + md_table(
         ["drive (sensor @ speed)", "undistorted", "distorted, no deskew", "deskewed", "deskewed + refined",
-         "deskewed / undistorted", "refined / undistorted", "KISS-ICP undist. / dist. / its deskew",
-         "CPU ms/scan deskewed / refined"], out)
+         "deskewed / undistorted", "refined / undistorted"] + oracle_cols +
+        ["KISS-ICP undist. / dist. / its deskew", "CPU ms/scan deskewed / refined"], out)
+
+
+def render_deskew(results: Path) -> List[str]:
+    """The drives on the KITTI 01 path as its ground truth gives it (linear between the 10 Hz samples)."""
+    return deskew_table(results, ["deskew_drift_10.json", "deskew_drift_25.json"], ["deskew_oracle_25.json"])
+
+
+def render_deskew_smooth(results: Path) -> List[str]:
+    """The same drives on the path smoothed over 2 m (``--smooth-path 2``: no rotation-rate steps in a sweep)."""
+    return deskew_table(results, ["deskew_smooth_10.json", "deskew_smooth_25.json"])
 
 
 # ------------------------------------------------------------------------------------------------- calibration
@@ -620,6 +636,7 @@ RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "engine_v2_compare": render_engine_v2_compare,
     "engine_v3_compare": render_engine_v3_compare,
     "deskew": render_deskew,
+    "deskew_smooth": render_deskew_smooth,
     "calibration": render_calibration,
     "engine_v2_gaps": render_engine_v2_gaps,
     "node_realtime": render_node_realtime,

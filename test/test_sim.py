@@ -354,3 +354,34 @@ def test_compare_real_writes_the_plot(kitti09, tmp_path):
     plot = tmp_path / "cmp.png"
     assert cli.main(["simulate", "--compare-real", str(kitti09), "--scans", "1", "--plot", str(plot)]) == 0
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and 20_000 < plot.stat().st_size < 300_000
+
+
+def test_smoothed_path_removes_rotation_rate_steps_and_keeps_the_path():
+    """Trajectory.smoothed: GNSS-like pitch noise at every 10 Hz sample (rotation-rate steps a sweep cannot
+    follow) is averaged out over a few metres, while the path stays where it was (cm) and keeps its length."""
+    from scipy.spatial.transform import Rotation
+
+    from rdmnet_core.sim.trajectory import Trajectory, TrajectoryError, straight_trajectory
+
+    base = straight_trajectory(400, seed=3)  # with its gentle road slopes
+    rng = np.random.default_rng(5)
+    noisy = base.poses.copy()
+    noise = Rotation.from_euler("y", rng.normal(0.0, 0.05, (len(noisy), 1)), degrees=True)
+    noisy[:, :3, :3] = (Rotation.from_matrix(noisy[:, :3, :3]) * noise).as_matrix()
+    traj = Trajectory(base.times, noisy, "noisy loop")
+    smooth = traj.smoothed(2.0)
+
+    def pitch_rate_steps(t: Trajectory) -> float:  # deg/s change between consecutive intervals
+        pitch = Rotation.from_matrix(t.poses[:, :3, :3]).as_euler("ZYX", degrees=True)[:, 1]
+        rate = np.diff(pitch) / np.diff(t.times)
+        return float(np.median(np.abs(np.diff(rate))))
+
+    # Compared on the same 0.1 s grid: the smoothed path resampled at the original times.
+    resampled = Trajectory(base.times, smooth.interpolate(base.times), "resampled")
+    assert pitch_rate_steps(resampled) < 0.2 * pitch_rate_steps(traj)
+    inner = slice(20, -20)  # the kernel is one-sided at the ends
+    assert np.abs(resampled.poses[inner, :3, 3] - base.poses[inner, :3, 3]).max() < 0.02
+    assert abs(smooth.arc_length()[-1] - traj.arc_length()[-1]) < 0.01 * traj.arc_length()[-1]
+    assert np.all(np.diff(smooth.times) > 0)
+    with pytest.raises(TrajectoryError):
+        traj.smoothed(0.0)

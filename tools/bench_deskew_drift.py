@@ -17,6 +17,11 @@ Runs per drive (KITTI drift over 100 m+ segments, lidar frame, against the exact
 ``--seeds A B ...``: each drive simulated with every seed (other scenes on the same path); the result keys are then
 ``SENSOR@SPEEDm/s:sSEED LABEL`` and the README table adds the mean over the seeds (drift is noisy on a 110-scan
 drive with ten 100 m segments).
+``--smooth-path SIGMA_M``: the path smoothed first (rdmnet_core.sim.trajectory.Trajectory.smoothed): linear
+interpolation of the 10 Hz GT samples makes the rotation rate jump at every sample, inside the sweeps.
+``--oracle``: the engine (deskewing off) on sweeps deskewed with the simulator's own motion: ``oracle exact
+deskew`` (each point with its column's pose: the floor) and ``oracle true twist`` (one true twist per sweep: the
+best any constant-velocity deskewing can do).
 ``--kitti00 DIR``: a KITTI folder written by ../shared/data/kitti00_keyframes_000-099/expand.py (no time field):
 the engine with GICP, azimuth-derived deskewing (with and without refinement) vs none.
 
@@ -32,7 +37,7 @@ from typing import Dict, List
 
 import numpy as np
 
-from rdmnet_core.deskew import DeskewConfig
+from rdmnet_core.deskew import DeskewConfig, deskew_scan
 from rdmnet_core.evaluation import trajectory_metrics
 from rdmnet_core.odometry import OdometryConfig, OdometryEngine
 from rdmnet_core.registration import RegistrarConfig, make_registrar
@@ -79,12 +84,18 @@ def run_kiss(scans: List[Scan], gt_stamps, gt_poses, deskew: bool) -> Dict[str, 
     return out
 
 
-def simulate(sensor_name: str, speed: float, num: int, start: int, seed: int, distortion: bool):
+def simulate(sensor_name: str, speed: float, num: int, start: int, seed: int, distortion: bool,
+             smooth_m: float = 0.0, with_simulator: bool = False):
+    """``num`` scans at 10 Hz along the KITTI 01 path re-timed to ``speed``: (scans, stamps, ground truth) and,
+    with ``with_simulator``, the Simulator too (its per-column poses feed the oracle runs). ``smooth_m`` > 0:
+    the path smoothed over that many metres first (Trajectory.smoothed: no rotation-rate steps at the GT samples)."""
     from rdmnet_core.sim.sensors import get_sensor
     from rdmnet_core.sim.simulator import Simulator
     from rdmnet_core.sim.trajectory import Trajectory, make_trajectory
 
     base = make_trajectory("kitti-01", 0)
+    if smooth_m > 0:
+        base = base.smoothed(smooth_m)
     s = base.arc_length()
     keep = np.concatenate([[True], np.diff(s) > 1e-3])  # strictly increasing arc length
     s0 = s[keep][start]
@@ -100,7 +111,37 @@ def simulate(sensor_name: str, speed: float, num: int, start: int, seed: int, di
         scans.append(ss.scan)
         gt.append(ss.pose)
     stamps = np.array([sc.stamp_ns for sc in scans], np.int64)
-    return scans, stamps, np.stack(gt)
+    return (scans, stamps, np.stack(gt), sim) if with_simulator else (scans, stamps, np.stack(gt))
+
+
+def oracle_scans(scans: List[Scan], sim, exact: bool) -> List[Scan]:
+    """The distorted sweeps deskewed with the simulator's own motion, marked motion-compensated: ``exact`` moves
+    every point with the pose its column fired from (the floor of any deskewing); else one twist per sweep, the
+    true mean motion over the sweep (the best a constant-velocity deskewing can do)."""
+    import dataclasses
+
+    from rdmnet_core.geometry import inverse
+    from rdmnet_core.odometry import se3_log
+
+    sensor = sim.sensor
+    C, P = sensor.num_columns, sensor.period
+    col_t = sensor.column_times()
+    out = []
+    for sc in scans:
+        t = (sc.stamp_ns - sim.stamp0_ns) * 1e-9
+        ref_inv = inverse(sim.trajectory.interpolate([t])[0])
+        if exact:
+            col = np.clip(np.rint((sc.time.astype(np.float64) + 0.5 * P) * C / P - 0.5).astype(int), 0, C - 1)
+            rel = np.einsum("ij,njk->nik", ref_inv, sim.sweep_poses(t)[col])
+            p = sc.points.astype(np.float64)
+            pts = np.einsum("nij,nj->ni", rel[:, :3, :3], p) + rel[:, :3, 3]
+            moved = dataclasses.replace(sc, points=pts.astype(np.float32))
+        else:
+            A, B = sim.trajectory.interpolate([t + col_t[0], t + col_t[-1]])
+            twist = se3_log(inverse(A) @ B) / (col_t[-1] - col_t[0])
+            moved, _ = deskew_scan(sc, twist, DeskewConfig(time_source="field", reference="middle"))
+        out.append(dataclasses.replace(moved, time=None, motion_compensated=True))
+    return out
 
 
 def main() -> None:
@@ -113,6 +154,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=None,
                     help="several scene seeds per drive (keys SENSOR@SPEEDm/s:sSEED); overrides --seed")
     ap.add_argument("--no-kiss", action="store_true")
+    ap.add_argument("--smooth-path", type=float, default=0.0, metavar="SIGMA_M",
+                    help="smooth the KITTI 01 path over SIGMA_M metres first (0: the GT samples, linearly "
+                         "interpolated)")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also run the engine on sweeps deskewed with the simulator's own motion (exact per "
+                         "column, and the true twist per sweep)")
     ap.add_argument("--kitti00", default=None)
     ap.add_argument("--output", default=None)
     ap.add_argument("--only", nargs="+", default=None, help="run labels to run (e.g. 'distorted+deskew')")
@@ -138,14 +185,19 @@ def main() -> None:
     for sensor, speed, seed in [(se, sp, sd) for se in a.sensors for sp in a.speeds for sd in seeds]:
         name = f"{sensor}@{speed:g}m/s" + (f":s{seed}" if a.seeds else "")
         need_und = not a.only or any("undistorted" in o for o in a.only)
-        und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, seed, False) if need_und \
-            else (None, None, None)
-        dis, st_d, gt_d = simulate(sensor, speed, a.scans, a.start_index, seed, True)
+        und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, seed, False, a.smooth_path) \
+            if need_und else (None, None, None)
+        dis, st_d, gt_d, sim = simulate(sensor, speed, a.scans, a.start_index, seed, True, a.smooth_path,
+                                        with_simulator=True)
         # undistorted sweeps are marked motion-compensated by the simulator: the default does not deskew them
         runs = {"undistorted": lambda: run_engine(und, st_u, gt_u, DeskewConfig()),
                 "distorted": lambda: run_engine(dis, st_d, gt_d, False),
                 "distorted+deskew": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(refine=False)),
                 "distorted+deskew+refine": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(refine=True))}
+        if a.oracle:
+            runs.update({"oracle exact deskew": lambda: run_engine(oracle_scans(dis, sim, True), st_d, gt_d, False),
+                         "oracle true twist": lambda: run_engine(oracle_scans(dis, sim, False), st_d, gt_d,
+                                                                 False)})
         if not a.no_kiss:
             runs.update({"kiss undistorted": lambda: run_kiss(und, st_u, gt_u, False),
                          "kiss distorted": lambda: run_kiss(dis, st_d, gt_d, False),
@@ -157,7 +209,7 @@ def main() -> None:
             results[f"{name} {label}"] = r
             show(f"{name} {label}", r)
             save()
-        del und, dis
+        del und, dis, sim
 
     if a.kitti00:
         from rdmnet_core.sources.kitti import KittiSource

@@ -92,6 +92,31 @@ class Trajectory:
                                   f"{count} scans x stride {stride} needs {last + 1}")
         return np.arange(start, last + 1, stride)
 
+    def smoothed(self, sigma_m: float, spacing_m: float = 0.25) -> "Trajectory":
+        """The path with a Gaussian of ``sigma_m`` (over arc length) taken over its poses, resampled every
+        ``spacing_m``; times follow the original ones.
+
+        Linear interpolation between GNSS/INS ground-truth samples (KITTI: 10 Hz, 2.6 m apart on the highway)
+        gives a motion whose rotation rate jumps at every sample: the pitch rate of KITTI 01 steps by 0.5 deg/s
+        (median) from one 0.1 s interval to the next, which no vehicle does and which no deskewing with one
+        velocity per sweep can follow. Smoothing over a few metres removes those steps and keeps the road's
+        curves; dense resampling keeps the piecewise-linear interpolation close to the smooth curve."""
+        if sigma_m <= 0:
+            raise TrajectoryError("sigma_m must be > 0")
+        s = self.arc_length()
+        keep = np.concatenate([[True], np.diff(s) > 1e-6])  # standing still: one sample
+        s, times, poses = s[keep], self.times[keep], self.poses[keep]
+        grid = np.arange(0.0, s[-1] + 1e-9, spacing_m)
+        rot = Rotation.from_matrix(poses[:, :3, :3])
+        out = np.tile(np.eye(4), (len(grid), 1, 1))
+        half = 3.0 * sigma_m
+        for k, sk in enumerate(grid):
+            a, b = np.searchsorted(s, [sk - half, sk + half])
+            w = np.exp(-0.5 * ((s[a:b] - sk) / sigma_m) ** 2)
+            out[k, :3, 3] = (w[:, None] * poses[a:b, :3, 3]).sum(0) / w.sum()
+            out[k, :3, :3] = rot[a:b].mean(weights=w).as_matrix()
+        return Trajectory(np.interp(grid, s, times), out, f"{self.name} smoothed {sigma_m:g} m")
+
     def rebased(self, index: int) -> "Trajectory":
         """Same path expressed in the LiDAR frame of sample ``index`` (so that sample is the identity)."""
         T0inv = inverse(self.poses[index])
