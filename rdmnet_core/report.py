@@ -242,7 +242,7 @@ def render_deskew(results: Path) -> List[str]:
 
 def render_deskew_smooth(results: Path) -> List[str]:
     """The same drives on the path smoothed over 2 m (``--smooth-path 2``: no rotation-rate steps in a sweep)."""
-    return deskew_table(results, ["deskew_smooth_10.json", "deskew_smooth_25.json"])
+    return deskew_table(results, ["deskew_smooth_25.json"], ["deskew_smooth_10.json"])
 
 
 # ------------------------------------------------------------------------------------------------- calibration
