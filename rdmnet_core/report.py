@@ -159,10 +159,20 @@ DESKEW_RUNS = ("undistorted", "distorted", "distorted+deskew", "distorted+deskew
 DESKEW_ORACLES = ("oracle exact deskew", "oracle true twist")
 
 
+DESKEW_LOST_PERCENT = 2.0  # drift above this: the drive was lost (the engine issue's "never lost" bound)
+
+
+def _is_lost(r: Optional[Dict[str, Any]]) -> bool:
+    return bool(r) and r.get("trans_percent") is not None and r["trans_percent"] > DESKEW_LOST_PERCENT
+
+
 def _mean_runs(runs: List[Optional[Dict[str, Any]]]) -> Optional[Dict[str, Any]]:
     """The mean drift (and CPU) of one configuration over a drive's seeds; None unless every seed has it."""
     if not runs or any(r is None for r in runs):
         return None
+    lost = sum(_is_lost(r) for r in runs)
+    if lost:
+        return {"lost_of": (lost, len(runs))}  # a mean over a lost drive says nothing
     keys = ("trans_percent", "rot_deg_per_100m", "cpu_s_per_scan")
     return {k: sum(r[k] for r in runs) / len(runs) for k in keys if all(r.get(k) is not None for r in runs)}
 
@@ -191,16 +201,24 @@ def deskew_table(results: Path, files: Sequence[str], optional: Sequence[str] = 
     kinds = DESKEW_RUNS + (DESKEW_ORACLES if oracle else ())
 
     def cell(r: Optional[Dict[str, Any]]) -> str:
+        if r and "lost_of" in r:
+            return "lost on %d of %d" % r["lost_of"]
         return "-" if not r else f"{r['trans_percent']:.3f} ({r['rot_deg_per_100m']:.3f})"
+
+    def ratio_cell(r: Optional[Dict[str, Any]], und: Optional[float]) -> str:
+        if r and ("lost_of" in r or _is_lost(r)):
+            return "lost" if "lost_of" not in r else "lost on %d of %d" % r["lost_of"]
+        return fmt(r["trans_percent"] / und, ".2f") + "x" if r and und else "-"
 
     def line(title: str, r: Dict[str, Optional[Dict[str, Any]]], kiss: List[Optional[Dict[str, Any]]]) -> List[str]:
         und = (r["undistorted"] or {}).get("trans_percent")
-        ratio = [fmt(r[k]["trans_percent"] / und, ".2f") + "x" if r[k] and und else "-"
+        ratio = [ratio_cell(r[k], und)
                  for k in ("distorted+deskew", "distorted+deskew+refine") + (DESKEW_ORACLES if oracle else ())]
-        cpu = [fmt(1e3 * r[k]["cpu_s_per_scan"], ".0f") if r[k] else "-"
+        cpu = [fmt(1e3 * r[k]["cpu_s_per_scan"], ".0f") if r[k] and "cpu_s_per_scan" in r[k] else "-"
                for k in ("distorted+deskew", "distorted+deskew+refine")]
         return [title] + [cell(r[k]) for k in DESKEW_RUNS] + ratio + \
-            [" / ".join(fmt(k["trans_percent"], ".3f") if k else "-" for k in kiss), " / ".join(cpu)]
+            [" / ".join(("lost on %d of %d" % k["lost_of"] if "lost_of" in k else fmt(k["trans_percent"], ".3f"))
+                        if k else "-" for k in kiss), " / ".join(cpu)]
 
     def title(drive: str) -> str:
         base, _, seed = drive.partition(":s")
@@ -233,6 +251,15 @@ def deskew_table(results: Path, files: Sequence[str], optional: Sequence[str] = 
         ["drive (sensor @ speed)", "undistorted", "distorted, no deskew", "deskewed", "deskewed + refined",
          "deskewed / undistorted", "refined / undistorted"] + oracle_cols +
         ["KISS-ICP undist. / dist. / its deskew", "CPU ms/scan deskewed / refined"], out)
+
+
+def render_deskew_cost(results: Path) -> List[str]:
+    """tools/bench_deskew.py --json: median CPU / wall ms of the per-point times and the deskew of one scan."""
+    data = load(results, "deskew_cost.json")
+    rows = [[name, f"{v['cpu']:.1f}", f"{v['wall']:.1f}"] for name, v in data["median_ms"].items()]
+    return [source_line(["deskew_cost.json"], [data]), ""] + md_table(
+        [f"{data['points']} points, median of {data['runs']} runs ({data['blas_threads']} BLAS thread)", "CPU ms",
+         "wall ms"], rows)
 
 
 def render_deskew(results: Path) -> List[str]:
@@ -637,6 +664,7 @@ RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "engine_v3_compare": render_engine_v3_compare,
     "deskew": render_deskew,
     "deskew_smooth": render_deskew_smooth,
+    "deskew_cost": render_deskew_cost,
     "calibration": render_calibration,
     "engine_v2_gaps": render_engine_v2_gaps,
     "node_realtime": render_node_realtime,

@@ -48,7 +48,13 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=120_000)
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--kitti", default=None)
+    ap.add_argument("--blas-threads", type=int, default=1, help="numpy OpenBLAS threads, as the engine's processes "
+                    "run it (rdmnet_core/threads.py; 0: the library default)")
+    ap.add_argument("--json", default="", help="write the figures (with provenance) here")
     a = ap.parse_args()
+    from rdmnet_core.threads import limit_blas_threads
+
+    limit_blas_threads(a.blas_threads)
     pts = _points(a.points, a.kitti)
     twist = np.array([25.0, 0.3, 0.1, 0.01, -0.02, np.radians(30.0)])
     cfg = DeskewConfig()
@@ -60,9 +66,19 @@ def main() -> None:
     ms_d = _median_ms(lambda: deskew(pts, t_az.times, twist), a.runs)
     ms_total = _median_ms(lambda: deskew(pts, sweep_timing(scan_az, cfg).times, twist), a.runs)
     print(f"{len(pts)} points, median of {a.runs} runs, CPU ms / wall ms:")
-    for name, (c, w) in (("azimuth times", ms_az_t), ("field times", ms_f_t), ("deskew", ms_d),
-                         ("azimuth times + deskew", ms_total)):
+    stages = (("azimuth times", ms_az_t), ("field times", ms_f_t), ("deskew", ms_d),
+              ("azimuth times + deskew", ms_total))
+    for name, (c, w) in stages:
         print(f"  {name:24s} {c:6.2f} / {w:6.2f}")
+    if a.json:
+        import json
+
+        from rdmnet_core.provenance import provenance, with_provenance
+
+        result = {"points": len(pts), "runs": a.runs, "blas_threads": a.blas_threads,
+                  "median_ms": {name: {"cpu": c, "wall": w} for name, (c, w) in stages}}
+        with open(a.json, "w") as fh:
+            json.dump(with_provenance(result, provenance(threads=a.blas_threads)), fh, indent=1)
     from rdmnet_core.odometry import se3_exp
     idx = np.random.default_rng(1).choice(len(pts), 2000, replace=False)
     out = deskew(pts, t_az.times, twist)
