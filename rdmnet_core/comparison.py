@@ -34,7 +34,6 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
     """Run one method over one sequence (in this process); write TUM poses to ``spec['poses']``; return timings."""
     from .sinks.pose_files import write_tum_poses
     from .sources import open_source
-
     from .threads import limit_blas_threads
 
     method = spec["method"]

@@ -204,7 +204,9 @@ def _set_threads(threads: int) -> None:
 
     from .threads import limit_blas_threads
 
-    limit_blas_threads(1)  # set after numpy was imported, the variables above no longer reach OpenBLAS
+    # One OpenBLAS thread whatever ``threads`` (as in every engine process, rdmnet_core/threads.py): numpy is
+    # imported by now, so the variables above no longer reach this process's OpenBLAS.
+    limit_blas_threads(1)
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
 

@@ -166,6 +166,11 @@ def _is_lost(r: Optional[Dict[str, Any]]) -> bool:
     return bool(r) and r.get("trans_percent") is not None and r["trans_percent"] > DESKEW_LOST_PERCENT
 
 
+def _lost_of(r: Optional[Dict[str, Any]]) -> Optional[str]:
+    """"lost on a of b" for a mean that :func:`_mean_runs` refused (a drive of the group was lost), else None."""
+    return "lost on %d of %d" % r["lost_of"] if r and "lost_of" in r else None
+
+
 def _mean_runs(runs: List[Optional[Dict[str, Any]]]) -> Optional[Dict[str, Any]]:
     """The mean drift (and CPU) of one configuration over a drive's seeds; None unless every seed has it."""
     if not runs or any(r is None for r in runs):
@@ -201,24 +206,22 @@ def deskew_table(results: Path, files: Sequence[str], optional: Sequence[str] = 
     kinds = DESKEW_RUNS + (DESKEW_ORACLES if oracle else ())
 
     def cell(r: Optional[Dict[str, Any]]) -> str:
-        if r and "lost_of" in r:
-            return "lost on %d of %d" % r["lost_of"]
-        return "-" if not r else f"{r['trans_percent']:.3f} ({r['rot_deg_per_100m']:.3f})"
+        return _lost_of(r) or ("-" if not r else f"{r['trans_percent']:.3f} ({r['rot_deg_per_100m']:.3f})")
 
     def ratio_cell(r: Optional[Dict[str, Any]], und: Optional[float]) -> str:
-        if r and ("lost_of" in r or _is_lost(r)):
-            return "lost" if "lost_of" not in r else "lost on %d of %d" % r["lost_of"]
-        return fmt(r["trans_percent"] / und, ".2f") + "x" if r and und else "-"
+        if _is_lost(r):
+            return "lost"
+        return _lost_of(r) or (fmt(r["trans_percent"] / und, ".2f") + "x" if r and und else "-")
+
+    deskewed = ("distorted+deskew", "distorted+deskew+refine")
 
     def line(title: str, r: Dict[str, Optional[Dict[str, Any]]], kiss: List[Optional[Dict[str, Any]]]) -> List[str]:
         und = (r["undistorted"] or {}).get("trans_percent")
-        ratio = [ratio_cell(r[k], und)
-                 for k in ("distorted+deskew", "distorted+deskew+refine") + (DESKEW_ORACLES if oracle else ())]
+        ratio = [ratio_cell(r[k], und) for k in deskewed + (DESKEW_ORACLES if oracle else ())]
         cpu = [fmt(1e3 * r[k]["cpu_s_per_scan"], ".0f") if r[k] and "cpu_s_per_scan" in r[k] else "-"
-               for k in ("distorted+deskew", "distorted+deskew+refine")]
+               for k in deskewed]
         return [title] + [cell(r[k]) for k in DESKEW_RUNS] + ratio + \
-            [" / ".join(("lost on %d of %d" % k["lost_of"] if "lost_of" in k else fmt(k["trans_percent"], ".3f"))
-                        if k else "-" for k in kiss), " / ".join(cpu)]
+            [" / ".join(_lost_of(k) or fmt(k["trans_percent"], ".3f") if k else "-" for k in kiss), " / ".join(cpu)]
 
     def title(drive: str) -> str:
         base, _, seed = drive.partition(":s")

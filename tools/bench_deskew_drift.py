@@ -25,7 +25,8 @@ best any constant-velocity deskewing can do).
 ``--kitti00 DIR``: a KITTI folder written by ../shared/data/kitti00_keyframes_000-099/expand.py (no time field):
 the engine with GICP, azimuth-derived deskewing (with and without refinement) vs none.
 
-Results: docs/results/deskew_drift_{10,25}.json, the README's "Motion compensation" table (``rdmnet report``).
+Results: docs/results/deskew_drift_{10,25}.json, deskew_oracle_25.json and deskew_smooth_25.json, the README's
+"Motion compensation" tables (``rdmnet report``; the commands are beside them).
 """
 from __future__ import annotations
 
