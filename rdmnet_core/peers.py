@@ -60,11 +60,15 @@ class KissIcpOdometry:
         kc.registration.max_num_threads = c.max_num_threads
         self._kiss = KissICP(kc)
         self.processed = 0
+        self.last_stamp_ns: Optional[int] = None  # the instant the last pose belongs to
 
     def process(self, scan: Scan) -> np.ndarray:
         points = np.asarray(scan.points, np.float64)
         self._kiss.register_frame(points, _sweep_stamps(scan, self.config.deskew))
         self.processed += 1
+        # KISS-ICP 1.x deskews every sweep to the instant of its last point (checked against the simulator's exact
+        # per-column poses), so with deskewing its pose belongs to that instant, not to the header stamp.
+        self.last_stamp_ns = scan.stamp_ns + _sweep_offset_ns(scan, self.config.deskew, 1.0)
         return np.array(self._kiss.last_pose, dtype=np.float64)
 
 
@@ -76,6 +80,17 @@ def _sweep_stamps(scan: Scan, deskew: bool) -> np.ndarray:
         span = float(t.max() - t.min())
         return (t - t.min()) / span if span > 0 else np.zeros(len(t))
     return np.zeros(len(scan.points))
+
+
+def _sweep_offset_ns(scan: Scan, deskew: bool, fraction: float) -> int:
+    """Where a peer's deskewed pose lies relative to the header stamp [ns]: ``fraction`` of the way through the
+    sweep's time field (0 = first point, 1 = last); 0 when the peer does not deskew this scan."""
+    if deskew and scan.time is not None and len(scan):
+        t = np.asarray(scan.time, np.float64)
+        lo, hi = float(t.min()), float(t.max())
+        if hi > lo:
+            return int(round((lo + fraction * (hi - lo)) * 1e9))
+    return 0
 
 
 def genz_icp_version() -> Optional[str]:
@@ -109,12 +124,16 @@ class GenZIcpOdometry:
         self.settings = gc.model_dump()
         self._genz = GenZICP(gc)
         self.processed = 0
+        self.last_stamp_ns: Optional[int] = None  # the instant the last pose belongs to
 
     def process(self, scan: Scan) -> np.ndarray:
         points = np.asarray(scan.points, np.float64)
         stamps = _sweep_stamps(scan, self.config.deskew) if self.config.deskew else None
         self._genz.register_frame(points, stamps)
         self.processed += 1
+        # GenZ-ICP keeps the pre-1.0 KISS-ICP convention: its preprocessor deskews to mid-sweep (checked as for
+        # KISS-ICP above).
+        self.last_stamp_ns = scan.stamp_ns + _sweep_offset_ns(scan, self.config.deskew, 0.5)
         return np.array(self._genz.last_pose, dtype=np.float64)
 
 

@@ -36,6 +36,42 @@ def test_kiss_icp_adapter_reproduces_reference_measurement(kiss, kitti09):
     assert m["end_pose_error"]["rot_deg"] == pytest.approx(0.127, abs=0.01)
 
 
+@pytest.mark.parametrize("peer", ["kiss", "genz"])
+def test_peer_deskewed_pose_belongs_to_the_instant_its_preprocessor_deskews_to(peer):
+    """KISS-ICP 1.x deskews a sweep to its last point, GenZ-ICP to mid-sweep: the adapters' ``last_stamp_ns`` must
+    name that instant, or the deskew benchmark scores the peers' poses against ground truth 50 ms away. The
+    peer's own preprocessor, fed the sweep's motion, must give this package's exact deskewing to that instant."""
+    from rdmnet_core.deskew import deskew
+    from rdmnet_core.odometry import se3_exp, se3_log
+    from rdmnet_core.peers import GenZIcpConfig, GenZIcpOdometry, KissIcpConfig, KissIcpOdometry
+    from rdmnet_core.peers import _sweep_stamps
+    from rdmnet_core.types import Scan
+
+    if peer == "kiss":
+        pytest.importorskip("kiss_icp")
+        from kiss_icp.preprocess import Preprocessor
+    else:
+        pytest.importorskip("genz_icp")
+        from genz_icp.preprocess import Preprocessor
+    rng = np.random.default_rng(3)
+    n = 2000
+    az = rng.uniform(-np.pi, np.pi, n)
+    r = rng.uniform(5.0, 50.0, n)
+    pts = np.stack([r * np.cos(az), r * np.sin(az), rng.uniform(-2, 2, n)], 1).astype(np.float32)
+    t = np.linspace(-0.05, 0.05, n)  # seconds relative to the header stamp
+    scan = Scan(stamp_ns=10**9, points=pts, time=t)
+    delta = se3_exp(np.array([2.5, 0.1, 0.0, 0.0, 0.01, 0.05]))  # the motion over one sweep: 25 m/s, 29 deg/s
+    odom = (KissIcpOdometry(KissIcpConfig(deskew=True, max_num_threads=1)) if peer == "kiss"
+            else GenZIcpOdometry(GenZIcpConfig(deskew=True)))
+    odom.process(scan)
+    ref_s = (odom.last_stamp_ns - scan.stamp_ns) * 1e-9
+    assert ref_s == pytest.approx(0.05 if peer == "kiss" else 0.0, abs=1e-9)
+    theirs = Preprocessor(100.0, 0.0, True, 1).preprocess(pts.astype(np.float64), _sweep_stamps(scan, True), delta)
+    ours = deskew(pts, t - ref_s, se3_log(delta) / 0.1)
+    assert theirs.shape == ours.shape
+    assert np.abs(theirs - ours).max() < 1e-3  # m; an instant 50 ms off moves points by up to 1.25 m
+
+
 def test_peak_memory_is_the_workers_own_not_inherited_from_the_parent():
     """ru_maxrss survives fork + exec; the workers' VmHWM must not report the parent's 400 MB."""
     ballast = np.ones(400 * 2**20 // 8)  # 400 MB resident in this (parent) process

@@ -79,8 +79,11 @@ def run_kiss(scans: List[Scan], gt_stamps, gt_poses, deskew: bool) -> Dict[str, 
 
     kiss = KissIcpOdometry(KissIcpConfig(deskew=deskew, max_num_threads=1))
     c0 = time.process_time()
-    poses = [kiss.process(s) for s in scans]
-    out = _drift([s.stamp_ns for s in scans], poses, gt_stamps, gt_poses)
+    poses, stamps = [], []
+    for s in scans:
+        poses.append(kiss.process(s))
+        stamps.append(kiss.last_stamp_ns)  # with its deskewing: the sweep's last point (KISS-ICP 1.x)
+    out = _drift(stamps, poses, gt_stamps, gt_poses)
     out["cpu_s_per_scan"] = (time.process_time() - c0) / len(scans)
     return out
 
