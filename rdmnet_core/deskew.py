@@ -50,6 +50,7 @@ from .types import Scan
 TIME_SOURCES = ("auto", "field", "azimuth", "off")
 REFERENCES = ("start", "middle", "end")
 ROTATIONS = ("cw", "ccw")
+ROTATION_RATES = ("last_step", "smoothed")
 SOURCE_FIELD, SOURCE_AZIMUTH, SOURCE_OFF = "field", "azimuth", "off"
 TWO_PI = 2.0 * np.pi
 
@@ -67,8 +68,11 @@ class DeskewConfig:
     start_angle_deg:  azimuth (deg, counter-clockwise from x forward) where the sweep begins and ends.
     stamp_angle_deg:  azimuth the head faces at the scan stamp (azimuth-derived times only): 0 = KITTI, simulator.
     min_field_span / max_field_span: a time field whose max - min lies outside [min, max] seconds is not used.
-    refine:           after tracking, deskew the sweep again with its own tracked motion and track it once more
+    refine:           after tracking, deskew the sweep again with its own tracked rotation and track it once more
                       (one more GICP per scan; the engine's tracking path only).
+    rotation_rate:    angular velocity of the constant-velocity deskewing: last_step (the last tracked step's) |
+                      smoothed (the engine's prior velocity, which lags a turn by about one step). The translation
+                      is always the smoothed prior's: a single step's carries the registration noise over dt.
     """
 
     enabled: bool = True
@@ -81,12 +85,15 @@ class DeskewConfig:
     min_field_span: float = 1e-4
     max_field_span: float = 1.0
     refine: bool = True
+    rotation_rate: str = "last_step"
 
     def __post_init__(self) -> None:
         if self.time_source not in TIME_SOURCES:
             raise ValueError(f"deskew.time_source must be one of {TIME_SOURCES}, got {self.time_source!r}")
         if self.reference not in REFERENCES:
             raise ValueError(f"deskew.reference must be one of {REFERENCES}, got {self.reference!r}")
+        if self.rotation_rate not in ROTATION_RATES:
+            raise ValueError(f"deskew.rotation_rate must be one of {ROTATION_RATES}, got {self.rotation_rate!r}")
         if self.rotation not in ROTATIONS:
             raise ValueError(f"deskew.rotation must be one of {ROTATIONS}, got {self.rotation!r}")
         for name in ("sweep_period", "start_angle_deg", "stamp_angle_deg", "min_field_span", "max_field_span"):
@@ -324,6 +331,7 @@ class DeskewStats:
                 "stamp_angle_deg": c.stamp_angle_deg, "scans_by_source": dict(self.counts),
                 "last_source": self.last_source, "last_detail": self.last_detail,
                 "reference_offset_s": self.last_reference_offset_s, "refine": c.refine, "refined": self.refined,
+                "rotation_rate": c.rotation_rate,
                 "mean_ms": self.total_ms / n if n else 0.0}
 
     def diagnostic_values(self) -> Dict[str, str]:

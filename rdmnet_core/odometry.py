@@ -328,6 +328,9 @@ class _Motion:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(6))  # body twist per second, LiDAR frame
     velocity_known: bool = False
     last_good_stamp_ns: int = 0
+    # Angular velocity [rad/s] of the last tracked step alone (unsmoothed; None when unknown: first scans, after a
+    # gap, a degraded scan): what the deskewing turns the sweep with (DeskewConfig.rotation_rate).
+    step_rate: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -518,7 +521,7 @@ class OdometryEngine:
         if timing is not None:
             t0 = time.perf_counter()
             known = m is not None and m.velocity_known
-            twist = m.velocity if known else np.zeros(6)
+            twist = self._deskew_twist(m) if known else np.zeros(6)
             if not known and timing.times is not None:
                 self._blind_raw = raw
             scan, timing = deskew_scan(raw, twist, self.config.deskew, timing)
@@ -534,6 +537,19 @@ class OdometryEngine:
         if self._every_scan:
             return ProcessResult(self._track_every_scan(scan, points, m))
         return ProcessResult(self._track(scan, points, m, jump))
+
+    def _deskew_twist(self, m: _Motion, step: Optional[np.ndarray] = None) -> np.ndarray:
+        """The sweep's constant body velocity for deskewing: the smoothed prior's translation, and the angular
+        velocity of ``step`` (the sweep's own tracked step, when refining), else of the last tracked step
+        (``rotation_rate: last_step``), else the smoothed prior's. The smoothed rotation lags a turn by about one
+        step; a step's translation carries the registration noise over dt, more than the lag it would remove
+        (tools/bench_deskew_drift.py, README "Motion compensation")."""
+        twist = np.array(m.velocity, dtype=np.float64)
+        rate = step[3:] if step is not None else m.step_rate if self.config.deskew.rotation_rate == "last_step" \
+            else None
+        if rate is not None:
+            twist[3:] = rate
+        return twist
 
     def _skip(self, scan: Scan, reason: str, detail: str) -> ProcessResult:
         self._stats["skipped"][reason] = self._stats["skipped"].get(reason, 0) + 1
@@ -629,12 +645,11 @@ class OdometryEngine:
 
     def _refine_deskew(self, cand: _Candidate, points: np.ndarray, kf: Keyframe, T_pred: np.ndarray, m: _Motion,
                        dt: float) -> Tuple[_Candidate, np.ndarray]:
-        """Deskew the sweep again with its own motion (the tracked pose against the previous one, not the smoothed
-        prior velocity, which lags by about one step) and track it again from the first answer. Returns the first
-        answer when the second is rejected."""
+        """Deskew the sweep again with its own rotation (the tracked pose against the previous one) and track it
+        again from the first answer. Returns the first answer when the second is rejected."""
         raw, timing = self._sweep
         t0 = time.perf_counter()
-        twist = se3_log(inverse(m.pose) @ rigid(kf.pose @ cand.transform)) / dt
+        twist = self._deskew_twist(m, se3_log(inverse(m.pose) @ rigid(kf.pose @ cand.transform)) / dt)
         scan, _ = deskew_scan(raw, twist, self.config.deskew, timing)
         self._deskew_stats.total_ms += (time.perf_counter() - t0) * 1e3
         pts, reason = self._preprocess(scan)
@@ -702,6 +717,7 @@ class OdometryEngine:
             cand = self._full_resolution_edge(points, kf, cand)
         pose = rigid(kf.pose @ cand.transform)  # kf or cand may have changed above
         velocity = velocity_at(pose)
+        step_rate = se3_log(inverse(m.pose) @ pose)[3:] / dt if dt_ok and not keep_velocity else None
         reg = cand.registration
         T_rel = cand.transform
         confidence = reg.confidence if reg is not None else cand.fit
@@ -730,7 +746,7 @@ class OdometryEngine:
                              source=source, keyframe=kf, fit=cand.fit)
         self._motion = _Motion(stamp_ns=scan.stamp_ns, pose=pose, covariance=cov, base_pose=est.pose,
                                velocity=velocity, velocity_known=m.velocity_known or (dt_ok and not keep_velocity),
-                               last_good_stamp_ns=scan.stamp_ns)
+                               last_good_stamp_ns=scan.stamp_ns, step_rate=step_rate)
         self._last_accepted = None if is_kf else (scan, pose, cov, points)
         if self._motion.velocity_known:
             self._redeskew_blind_keyframes(velocity)
