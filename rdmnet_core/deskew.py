@@ -68,11 +68,11 @@ class DeskewConfig:
     start_angle_deg:  azimuth (deg, counter-clockwise from x forward) where the sweep begins and ends.
     stamp_angle_deg:  azimuth the head faces at the scan stamp (azimuth-derived times only): 0 = KITTI, simulator.
     min_field_span / max_field_span: a time field whose max - min lies outside [min, max] seconds is not used.
-    refine:           after tracking, deskew the sweep again with its own tracked rotation and track it once more
+    refine:           after tracking, deskew the sweep again with its own tracked motion and track it once more
                       (one more GICP per scan; the engine's tracking path only).
-    rotation_rate:    angular velocity of the constant-velocity deskewing: last_step (the last tracked step's) |
-                      smoothed (the engine's prior velocity, which lags a turn by about one step). The translation
-                      is always the smoothed prior's: a single step's carries the registration noise over dt.
+    rotation_rate:    angular velocity of the constant-velocity deskewing (before the sweep is tracked): last_step
+                      (the last tracked step's) | smoothed (the engine's prior velocity, which lags a turn by about
+                      one step). The translation is the smoothed prior's either way.
     """
 
     enabled: bool = True

@@ -538,17 +538,13 @@ class OdometryEngine:
             return ProcessResult(self._track_every_scan(scan, points, m))
         return ProcessResult(self._track(scan, points, m, jump))
 
-    def _deskew_twist(self, m: _Motion, step: Optional[np.ndarray] = None) -> np.ndarray:
-        """The sweep's constant body velocity for deskewing: the smoothed prior's translation, and the angular
-        velocity of ``step`` (the sweep's own tracked step, when refining), else of the last tracked step
-        (``rotation_rate: last_step``), else the smoothed prior's. The smoothed rotation lags a turn by about one
-        step; a step's translation carries the registration noise over dt, more than the lag it would remove
-        (tools/bench_deskew_drift.py, README "Motion compensation")."""
+    def _deskew_twist(self, m: _Motion) -> np.ndarray:
+        """The sweep's constant body velocity for deskewing, before the sweep is tracked: the smoothed prior's, with
+        the angular velocity of the last tracked step alone (``rotation_rate: last_step``): the smoothed rotation
+        lags a turn by about one step (tools/bench_deskew_drift.py, README "Motion compensation")."""
         twist = np.array(m.velocity, dtype=np.float64)
-        rate = step[3:] if step is not None else m.step_rate if self.config.deskew.rotation_rate == "last_step" \
-            else None
-        if rate is not None:
-            twist[3:] = rate
+        if self.config.deskew.rotation_rate == "last_step" and m.step_rate is not None:
+            twist[3:] = m.step_rate
         return twist
 
     def _skip(self, scan: Scan, reason: str, detail: str) -> ProcessResult:
@@ -645,11 +641,12 @@ class OdometryEngine:
 
     def _refine_deskew(self, cand: _Candidate, points: np.ndarray, kf: Keyframe, T_pred: np.ndarray, m: _Motion,
                        dt: float) -> Tuple[_Candidate, np.ndarray]:
-        """Deskew the sweep again with its own rotation (the tracked pose against the previous one) and track it
-        again from the first answer. Returns the first answer when the second is rejected."""
+        """Deskew the sweep again with its own motion (the tracked pose against the previous one) and track it again
+        from the first answer. Returns the first answer when the second is rejected. (Keeping whichever of the two
+        fits the keyframe better was measured worse: the fit does not see a few centimetres of deskewing.)"""
         raw, timing = self._sweep
         t0 = time.perf_counter()
-        twist = self._deskew_twist(m, se3_log(inverse(m.pose) @ rigid(kf.pose @ cand.transform)) / dt)
+        twist = se3_log(inverse(m.pose) @ rigid(kf.pose @ cand.transform)) / dt
         scan, _ = deskew_scan(raw, twist, self.config.deskew, timing)
         self._deskew_stats.total_ms += (time.perf_counter() - t0) * 1e3
         pts, reason = self._preprocess(scan)

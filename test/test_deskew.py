@@ -200,3 +200,24 @@ def test_input_validation():
     with pytest.raises(ValueError):
         deskew(np.zeros((4, 3), np.float32), np.zeros(4), np.full(6, np.nan))
     assert deskew(np.zeros((0, 3), np.float32), np.zeros(0), np.ones(6)).shape == (0, 3)
+
+
+@pytest.mark.parametrize("rate", ["last_step", "smoothed"])
+def test_engine_turns_the_sweep_with_the_last_steps_rotation(rate):
+    """rotation_rate last_step: the angular velocity of the constant-velocity deskewing is the last tracked step's
+    (the smoothed prior lags a turn by about a step); the translation stays the smoothed prior's; with no step
+    known (first scans, after a gap) the smoothed prior's."""
+    from rdmnet_core.odometry import OdometryConfig, OdometryEngine, _Motion
+    from rdmnet_core.registration import RegistrarConfig, make_registrar
+
+    eng = OdometryEngine(OdometryConfig(deskew=DeskewConfig(rotation_rate=rate)),
+                         make_registrar(RegistrarConfig(kind="icp")))
+    smoothed = np.array([10.0, 0.1, 0.0, 0.0, 0.01, 0.2])
+    m = _Motion(stamp_ns=0, pose=np.eye(4), covariance=np.eye(6), base_pose=np.eye(4), velocity=smoothed,
+                velocity_known=True, step_rate=np.array([0.0, 0.02, 0.5]))
+    expect = np.r_[smoothed[:3], 0.0, 0.02, 0.5] if rate == "last_step" else smoothed
+    np.testing.assert_array_equal(eng._deskew_twist(m), expect)
+    m.step_rate = None
+    np.testing.assert_array_equal(eng._deskew_twist(m), smoothed)
+    with pytest.raises(ValueError, match="rotation_rate"):
+        DeskewConfig(rotation_rate="latest")
