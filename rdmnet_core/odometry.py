@@ -454,7 +454,7 @@ class OdometryEngine:
                       "skipped_backlog": 0, "corrections_applied": 0, "max_backlog": 0,
                       "full_resolution": 0, "full_resolution_kept_tracked": 0},
             "recoveries": {"attempted": 0, "succeeded": 0, "failed": 0, "stale": 0},
-            "stamp_jumps": {"gap": 0, "back": 0},
+            "stamp_jumps": {"gap": 0, "back": 0}, "prior_dropped": 0,
         }
 
     def close(self) -> None:
@@ -471,7 +471,9 @@ class OdometryEngine:
         """Counters since the last reset: ``processed`` (scans past the input checks), ``registered`` (accepted
         registrations, status OK), ``degraded``, ``keyframes``, ``keyframe_resets`` (re-anchored while degraded),
         ``skipped`` / ``degraded_reasons`` (reason -> count), ``skipped_total``, ``pose_sources`` (which path gave
-        each pose), ``edges`` (arbitration of keyframe edges), ``recoveries``, ``stamp_jumps``. A copy."""
+        each pose), ``edges`` (arbitration of keyframe edges), ``recoveries``, ``stamp_jumps``, ``prior_dropped``
+        (scans tracked without the prior check once it had rejected every answer for ``degraded_reanchor_after``
+        scans, :meth:`_without_prior`). A copy."""
         s = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self._stats.items()}
         s["skipped_total"] = sum(s["skipped"].values())
         s["pending_jobs"] = len(self._pending)
@@ -675,12 +677,13 @@ class OdometryEngine:
         return best
 
     def _seeded(self, registrar: Any, name: str, points: np.ndarray, kf: Keyframe, guess: np.ndarray,
-                T_pred: np.ndarray, m: _Motion, dt: float) -> Tuple[Optional[_Candidate], Registration, str]:
+                T_pred: np.ndarray, m: _Motion, dt: float,
+                check_prior: bool = True) -> Tuple[Optional[_Candidate], Registration, str]:
         """``registrar`` from ``guess`` (scan -> ``kf``), judged against the prior ``T_pred``: (the candidate with its
         fit, or None; the registration; the rejection reason, "" when accepted)."""
         # (_use_initial_guess is the tracker's, or the registrar's in network_every_scan mode: the one used here)
         reg, error = self._register(registrar, self._use_initial_guess, points, kf.points, guess)
-        reason = error or self._reject_reason(reg, kf, T_pred, m, dt)
+        reason = error or self._reject_reason(reg, kf, T_pred, m, dt, check_prior)
         if reason:
             return None, reg, reason
         T_rel = rigid(np.asarray(reg.transform, dtype=np.float64))
@@ -837,7 +840,8 @@ class OdometryEngine:
             return Registration(transform=guess.copy(), success=False, failure=FailureReason.REGISTRAR_ERROR,
                                 message=repr(exc)), DEG_ERROR
 
-    def _reject_reason(self, reg: Registration, kf: Keyframe, T_pred: np.ndarray, m: _Motion, dt: float) -> str:
+    def _reject_reason(self, reg: Registration, kf: Keyframe, T_pred: np.ndarray, m: _Motion, dt: float,
+                       check_prior: bool = True) -> str:
         c = self.config
         T = np.asarray(reg.transform, dtype=np.float64)
         if not reg.success or T.shape != (4, 4) or not np.isfinite(T).all():
@@ -851,7 +855,7 @@ class OdometryEngine:
         if (np.linalg.norm(step[:3, 3]) > c.max_speed * dt
                 or np.degrees(rotation_angle(step)) > c.max_angular_rate_deg * dt):
             return DEG_SPEED
-        if m.velocity_known:
+        if m.velocity_known and check_prior:
             dev = inverse(T_pred) @ pose
             tol_t, tol_r = self._prior_tolerance(m, dt)
             if np.linalg.norm(dev[:3, 3]) > tol_t or np.degrees(rotation_angle(dev)) > tol_r:
@@ -1087,7 +1091,13 @@ class OdometryEngine:
     def _lost(self, scan: Scan, points: np.ndarray, m: _Motion, kf: Keyframe, T_pred: np.ndarray, dt: float,
               reason: str, reg: Optional[Registration], gap: bool = False,
               typical: float = 0.1) -> OdometryEstimate:
-        """Tracking failed (rejected, poor fit, a gap, a stamp jump): recover with the network, else degrade."""
+        """Tracking failed (rejected, poor fit, a gap, a stamp jump): recover with the network, else degrade (unless
+        the prior itself is discredited: :meth:`_without_prior`)."""
+        if self._network is None or self.config.edge_mode != "sync":
+            # No network, or one whose recovery arrives later: a discredited prior is dropped now.
+            est = self._without_prior(scan, points, m, kf, dt, reason, gap)
+            if est is not None:
+                return est
         if self._network is not None:
             if self.config.edge_mode != "sync":
                 if not self._recovery_pending:
@@ -1117,8 +1127,36 @@ class OdometryEngine:
                 if cand is not None:
                     return self._accept(scan, points, m, kf, cand, dt, SRC_TRACKING, keep_velocity=True,
                                         message=f"{reason}: {rec.note}; GICP over the gap")
+            est = self._without_prior(scan, points, m, kf, dt, reason, gap)
+            if est is not None:
+                return est
             return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note=rec.note)
         return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg)
+
+    def _without_prior(self, scan: Scan, points: np.ndarray, m: _Motion, kf: Keyframe, dt: float, reason: str,
+                       gap: bool) -> Optional[OdometryEstimate]:
+        """The prior has rejected every answer for ``degraded_reanchor_after`` scans in a row, so the keyframe already
+        sits on the prior, one scan back: the prior's velocity, not the registrations, is what is wrong (it stays
+        frozen while degraded, and a wrong velocity is rejected by its own check forever: measured on a 25 m/s
+        drive whose first steps turned at 70 deg/s). GICP against that keyframe from the prior's step and from no
+        motion, without the prior check (the physical limits and ``min_fit`` still apply); the best fit is
+        accepted and re-measures the velocity. None: still lost."""
+        c = self.config
+        if gap or reason != DEG_PRIOR or not 0 < c.degraded_reanchor_after <= self._consecutive_degraded:
+            return None
+        best = None
+        for step in sorted({float(np.clip(dt, 0.0, c.max_prior_dt)), 0.0}):
+            T_seed = self._prior(m, step)
+            cand, _, _ = self._seeded(self._tracker, "tracking", points, kf, rigid(inverse(kf.pose) @ T_seed),
+                                      T_seed, m, dt, check_prior=False)
+            if cand is not None and cand.fit >= c.min_fit and (best is None or cand.fit > best.fit):
+                best = cand
+        if best is None:
+            return None
+        self._stats["prior_dropped"] += 1
+        # velocity_known False: the frozen velocity is not averaged into the new one, the step alone sets it
+        return self._accept(scan, points, dataclasses.replace(m, velocity_known=False), kf, best, dt, SRC_TRACKING,
+                            message=f"{reason} for {self._consecutive_degraded} scans: prior dropped, GICP alone")
 
     def _degrade(self, scan: Scan, points: np.ndarray, m: _Motion, kf: Keyframe, T_pred: np.ndarray, dt: float,
                  reason: str, reg: Optional[Registration], note: str = "") -> OdometryEstimate:

@@ -361,3 +361,24 @@ def test_engine_runs_the_rdmnet_registrar(kitti, shipped_model):
     assert e1.registration is not None and e1.registration.num_inliers >= 10
     rot_deg, trans_m = pose_error(e1.pose, gt[1])
     assert trans_m < 0.30 and rot_deg < 0.30, (trans_m, rot_deg)
+
+
+def test_a_wrong_frozen_velocity_is_dropped_after_the_keyframe_sits_on_the_prior():
+    """A velocity three times the true 1 m step (a bad first estimate): every answer is then implausible against
+    the prior, and the degraded scans keep that velocity frozen. Once the keyframe has been re-anchored on the
+    prior (degraded_reanchor_after scans) the prior is dropped: GICP alone tracks again, re-measures the velocity,
+    and the steps are the true ones; without that the engine stays degraded to the end."""
+    n = 40
+    scene = RingScene()
+    engine = icp_engine()
+    scans = list(synthetic_scans(n, scene=scene))
+    ests = [engine.process(s).estimate for s in scans[:10]]
+    engine._motion.velocity = 3.0 * engine._motion.velocity
+    ests += [engine.process(s).estimate for s in scans[10:]]
+    status = [e.status for e in ests]
+    reanchor = engine.config.degraded_reanchor_after
+    assert status[10:10 + reanchor] == [EstimateStatus.DEGRADED] * reanchor
+    assert all(s == EstimateStatus.OK for s in status[10 + reanchor + 1:])
+    assert engine.stats["prior_dropped"] >= 1
+    steps = np.linalg.norm(np.diff(np.stack([e.pose[:3, 3] for e in ests]), axis=0), axis=1)
+    assert np.all(np.abs(steps[10 + reanchor + 1:] - 1.0) < 0.1), steps  # the ring test above: within 0.1 m
