@@ -187,7 +187,8 @@ def deskew_table(results: Path, files: Sequence[str], optional: Sequence[str] = 
     (constant velocity) and deskewed + refined, the simulator-motion oracles when run (``--oracle``), KISS-ICP
     beside them; drift % (deg/100 m) and each deskewing's drift over the undistorted drive's. Drives run with
     several scene seeds (keys ``SENSOR@SPEED:sSEED``) get one line per seed and one for the mean over the seeds,
-    whose ratios are the mean drift over the mean undistorted drift. ``optional`` files are read when present."""
+    whose ratios are the mean drift over the mean undistorted drift, with the range of the per-seed ratios in
+    brackets. ``optional`` files are read when present."""
     names = list(files) + [f for f in optional if (results / f).is_file()]
     data = [load(results, f) for f in names]
     runs: Dict[str, Dict[str, Any]] = {}
@@ -215,9 +216,21 @@ def deskew_table(results: Path, files: Sequence[str], optional: Sequence[str] = 
 
     deskewed = ("distorted+deskew", "distorted+deskew+refine")
 
-    def line(title: str, r: Dict[str, Optional[Dict[str, Any]]], kiss: List[Optional[Dict[str, Any]]]) -> List[str]:
+    def spread(group: List[str], k: str) -> str:
+        """" (a-b)": the range of the per-seed ratios behind a mean row's ratio of means."""
+        ratios = []
+        for d in group:
+            r, u = runs.get(f"{d} {k}"), runs.get(f"{d} undistorted")
+            if not r or not u or _is_lost(r) or not u.get("trans_percent"):
+                return ""
+            ratios.append(r["trans_percent"] / u["trans_percent"])
+        return f" ({min(ratios):.2f}-{max(ratios):.2f})"
+
+    def line(title: str, r: Dict[str, Optional[Dict[str, Any]]], kiss: List[Optional[Dict[str, Any]]],
+             group: Sequence[str] = ()) -> List[str]:
         und = (r["undistorted"] or {}).get("trans_percent")
-        ratio = [ratio_cell(r[k], und) for k in deskewed + (DESKEW_ORACLES if oracle else ())]
+        ratio = [ratio_cell(r[k], und) + (spread(list(group), k) if group and not _lost_of(r[k]) else "")
+                 for k in deskewed + (DESKEW_ORACLES if oracle else ())]
         cpu = [fmt(1e3 * r[k]["cpu_s_per_scan"], ".0f") if r[k] and "cpu_s_per_scan" in r[k] else "-"
                for k in deskewed]
         return [title] + [cell(r[k]) for k in DESKEW_RUNS] + ratio + \
@@ -241,7 +254,7 @@ def deskew_table(results: Path, files: Sequence[str], optional: Sequence[str] = 
         if len(group) > 1:
             out.append(line(f"**{base.replace('@', ' @ ')}, mean of {len(group)} seeds**",
                             {k: _mean_runs([runs.get(f"{d} {k}") for d in group]) for k in kinds},
-                            [_mean_runs([runs.get(f"{d} kiss {k}") for d in group]) for k in kiss_runs]))
+                            [_mean_runs([runs.get(f"{d} kiss {k}") for d in group]) for k in kiss_runs], group))
     real = [(k.split(" ", 1)[1], v) for k, v in runs.items() if k.startswith("kitti00 ")]
     blank = ["-"] * (2 if oracle else 0)
     for label, v in real:
@@ -265,14 +278,18 @@ def render_deskew_cost(results: Path) -> List[str]:
          "wall ms"], rows)
 
 
+DESKEW_SENSORS = ("hdl64", "os1")  # one benchmark process (and result file) per sensor: the two cores in parallel
+
+
 def render_deskew(results: Path) -> List[str]:
     """The drives on the KITTI 01 path as its ground truth gives it (linear between the 10 Hz samples)."""
-    return deskew_table(results, ["deskew_drift_10.json", "deskew_drift_25.json"], ["deskew_oracle_25.json"])
+    return deskew_table(results, [f"deskew_drift_{v}_{s}.json" for v in (10, 25) for s in DESKEW_SENSORS])
 
 
 def render_deskew_smooth(results: Path) -> List[str]:
     """The same drives on the path smoothed over 2 m (``--smooth-path 2``: no rotation-rate steps in a sweep)."""
-    return deskew_table(results, ["deskew_smooth_25.json"], ["deskew_smooth_10.json"])
+    return deskew_table(results, [f"deskew_smooth_25_{s}.json" for s in DESKEW_SENSORS],
+                        [f"deskew_smooth_10_{s}.json" for s in DESKEW_SENSORS])
 
 
 # ------------------------------------------------------------------------------------------------- calibration

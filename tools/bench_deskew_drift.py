@@ -1,6 +1,6 @@
 """Drift with and without deskewing: simulated HDL-64E / OS1-64 drives with motion distortion, and real KITTI seq 00.
 
-    OMP_NUM_THREADS=1 .venv/bin/python tools/bench_deskew_drift.py --scans 120 --output results/deskew_drift.json
+    OMP_NUM_THREADS=1 .venv/bin/python tools/bench_deskew_drift.py --scans 110 --output results/deskew_drift.json
         [--sensors hdl64 os1-64] [--speeds 10 25] [--no-kiss] [--kitti00 DIR]
 
 Simulated drives: the KITTI 01 path (highway) re-timed to a constant speed (``--speeds``; the simulator's --speed
@@ -25,8 +25,9 @@ best any constant-velocity deskewing can do).
 ``--kitti00 DIR``: a KITTI folder written by ../shared/data/kitti00_keyframes_000-099/expand.py (no time field):
 the engine with GICP, azimuth-derived deskewing (with and without refinement) vs none.
 
-Results: docs/results/deskew_drift_{10,25}.json, deskew_oracle_25.json and deskew_smooth_25.json, the README's
-"Motion compensation" tables (``rdmnet report``; the commands are beside them).
+Results (one process per sensor, the two run in parallel): docs/results/deskew_drift_{10,25}_{hdl64,os1}.json and
+deskew_smooth_25_{hdl64,os1}.json, the README's "Motion compensation" tables (``rdmnet report``; the commands are
+beside them).
 """
 from __future__ import annotations
 
