@@ -292,6 +292,11 @@ def render_deskew_smooth(results: Path) -> List[str]:
                         [f"deskew_smooth_10_{s}.json" for s in DESKEW_SENSORS])
 
 
+def render_deskew_default(results: Path) -> List[str]:
+    """The default engine (``--registrar rdmnet``: the network on the keyframe edges) on the 25 m/s drives."""
+    return deskew_table(results, [f"deskew_default_25_{s}.json" for s in DESKEW_SENSORS])
+
+
 # ------------------------------------------------------------------------------------------------- calibration
 def render_calibration(results: Path) -> List[str]:
     """rdmnet calibrate on the shipped model: RR per set and direction, the confidence's AUROC and threshold."""
@@ -684,6 +689,7 @@ RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "engine_v3_compare": render_engine_v3_compare,
     "deskew": render_deskew,
     "deskew_smooth": render_deskew_smooth,
+    "deskew_default": render_deskew_default,
     "deskew_cost": render_deskew_cost,
     "calibration": render_calibration,
     "engine_v2_gaps": render_engine_v2_gaps,

@@ -42,12 +42,24 @@ import numpy as np
 from rdmnet_core.deskew import DeskewConfig, deskew_scan
 from rdmnet_core.evaluation import trajectory_metrics
 from rdmnet_core.odometry import OdometryConfig, OdometryEngine
-from rdmnet_core.registration import RegistrarConfig, make_registrar
+from rdmnet_core.registration import RegistrarConfig, make_registrar, make_tracker
 from rdmnet_core.types import Scan
 
 
+REGISTRAR = {"kind": "icp"}  # --registrar: set once in main() for the whole run
+
+
 def _engine(deskew) -> OdometryEngine:
-    return OdometryEngine(OdometryConfig(deskew=deskew), make_registrar(RegistrarConfig(kind="icp")))
+    """The engine with GICP (``--registrar icp``) or the default (``rdmnet``: GICP tracking, the shipped network on
+    the keyframe edges and for recovery, edges arbitrated synchronously as in replay)."""
+    if REGISTRAR["kind"] == "icp":
+        return OdometryEngine(OdometryConfig(deskew=deskew), make_registrar(RegistrarConfig(kind="icp")))
+    import torch
+
+    torch.set_num_threads(1)
+    cfg = RegistrarConfig(kind=REGISTRAR["kind"], device="cpu")
+    cfg.limit_threads(1)
+    return OdometryEngine(OdometryConfig(deskew=deskew), make_registrar(cfg), tracker=make_tracker(cfg))
 
 
 def _drift(stamps, poses, gt_stamps, gt_poses) -> Dict[str, float]:
@@ -165,10 +177,14 @@ def main() -> None:
     ap.add_argument("--oracle", action="store_true",
                     help="also run the engine on sweeps deskewed with the simulator's own motion (exact per "
                          "column, and the true twist per sweep)")
+    ap.add_argument("--registrar", choices=["icp", "rdmnet"], default="icp",
+                    help="the engine's registrar: icp (the engine with GICP) or rdmnet (the default: GICP tracking "
+                         "and the network on the keyframe edges); rdmnet names the drives SENSOR+default@...")
     ap.add_argument("--kitti00", default=None)
     ap.add_argument("--output", default=None)
     ap.add_argument("--only", nargs="+", default=None, help="run labels to run (e.g. 'distorted+deskew')")
     a = ap.parse_args()
+    REGISTRAR["kind"] = a.registrar
     results: Dict[str, Dict] = {}
 
     from rdmnet_core.provenance import provenance
@@ -188,7 +204,7 @@ def main() -> None:
 
     seeds = a.seeds or [a.seed]
     for sensor, speed, seed in [(se, sp, sd) for se in a.sensors for sp in a.speeds for sd in seeds]:
-        name = f"{sensor}@{speed:g}m/s" + (f":s{seed}" if a.seeds else "")
+        name = f"{sensor}{'+default' if a.registrar == 'rdmnet' else ''}@{speed:g}m/s" + (f":s{seed}" if a.seeds else "")
         need_und = not a.only or any("undistorted" in o for o in a.only)
         und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, seed, False, a.smooth_path) \
             if need_und else (None, None, None)
