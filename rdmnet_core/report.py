@@ -293,8 +293,9 @@ def render_deskew_smooth(results: Path) -> List[str]:
 
 
 def render_deskew_default(results: Path) -> List[str]:
-    """The default engine (``--registrar rdmnet``: the network on the keyframe edges) on the 25 m/s drives."""
-    return deskew_table(results, [f"deskew_default_25_{s}.json" for s in DESKEW_SENSORS])
+    """The default engine (``--registrar rdmnet``: the network on the keyframe edges) on the 10 and 25 m/s drives."""
+    return deskew_table(results, [f"deskew_default_25_{s}.json" for s in DESKEW_SENSORS],
+                        [f"deskew_default_10_{s}.json" for s in DESKEW_SENSORS])
 
 
 # ------------------------------------------------------------------------------------------------- calibration
