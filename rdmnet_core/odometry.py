@@ -665,14 +665,19 @@ class OdometryEngine:
         """GICP over a gap or stamp jump, where the stamp step says little about the motion: seeded by the prior
         over the gap (capped at max_prior_dt), over one typical step of the stream, and by no motion; the best
         fit wins if it is an alignment at all and stays within the bounded tolerance of its own seed."""
-        c = self.config
+        steps = sorted({float(np.clip(dt, 0.0, self.config.max_prior_dt)), float(typical), 0.0})
+        return self._best_seeded(points, m, kf, [(step, max(step, typical)) for step in steps])
+
+    def _best_seeded(self, points: np.ndarray, m: _Motion, kf: Keyframe, seeds: Sequence[Tuple[float, float]],
+                     check_prior: bool = True) -> Optional[_Candidate]:
+        """GICP from the prior extrapolated over each ``(step, judged_dt)`` of ``seeds`` (judged against that seed
+        over ``judged_dt``): the best fit of the accepted answers with at least ``min_fit``, or None."""
         best = None
-        steps = sorted({float(np.clip(dt, 0.0, c.max_prior_dt)), float(typical), 0.0})
-        for step in steps:
+        for step, judged_dt in seeds:
             T_seed = self._prior(m, step)
             cand, _, _ = self._seeded(self._tracker, "tracking", points, kf, rigid(inverse(kf.pose) @ T_seed),
-                                      T_seed, m, max(step, typical))
-            if cand is not None and cand.fit >= c.min_fit and (best is None or cand.fit > best.fit):
+                                      T_seed, m, judged_dt, check_prior=check_prior)
+            if cand is not None and cand.fit >= self.config.min_fit and (best is None or cand.fit > best.fit):
                 best = cand
         return best
 
@@ -696,15 +701,18 @@ class OdometryEngine:
         c = self.config
         dt_ok = 0.0 < dt <= c.max_prior_dt
 
-        def velocity_at(pose: np.ndarray) -> np.ndarray:
-            if dt_ok and not keep_velocity:
-                v = se3_log(inverse(m.pose) @ pose) / dt
-                if m.velocity_known:  # average out registration noise; a lag of ~dt at the smoothing 0.5 default
-                    v = c.velocity_smoothing * m.velocity + (1.0 - c.velocity_smoothing) * v
-                return v
-            return m.velocity  # after a gap or a stamp jump the last known velocity is the best guess of the next step
+        def step_at(pose: np.ndarray) -> Optional[np.ndarray]:
+            """The twist of this step alone (per second); None after a gap or a stamp jump."""
+            return se3_log(inverse(m.pose) @ pose) / dt if dt_ok and not keep_velocity else None
 
-        velocity = velocity_at(rigid(kf.pose @ cand.transform))
+        def velocity_of(step: Optional[np.ndarray]) -> np.ndarray:
+            if step is None:  # after a gap or a stamp jump the last known velocity is the best guess of the next step
+                return m.velocity
+            if m.velocity_known:  # average out registration noise; a lag of ~dt at the smoothing 0.5 default
+                return c.velocity_smoothing * m.velocity + (1.0 - c.velocity_smoothing) * step
+            return step
+
+        velocity = velocity_of(step_at(rigid(kf.pose @ cand.transform)))
         is_kf = force_keyframe or self._should_promote(cand.transform, velocity, dt if dt_ok else 0.1)
         coarse = self._coarse_tracker
         # Live (async / process), a new keyframe's edge work waits until its pose is out (run_deferred).
@@ -716,8 +724,8 @@ class OdometryEngine:
         if is_kf and source == SRC_TRACKING and coarse and not defer:
             cand = self._full_resolution_edge(points, kf, cand)
         pose = rigid(kf.pose @ cand.transform)  # kf or cand may have changed above
-        velocity = velocity_at(pose)
-        step_rate = se3_log(inverse(m.pose) @ pose)[3:] / dt if dt_ok and not keep_velocity else None
+        step = step_at(pose)
+        velocity = velocity_of(step)
         reg = cand.registration
         T_rel = cand.transform
         confidence = reg.confidence if reg is not None else cand.fit
@@ -746,7 +754,8 @@ class OdometryEngine:
                              source=source, keyframe=kf, fit=cand.fit)
         self._motion = _Motion(stamp_ns=scan.stamp_ns, pose=pose, covariance=cov, base_pose=est.pose,
                                velocity=velocity, velocity_known=m.velocity_known or (dt_ok and not keep_velocity),
-                               last_good_stamp_ns=scan.stamp_ns, step_rate=step_rate)
+                               last_good_stamp_ns=scan.stamp_ns,
+                               step_rate=None if step is None else step[3:])
         self._last_accepted = None if is_kf else (scan, pose, cov, points)
         if self._motion.velocity_known:
             self._redeskew_blind_keyframes(velocity)
@@ -1144,13 +1153,8 @@ class OdometryEngine:
         c = self.config
         if gap or reason != DEG_PRIOR or not 0 < c.degraded_reanchor_after <= self._consecutive_degraded:
             return None
-        best = None
-        for step in sorted({float(np.clip(dt, 0.0, c.max_prior_dt)), 0.0}):
-            T_seed = self._prior(m, step)
-            cand, _, _ = self._seeded(self._tracker, "tracking", points, kf, rigid(inverse(kf.pose) @ T_seed),
-                                      T_seed, m, dt, check_prior=False)
-            if cand is not None and cand.fit >= c.min_fit and (best is None or cand.fit > best.fit):
-                best = cand
+        steps = sorted({float(np.clip(dt, 0.0, c.max_prior_dt)), 0.0})
+        best = self._best_seeded(points, m, kf, [(step, dt) for step in steps], check_prior=False)
         if best is None:
             return None
         self._stats["prior_dropped"] += 1

@@ -32,6 +32,7 @@ beside them).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -46,18 +47,15 @@ from rdmnet_core.registration import RegistrarConfig, make_registrar, make_track
 from rdmnet_core.types import Scan
 
 
-REGISTRAR = {"kind": "icp"}  # --registrar: set once in main() for the whole run
-
-
-def _engine(deskew) -> OdometryEngine:
-    """The engine with GICP (``--registrar icp``) or the default (``rdmnet``: GICP tracking, the shipped network on
-    the keyframe edges and for recovery, edges arbitrated synchronously as in replay)."""
-    if REGISTRAR["kind"] == "icp":
+def _engine(deskew, kind: str = "icp") -> OdometryEngine:
+    """The engine with GICP (``kind`` icp) or the default (``rdmnet``: GICP tracking, the shipped network on the
+    keyframe edges and for recovery, edges arbitrated synchronously as in replay)."""
+    if kind == "icp":
         return OdometryEngine(OdometryConfig(deskew=deskew), make_registrar(RegistrarConfig(kind="icp")))
     import torch
 
     torch.set_num_threads(1)
-    cfg = RegistrarConfig(kind=REGISTRAR["kind"], device="cpu")
+    cfg = RegistrarConfig(kind=kind, device="cpu")
     cfg.limit_threads(1)
     return OdometryEngine(OdometryConfig(deskew=deskew), make_registrar(cfg), tracker=make_tracker(cfg))
 
@@ -70,9 +68,10 @@ def _drift(stamps, poses, gt_stamps, gt_poses) -> Dict[str, float]:
             "path_m": m.get("path_length_m"), "poses": m.get("matched_poses")}
 
 
-def run_engine(scans: List[Scan], gt_stamps, gt_poses, deskew) -> Dict[str, float]:
-    """The engine with GICP and its own deskewing configured by ``deskew`` (a DeskewConfig, or False for none)."""
-    eng = _engine(deskew)
+def run_engine(scans: List[Scan], gt_stamps, gt_poses, deskew, kind: str = "icp") -> Dict[str, float]:
+    """The engine (registrar ``kind``, see :func:`_engine`) and its own deskewing configured by ``deskew`` (a
+    DeskewConfig, or False for none)."""
+    eng = _engine(deskew, kind)
     stamps, poses = [], []
     c0 = time.process_time()
     for s in scans:
@@ -184,7 +183,7 @@ def main() -> None:
     ap.add_argument("--output", default=None)
     ap.add_argument("--only", nargs="+", default=None, help="run labels to run (e.g. 'distorted+deskew')")
     a = ap.parse_args()
-    REGISTRAR["kind"] = a.registrar
+    drive = functools.partial(run_engine, kind=a.registrar)  # the simulated drives; kitti00 keeps the GICP engine
     results: Dict[str, Dict] = {}
 
     from rdmnet_core.provenance import provenance
@@ -204,21 +203,21 @@ def main() -> None:
 
     seeds = a.seeds or [a.seed]
     for sensor, speed, seed in [(se, sp, sd) for se in a.sensors for sp in a.speeds for sd in seeds]:
-        name = f"{sensor}{'+default' if a.registrar == 'rdmnet' else ''}@{speed:g}m/s" + (f":s{seed}" if a.seeds else "")
+        tag = "+default" if a.registrar == "rdmnet" else ""
+        name = f"{sensor}{tag}@{speed:g}m/s" + (f":s{seed}" if a.seeds else "")
         need_und = not a.only or any("undistorted" in o for o in a.only)
         und, st_u, gt_u = simulate(sensor, speed, a.scans, a.start_index, seed, False, a.smooth_path) \
             if need_und else (None, None, None)
         dis, st_d, gt_d, sim = simulate(sensor, speed, a.scans, a.start_index, seed, True, a.smooth_path,
                                         with_simulator=True)
         # undistorted sweeps are marked motion-compensated by the simulator: the default does not deskew them
-        runs = {"undistorted": lambda: run_engine(und, st_u, gt_u, DeskewConfig()),
-                "distorted": lambda: run_engine(dis, st_d, gt_d, False),
-                "distorted+deskew": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(refine=False)),
-                "distorted+deskew+refine": lambda: run_engine(dis, st_d, gt_d, DeskewConfig(refine=True))}
+        runs = {"undistorted": lambda: drive(und, st_u, gt_u, DeskewConfig()),
+                "distorted": lambda: drive(dis, st_d, gt_d, False),
+                "distorted+deskew": lambda: drive(dis, st_d, gt_d, DeskewConfig(refine=False)),
+                "distorted+deskew+refine": lambda: drive(dis, st_d, gt_d, DeskewConfig(refine=True))}
         if a.oracle:
-            runs.update({"oracle exact deskew": lambda: run_engine(oracle_scans(dis, sim, True), st_d, gt_d, False),
-                         "oracle true twist": lambda: run_engine(oracle_scans(dis, sim, False), st_d, gt_d,
-                                                                 False)})
+            runs.update({"oracle exact deskew": lambda: drive(oracle_scans(dis, sim, True), st_d, gt_d, False),
+                         "oracle true twist": lambda: drive(oracle_scans(dis, sim, False), st_d, gt_d, False)})
         if not a.no_kiss:
             runs.update({"kiss undistorted": lambda: run_kiss(und, st_u, gt_u, False),
                          "kiss distorted": lambda: run_kiss(dis, st_d, gt_d, False),
