@@ -14,7 +14,7 @@ train:
     extra_pair_distances: [6.0, 12.0]  # recovery registers pairs closer or farther than the 10 m keyframe spacing
     point_limit: 12000         # per cloud (official 30000): a 0.45 m KITTI scan has ~10-13k points
     val_point_limit: null
-    icp_refine: false          # ground truth of simulated sequences is exact
+    icp_refine: false          # stage 1 was trained so (stage 2 refines the real ground truth)
     num_workers: 1             # one worker builds the next pyramid while the step runs
   augment:
     enabled: true

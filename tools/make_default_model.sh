@@ -2,7 +2,10 @@
 # Regenerate the shipped default model (rdmnet_core/weights/rdmnet_default.pth) from nothing:
 #   1. simulate the training and validation sequences (fixed paths, sensors and seeds);
 #   2. expand the real KITTI seq 00 scans of ../shared/data (scans 0-69 train, 70-99 validate only);
-#   3. fine-tune rdmnet_small from the previous default (config/train_default.yaml), resumable;
+#   3. fine-tune rdmnet_small from the previous default in two stages, each resumable: stage 1
+#      (config/train_default.yaml, 2000 steps: both directions, 6 / 10 / 12 m pairs), stage 2
+#      (config/train_default_stage2.yaml, 1500 steps: a quarter of the learning rate, the real scans twice as often,
+#      their ground truth refined by ICP);
 #   4. export the deployable file with its provenance (training config, commits, data recipe, wall time, validations);
 #   5. calibrate the network's confidence on held-out pairs (rdmnet calibrate) into the final file.
 #
@@ -17,6 +20,7 @@ HERE=$(cd "$(dirname "$0")/.." && pwd)
 SHARED=${RDMNET_SHARED:-$HERE/../shared}
 export RDMNET_SHARED="$SHARED"  # rdmnet simulate finds the KITTI GT paths through it
 RDMNET=${RDMNET:-rdmnet}
+PYTHON=${PYTHON:-$(dirname "$(command -v "$RDMNET")")/python}  # the interpreter rdmnet runs in (has torch)
 THREADS=${THREADS:-1}
 DEVICE=${DEVICE:-auto}
 INIT=${RDMNET_INIT:-$HERE/rdmnet_core/weights/rdmnet_default.pth}
@@ -49,10 +53,33 @@ $WORK/data/os104 $WORK/data/vlp05"
 # The real scans are few (70): listed three times, so about one pair in six is real.
 TRAIN="$TRAIN $WORK/data/real00_train $WORK/data/real00_train $WORK/data/real00_train"
 VAL="$WORK/data/real00_val $WORK/data/val07"
+STAGE1_STEPS=2000
+STAGE2_STEPS=1500
+# The time budget covers this invocation; a stage that stops on it resumes on the next run of this line.
+T0=$SECONDS
+left() { echo $((BUDGET - (SECONDS - T0))); }
+iteration() {  # iteration of a run's last checkpoint (0 if none)
+  [ -f "$1/checkpoints/last.pth" ] || { echo 0; return; }
+  "$PYTHON" -c "import sys, torch; print(torch.load(sys.argv[1], map_location='cpu', weights_only=True)['iteration'])" \
+    "$1/checkpoints/last.pth"
+}
 START=(--init-weights "$INIT")
 [ -f "$WORK/run/checkpoints/last.pth" ] && START=(--resume)
-"$RDMNET" train --config train_default.yaml --output "$WORK/run" --train $TRAIN --val $VAL \
-  --threads "$THREADS" --workers 1 --device "$DEVICE" --time-budget "$BUDGET" --no-progress "${START[@]}"
+if [ "$(iteration "$WORK/run")" -lt $STAGE1_STEPS ] && [ "$(left)" -gt 60 ]; then
+  "$RDMNET" train --config train_default.yaml --output "$WORK/run" --train $TRAIN --val $VAL --max-steps $STAGE1_STEPS \
+    --threads "$THREADS" --workers 1 --device "$DEVICE" --time-budget "$(left)" --no-progress "${START[@]}"
+fi
+[ "$(iteration "$WORK/run")" -ge $STAGE1_STEPS ] || { echo "stage 1 not finished: run this line again"; exit 0; }
+# Stage 2: the real scans six times (about one pair in three), their GT refined by ICP (train.data.icp_refine).
+TRAIN2="$TRAIN $WORK/data/real00_train $WORK/data/real00_train $WORK/data/real00_train"
+START=(--init-weights "$WORK/run/checkpoints/last.pth")
+[ -f "$WORK/run2/checkpoints/last.pth" ] && START=(--resume)
+if [ "$(iteration "$WORK/run2")" -lt $STAGE2_STEPS ] && [ "$(left)" -gt 60 ]; then
+  "$RDMNET" train --config train_default_stage2.yaml --output "$WORK/run2" --train $TRAIN2 --val $VAL \
+    --max-steps $STAGE2_STEPS --threads "$THREADS" --workers 1 --device "$DEVICE" --time-budget "$(left)" \
+    --no-progress "${START[@]}"
+fi
+[ "$(iteration "$WORK/run2")" -ge $STAGE2_STEPS ] || { echo "stage 2 not finished: run this line again"; exit 0; }
 # 5. Held-out calibration set with failures among them: a VLP-16 drive on a path and seed never trained on.
 cal=$WORK/data/cal_vlp08
 if [ ! -f "$cal/poses.txt" ]; then
@@ -69,11 +96,14 @@ json.dump({"command": "tools/make_default_model.sh", "simulated": sims,
            "simulate_options": "--scans 300 (val07 120, kitti-04 135) --stride 2 --motion-distortion, "
                                "--moving-cars 8 for even seeds",
            "real_scans": {"source": "shared/data/kitti00_keyframes_000-099 (KITTI seq 00 frames 15-264)",
-                          "train": "scans 0-69 (listed 3x)", "validation_only": "scans 70-99"},
+                          "train": "scans 0-69 (listed 3x in stage 1, 6x in stage 2; stage 2 with ICP-refined ground truth)",
+                          "validation_only": "scans 70-99"},
+           "stages": [{"config": "train_default.yaml", "init": "the previous shipped model", "steps": 2000},
+                      {"config": "train_default_stage2.yaml", "init": "stage 1", "steps": 1500}],
            "calibration_sets": ["real00_val", "val07", "cal_vlp08 (kitti-08, seed 808, vlp16, 60 scans)"]},
           open(sys.argv[1], "w"), indent=1)
 PY
-"$RDMNET" export "$WORK/run/checkpoints/last.pth" "$WORK/rdmnet_uncalibrated.pth" --recipe "$WORK/recipe.json"
+"$RDMNET" export "$WORK/run2/checkpoints/last.pth" "$WORK/rdmnet_uncalibrated.pth" --recipe "$WORK/recipe.json"
 "$RDMNET" calibrate "$WORK/rdmnet_uncalibrated.pth" --output "$WORK/rdmnet_default.pth" --json "$WORK/calibration.json" \
   --sequence "$WORK/data/real00_val" --sequence "$WORK/data/val07" --sequence "$cal" --stride 2 --no-progress
 "$RDMNET" info "$WORK/rdmnet_default.pth"

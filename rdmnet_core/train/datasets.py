@@ -7,8 +7,11 @@ Protocol of the paper (GeoTransformer / RDMNet KITTI metadata, built with the FC
   * ref = the later frame, src = the earlier one; ``transform`` maps src -> ref in the LiDAR frame;
   * each scan is voxel-downsampled once at 0.3 m (barycentre per cell, as Open3D ``voxel_down_sample``) and cached
     as ``.npy`` (float32 xyz);
-  * optional ICP refinement of the ground truth (point-to-point on the cached scans, 0.5 m, the RDMNet setting),
-    composed as ``T_icp @ T_gt`` (the RDMNet fix of the FCGF order), cached next to the scans.
+  * ICP refinement of the ground truth (point-to-point on the raw scans, 0.5 m, the RDMNet setting), composed as
+    ``T_icp @ T_gt`` (the RDMNet fix of the FCGF order), cached next to the scans. KITTI's GPS/INS poses are off by
+    a median 15 cm (up to 55 cm) on the real seq 00 pairs of 8-10 m (measured against this ICP): a network trained
+    on them learns that imprecision. ``icp_refine="measured"`` refines the sequences whose ground truth is measured
+    and leaves simulated ones (a ``simulation.yaml`` beside the scans: exact ground truth) as they are.
 
 A *sequence* is any folder :class:`~rdmnet_core.sources.kitti.KittiSource` reads (``velodyne/*.bin`` +
 ``poses.txt`` + ``calib.txt``), which includes what ``rdmnet simulate`` writes. A full KITTI odometry dataset root
@@ -21,7 +24,7 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -76,6 +79,7 @@ class SequenceInfo:
     name: str
     files: Tuple[Path, ...]
     poses: np.ndarray  # (N, 4, 4) float64
+    simulated: bool = False  # ground truth exact (`rdmnet simulate` output), not measured
 
 
 @dataclass(frozen=True)
@@ -94,7 +98,8 @@ def open_sequence(path, *, poses_path=None, calib_path=None, name: Optional[str]
         raise PairDatasetError(str(exc)) from exc
     if src.ground_truth is None:
         raise PairDatasetError(f"{path}: no LiDAR ground truth (needs poses.txt and calib.txt)")
-    return SequenceInfo(name or Path(path).name, tuple(src.files), src.ground_truth.poses)
+    return SequenceInfo(name or Path(path).name, tuple(src.files), src.ground_truth.poses,
+                        simulated=(Path(path) / "simulation.yaml").is_file())
 
 
 def kitti_split_sequences(root, split: str) -> List[SequenceInfo]:
@@ -149,10 +154,13 @@ class ScanCache:
         return out
 
 
+ICP_REFINE_MODES = (False, True, "measured")  # none | every sequence | sequences with measured ground truth
+
+
 def _icp_refine(ref: np.ndarray, src: np.ndarray, T: np.ndarray, max_distance: float = 0.5,
                 iterations: int = 100) -> np.ndarray:
-    """Point-to-point ICP of src onto ref starting from T (small_gicp, on the 0.3 m cached scans). The result is the
-    refined src -> ref transform, i.e. T_icp @ T (the composition order RDMNet corrected)."""
+    """Point-to-point ICP of src onto ref starting from T (small_gicp, clouds downsampled at 0.3 m). The result is
+    the refined src -> ref transform, i.e. T_icp @ T (the composition order RDMNet corrected)."""
     import small_gicp
 
     result = small_gicp.align(ref.astype(np.float64), src.astype(np.float64), np.asarray(T, dtype=np.float64),
@@ -172,7 +180,7 @@ class PairDataset(Dataset):
 
     def __init__(self, sequences: Sequence[SequenceInfo], cache_dir, *, voxel_size: float = 0.3,
                  pair_distance: float = 10.0, pair_start_stride: int = 0, point_limit: Optional[int] = None,
-                 augment: Optional[AugmentConfig] = None, icp_refine: bool = False, seed: int = 0,
+                 augment: Optional[AugmentConfig] = None, icp_refine: Union[bool, str] = False, seed: int = 0,
                  bidirectional: bool = False, extra_pair_distances: Sequence[float] = ()) -> None:
         self.sequences = {s.name: s for s in sequences}
         if len(self.sequences) != len(sequences):
@@ -194,8 +202,11 @@ class PairDataset(Dataset):
             for i, j in pairs:
                 T = inverse(seq.poses[j]) @ seq.poses[i]  # src (earlier, i) -> ref (later, j)
                 self.records.append(PairRecord(seq.name, i, j, T))
+        if icp_refine not in ICP_REFINE_MODES:
+            raise ValueError(f"icp_refine must be one of {ICP_REFINE_MODES}, got {icp_refine!r}")
         if icp_refine:
-            self.records = [self._refined(r) for r in self.records]
+            self.records = [self._refined(r) if icp_refine is True or not self.sequences[r.sequence].simulated
+                            else r for r in self.records]
         if bidirectional:
             # The odometry engine registers the newer scan onto the older keyframe: the reverse of the official
             # pairs. A model trained one way only learns "the source lies behind the reference" (measured: RR
@@ -212,11 +223,11 @@ class PairDataset(Dataset):
 
     def _refined(self, rec: PairRecord) -> PairRecord:
         seq = self.sequences[rec.sequence]
-        path = self.cache.folder(seq) / f"icp_{rec.src_index:06d}_{rec.ref_index:06d}.json"
+        path = self.cache.folder(seq) / f"icp_raw_{rec.src_index:06d}_{rec.ref_index:06d}.json"
         if path.is_file():
             T = np.asarray(json.loads(path.read_text()), dtype=np.float64)
-        else:
-            T = _icp_refine(self.cache.load(seq, rec.ref_index), self.cache.load(seq, rec.src_index), rec.transform)
+        else:  # on the raw scans: the training voxel (0.45 m for rdmnet_small) would blur the fit
+            T = _icp_refine(_raw_scan(seq, rec.ref_index), _raw_scan(seq, rec.src_index), rec.transform)
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(T.tolist()))
         return PairRecord(rec.sequence, rec.src_index, rec.ref_index, T)
@@ -235,6 +246,11 @@ class PairDataset(Dataset):
             ref, src, T = augment_pair(ref, src, T, self.augment, rng)
         return {"ref_points": ref.astype(np.float32), "src_points": src.astype(np.float32),
                 "transform": T.astype(np.float32), "index": np.int64(i)}
+
+
+def _raw_scan(seq: SequenceInfo, index: int) -> np.ndarray:
+    pts = read_velodyne_bin(seq.files[index])[:, :3]
+    return pts[np.isfinite(pts).all(axis=1)]
 
 
 def _limit(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:

@@ -16,7 +16,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Union
 
 import numpy as np
 import torch
@@ -51,7 +51,9 @@ class DataConfig:
     pair_start_stride: int = 0
     point_limit: Optional[int] = 30000  # per cloud in training (official 30000), random subset
     val_point_limit: Optional[int] = None
-    icp_refine: bool = False
+    # Ground truth refined by ICP on the raw scans (the paper's KITTI protocol): false | true (every sequence) |
+    # "measured" (real sequences; simulated ones, with a simulation.yaml, have exact ground truth)
+    icp_refine: Union[bool, str] = "measured"
     # Each pair also with src and ref swapped (training and validation): the engine registers new onto old.
     bidirectional: bool = False
     extra_pair_distances: List[float] = field(default_factory=list)  # training pairs at other spacings too (m)
