@@ -39,6 +39,24 @@ def inlier_ratio(ref_corr: np.ndarray, src_corr: np.ndarray, T_gt: np.ndarray,
     return float(np.mean(residual < radius))
 
 
+ICP_GT_MAX_DISTANCE_M = 0.5  # RDMNet's ICP refinement of the KITTI pair ground truth (FCGF: 0.2 m)
+
+
+def icp_refined_ground_truth(ref: np.ndarray, src: np.ndarray, T: np.ndarray,
+                             max_distance: float = ICP_GT_MAX_DISTANCE_M, iterations: int = 100) -> np.ndarray:
+    """The KITTI benchmark's pair ground truth: the GPS/INS src -> ref transform ``T`` refined by point-to-point ICP of
+    the raw scans (small_gicp, clouds downsampled at 0.3 m), i.e. T_icp @ T (the composition order RDMNet
+    corrected). On the real seq 00 pairs of 8-10 m the raw poses are off by a median 15 cm (up to 55 cm)."""
+    import small_gicp
+
+    ref = np.asarray(ref, np.float64)[:, :3]
+    src = np.asarray(src, np.float64)[:, :3]
+    result = small_gicp.align(ref[np.isfinite(ref).all(axis=1)], src[np.isfinite(src).all(axis=1)],
+                              np.asarray(T, dtype=np.float64), registration_type="ICP", downsampling_resolution=0.3,
+                              max_correspondence_distance=max_distance, max_iterations=iterations, num_threads=1)
+    return np.asarray(result.T_target_source, dtype=np.float64)
+
+
 def pair_errors(estimates: np.ndarray, ground_truth: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """(RRE deg (N,), RTE m (N,)) of (N,4,4) estimated vs true transforms, vectorised."""
     E = np.asarray(estimates, np.float64).reshape(-1, 4, 4)

@@ -197,6 +197,33 @@ def test_evaluate_pairs_icp_on_real_kitti(kitti09, tmp_path, capsys):
     assert cli_main(["evaluate", str(kitti09), "--pairs", "--registrar", "icp", "--no-progress"]) == 2
 
 
+def test_evaluate_pairs_both_directions_against_icp_refined_ground_truth(kitti09, kitti00, tmp_path, capsys):
+    """--direction both registers every pair both ways and scores each direction apart; --gt-icp scores against the
+    benchmark's ICP-refined pair ground truth and says how far the recorded poses were from it."""
+    out = tmp_path / "both.json"
+    assert cli_main(["evaluate", str(kitti09), "--pairs", "--pair-gap", "2", "--registrar", "icp", "--direction",
+                     "both", "--gt-icp", "--no-progress", "--json", str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert m["pair_indices"] == [[0, 2], [1, 3], [2, 4], [2, 0], [3, 1], [4, 2]]
+    assert m["directions"]["forward"]["pairs"] == m["directions"]["reverse"]["pairs"] == 3
+    # GICP from the identity on 0.8 m real pairs, both ways: right against the refined truth to a few cm
+    assert m["directions"]["forward"]["rr"] == m["directions"]["reverse"]["rr"] == 1.0
+    assert m["rte_m"] < 0.05 and m["rre_deg"] < 0.2
+    # On 0.8 m pairs the official poses are good: ICP moves them by centimetres
+    assert m["gt_icp_correction"]["max_rte_m"] < 0.05
+    text = capsys.readouterr().out
+    assert "forward: 3 pairs" in text and "reverse: 3 pairs" in text and "refined by ICP" in text
+    # Real 9 m pairs of seq 00: the recorded GPS/INS poses are off by about a decimetre (measured median 11-15 cm
+    # on these scans), which is why the benchmark refines them; bounds 3-50 cm.
+    out = tmp_path / "k00.json"
+    assert cli_main(["evaluate", str(kitti00(70, 30)), "--pairs", "--pair-gap", "5", "--max-pairs", "4",
+                     "--registrar", "icp", "--gt-icp", "--direction", "reverse", "--no-progress",
+                     "--json", str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert m["direction"] == "reverse" and all(a > b for a, b in m["pair_indices"])
+    assert 0.03 < m["gt_icp_correction"]["median_rte_m"] < 0.5, m["gt_icp_correction"]
+
+
 def test_evaluate_all_pairs_with_refinement_reports_both(kitti09, tmp_path, capsys, shipped_model):
     """--all-pairs on the 5 real frames: 10 pairs; --refine keeps the shipped network's (model-only) metrics beside
     the refined ones, pair by pair, each against the official ground truth."""

@@ -239,6 +239,31 @@ def test_ddp_two_cpu_processes_keep_identical_parameters(sim_sequence, tmp_path)
     assert (tmp_path / "checkpoints" / "last.pth").is_file()  # written by rank 0
 
 
+def test_icp_refine_measured_refines_only_sequences_with_measured_ground_truth(sim_sequence, tmp_path):
+    """``icp_refine="measured"``: a simulated sequence (simulation.yaml beside its scans: exact GT) keeps its ground
+    truth bit for bit; the same scans without that file count as measured and get the ICP-refined one (cached)."""
+    import shutil
+
+    measured = tmp_path / "measured"
+    shutil.copytree(sim_sequence, measured)
+    (measured / "simulation.yaml").unlink()
+    sim, real = open_sequence(sim_sequence), open_sequence(measured)
+    assert sim.simulated and not real.simulated
+    plain = PairDataset([sim, real], tmp_path / "cache", voxel_size=0.3)
+    ds = PairDataset([sim, real], tmp_path / "cache", voxel_size=0.3, icp_refine="measured")
+    assert len(ds) == len(plain) > 0
+    for a, b in zip(plain.records, ds.records):
+        if a.sequence == sim.name:
+            np.testing.assert_array_equal(a.transform, b.transform)
+        else:  # ICP on exact simulated geometry moves the truth by no more than its own noise (a few cm)
+            assert not np.array_equal(a.transform, b.transform)
+            assert np.linalg.norm(a.transform[:3, 3] - b.transform[:3, 3]) < 0.05
+    n_real = sum(r.sequence == real.name for r in ds.records)
+    assert len(list((tmp_path / "cache").rglob("icp_*.json"))) == n_real
+    with pytest.raises(ValueError, match="icp_refine"):
+        PairDataset([sim], tmp_path / "cache", voxel_size=0.3, icp_refine="sometimes")
+
+
 def test_icp_refinement_of_ground_truth(sim_sequence, tmp_path):
     """The optional ICP refinement pulls a perturbed GT back to the exact simulated transform, and is cached."""
     from rdmnet_core.geometry import relative_errors

@@ -17,7 +17,12 @@ Registration sets (``--pairs``): scan pairs of the sequence chosen by the FCGF /
 protocol), scored with :mod:`rdmnet_core.pair_metrics`: RR (RRE < 5 deg and RTE < 2 m), RRE / RTE over the
 successful pairs, IR at ``--ir-radius`` (0.6 m) and FMR (IR >= 5 %). ``--all-pairs`` takes every (i, j > i) pair of a
 short sequence instead; ``--refine`` GICP-refines each estimate and reports the model-only figures beside the refined
-ones (IR / FMR are of the network's correspondences either way).
+ones (IR / FMR are of the network's correspondences either way). ``--direction`` registers the earlier scan onto the
+later one (``forward``, the official pairs), the later onto the earlier (``reverse``: what an odometry engine does when
+it registers a new scan onto an older keyframe) or each pair both ways (``both``: the set's figures over all
+registrations, and each direction's apart). ``--gt-icp`` scores against the benchmark's pair ground truth: the
+recorded poses refined by point-to-point ICP of the raw scans (0.5 m, RDMNet's setting); KITTI's GPS/INS poses alone
+are off by a median 15 cm on 8-10 m pairs, more than the accuracy being measured.
 """
 from __future__ import annotations
 
@@ -58,6 +63,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="instead: every (i, j > i) pair of a short sequence (e.g. the 5 real KITTI frames)")
     g.add_argument("--refine", action="store_true",
                    help="also GICP-refine each estimate; reports model-only and refined metrics side by side")
+    g.add_argument("--direction", choices=("forward", "reverse", "both"), default="forward",
+                   help="forward: earlier scan onto the later (official); reverse: later onto earlier; both")
+    g.add_argument("--gt-icp", action="store_true",
+                   help="ground truth of each pair refined by ICP of the raw scans (the KITTI benchmark's protocol)")
     g.add_argument("--per-pair", action="store_true", help="print RRE / RTE of every pair")
     g.add_argument("--max-pairs", type=int, help="at most this many pairs")
     g.add_argument("--registrar", choices=("rdmnet", "icp"), default="rdmnet", help="registrar (default rdmnet)")
@@ -210,13 +219,15 @@ def choose_pairs(gt_poses: np.ndarray, distance: float = 10.0, gap: Optional[int
 
 
 def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], ir_radius: float = 0.6,
-                              progress: bool = False) -> Dict[str, Any]:
+                              progress: bool = False, gt_icp: bool = False) -> Dict[str, Any]:
     """Register every (src, ref) pair of scan positions of ``source`` (no initial guess) and score the set.
+    ``gt_icp``: each pair's ground truth refined by ICP of the raw scans
+    (:func:`~rdmnet_core.pair_metrics.icp_refined_ground_truth`); ``gt_icp_correction`` says by how much.
 
     Scans are streamed: only those of pending pairs are held (the KITTI chain holds at most two at a time).
     """
     from ..evaluation import interpolate_poses
-    from ..pair_metrics import registration_set_metrics
+    from ..pair_metrics import icp_refined_ground_truth, pair_errors, registration_set_metrics
 
     gt = source.ground_truth
     need: Dict[int, List[int]] = {}
@@ -229,6 +240,7 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
     corr: List[Any] = [None] * len(pairs)
     seeds: List[Any] = [None] * len(pairs)  # model-only transforms when the registrar refines
     seconds: List[float] = []
+    corrections: List[Tuple[float, float]] = []  # (RRE deg, RTE m) of the recorded GT against the ICP-refined one
     messages: Dict[str, int] = {}
     remaining = {k: 2 for k in range(len(pairs))}
     bar = None
@@ -257,6 +269,10 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
                 seconds.append(time.perf_counter() - t0)
                 est[k] = np.asarray(reg.transform, np.float64)
                 gts[k] = np.linalg.inv(T[1]) @ T[0]  # src -> ref
+                if gt_icp:
+                    refined = icp_refined_ground_truth(ref.points, src.points, gts[k])
+                    corrections.append(tuple(float(e[0]) for e in pair_errors(gts[k], refined)))
+                    gts[k] = refined
                 corr[k] = (reg.ref_corr_points, reg.src_corr_points)
                 # A refining registrar keeps the model's answer as seed_transform; a registration that failed
                 # before refinement has only the model's answer.
@@ -284,7 +300,6 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
     if done and getattr(registrar, "refiner", None) is not None:
         # Refinement changes only the transform: IR / FMR (of the network's correspondences) stay those above.
         metrics["unrefined"] = registration_set_metrics(S, G, None, ir_radius=ir_radius)
-    from ..pair_metrics import pair_errors
 
     rre, rte = pair_errors(E, G)
     metrics["per_pair"] = [{"src": int(pairs[k][0]), "ref": int(pairs[k][1]), "rre_deg": float(a), "rte_m": float(b),
@@ -294,6 +309,10 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
         rre0, rte0 = pair_errors(S, G)
         for row, a, b in zip(metrics["per_pair"], rre0, rte0):
             row.update(unrefined_rre_deg=float(a), unrefined_rte_m=float(b))
+    if corrections:
+        c = np.array(corrections)
+        metrics["gt_icp_correction"] = {"median_rre_deg": float(np.median(c[:, 0])), "max_rre_deg": float(c[:, 0].max()),
+                                        "median_rte_m": float(np.median(c[:, 1])), "max_rte_m": float(c[:, 1].max())}
     metrics["pairs_requested"] = len(pairs)
     metrics["notes"] = {m: v for m, v in messages.items() if v}
     metrics["seconds_per_pair"] = float(np.median(seconds)) if seconds else float("nan")
@@ -327,12 +346,41 @@ def _run_pairs(args) -> Dict[str, Any]:
     cfg.refine.enabled = bool(args.refine)
     cfg.icp.source_resolution = 0.0  # single pairs: plain GICP (the tracker's coarse source is for the sensor rate)
     registrar = make_registrar(cfg)
-    metrics = evaluate_registration_set(source, registrar, pairs, args.ir_radius, progress=not args.no_progress)
-    metrics.update({"sequence": str(args.input), "registrar": args.registrar, "refine": cfg.refines,
+    reverse = [(b, a) for a, b in pairs]
+    ordered = {"forward": pairs, "reverse": reverse, "both": pairs + reverse}[args.direction]
+    metrics = evaluate_registration_set(source, registrar, ordered, args.ir_radius, progress=not args.no_progress,
+                                        gt_icp=args.gt_icp)
+    if args.direction == "both":
+        metrics["directions"] = _direction_metrics(metrics)
+    metrics.update({"direction": args.direction, "gt": "ICP-refined" if args.gt_icp else "recorded", "sequence": str(args.input), "registrar": args.registrar, "refine": cfg.refines,
                     "checkpoint": args.checkpoint or ("(shipped default)" if args.registrar == "rdmnet" else None),
                     "rule": "every pair" if args.all_pairs else f"every {args.pair_gap} frames" if args.pair_gap
                     else f"KITTI pair rule, {args.pair_distance:g} m"})
     return metrics
+
+
+def _direction_metrics(metrics: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
+    """The forward (earlier onto later) and reverse registrations of a ``both`` set, scored apart."""
+    rows = metrics["per_pair"]
+    out = {}
+    for name, keep in (("forward", lambda r: r["src"] < r["ref"]), ("reverse", lambda r: r["src"] > r["ref"])):
+        sel = [r for r in rows if keep(r)]
+        out[name] = _from_errors(sel, "rre_deg", "rte_m")
+        if sel and "unrefined_rre_deg" in sel[0]:
+            out[name]["unrefined"] = _from_errors(sel, "unrefined_rre_deg", "unrefined_rte_m")
+    return out
+
+
+def _from_errors(rows: List[Dict[str, Any]], rre_key: str, rte_key: str) -> Dict[str, Any]:
+    """RR and the successful pairs' mean RRE / RTE (the set's definitions) from per-pair errors."""
+    from ..evaluation import RR_MAX_RRE_DEG, RR_MAX_RTE_M
+
+    rre = np.array([r[rre_key] for r in rows], np.float64)
+    rte = np.array([r[rte_key] for r in rows], np.float64)
+    ok = (rre < RR_MAX_RRE_DEG) & (rte < RR_MAX_RTE_M)
+    return {"pairs": int(len(rows)), "rr": float(ok.mean()) if len(rows) else float("nan"),
+            "rre_deg": float(rre[ok].mean()) if ok.any() else float("nan"),
+            "rte_m": float(rte[ok].mean()) if ok.any() else float("nan")}
 
 
 # --------------------------------------------------------------------------------------------- report
@@ -372,6 +420,15 @@ def format_pairs(m: Dict[str, Any], per_pair: bool = False) -> str:
         s = _set_line("model only", m["unrefined"]) + "\n" + _set_line("refined (GICP)", m) + "\n"
     else:
         s = _set_line("registration set", m) + "\n"
+    for name, d in m.get("directions", {}).items():
+        for label, part in (("model only", d.get("unrefined")), ("", d)):
+            if part:
+                s += (f"  {name}{' ' + label if label else ''}: {part['pairs']} pairs, RR {100 * part['rr']:.2f} %, "
+                      f"RRE {_f(part['rre_deg'], '.3f')} deg, RTE {_f(100 * part['rte_m'], '.1f')} cm\n")
+    if m.get("gt_icp_correction"):
+        c = m["gt_icp_correction"]
+        s += (f"ground truth refined by ICP: recorded poses off by a median {100 * c['median_rte_m']:.1f} cm / "
+              f"{c['median_rre_deg']:.3f} deg (max {100 * c['max_rte_m']:.1f} cm / {c['max_rre_deg']:.3f} deg)\n")
     if m.get("ir") is None:
         s += f"IR / FMR: n/a ({m.get('ir_note')})"
     else:

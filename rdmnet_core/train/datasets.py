@@ -159,6 +159,128 @@ ICP_REFINE_MODES = (False, True, "measured")  # none | every sequence | sequence
 
 def _icp_refine(ref: np.ndarray, src: np.ndarray, T: np.ndarray, max_distance: float = 0.5,
                 iterations: int = 100) -> np.ndarray:
+    """ICP-refined src -> ref ground truth (:func:`rdmnet_core.pair_metrics.icp_refined_ground_truth`)."""
+    from ..pair_metrics import icp_refined_ground_truth
+
+    return icp_refined_ground_truth(ref, src, T, max_distance, iterations)
+
+
+class PairDatasetError(ValueError):
+    """A sequence cannot provide training pairs (no ground truth, no scans, nothing 10 m apart)."""
+
+
+def select_pairs(positions: np.ndarray, pair_distance: float = 10.0, lookahead: int = 100,
+                 start_stride: int = 0) -> List[Tuple[int, int]]:
+    """(earlier, later) frame pairs of the FCGF/D3Feat rule on (N, 3) sensor positions (see module docstring).
+
+    ``start_stride`` 0 is the official non-overlapping chain (the next search starts after the partner); k > 0
+    starts a search at every k-th frame instead, so pairs overlap: about ``pair frames / k`` times more pairs of
+    the same 10 m spacing, which is what a short simulated training set needs. A frame with no partner within
+    ``lookahead`` frames advances the search by one frame."""
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    n = len(p)
+    pairs: List[Tuple[int, int]] = []
+    c = 0
+    while c < n:
+        window = p[c:min(n, c + lookahead)]
+        far = np.nonzero(np.linalg.norm(window - p[c], axis=1) > pair_distance)[0]
+        if len(far) == 0:
+            c += 1
+            continue
+        j = c + int(far[0]) - 1
+        if j > c:
+            pairs.append((c, j))
+        c = c + start_stride if start_stride > 0 else j + 1
+    return pairs
+
+
+@dataclass(frozen=True)
+class SequenceInfo:
+    """One sequence: scan files and LiDAR-frame poses (T_first_i)."""
+
+    name: str
+    files: Tuple[Path, ...]
+    poses: np.ndarray  # (N, 4, 4) float64
+    simulated: bool = False  # ground truth exact (`rdmnet simulate` output), not measured
+
+
+@dataclass(frozen=True)
+class PairRecord:
+    sequence: str
+    src_index: int  # earlier frame (official "frame1")
+    ref_index: int  # later frame (official "frame0")
+    transform: np.ndarray  # (4, 4) float64, src -> ref
+
+
+def open_sequence(path, *, poses_path=None, calib_path=None, name: Optional[str] = None) -> SequenceInfo:
+    """A KITTI-layout sequence with ground truth; :class:`PairDatasetError` without one."""
+    try:
+        src = KittiSource(path, poses_path=poses_path, calib_path=calib_path)
+    except SourceError as exc:
+        raise PairDatasetError(str(exc)) from exc
+    if src.ground_truth is None:
+        raise PairDatasetError(f"{path}: no LiDAR ground truth (needs poses.txt and calib.txt)")
+    return SequenceInfo(name or Path(path).name, tuple(src.files), src.ground_truth.poses,
+                        simulated=(Path(path) / "simulation.yaml").is_file())
+
+
+def kitti_split_sequences(root, split: str) -> List[SequenceInfo]:
+    """Sequences of a KITTI odometry dataset root for ``split`` in {train, val, test} (missing ones are logged)."""
+    if split not in KITTI_SPLITS:
+        raise ValueError(f"split must be one of {sorted(KITTI_SPLITS)}, got {split!r}")
+    root = Path(root)
+    out = []
+    for seq in KITTI_SPLITS[split]:
+        folder = root / "sequences" / f"{seq:02d}"
+        poses = root / "poses" / f"{seq:02d}.txt"
+        if not (folder / "velodyne").is_dir() or not poses.is_file():
+            LOG.warning("KITTI root %s: sequence %02d not available (need %s and %s)", root, seq, folder / "velodyne",
+                        poses)
+            continue
+        out.append(open_sequence(folder, poses_path=poses, calib_path=folder / "calib.txt", name=f"kitti{seq:02d}"))
+    return out
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Barycentre of the points in each occupied voxel (float32 (M, 3)); cells in (ix, iy, iz) order."""
+    from ..ops import grid_subsample
+
+    pts = torch.from_numpy(np.ascontiguousarray(points[:, :3], dtype=np.float32))
+    out, _ = grid_subsample(pts, torch.tensor([len(pts)], dtype=torch.int64), float(voxel_size))
+    return out.numpy()
+
+
+class ScanCache:
+    """Voxelised scans stored once as ``<cache_dir>/<sequence>-<hash>/<frame>.npy`` (the hash covers the scan folder
+    and voxel size, so two sequences with the same folder name never share a cache)."""
+
+    def __init__(self, cache_dir, voxel_size: float = 0.3) -> None:
+        self.root = Path(cache_dir)
+        self.voxel_size = float(voxel_size)
+
+    def folder(self, seq: SequenceInfo) -> Path:
+        key = f"{Path(seq.files[0]).parent.resolve()}|{self.voxel_size:.6f}"
+        return self.root / f"{seq.name}-{hashlib.sha1(key.encode()).hexdigest()[:10]}"
+
+    def load(self, seq: SequenceInfo, index: int) -> np.ndarray:
+        path = self.folder(seq) / f"{index:06d}.npy"
+        if path.is_file():
+            return np.load(path)
+        pts = read_velodyne_bin(seq.files[index])
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        out = voxel_downsample(pts, self.voxel_size).astype(np.float32)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.parent / f".{path.stem}.{id(out)}.tmp.npy"
+        np.save(tmp, out)
+        tmp.replace(path)  # atomic: parallel workers never read half a file
+        return out
+
+
+ICP_REFINE_MODES = (False, True, "measured")  # none | every sequence | sequences with measured ground truth
+
+
+def _icp_refine(ref: np.ndarray, src: np.ndarray, T: np.ndarray, max_distance: float = 0.5,
+                iterations: int = 100) -> np.ndarray:
     """Point-to-point ICP of src onto ref starting from T (small_gicp, clouds downsampled at 0.3 m). The result is
     the refined src -> ref transform, i.e. T_icp @ T (the composition order RDMNet corrected)."""
     import small_gicp
