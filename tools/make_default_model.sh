@@ -4,7 +4,7 @@
 #   2. expand the real KITTI seq 00 scans of ../shared/data (scans 0-69 train, 70-99 validate only);
 #   3. fine-tune rdmnet_small from the previous default in two stages, each resumable: stage 1
 #      (config/train_default.yaml, 2000 steps: both directions, 6 / 10 / 12 m pairs), stage 2
-#      (config/train_default_stage2.yaml, 1500 steps: a quarter of the learning rate, the real scans twice as often,
+#      (config/train_default_stage2.yaml, 1000 steps: a quarter of the learning rate, the real scans twice as often,
 #      their ground truth refined by ICP);
 #   4. export the deployable file with its provenance (training config, commits, data recipe, wall time, validations);
 #   5. calibrate the network's confidence on held-out pairs (rdmnet calibrate) into the final file.
@@ -54,7 +54,7 @@ $WORK/data/os104 $WORK/data/vlp05"
 TRAIN="$TRAIN $WORK/data/real00_train $WORK/data/real00_train $WORK/data/real00_train"
 VAL="$WORK/data/real00_val $WORK/data/val07"
 STAGE1_STEPS=2000
-STAGE2_STEPS=1500
+STAGE2_STEPS=1000
 # The time budget covers this invocation; a stage that stops on it resumes on the next run of this line.
 T0=$SECONDS
 left() { echo $((BUDGET - (SECONDS - T0))); }
@@ -99,7 +99,7 @@ json.dump({"command": "tools/make_default_model.sh", "simulated": sims,
                           "train": "scans 0-69 (listed 3x in stage 1, 6x in stage 2; stage 2 with ICP-refined ground truth)",
                           "validation_only": "scans 70-99"},
            "stages": [{"config": "train_default.yaml", "init": "the previous shipped model", "steps": 2000},
-                      {"config": "train_default_stage2.yaml", "init": "stage 1", "steps": 1500}],
+                      {"config": "train_default_stage2.yaml", "init": "stage 1", "steps": 1000}],
            "calibration_sets": ["real00_val", "val07", "cal_vlp08 (kitti-08, seed 808, vlp16, 60 scans)"]},
           open(sys.argv[1], "w"), indent=1)
 PY
