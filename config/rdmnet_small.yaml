@@ -48,6 +48,8 @@ model:
     use_dustbin: true
     correspondence_threshold: 3
     num_refinement_steps: 5
+    selection_radius: 0.9    # coarse-to-fine LGR: hypothesis chosen (and refined twice) at 0.9 m = the 0.6 m radius
+    selection_steps: 2       # scaled with the voxel, as the training radii; then 4 steps at 0.6 m (model/lgr.py)
 inference:
   voxel_size: null
   estimator: lgr

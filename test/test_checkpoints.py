@@ -170,6 +170,28 @@ def test_export_drops_training_state_and_keeps_architecture(tmp_path):
     assert reg.config.input_voxel_size == pytest.approx(0.45)
     for k, v in reg.model.state_dict().items():
         assert torch.equal(v, model.state_dict()[k]), k
+    # --matching-config: the LGR / inference settings of a YAML replace the snapshot's; the architecture may not
+    import yaml
+
+    plain = dict(cfg.model.fine_matching.__dict__)
+    from rdmnet_core.resources import config_path
+
+    tuned = yaml.safe_load(config_path("rdmnet_small.yaml").read_text())
+    tuned["model"]["fine_matching"].update(selection_radius=1.1, selection_steps=3)
+    tuned["inference"]["min_inliers"] = 7
+    (tmp_path / "tuned.yaml").write_text(yaml.safe_dump(tuned))
+    snap_plain = tmp_path / "plain.pth"
+    torch.save({"model": model.state_dict(), "config": config_to_dict(cfg), "epoch": 0, "iteration": 0}, snap_plain)
+    out2 = tmp_path / "tuned.pth"
+    assert cli_main(["export", str(snap_plain), str(out2), "--matching-config", str(tmp_path / "tuned.yaml")]) == 0
+    reg2 = Registrar.from_checkpoint(out2, device="cpu")
+    fm = reg2.config.model.fine_matching
+    assert (fm.selection_radius, fm.selection_steps, reg2.config.inference.min_inliers) == (1.1, 3, 7)
+    assert reg2.model.fine_matching.selection_radius == 1.1 and reg2.model.fine_matching.selection_steps == 3
+    assert plain["selection_steps"] == 2 and reg2.config.input_voxel_size == pytest.approx(0.45)
+    tuned["model"]["backbone"]["init_voxel_size"] = 0.3  # another architecture for the same tensor shapes
+    (tmp_path / "other.yaml").write_text(yaml.safe_dump(tuned))
+    assert cli_main(["export", str(snap_plain), str(out2), "--matching-config", str(tmp_path / "other.yaml")]) == 2
     assert cli_main(["export", str(tmp_path / "missing.pth"), str(out)]) == 2
     torch.save({"model": model.state_dict()}, tmp_path / "bare.pth")  # no config: not a training snapshot
     assert cli_main(["export", str(tmp_path / "bare.pth"), str(tmp_path / "x.pth")]) == 2

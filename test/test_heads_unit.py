@@ -370,6 +370,33 @@ def test_lgr_recovers_transform_with_half_outliers():
     assert ref_c.shape[0] == 0 and torch.equal(est, torch.eye(4))
 
 
+def test_coarse_to_fine_lgr_keeps_the_hypothesis_of_many_coarse_correspondences():
+    """60 right correspondences with 0.5 m noise per axis (the quantisation of coarse voxels) against 28 that fit a
+    wrong pose tightly: at the official 0.6 m radius the wrong patch has more inliers (about 18 against 28); chosen
+    at 0.9 m (about 38 against 28) and then refined at 0.6 m the right pose wins. Without selection settings the
+    module is the official LGR."""
+    rng = np.random.default_rng(4)
+    gt = _random_transform(rng)
+    wrong = gt.copy()
+    wrong[:3, 3] += [3.0, -2.0, 0.0]
+    src = rng.uniform(-15, 15, (88, 3))
+    ref = np.empty_like(src)
+    ref[:60] = src[:60] @ gt[:3, :3].T + gt[:3, 3] + rng.normal(0, 0.5, (60, 3))
+    ref[60:] = src[60:] @ wrong[:3, :3].T + wrong[:3, 3] + rng.normal(0, 0.02, (28, 3))
+    args = [torch.tensor(ref, dtype=torch.float32), torch.tensor(src, dtype=torch.float32), torch.ones(88),
+            torch.tensor([0] * 60 + [1] * 28)]
+    kw = dict(topk=1, acceptance_radius=0.6, mutual=False, confidence_threshold=0.0, use_dustbin=True,
+              correspondence_threshold=3, num_refinement_steps=5)
+    official = LocalGlobalRegistration(**kw).local_to_global(*args).double().numpy()
+    assert _pose_error(official, wrong)[1] < 0.05  # the tight wrong patch
+    c2f = LocalGlobalRegistration(**kw, selection_radius=0.9, selection_steps=2).local_to_global(*args)
+    ang, trans = _pose_error(c2f.double().numpy(), gt)
+    assert trans < 0.6 and ang < 2.0, (ang, trans)  # the right basin (the wrong pose is 3.6 m away), as noisy
+    assert _pose_error(c2f.double().numpy(), wrong)[1] > 3.0  # as its 0.5 m correspondences allow
+    same = LocalGlobalRegistration(**kw, selection_radius=None, selection_steps=0).local_to_global(*args)
+    assert torch.equal(same, torch.as_tensor(official, dtype=same.dtype))
+
+
 def test_weighted_procrustes_exact_and_reflection_safe():
     rng = np.random.default_rng(10)
     gt = _random_transform(rng, 170.0)

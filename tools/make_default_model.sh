@@ -6,7 +6,8 @@
 #      (config/train_default.yaml, 2000 steps: both directions, 6 / 10 / 12 m pairs), stage 2
 #      (config/train_default_stage2.yaml, 1000 steps: a quarter of the learning rate, the real scans twice as often,
 #      their ground truth refined by ICP);
-#   4. export the deployable file with its provenance (training config, commits, data recipe, wall time, validations);
+#   4. export the deployable file with its provenance (training config, commits, data recipe, wall time, validations)
+#      and the LGR settings of config/rdmnet_small.yaml;
 #   5. calibrate the network's confidence on held-out pairs (rdmnet calibrate) into the final file.
 #
 #   tools/make_default_model.sh WORK_DIR [TIME_BUDGET_S]      # rerun the same line to resume where it stopped
@@ -103,7 +104,9 @@ json.dump({"command": "tools/make_default_model.sh", "simulated": sims,
            "calibration_sets": ["real00_val", "val07", "cal_vlp08 (kitti-08, seed 808, vlp16, 60 scans)"]},
           open(sys.argv[1], "w"), indent=1)
 PY
-"$RDMNET" export "$WORK/run2/checkpoints/last.pth" "$WORK/rdmnet_uncalibrated.pth" --recipe "$WORK/recipe.json"
+# The LGR settings of today's rdmnet_small.yaml (coarse-to-fine hypothesis selection) go into the file.
+"$RDMNET" export "$WORK/run2/checkpoints/last.pth" "$WORK/rdmnet_uncalibrated.pth" --recipe "$WORK/recipe.json" \
+  --matching-config rdmnet_small.yaml
 "$RDMNET" calibrate "$WORK/rdmnet_uncalibrated.pth" --output "$WORK/rdmnet_default.pth" --json "$WORK/calibration.json" \
   --sequence "$WORK/data/real00_val" --sequence "$WORK/data/val07" --sequence "$cal" --stride 2 --no-progress
 "$RDMNET" info "$WORK/rdmnet_default.pth"

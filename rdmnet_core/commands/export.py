@@ -19,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("output", type=Path, help="model file to write (e.g. rdmnet_core/weights/rdmnet_default.pth)")
     parser.add_argument("--note", default="", help="free text stored in the file's provenance")
     parser.add_argument("--half", action="store_true", help="store float16 weights (half the size)")
+    parser.add_argument("--matching-config", default=None,
+                        help="model YAML whose fine-matching (LGR) and inference settings replace the snapshot's "
+                             "(the architecture must be the same)")
     parser.add_argument("--recipe", type=Path, default=None,
                         help="JSON file merged into the provenance (data recipe, seeds, real scans used)")
 
@@ -34,7 +37,8 @@ def main(args) -> int:
     try:
         if args.recipe is not None:
             extra["recipe"] = json.loads(args.recipe.read_text())
-        out = export_model(args.checkpoint, args.output, extra or None, half=args.half)
+        out = export_model(args.checkpoint, args.output, extra or None, half=args.half,
+                           matching_config=args.matching_config)
         Registrar.from_checkpoint(out, device="cpu")  # the file must load as users will load it
     except (FileNotFoundError, ValueError, CheckpointError, RuntimeError, OSError) as exc:
         LOG.error("%s", exc)

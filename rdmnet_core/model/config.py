@@ -108,6 +108,10 @@ class FineMatchingConfig:
     use_dustbin: bool = True
     correspondence_threshold: int = 3
     num_refinement_steps: int = 5
+    # Coarse-to-fine LGR (rdmnet_core.model.lgr): hypothesis chosen and refined selection_steps times at this wider
+    # radius first. None / 0 = the official LGR.
+    selection_radius: Optional[float] = None  # m
+    selection_steps: int = 0
 
 
 @dataclass

@@ -3,7 +3,14 @@
 Fine correspondences come from the Sinkhorn log scores of each superpoint-pair patch. Every patch with at least
 `correspondence_threshold` correspondences yields one weighted-Procrustes hypothesis; the hypothesis with the most
 correspondences (over all patches) within `acceptance_radius` wins, and is refined by `num_refinement_steps`
-weighted SVDs over its inliers. Everything is batched torch on the input device (the 3x3 SVDs included).
+weighted SVDs over its inliers.
+
+Coarse-to-fine variant (not in the official code; ``selection_radius`` None and ``selection_steps`` 0 are the
+official LGR): the hypothesis is chosen, and refined ``selection_steps`` more times, with the inliers within the
+wider ``selection_radius``, before the refinement at ``acceptance_radius``. A model whose correspondences are
+coarser than the radius (rdmnet_small's 0.45 m voxels against the 0.6 m radius of 0.3 m voxels) loses right
+hypotheses to a radius that few of its correspondences meet; measured on real KITTI 8-10 m pairs: RR 87.5 ->
+95.8 % for the simulated-only model, RTE 33 -> 12.5 cm for a fine-tuned one. Everything is batched torch on the input device (the 3x3 SVDs included).
 """
 from __future__ import annotations
 
@@ -73,7 +80,8 @@ class LocalGlobalRegistration(nn.Module):
 
     def __init__(self, topk: int, acceptance_radius: float, mutual: bool = True, confidence_threshold: float = 0.05,
                  use_dustbin: bool = False, correspondence_threshold: int = 3, num_refinement_steps: int = 5,
-                 use_global_score: bool = False, correspondence_limit: Optional[int] = None):
+                 use_global_score: bool = False, correspondence_limit: Optional[int] = None,
+                 selection_radius: Optional[float] = None, selection_steps: int = 0):
         super().__init__()
         self.k = int(topk)
         self.acceptance_radius = float(acceptance_radius)
@@ -84,6 +92,8 @@ class LocalGlobalRegistration(nn.Module):
         self.correspondence_threshold = int(correspondence_threshold)
         self.correspondence_limit = correspondence_limit
         self.num_refinement_steps = int(num_refinement_steps)
+        self.selection_radius = float(acceptance_radius if selection_radius is None else selection_radius)
+        self.selection_steps = int(selection_steps)
         self.procrustes = WeightedProcrustes()
 
     def compute_correspondence_matrix(self, score_mat: Tensor, ref_knn_masks: Tensor, src_knn_masks: Tensor) -> Tensor:
@@ -125,9 +135,10 @@ class LocalGlobalRegistration(nn.Module):
         transform = self.local_to_global(ref_corr, src_corr, scores, b_idx)
         return ref_corr, src_corr, scores, transform
 
-    def _inlier_scores(self, ref_corr: Tensor, src_corr: Tensor, scores: Tensor, transform: Tensor) -> Tensor:
+    def _inlier_scores(self, ref_corr: Tensor, src_corr: Tensor, scores: Tensor, transform: Tensor,
+                       radius: float) -> Tensor:
         residuals = torch.linalg.norm(ref_corr - apply_transform(src_corr, transform), dim=1)
-        return scores * (residuals < self.acceptance_radius).to(scores.dtype)
+        return scores * (residuals < radius).to(scores.dtype)
 
     def local_to_global(self, ref_corr: Tensor, src_corr: Tensor, scores: Tensor, patch_idx: Tensor) -> Tensor:
         device, dtype = ref_corr.device, ref_corr.dtype
@@ -155,14 +166,15 @@ class LocalGlobalRegistration(nn.Module):
             b_src = torch.where(vz, src_corr[src_rows], torch.zeros((), dtype=dtype, device=device))
             hyps = self.procrustes(b_src, b_ref, w)  # (P, 4, 4)
             residuals = torch.linalg.norm(v_ref[None] - apply_transform(v_src[None], hyps), dim=2)  # (P, Nv)
-            inliers = residuals < self.acceptance_radius
+            inliers = residuals < self.selection_radius
             best = inliers.sum(dim=1).argmax()
             cur_scores = v_scores * inliers[best].to(dtype)
         else:  # degenerate: start from all correspondences
             transform = self.procrustes(v_src, v_ref, v_scores)
-            cur_scores = self._inlier_scores(v_ref, v_src, v_scores, transform)
+            cur_scores = self._inlier_scores(v_ref, v_src, v_scores, transform, self.selection_radius)
         transform = self.procrustes(v_src, v_ref, cur_scores)
-        for _ in range(self.num_refinement_steps - 1):
-            cur_scores = self._inlier_scores(v_ref, v_src, v_scores, transform)
+        for radius in [self.selection_radius] * self.selection_steps + \
+                [self.acceptance_radius] * (self.num_refinement_steps - 1):
+            cur_scores = self._inlier_scores(v_ref, v_src, v_scores, transform, radius)
             transform = self.procrustes(v_src, v_ref, cur_scores)
         return transform

@@ -105,7 +105,8 @@ class RDMNet(nn.Module):
                                                   cfg.coarse_matching.dual_normalization)
         self.fine_matching = LocalGlobalRegistration(
             fm.topk, fm.acceptance_radius, fm.mutual, fm.confidence_threshold, fm.use_dustbin,
-            fm.correspondence_threshold, fm.num_refinement_steps)
+            fm.correspondence_threshold, fm.num_refinement_steps, selection_radius=fm.selection_radius,
+            selection_steps=fm.selection_steps)
 
     @property
     def nms_neighbor_limit(self) -> int:

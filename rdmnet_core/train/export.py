@@ -17,13 +17,19 @@ from ..checkpoints import load_checkpoint_object
 __all__ = ["export_model"]
 
 
-def export_model(checkpoint, output, provenance: Optional[Dict[str, Any]] = None, half: bool = False) -> Path:
+def export_model(checkpoint, output, provenance: Optional[Dict[str, Any]] = None, half: bool = False,
+                 matching_config=None) -> Path:
     """Write the deployable file of ``checkpoint`` (a `rdmnet train` snapshot) to ``output``; returns its path.
 
-    ``half`` stores float16 weights (half the size; they are cast back to float32 at load)."""
+    ``half`` stores float16 weights (half the size; they are cast back to float32 at load). ``matching_config``
+    (a model YAML name / path): its fine-matching (LGR) and inference settings replace the snapshot's, which have no
+    weights; every other setting must equal the snapshot's (the architecture the weights were trained for)."""
     ckpt = load_checkpoint_object(checkpoint)
     if "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"{checkpoint}: not a `rdmnet train` snapshot (needs 'model' and 'config')")
+    config = ckpt["config"]
+    if matching_config is not None:
+        config = _with_matching(config, matching_config)
     state = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in ckpt["model"].items()}
     train_cfg = ckpt.get("train_config") or {}
     prov = {"source_checkpoint": str(Path(checkpoint).name), "epoch": int(ckpt.get("epoch", 0)),
@@ -37,7 +43,7 @@ def export_model(checkpoint, output, provenance: Optional[Dict[str, Any]] = None
 
     prov["export_commit"] = git_commit() or "unknown"
     prov.update(provenance or {})
-    out = {"epoch": prov["epoch"], "iteration": prov["iteration"], "model": state, "config": ckpt["config"],
+    out = {"epoch": prov["epoch"], "iteration": prov["iteration"], "model": state, "config": config,
            "provenance": prov}
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -45,3 +51,18 @@ def export_model(checkpoint, output, provenance: Optional[Dict[str, Any]] = None
     torch.save(out, tmp)
     tmp.replace(output)
     return output
+
+
+def _with_matching(stored: Dict[str, Any], matching_config) -> Dict[str, Any]:
+    from ..config_io import to_dict
+    from ..model.config import config_from_dict, load_rdmnet_config
+
+    have = to_dict(config_from_dict(stored, where="snapshot config"))  # defaults filled in, as loading does
+    new = to_dict(load_rdmnet_config(matching_config))
+    for key in sorted(set(have["model"]) | set(new["model"])):
+        if key != "fine_matching" and have["model"].get(key) != new["model"].get(key):
+            raise ValueError(f"{matching_config}: model.{key} differs from the snapshot's ({new['model'].get(key)} "
+                             f"vs {have['model'].get(key)}); only fine_matching and inference may change")
+    have["model"]["fine_matching"] = new["model"]["fine_matching"]
+    have["inference"] = new["inference"]
+    return have
