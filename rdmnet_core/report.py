@@ -503,6 +503,26 @@ def render_pairs_same_set(results: Path) -> List[str]:
          "RTE cm (successful)", "median RTE all pairs m", "IR / FMR", "median wall s/pair"], out)
 
 
+def render_model_targets(results: Path) -> List[str]:
+    """tools/bench_model.py: each model alone (no refinement, no initial guess) on the same pair sets, both
+    directions; the targets' figures (RR, and RRE / RTE over the successful pairs) for both, forward and reverse."""
+    data = load(results, "model_targets.json")
+
+    def cell(m: Dict[str, Any]) -> str:
+        return (f"{100 * m['rr']:.1f} % / {fmt(m.get('rre_deg'), '.2f')} / "
+                f"{fmt(None if m.get('rte_m') is None else 100 * m['rte_m'], '.1f')}")
+
+    rows = []
+    for s in data["sets"]:
+        for name, m in s["models"].items():
+            d = m["directions"]
+            rows.append([s.get("label") or s["name"], name, str(d["forward"]["pairs"]), cell(m), cell(d["forward"]),
+                         cell(d["reverse"]), "ICP-refined" if m.get("gt") == "ICP-refined" else "recorded"])
+    return [source_line(["model_targets.json"], [data]), ""] + md_table(
+        ["pairs (no initial guess)", "model", "pairs per direction", "both directions: RR / RRE deg / RTE cm",
+         "forward", "reverse", "ground truth"], rows)
+
+
 # ------------------------------------------------------------------------------------------------- scaling
 def _scaling_rows(data: Dict[str, Any], sweep: str) -> List[Dict[str, Any]]:
     rows = data.get(sweep)
@@ -700,6 +720,7 @@ RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "training_validation": render_training_validation,
     "hard_suite": render_hard_suite,
     "pairs_same_set": render_pairs_same_set,
+    "model_targets": render_model_targets,
     "scaling_points": render_scaling_points,
     "scaling_superpoints": render_scaling_superpoints,
     "fleet_throughput": render_fleet_throughput,

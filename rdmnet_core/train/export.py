@@ -32,19 +32,27 @@ def export_model(checkpoint, output, provenance: Optional[Dict[str, Any]] = None
         config = _with_matching(config, matching_config)
     state = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in ckpt["model"].items()}
     train_cfg = ckpt.get("train_config") or {}
-    prov = {"source_checkpoint": str(Path(checkpoint).name), "epoch": int(ckpt.get("epoch", 0)),
-            "iteration": int(ckpt.get("iteration", 0)),
-            "train_sequences": [Path(p).name for p in (train_cfg.get("data") or {}).get("train", [])],
-            "val_sequences": [Path(p).name for p in (train_cfg.get("data") or {}).get("val", [])],
-            # the whole training configuration and what the trainer recorded across resumed runs
-            "train_config": train_cfg, "elapsed_s": float(ckpt.get("elapsed_s", 0.0)),
-            "validations": list(ckpt.get("validations", [])), "code_commits": list(ckpt.get("code_commits", []))}
+    if "provenance" in ckpt and "train_config" not in ckpt:
+        # A model file exported again (e.g. with other LGR settings): how it was trained stays what it was; its
+        # confidence calibration does not (fitted on the old settings' answers: run rdmnet calibrate again).
+        prov = {k: v for k, v in dict(ckpt["provenance"]).items() if k != "calibration_report"}
+        prov["re_exported_from"] = str(Path(checkpoint).name)
+    else:
+        prov = {"source_checkpoint": str(Path(checkpoint).name), "epoch": int(ckpt.get("epoch", 0)),
+                "iteration": int(ckpt.get("iteration", 0)),
+                "train_sequences": [Path(p).name for p in (train_cfg.get("data") or {}).get("train", [])],
+                "val_sequences": [Path(p).name for p in (train_cfg.get("data") or {}).get("val", [])],
+                # the whole training configuration and what the trainer recorded across resumed runs
+                "train_config": train_cfg, "elapsed_s": float(ckpt.get("elapsed_s", 0.0)),
+                "validations": list(ckpt.get("validations", [])), "code_commits": list(ckpt.get("code_commits", []))}
     from ..provenance import git_commit
 
     prov["export_commit"] = git_commit() or "unknown"
+    if matching_config is not None:
+        prov["matching_config"] = str(matching_config)
     prov.update(provenance or {})
-    out = {"epoch": prov["epoch"], "iteration": prov["iteration"], "model": state, "config": config,
-           "provenance": prov}
+    out = {"epoch": int(ckpt.get("epoch", 0)), "iteration": int(ckpt.get("iteration", 0)), "model": state,
+           "config": config, "provenance": prov}
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(output.name + ".tmp")
