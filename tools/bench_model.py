@@ -44,11 +44,17 @@ def score(path: str, checkpoint: str, options: List[str], device: str) -> Dict[s
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", action="append", required=True, metavar="NAME=PATH")
-    ap.add_argument("--set", action="append", required=True, metavar="NAME=DIR[=OPTIONS]")
+    ap.add_argument("--model", action="append", default=[], metavar="NAME=PATH")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=DIR[=OPTIONS]")
+    ap.add_argument("--merge", action="append", default=[], metavar="JSON",
+                    help="instead: join the models of earlier result files of this tool (same sets, by name)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", required=True)
     a = ap.parse_args()
+    if a.merge:
+        return merge(a.merge, a.json)
+    if not a.model or not a.set:
+        ap.error("give --model and --set (or --merge)")
     logging.basicConfig(level=logging.WARNING)
     prov = provenance(device=a.device)
     models = [dict(zip(("name", "path"), m.split("=", 1))) for m in a.model]
@@ -69,6 +75,24 @@ def main() -> int:
         sets.append(entry)
     with open(a.json, "w") as fh:
         json.dump(with_provenance({"models": models, "sets": sets}, prov), fh, indent=1)
+    return 0
+
+
+def merge(files: List[str], out: str) -> int:
+    """One result file with every model of ``files`` on the sets of the first (each run keeps its provenance)."""
+    runs = [json.load(open(f)) for f in files]
+    first = runs[0]
+    for run in runs[1:]:
+        names = {s["name"]: s for s in run["sets"]}
+        missing = [s["name"] for s in first["sets"] if s["name"] not in names]
+        if missing:
+            raise SystemExit(f"sets {missing} are not in every file")
+        for s in first["sets"]:
+            s["models"].update(names[s["name"]]["models"])
+        first["models"] += run["models"]
+    first["merged_runs"] = [{"file": f, "provenance": r.get("provenance")} for f, r in zip(files, runs)]
+    with open(out, "w") as fh:
+        json.dump(first, fh, indent=1)
     return 0
 
 
