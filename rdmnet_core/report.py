@@ -404,18 +404,25 @@ def render_network_latency(results: Path) -> List[str]:
 
 # ------------------------------------------------------------------------------------------------- hard suite
 def render_training_validation(results: Path) -> List[str]:
-    """tools/train_validation.py: a training run's validation figures by step, and the baseline (the shipped
-    model) on the same pairs."""
+    """tools/train_validation.py: a training run's validation figures by stage and step, and the baseline (the
+    shipped model) on the last stage's pairs."""
     data = load(results, "training_validation.json")
 
-    def row(name: str, v: Dict[str, Any]) -> List[str]:
+    def row(name: str, v: Dict[str, Any], gt: str) -> List[str]:
         return [name, str(v["pairs"]), f"{100 * v['rr']:.1f} %", fmt(v.get("rre_deg"), ".2f"),
-                fmt(None if v.get("rte_m") is None else 100 * v["rte_m"], ".1f")]
+                fmt(None if v.get("rte_m") is None else 100 * v["rte_m"], ".1f"), gt]
 
-    rows = [row(f"step {h['iteration']}", h) for h in data["history"]]
-    rows.append(row(f"shipped model ({Path(data['baseline']['model']).name})", data["baseline"]))
+    def gt(refine: Any) -> str:
+        return "ICP-refined" if refine in (True, "measured") else "recorded"
+
+    stages = data.get("stages") or [{"history": data["history"], "icp_refine": False}]
+    rows = [row(f"stage {k} step {h['iteration']}" if len(stages) > 1 else f"step {h['iteration']}", h,
+                gt(st.get("icp_refine")))
+            for k, st in enumerate(stages, 1) for h in st["history"]]
+    rows.append(row(f"shipped model ({Path(data['baseline']['model']).name})", data["baseline"],
+                    gt(data.get("baseline_icp_refine", stages[-1].get("icp_refine")))))
     return [source_line(["training_validation.json"], [data]), ""] + md_table(
-        ["model", "pairs", "RR", "RRE deg", "RTE cm"], rows)
+        ["model", "pairs", "RR", "RRE deg", "RTE cm", "real ground truth"], rows)
 
 
 def render_cpu_budget(results: Path) -> List[str]:
