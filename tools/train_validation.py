@@ -57,7 +57,8 @@ def main() -> int:
     a.json.write_text(json.dumps(with_provenance(result, prov), indent=1))
     for k, stage in enumerate(stages, 1):
         for h in stage["history"]:
-            print(f"stage {k} step {h['iteration']}: RR {100 * h['rr']:.1f} %, RRE {h['rre_deg']:.2f} deg, RTE {100 * h['rte_m']:.1f} cm")
+            print(f"stage {k} step {h['iteration']}: RR {100 * h['rr']:.1f} %, RRE {h['rre_deg']:.2f} deg, "
+                  f"RTE {100 * h['rte_m']:.1f} cm")
     print(f"baseline {baseline.name}: RR {100 * base['rr']:.1f} %, RRE {base['rre_deg']:.2f} deg, "
           f"RTE {100 * base['rte_m']:.1f} cm ({base['pairs']} pairs)")
     return 0

@@ -311,7 +311,8 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
             row.update(unrefined_rre_deg=float(a), unrefined_rte_m=float(b))
     if corrections:
         c = np.array(corrections)
-        metrics["gt_icp_correction"] = {"median_rre_deg": float(np.median(c[:, 0])), "max_rre_deg": float(c[:, 0].max()),
+        metrics["gt_icp_correction"] = {"median_rre_deg": float(np.median(c[:, 0])),
+                                        "max_rre_deg": float(c[:, 0].max()),
                                         "median_rte_m": float(np.median(c[:, 1])), "max_rte_m": float(c[:, 1].max())}
     metrics["pairs_requested"] = len(pairs)
     metrics["notes"] = {m: v for m, v in messages.items() if v}
@@ -352,7 +353,8 @@ def _run_pairs(args) -> Dict[str, Any]:
                                         gt_icp=args.gt_icp)
     if args.direction == "both":
         metrics["directions"] = _direction_metrics(metrics)
-    metrics.update({"direction": args.direction, "gt": "ICP-refined" if args.gt_icp else "recorded", "sequence": str(args.input), "registrar": args.registrar, "refine": cfg.refines,
+    metrics.update({"direction": args.direction, "gt": "ICP-refined" if args.gt_icp else "recorded",
+                    "sequence": str(args.input), "registrar": args.registrar, "refine": cfg.refines,
                     "checkpoint": args.checkpoint or ("(shipped default)" if args.registrar == "rdmnet" else None),
                     "rule": "every pair" if args.all_pairs else f"every {args.pair_gap} frames" if args.pair_gap
                     else f"KITTI pair rule, {args.pair_distance:g} m"})

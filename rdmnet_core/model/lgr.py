@@ -10,7 +10,9 @@ official LGR): the hypothesis is chosen, and refined ``selection_steps`` more ti
 wider ``selection_radius``, before the refinement at ``acceptance_radius``. A model whose correspondences are
 coarser than the radius (rdmnet_small's 0.45 m voxels against the 0.6 m radius of 0.3 m voxels) loses right
 hypotheses to a radius that few of its correspondences meet; measured on real KITTI 8-10 m pairs: RR 87.5 ->
-95.8 % for the simulated-only model, RTE 33 -> 12.5 cm for a fine-tuned one. Everything is batched torch on the input device (the 3x3 SVDs included).
+95.8 % for the simulated-only model, RTE 33 -> 12.5 cm for a fine-tuned one.
+
+Everything is batched torch on the input device (the 3x3 SVDs included).
 """
 from __future__ import annotations
 
