@@ -267,7 +267,7 @@ def test_icp_refine_measured_refines_only_sequences_with_measured_ground_truth(s
 def test_icp_refinement_of_ground_truth(sim_sequence, tmp_path):
     """The optional ICP refinement pulls a perturbed GT back to the exact simulated transform, and is cached."""
     from rdmnet_core.geometry import relative_errors
-    from rdmnet_core.train.datasets import _icp_refine
+    from rdmnet_core.pair_metrics import icp_refined_ground_truth
 
     seq = open_sequence(sim_sequence)
     ds = PairDataset([seq], tmp_path / "cache", voxel_size=0.3)
@@ -275,7 +275,7 @@ def test_icp_refinement_of_ground_truth(sim_sequence, tmp_path):
     ref, src = ds.cache.load(seq, rec.ref_index), ds.cache.load(seq, rec.src_index)
     bad = rec.transform.copy()
     bad[:3, 3] += [0.15, -0.1, 0.05]
-    refined = _icp_refine(ref, src, bad)
+    refined = icp_refined_ground_truth(ref, src, bad)
     e_bad = relative_errors(bad, rec.transform)[1]
     e_ref = relative_errors(refined, rec.transform)[1]
     assert e_ref < 0.5 * e_bad, (e_bad, e_ref)

@@ -23,8 +23,6 @@ from rdmnet_core.provenance import provenance, with_provenance
 
 
 def score(path: str, checkpoint: str, options: List[str], device: str) -> Dict[str, Any]:
-    parser = argparse.ArgumentParser()
-    evaluate.add_arguments(parser)
     argv = [path, "--pairs", "--registrar", "rdmnet", "--checkpoint", checkpoint, "--direction", "both",
             "--device", device, "--no-progress"]
     for opt in options:
@@ -34,7 +32,7 @@ def score(path: str, checkpoint: str, options: List[str], device: str) -> Dict[s
             argv += ["--all-pairs"]
         elif opt == "icp":
             argv += ["--gt-icp"]
-    m = evaluate._run_pairs(parser.parse_args(argv))
+    m = evaluate.pairs_from_argv(argv)
     keep = ("pairs", "rr", "rre_deg", "rte_m", "ir", "fmr", "seconds_per_pair", "gt", "rule", "gt_icp_correction",
             "pair_indices")
     out = {k: m[k] for k in keep if k in m}

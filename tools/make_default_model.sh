@@ -90,17 +90,18 @@ if [ ! -f "$cal/poses.txt" ]; then
   mv "$cal.tmp" "$cal"
 fi
 # The data recipe goes into the model file's provenance (rdmnet info prints it).
-python3 - "$WORK/recipe.json" "$SIMS" <<'PY'
+python3 - "$WORK/recipe.json" "$SIMS" "$STAGE1_STEPS" "$STAGE2_STEPS" <<'PY'
 import json, sys
 sims = [dict(zip(("name", "trajectory", "seed", "sensor"), s.split(":"))) for s in sys.argv[2].split()]
+stage1_steps, stage2_steps = int(sys.argv[3]), int(sys.argv[4])
 json.dump({"command": "tools/make_default_model.sh", "simulated": sims,
            "simulate_options": "--scans 300 (val07 120, kitti-04 135) --stride 2 --motion-distortion, "
                                "--moving-cars 8 for even seeds",
            "real_scans": {"source": "shared/data/kitti00_keyframes_000-099 (KITTI seq 00 frames 15-264)",
                           "train": "scans 0-69 (listed 3x in stage 1, 6x in stage 2; stage 2 with ICP-refined ground truth)",
                           "validation_only": "scans 70-99"},
-           "stages": [{"config": "train_default.yaml", "init": "the previous shipped model", "steps": 2000},
-                      {"config": "train_default_stage2.yaml", "init": "stage 1", "steps": 1000}],
+           "stages": [{"config": "train_default.yaml", "init": "the previous shipped model", "steps": stage1_steps},
+                      {"config": "train_default_stage2.yaml", "init": "stage 1", "steps": stage2_steps}],
            "calibration_sets": ["real00_val", "val07", "cal_vlp08 (kitti-08, seed 808, vlp16, 60 scans)"]},
           open(sys.argv[1], "w"), indent=1)
 PY

@@ -33,8 +33,9 @@ def main() -> int:
 
     torch.set_num_threads(a.threads)
     prov = provenance(threads=a.threads)
+    configs = [load_train_config(run / "config.yaml") for run in a.run]
     stages = []
-    for run in a.run:
+    for run, run_cfg in zip(a.run, configs):
         history = []
         for line in (run / "metrics.jsonl").read_text().splitlines():
             row = json.loads(line)
@@ -42,9 +43,8 @@ def main() -> int:
                 history.append({"iteration": row["iteration"], "pairs": row["val_pairs"], "rr": row["val_rr"],
                                 "rre_deg": row["val_rre_deg"], "rte_m": row["val_rte_m"], "ir": row["val_ir"],
                                 "fmr": row["val_fmr"]})
-        run_cfg = load_train_config(run / "config.yaml")
         stages.append({"run": str(run), "icp_refine": run_cfg.data.icp_refine, "history": history})
-    cfg = load_train_config(a.run[-1] / "config.yaml")
+    cfg = configs[-1]
     baseline = a.baseline or default_checkpoint_path()
     model, model_cfg, _ = load_model(baseline, device="cpu")
     cfg.data.train = cfg.data.train[:1]  # only the validation set is used; the loader wants a training one

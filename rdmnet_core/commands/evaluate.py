@@ -309,6 +309,17 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
         rre0, rte0 = pair_errors(S, G)
         for row, a, b in zip(metrics["per_pair"], rre0, rte0):
             row.update(unrefined_rre_deg=float(a), unrefined_rte_m=float(b))
+    # A set with pairs both ways (--direction both) is also scored per direction: forward = earlier onto later.
+    forward = np.array([pairs[k][0] < pairs[k][1] for k in done], bool)
+    if forward.any() and not forward.all():
+        metrics["directions"] = {}
+        for name, sel in (("forward", forward), ("reverse", ~forward)):
+            idx = np.flatnonzero(sel)
+            d = registration_set_metrics(E[idx], G[idx], [corr[done[i]] for i in idx] if has_corr else None,
+                                         ir_radius=ir_radius)
+            if "unrefined" in metrics:
+                d["unrefined"] = registration_set_metrics(S[idx], G[idx], None, ir_radius=ir_radius)
+            metrics["directions"][name] = d
     if corrections:
         c = np.array(corrections)
         metrics["gt_icp_correction"] = {"median_rre_deg": float(np.median(c[:, 0])),
@@ -319,6 +330,13 @@ def evaluate_registration_set(source, registrar, pairs: List[Tuple[int, int]], i
     metrics["seconds_per_pair"] = float(np.median(seconds)) if seconds else float("nan")
     metrics["pair_indices"] = [list(pairs[k]) for k in done]
     return metrics
+
+
+def pairs_from_argv(argv: List[str]) -> Dict[str, Any]:
+    """The metrics ``rdmnet evaluate ARGV --pairs ...`` computes (for benchmarks that score many sets)."""
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return _run_pairs(parser.parse_args(argv))
 
 
 def _run_pairs(args) -> Dict[str, Any]:
@@ -351,38 +369,12 @@ def _run_pairs(args) -> Dict[str, Any]:
     ordered = {"forward": pairs, "reverse": reverse, "both": pairs + reverse}[args.direction]
     metrics = evaluate_registration_set(source, registrar, ordered, args.ir_radius, progress=not args.no_progress,
                                         gt_icp=args.gt_icp)
-    if args.direction == "both":
-        metrics["directions"] = _direction_metrics(metrics)
     metrics.update({"direction": args.direction, "gt": "ICP-refined" if args.gt_icp else "recorded",
                     "sequence": str(args.input), "registrar": args.registrar, "refine": cfg.refines,
                     "checkpoint": args.checkpoint or ("(shipped default)" if args.registrar == "rdmnet" else None),
                     "rule": "every pair" if args.all_pairs else f"every {args.pair_gap} frames" if args.pair_gap
                     else f"KITTI pair rule, {args.pair_distance:g} m"})
     return metrics
-
-
-def _direction_metrics(metrics: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
-    """The forward (earlier onto later) and reverse registrations of a ``both`` set, scored apart."""
-    rows = metrics["per_pair"]
-    out = {}
-    for name, keep in (("forward", lambda r: r["src"] < r["ref"]), ("reverse", lambda r: r["src"] > r["ref"])):
-        sel = [r for r in rows if keep(r)]
-        out[name] = _from_errors(sel, "rre_deg", "rte_m")
-        if sel and "unrefined_rre_deg" in sel[0]:
-            out[name]["unrefined"] = _from_errors(sel, "unrefined_rre_deg", "unrefined_rte_m")
-    return out
-
-
-def _from_errors(rows: List[Dict[str, Any]], rre_key: str, rte_key: str) -> Dict[str, Any]:
-    """RR and the successful pairs' mean RRE / RTE (the set's definitions) from per-pair errors."""
-    from ..evaluation import RR_MAX_RRE_DEG, RR_MAX_RTE_M
-
-    rre = np.array([r[rre_key] for r in rows], np.float64)
-    rte = np.array([r[rte_key] for r in rows], np.float64)
-    ok = (rre < RR_MAX_RRE_DEG) & (rte < RR_MAX_RTE_M)
-    return {"pairs": int(len(rows)), "rr": float(ok.mean()) if len(rows) else float("nan"),
-            "rre_deg": float(rre[ok].mean()) if ok.any() else float("nan"),
-            "rte_m": float(rte[ok].mean()) if ok.any() else float("nan")}
 
 
 # --------------------------------------------------------------------------------------------- report

@@ -167,12 +167,10 @@ def same_set_pairs(path: str, name: str, description: str, distance: float = 10.
     for _, kind, refine, _ in PAIR_REGISTRARS:
         if (kind, refine) in runs:
             continue
-        parser = argparse.ArgumentParser()
-        evaluate.add_arguments(parser)
         argv = [path, "--pairs", "--registrar", kind, "--pair-distance", str(distance), "--device", device]
-        args = parser.parse_args(argv + (["--refine"] if refine else []) + ([] if progress else ["--no-progress"])
-                                 + (["--all-pairs"] if all_pairs else []))
-        runs[(kind, refine)] = evaluate._run_pairs(args)
+        runs[(kind, refine)] = evaluate.pairs_from_argv(argv + (["--refine"] if refine else [])
+                                                        + ([] if progress else ["--no-progress"])
+                                                        + (["--all-pairs"] if all_pairs else []))
     pair_sets = {json.dumps(m["pair_indices"]) for m in runs.values()}
     if len(pair_sets) != 1:
         raise RuntimeError(f"{name}: the registrars were scored on different pairs")

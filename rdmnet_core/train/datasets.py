@@ -157,14 +157,6 @@ class ScanCache:
 ICP_REFINE_MODES = (False, True, "measured")  # none | every sequence | sequences with measured ground truth
 
 
-def _icp_refine(ref: np.ndarray, src: np.ndarray, T: np.ndarray, max_distance: float = 0.5,
-                iterations: int = 100) -> np.ndarray:
-    """ICP-refined src -> ref ground truth (:func:`rdmnet_core.pair_metrics.icp_refined_ground_truth`)."""
-    from ..pair_metrics import icp_refined_ground_truth
-
-    return icp_refined_ground_truth(ref, src, T, max_distance, iterations)
-
-
 class PairDataset(Dataset):
     """~10 m (src, ref) pairs of several sequences, voxelised, optionally augmented.
 
@@ -223,7 +215,10 @@ class PairDataset(Dataset):
         if path.is_file():
             T = np.asarray(json.loads(path.read_text()), dtype=np.float64)
         else:  # on the raw scans: the training voxel (0.45 m for rdmnet_small) would blur the fit
-            T = _icp_refine(_raw_scan(seq, rec.ref_index), _raw_scan(seq, rec.src_index), rec.transform)
+            from ..pair_metrics import icp_refined_ground_truth
+
+            T = icp_refined_ground_truth(read_velodyne_bin(seq.files[rec.ref_index]),
+                                         read_velodyne_bin(seq.files[rec.src_index]), rec.transform)
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(T.tolist()))
         return PairRecord(rec.sequence, rec.src_index, rec.ref_index, T)
@@ -242,11 +237,6 @@ class PairDataset(Dataset):
             ref, src, T = augment_pair(ref, src, T, self.augment, rng)
         return {"ref_points": ref.astype(np.float32), "src_points": src.astype(np.float32),
                 "transform": T.astype(np.float32), "index": np.int64(i)}
-
-
-def _raw_scan(seq: SequenceInfo, index: int) -> np.ndarray:
-    pts = read_velodyne_bin(seq.files[index])[:, :3]
-    return pts[np.isfinite(pts).all(axis=1)]
 
 
 def _limit(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
