@@ -76,7 +76,8 @@ rdmnet_node:
         min_field_span: 0.0001
         max_field_span: 1.0
         refine: false
-        rotation_rate: last_step
+        rotation_rate: auto
+        last_step_max_interval: 0.2
       # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
       # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
       network_every_scan: false

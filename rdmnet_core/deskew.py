@@ -50,7 +50,7 @@ from .types import Scan
 TIME_SOURCES = ("auto", "field", "azimuth", "off")
 REFERENCES = ("start", "middle", "end")
 ROTATIONS = ("cw", "ccw")
-ROTATION_RATES = ("last_step", "smoothed")
+ROTATION_RATES = ("auto", "last_step", "smoothed")
 SOURCE_FIELD, SOURCE_AZIMUTH, SOURCE_OFF = "field", "azimuth", "off"
 TWO_PI = 2.0 * np.pi
 
@@ -72,7 +72,12 @@ class DeskewConfig:
                       (one more GICP per scan; the engine's tracking path only).
     rotation_rate:    angular velocity of the constant-velocity deskewing (before the sweep is tracked): last_step
                       (the last tracked step's) | smoothed (the engine's prior velocity, which lags a turn by about
-                      one step). The translation is the smoothed prior's either way.
+                      one step) | auto (last_step while scans come at most ``last_step_max_interval`` seconds
+                      apart, smoothed beyond). The translation is the smoothed prior's either way. Measured (README
+                      "Motion compensation", hard suite): the last step's is better at 10 Hz, the smoothed one at
+                      1-1.25 Hz through corners, where one step spans a whole bend and says little of the turn rate
+                      during the next 0.1 s sweep.
+    last_step_max_interval: seconds, the ``auto`` switch (0.2 s: 5 Hz and faster use the last step's rate).
     """
 
     enabled: bool = True
@@ -85,7 +90,8 @@ class DeskewConfig:
     min_field_span: float = 1e-4
     max_field_span: float = 1.0
     refine: bool = True
-    rotation_rate: str = "last_step"
+    rotation_rate: str = "auto"
+    last_step_max_interval: float = 0.2
 
     def __post_init__(self) -> None:
         if self.time_source not in TIME_SOURCES:
@@ -96,7 +102,8 @@ class DeskewConfig:
             raise ValueError(f"deskew.rotation_rate must be one of {ROTATION_RATES}, got {self.rotation_rate!r}")
         if self.rotation not in ROTATIONS:
             raise ValueError(f"deskew.rotation must be one of {ROTATIONS}, got {self.rotation!r}")
-        for name in ("sweep_period", "start_angle_deg", "stamp_angle_deg", "min_field_span", "max_field_span"):
+        for name in ("sweep_period", "start_angle_deg", "stamp_angle_deg", "min_field_span", "max_field_span",
+                     "last_step_max_interval"):
             if not np.isfinite(float(getattr(self, name))):
                 raise ValueError(f"deskew.{name} must be finite")
         if not 0.0 < float(self.sweep_period) <= 1.0:

@@ -392,7 +392,8 @@ class OdometryEngine:
             self._refine_gicp = None
         else:
             base = registrar.base if isinstance(registrar, RefinedRegistrar) else registrar
-            self._network = base
+            # The engine orders every network pair itself (older keyframe onto the newer scan): one pass each.
+            self._network = base.ordered() if hasattr(base, "ordered") else base
             self._tracker = tracker if tracker is not None else make_tracker()
             gicp = registrar.refiner.config.gicp if isinstance(registrar, RefinedRegistrar) else RefineConfig().gicp
             self._refine_gicp = GicpRegistrar(gicp)  # its own instance: it may run on the worker thread
@@ -523,7 +524,7 @@ class OdometryEngine:
         if timing is not None:
             t0 = time.perf_counter()
             known = m is not None and m.velocity_known
-            twist = self._deskew_twist(m) if known else np.zeros(6)
+            twist = self._deskew_twist(m, (scan.stamp_ns - m.stamp_ns) * 1e-9) if known else np.zeros(6)
             if not known and timing.times is not None:
                 self._blind_raw = raw
             scan, timing = deskew_scan(raw, twist, self.config.deskew, timing)
@@ -540,12 +541,16 @@ class OdometryEngine:
             return ProcessResult(self._track_every_scan(scan, points, m))
         return ProcessResult(self._track(scan, points, m, jump))
 
-    def _deskew_twist(self, m: _Motion) -> np.ndarray:
+    def _deskew_twist(self, m: _Motion, dt: float) -> np.ndarray:
         """The sweep's constant body velocity for deskewing, before the sweep is tracked: the smoothed prior's, with
-        the angular velocity of the last tracked step alone (``rotation_rate: last_step``): the smoothed rotation
-        lags a turn by about one step (tools/bench_deskew_drift.py, README "Motion compensation")."""
+        the angular velocity of the last tracked step alone (``rotation_rate: last_step``, or ``auto`` when the
+        scan comes ``dt`` <= ``last_step_max_interval`` after the last): the smoothed rotation lags a turn by about
+        one step at 10 Hz (tools/bench_deskew_drift.py), while at 1 Hz one step spans a whole bend (hard suite;
+        README "Motion compensation")."""
+        d = self.config.deskew
         twist = np.array(m.velocity, dtype=np.float64)
-        if self.config.deskew.rotation_rate == "last_step" and m.step_rate is not None:
+        last_step = d.rotation_rate == "last_step" or (d.rotation_rate == "auto" and dt <= d.last_step_max_interval)
+        if last_step and m.step_rate is not None:
             twist[3:] = m.step_rate
         return twist
 

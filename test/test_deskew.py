@@ -202,11 +202,12 @@ def test_input_validation():
     assert deskew(np.zeros((0, 3), np.float32), np.zeros(0), np.ones(6)).shape == (0, 3)
 
 
-@pytest.mark.parametrize("rate", ["last_step", "smoothed"])
+@pytest.mark.parametrize("rate", ["last_step", "smoothed", "auto"])
 def test_engine_turns_the_sweep_with_the_last_steps_rotation(rate):
     """rotation_rate last_step: the angular velocity of the constant-velocity deskewing is the last tracked step's
     (the smoothed prior lags a turn by about a step); the translation stays the smoothed prior's; with no step
-    known (first scans, after a gap) the smoothed prior's."""
+    known (first scans, after a gap) the smoothed prior's. auto: last_step for scans up to
+    last_step_max_interval apart (10 Hz), smoothed for scans further apart (1 Hz, one step spans a bend)."""
     from rdmnet_core.odometry import OdometryConfig, OdometryEngine, _Motion
     from rdmnet_core.registration import RegistrarConfig, make_registrar
 
@@ -215,9 +216,11 @@ def test_engine_turns_the_sweep_with_the_last_steps_rotation(rate):
     smoothed = np.array([10.0, 0.1, 0.0, 0.0, 0.01, 0.2])
     m = _Motion(stamp_ns=0, pose=np.eye(4), covariance=np.eye(6), base_pose=np.eye(4), velocity=smoothed,
                 velocity_known=True, step_rate=np.array([0.0, 0.02, 0.5]))
-    expect = np.r_[smoothed[:3], 0.0, 0.02, 0.5] if rate == "last_step" else smoothed
-    np.testing.assert_array_equal(eng._deskew_twist(m), expect)
+    last = np.r_[smoothed[:3], 0.0, 0.02, 0.5]
+    for dt in (0.1, 1.0):
+        expect = last if rate == "last_step" or (rate == "auto" and dt <= 0.2) else smoothed
+        np.testing.assert_array_equal(eng._deskew_twist(m, dt), expect)
     m.step_rate = None
-    np.testing.assert_array_equal(eng._deskew_twist(m), smoothed)
+    np.testing.assert_array_equal(eng._deskew_twist(m, 0.1), smoothed)
     with pytest.raises(ValueError, match="rotation_rate"):
         DeskewConfig(rotation_rate="latest")
