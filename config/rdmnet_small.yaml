@@ -64,3 +64,4 @@ inference:
   confidence_count_scale: 30.0
   min_inliers: 10
   num_threads: 0
+  symmetric: true          # also register the swapped order, keep the likelier answer (2 network passes)

@@ -148,6 +148,8 @@ def registration_worker(spec: Dict[str, Any]) -> Dict[str, Any]:
         reg = Registrar.from_config(spec["config"], device=spec["device"], seed=0)
     if spec.get("estimator"):
         reg = reg.with_estimator(spec["estimator"])
+    # One network pass, as the engine runs it: a symmetric registrar (inference.symmetric) costs twice this.
+    reg = reg.ordered()
     src_raw, ref_raw = _load_scan(spec["scans"][0]), _load_scan(spec["scans"][1])
     voxelize = True
     src, ref = src_raw, ref_raw

@@ -91,3 +91,34 @@ def test_default_model_on_held_out_simulated_10m_pair(registrar, tmp_path):
     rte, rre = _errors(reg.transform, T_gt)
     # measured 5.8 cm / 0.147 deg; bounds 3.4x that (the RR criterion is 2 m / 5 deg)
     assert reg.success and rte < 0.20 and rre < 0.50, f"pair {i}->{j}: RTE {rte:.3f} m, RRE {rre:.3f} deg"
+
+
+def test_default_model_registers_real_pairs_in_either_order(registrar, kitti00):
+    """The network learned the direction of travel of its training pairs (earlier scan as source): with the later
+    scan as source it puts the car on the wrong side of the pair, e.g. 17 m off on seq 00 scans 16 -> 21, where the
+    earlier scan as source is right to 8 cm. The shipped registrar is symmetric (inference.symmetric: it also runs
+    the swapped order and keeps the likelier answer), so both orders of a real 9 m pair come out right and as
+    each other's inverse. Truth: KITTI's poses refined by ICP of the raw scans (the benchmark's ground truth;
+    the raw poses are off by ~15 cm here). Bounds: the RR criterion would be 2 m / 5 deg; the given-order answer
+    measured 8 cm / 0.15 deg, bounded at 0.3 m / 0.5 deg (3.7x / 3.3x)."""
+    from rdmnet_core.pair_metrics import icp_refined_ground_truth
+    from rdmnet_core.sources import open_source
+
+    assert registrar.config.inference.symmetric, "the shipped model file sets inference.symmetric"
+    source = open_source(kitti00(16, 6))  # scans 16-21 of the shared stretch
+    scans = list(source)
+    gt = source.ground_truth.poses
+    i, j = 0, 5
+    T_ij = icp_refined_ground_truth(scans[j].points, scans[i].points, inverse(gt[j]) @ gt[i])  # i -> j
+    assert np.linalg.norm(T_ij[:3, 3]) > 8.0
+    forward = registrar.register(scans[i].points, scans[j].points)
+    reverse = registrar.register(scans[j].points, scans[i].points)
+    for name, reg, T_gt in (("earlier onto later", forward, T_ij), ("later onto earlier", reverse, inverse(T_ij))):
+        rte, rre = _errors(reg.transform, T_gt)
+        assert reg.success and rte < 0.30 and rre < 0.50, f"{name}: {rte:.3f} m, {rre:.3f} deg ({reg.message})"
+    rte, rre = _errors(reverse.transform, inverse(forward.transform))
+    assert rte < 0.02 and rre < 0.05, "the two orders give the same answer"
+    # The engine orders its pairs itself: one network pass, the given order
+    ordered = registrar.ordered().register(scans[i].points, scans[j].points)
+    assert "symmetric" not in ordered.message and "symmetric" in forward.message
+    assert np.allclose(ordered.transform, forward.transform, atol=1e-9) or "swapped order kept" in forward.message

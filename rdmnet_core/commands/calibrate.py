@@ -64,6 +64,10 @@ def main(args) -> int:
         LOG.error("%s", exc)
         return 2
     registrar.calibration = None  # the raw features are what is calibrated
+    # One network pass per pair in the order given: what the engine's gate sees (it orders its pairs itself), and
+    # both orders of every pair below, so the failures of the order the network was not trained on are examples
+    # of wrong answers. A symmetric registrar picks between two such passes by this same probability.
+    registrar = registrar.ordered()
     rows = []
     for seq in args.sequence:
         name = Path(seq).name

@@ -36,6 +36,8 @@ def model_info(path: Path) -> Dict[str, Any]:
             "parameters": n_params,
             "architecture": {"init_dim": bb.init_dim, "num_stages": bb.num_stages,
                              "input_voxel_size_m": cfg.input_voxel_size, "init_voxel_size_m": bb.init_voxel_size},
+            "inference": {"estimator": cfg.inference.estimator, "symmetric": cfg.inference.symmetric,
+                          "lgr_selection_radius_m": cfg.model.fine_matching.selection_radius},
             "epoch": ckpt.meta.get("epoch"), "iteration": ckpt.meta.get("iteration"),
             "provenance": ckpt.meta.get("provenance") or {}, "calibration": ckpt.meta.get("calibration")}
 
@@ -45,6 +47,10 @@ def _format(info: Dict[str, Any]) -> str:
     lines = [f"model        {info['path']}", f"size         {info['size_mb']} MB, {info['parameters']:,} parameters",
              f"sha256       {info['sha256']}",
              f"architecture init_dim {a['init_dim']}, {a['num_stages']} stages, input voxel {a['input_voxel_size_m']} m",
+             f"inference    {info['inference']['estimator']}"
+             + (f", coarse-to-fine hypothesis at {info['inference']['lgr_selection_radius_m']} m"
+                if info['inference']['lgr_selection_radius_m'] else "")
+             + (", symmetric (both orders, the likelier kept)" if info['inference']['symmetric'] else ", given order"),
              f"trained      epoch {info['epoch']}, iteration {info['iteration']}"]
     prov = {k: v for k, v in info["provenance"].items() if k not in ("epoch", "iteration")}  # printed above
     for key in ("note", "trained_from", "code_commits", "elapsed_s", "train_sequences", "real_scans", "recipe"):

@@ -182,6 +182,9 @@ class InferenceConfig:
     min_inliers: int = 10  # fewer inliers -> success = False
     # torch intra-op threads during register(); 0 leaves torch's setting alone. Restored after every call.
     num_threads: int = 0
+    # Also register the pair in the swapped order and keep the answer more likely right (Registrar.register): a
+    # network trained on one order of pairs learns the direction of travel. Twice the network time.
+    symmetric: bool = False
 
     def validate(self) -> None:
         if self.estimator not in ("lgr", "ransac"):

@@ -31,13 +31,14 @@ import logging
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Dict, Iterator, Optional, Tuple, Union
+from typing import Any, Dict, Iterator, Optional, Tuple, Union
 
 import numpy as np
 import torch
 
 from ..calibration import ConfidenceCalibration, calibration_from_meta
 from ..fit import FitConfig, ReferenceFit
+from ..geometry import inverse
 from ..model.config import RDMNetConfig, load_rdmnet_config
 from ..types import FailureReason, Registration
 from .base import register_pretransformed
@@ -185,43 +186,65 @@ class Registrar:
                 np.random.set_state(state)
         return cls(model, cfg, device)
 
-    def with_estimator(self, estimator: str) -> "Registrar":
-        """Same model, another pose estimator ("lgr" or "ransac")."""
-        cfg = replace(self.config, inference=replace(self.config.inference, estimator=estimator)).validate()
+    def with_inference(self, **changes: Any) -> "Registrar":
+        """Same model, other ``inference`` settings (``estimator="ransac"``, ``symmetric=False``, ...)."""
+        cfg = replace(self.config, inference=replace(self.config.inference, **changes)).validate()
         other = Registrar(self.model, cfg, self.device)
         other.checkpoint = self.checkpoint
         other.calibration = self.calibration
         return other
 
+    def with_estimator(self, estimator: str) -> "Registrar":
+        """Same model, another pose estimator ("lgr" or "ransac")."""
+        return self.with_inference(estimator=estimator)
+
+    def ordered(self) -> "Registrar":
+        """This registrar for a caller that orders each pair itself (the odometry engine: older keyframe onto the
+        newer scan, the training order): one network pass, never the symmetric second one."""
+        return self if not self.config.inference.symmetric else self.with_inference(symmetric=False)
+
     # -- inference ---------------------------------------------------------------------------------------------
-    def register(self, src, ref, initial_guess: Optional[np.ndarray] = None, voxelize: bool = True) -> Registration:
+    def register(self, src, ref, initial_guess: Optional[np.ndarray] = None, voxelize: bool = True,
+                 symmetric: Optional[bool] = None) -> Registration:
         """Register ``src`` onto ``ref`` (both (N, 3+) arrays in their own sensor frames; columns beyond xyz are
         ignored), ``src`` moved by ``initial_guess`` first. ``voxelize=True`` applies the initial voxelization
         (``config.input_voxel_size``, 0.3 m for KITTI) that the network was trained on; ``voxelize=False`` feeds the
-        points to the first stage as given."""
+        points to the first stage as given. ``symmetric`` (None: ``inference.symmetric``) also registers ``ref``
+        onto ``src`` and keeps the answer more likely right (see :meth:`register_with_outputs`)."""
         if initial_guess is None:
-            return self.register_with_outputs(src, ref, voxelize)[0]
-        return register_pretransformed(lambda s, r: self.register_with_outputs(s, r, voxelize)[0], src, ref,
-                                       initial_guess)
+            return self.register_with_outputs(src, ref, voxelize, symmetric=symmetric)[0]
+        return register_pretransformed(lambda s, r: self.register_with_outputs(s, r, voxelize,
+                                                                               symmetric=symmetric)[0],
+                                       src, ref, initial_guess)
 
-    def register_with_outputs(self, src, ref, voxelize: bool = True, timer=None
+    def register_with_outputs(self, src, ref, voxelize: bool = True, timer=None, symmetric: Optional[bool] = None
                               ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
         """As :meth:`register`, also returning the network's named intermediate outputs (empty if it did not run).
-        ``timer``: a ``StageTimer`` (or subclass, e.g. a memory sampler) that receives every stage."""
+        ``timer``: a ``StageTimer`` (or subclass, e.g. a memory sampler) that receives every stage.
+
+        Symmetric registration: a network trained on pairs of one order (earlier scan as source, the KITTI
+        protocol) learns the direction of travel, and registers the other order far worse (measured: 94 % against
+        40 % of real seq 00 pairs). With ``symmetric`` the network also runs on (ref, src); the inverse of that
+        answer competes with the direct one, and the answer with the higher confidence (the calibrated probability
+        of being right when the file has a calibration) is returned, its correspondences in the (src, ref) order
+        and the message saying which order won. It costs a second network pass; a caller that knows the
+        chronological order (the odometry engine) orders the pair itself and passes ``symmetric=False``. The
+        outputs are always those of the given order."""
+        symmetric = self.config.inference.symmetric if symmetric is None else bool(symmetric)
         with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
-            return self._register(src, ref, voxelize, timer)
+            return self._register(src, ref, voxelize, timer, symmetric)
 
     def _failed(self, failure: FailureReason, message: str, timings: Dict[str, float]
                 ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
         log.warning("registration failed: %s", message)
         return Registration(transform=np.eye(4), timings=timings, success=False, failure=failure, message=message), {}
 
-    def _register(self, src, ref, voxelize: bool, timer=None) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+    def _register(self, src, ref, voxelize: bool, timer, symmetric: bool
+                  ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
         from ..model.rdmnet import StageTimer
-        from ..ops import build_pyramid, grid_subsample
+        from ..ops import grid_subsample
 
         inf = self.config.inference
-        bb = self.config.model.backbone
         t_start = time.perf_counter()
         timer = StageTimer(self.device) if timer is None else timer
         timer.times.clear()
@@ -259,6 +282,26 @@ class Registrar:
             if why:
                 return self._failed(FailureReason.DEGENERATE, f"{name} is degenerate: {why}", dict(timer.times))
 
+        direct, outputs = self._network_pass(ref_t, src_t, timer, notes)
+        if symmetric and outputs:  # outputs: the network ran (the clouds passed every input check)
+            swapped, _ = self._network_pass(src_t, ref_t, timer, list(notes))
+            keep_swapped = swapped.success and (not direct.success or swapped.confidence > direct.confidence)
+            result = _inverted(swapped) if keep_swapped else direct
+            result.message = "; ".join(
+                [m for m in (result.message, f"symmetric: {'swapped' if keep_swapped else 'given'} order kept "
+                             f"(confidence given {direct.confidence:.3f}, swapped {swapped.confidence:.3f})") if m])
+        else:
+            result = direct
+        result.timings = dict(timer.times, total=time.perf_counter() - t_start)
+        return result, outputs
+
+    def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes
+                      ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+        """The network and the pose estimator on voxelized, checked clouds: ``src_t`` onto ``ref_t``."""
+        from ..ops import build_pyramid
+
+        inf = self.config.inference
+        bb = self.config.model.backbone
         with timer("pyramid"):
             pyramid = build_pyramid(ref_t, src_t, bb.num_stages, bb.init_voxel_size, bb.init_radius,
                                     list(bb.neighbor_limits))
@@ -301,7 +344,6 @@ class Registrar:
                            "log_inliers": float(np.log1p(num_inliers))}
             if self.calibration is not None:
                 confidence = self.calibration.probability(quality)
-        timer.times["total"] = time.perf_counter() - t_start
         failure = None
         if not np.all(np.isfinite(transform)):
             failure = FailureReason.NON_FINITE
@@ -316,3 +358,10 @@ class Registrar:
                               timings=dict(timer.times), success=failure is None, failure=failure,
                               message="; ".join(notes), scores=quality)
         return result, outputs
+
+
+def _inverted(result: Registration) -> Registration:
+    """A registration of (ref, src) read as one of (src, ref): the inverse transform, the correspondence pairs
+    swapped; the quality features (fit, inliers) stay those the answer was judged by."""
+    return replace(result, transform=inverse(np.asarray(result.transform, np.float64)), ref_corr_points=result.src_corr_points,
+                   src_corr_points=result.ref_corr_points)
