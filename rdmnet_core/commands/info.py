@@ -42,15 +42,18 @@ def model_info(path: Path) -> Dict[str, Any]:
             "provenance": ckpt.meta.get("provenance") or {}, "calibration": ckpt.meta.get("calibration")}
 
 
+def _inference_line(inf: Dict[str, Any]) -> str:
+    radius = inf["lgr_selection_radius_m"]
+    return ", ".join([inf["estimator"]] + ([f"coarse-to-fine hypothesis at {radius} m"] if radius else [])
+                     + ["symmetric (both orders, the likelier kept)" if inf["symmetric"] else "given order"])
+
+
 def _format(info: Dict[str, Any]) -> str:
     a = info["architecture"]
     lines = [f"model        {info['path']}", f"size         {info['size_mb']} MB, {info['parameters']:,} parameters",
              f"sha256       {info['sha256']}",
              f"architecture init_dim {a['init_dim']}, {a['num_stages']} stages, input voxel {a['input_voxel_size_m']} m",
-             f"inference    {info['inference']['estimator']}"
-             + (f", coarse-to-fine hypothesis at {info['inference']['lgr_selection_radius_m']} m"
-                if info['inference']['lgr_selection_radius_m'] else "")
-             + (", symmetric (both orders, the likelier kept)" if info['inference']['symmetric'] else ", given order"),
+             f"inference    {_inference_line(info['inference'])}",
              f"trained      epoch {info['epoch']}, iteration {info['iteration']}"]
     prov = {k: v for k, v in info["provenance"].items() if k not in ("epoch", "iteration")}  # printed above
     for key in ("note", "trained_from", "code_commits", "elapsed_s", "train_sequences", "real_scans", "recipe"):

@@ -363,5 +363,5 @@ class Registrar:
 def _inverted(result: Registration) -> Registration:
     """A registration of (ref, src) read as one of (src, ref): the inverse transform, the correspondence pairs
     swapped; the quality features (fit, inliers) stay those the answer was judged by."""
-    return replace(result, transform=inverse(np.asarray(result.transform, np.float64)), ref_corr_points=result.src_corr_points,
-                   src_corr_points=result.ref_corr_points)
+    return replace(result, transform=inverse(np.asarray(result.transform, np.float64)),
+                   ref_corr_points=result.src_corr_points, src_corr_points=result.ref_corr_points)
