@@ -65,3 +65,4 @@ inference:
   min_inliers: 10
   num_threads: 0
   symmetric: true          # also register the swapped order, keep the likelier answer (2 network passes)
+  yaw_hypotheses_deg: [60.0, -60.0]  # answers below the calibrated threshold: the source turned by these, again

@@ -122,3 +122,26 @@ def test_default_model_registers_real_pairs_in_either_order(registrar, kitti00):
     ordered = registrar.ordered().register(scans[i].points, scans[j].points)
     assert "symmetric" not in ordered.message and "symmetric" in forward.message
     assert np.allclose(ordered.transform, forward.transform, atol=1e-9) or "swapped order kept" in forward.message
+
+
+def test_default_model_registers_a_real_pair_beyond_its_training_yaw(registrar, kitti00):
+    """Real seq 00 scans 72 -> 77 turn 57 deg between them, beyond the +-45 deg yaw of the training augmentation:
+    in one pass the network is 37 deg off, with a calibrated confidence (0.055) below the threshold. Below the
+    threshold the shipped registrar tries the source turned by +-60 deg (inference.yaw_hypotheses_deg) and keeps
+    the likeliest answer, in the untouched source frame. Measured 0.21 m / 0.11 deg against the ICP-refined truth;
+    bounds 0.5 m / 0.5 deg (the RR criterion would be 2 m / 5 deg)."""
+    from rdmnet_core.pair_metrics import icp_refined_ground_truth
+    from rdmnet_core.sources import open_source
+
+    assert registrar.config.inference.yaw_hypotheses_deg, "the shipped model file sets inference.yaw_hypotheses_deg"
+    source = open_source(kitti00(72, 6))  # scans 72-77 of the shared stretch
+    scans = list(source)
+    gt = source.ground_truth.poses
+    T_gt = icp_refined_ground_truth(scans[5].points, scans[0].points, inverse(gt[5]) @ gt[0])
+    assert abs(np.degrees(rotation_angle(T_gt))) > 50.0
+    one_pass = registrar.ordered().register(scans[0].points, scans[5].points)
+    assert one_pass.confidence < registrar.confidence_threshold, "the single pass is flagged, which triggers them"
+    reg = registrar.register(scans[0].points, scans[5].points)
+    rte, rre = _errors(reg.transform, T_gt)
+    assert reg.success and rte < 0.5 and rre < 0.5, f"{rte:.3f} m, {rre:.3f} deg ({reg.message})"
+    assert reg.confidence >= registrar.confidence_threshold and "yaw hypotheses" in reg.message

@@ -185,6 +185,9 @@ class InferenceConfig:
     # Also register the pair in the swapped order and keep the answer more likely right (Registrar.register): a
     # network trained on one order of pairs learns the direction of travel. Twice the network time.
     symmetric: bool = False
+    # When the answer is failed or below the calibrated confidence threshold, the pair again with the source turned
+    # about z by each of these angles (deg): the network knows the yaw range of its training augmentation only.
+    yaw_hypotheses_deg: Tuple[float, ...] = ()
 
     def validate(self) -> None:
         if self.estimator not in ("lgr", "ransac"):

@@ -199,9 +199,13 @@ class Registrar:
         return self.with_inference(estimator=estimator)
 
     def ordered(self) -> "Registrar":
-        """This registrar for a caller that orders each pair itself (the odometry engine: older keyframe onto the
-        newer scan, the training order): one network pass, never the symmetric second one."""
-        return self if not self.config.inference.symmetric else self.with_inference(symmetric=False)
+        """This registrar for a caller that orders each pair itself and brings its own hypotheses (the odometry
+        engine: older keyframe onto the newer scan, the training order, pre-rotated by its motion prior in
+        recovery): one network pass, neither the symmetric second one nor the yaw hypotheses."""
+        inf = self.config.inference
+        if not inf.symmetric and not inf.yaw_hypotheses_deg:
+            return self
+        return self.with_inference(symmetric=False, yaw_hypotheses_deg=())
 
     # -- inference ---------------------------------------------------------------------------------------------
     def register(self, src, ref, initial_guess: Optional[np.ndarray] = None, voxelize: bool = True,
@@ -228,8 +232,10 @@ class Registrar:
         answer competes with the direct one, and the answer with the higher confidence (the calibrated probability
         of being right when the file has a calibration) is returned, its correspondences in the (src, ref) order
         and the message saying which order won. It costs a second network pass; a caller that knows the
-        chronological order (the odometry engine) orders the pair itself and passes ``symmetric=False``. The
-        outputs are always those of the given order."""
+        chronological order (the odometry engine) orders the pair itself and passes ``symmetric=False``. An answer
+        that is failed or below the calibrated threshold is tried again with the source turned by each of
+        ``inference.yaw_hypotheses_deg`` (:meth:`_yaw_hypotheses`). The outputs are always those of the given
+        order's first pass."""
         symmetric = self.config.inference.symmetric if symmetric is None else bool(symmetric)
         with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
             return self._register(src, ref, voxelize, timer, symmetric)
@@ -282,18 +288,48 @@ class Registrar:
             if why:
                 return self._failed(FailureReason.DEGENERATE, f"{name} is degenerate: {why}", dict(timer.times))
 
-        direct, outputs = self._network_pass(ref_t, src_t, timer, notes)
-        if symmetric and outputs:  # outputs: the network ran (the clouds passed every input check)
-            swapped, _ = self._network_pass(src_t, ref_t, timer, list(notes))
-            keep_swapped = swapped.success and (not direct.success or swapped.confidence > direct.confidence)
-            result = _inverted(swapped) if keep_swapped else direct
-            result.message = "; ".join(
-                [m for m in (result.message, f"symmetric: {'swapped' if keep_swapped else 'given'} order kept "
-                             f"(confidence given {direct.confidence:.3f}, swapped {swapped.confidence:.3f})") if m])
-        else:
-            result = direct
+        result, outputs = self._orders(ref_t, src_t, timer, notes, symmetric)
+        threshold = self.confidence_threshold
+        if outputs and inf.yaw_hypotheses_deg and (not result.success or (
+                threshold is not None and result.confidence < threshold)):
+            result = self._yaw_hypotheses(ref_t, src_t, timer, notes, symmetric, result)
         result.timings = dict(timer.times, total=time.perf_counter() - t_start)
         return result, outputs
+
+    def _orders(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool
+                ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+        """The given order, and with ``symmetric`` the swapped one too: the answer with the higher confidence."""
+        direct, outputs = self._network_pass(ref_t, src_t, timer, list(notes))
+        if not (symmetric and outputs):  # no outputs: the network did not run (too few coarse nodes)
+            return direct, outputs
+        swapped, _ = self._network_pass(src_t, ref_t, timer, list(notes))
+        keep_swapped = swapped.success and (not direct.success or swapped.confidence > direct.confidence)
+        result = _inverted(swapped) if keep_swapped else direct
+        result.message = _joined(result.message, f"symmetric: {'swapped' if keep_swapped else 'given'} order kept "
+                                 f"(confidence given {direct.confidence:.3f}, swapped {swapped.confidence:.3f})")
+        return result, outputs
+
+    def _yaw_hypotheses(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
+                        best: Registration) -> Registration:
+        """The pair again with the source turned about z by each of ``inference.yaw_hypotheses_deg``, run when the
+        answer is failed or below the calibrated threshold: the network was trained on pairs within +-45 deg of yaw
+        (augmentation) and fails beyond (real seq 00 scans 72 -> 77, 57 deg: 37 deg off). The answer with the
+        highest confidence wins, expressed in the untouched source frame."""
+        tried = [f"given {best.confidence:.3f}"]
+        for yaw in self.config.inference.yaw_hypotheses_deg:
+            c, s_ = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+            A = np.eye(4)
+            A[:2, :2] = [[c, -s_], [s_, c]]
+            R = torch.as_tensor(A[:3, :3], dtype=src_t.dtype, device=src_t.device)
+            cand, _ = self._orders(ref_t, src_t @ R.T, timer, notes, symmetric)
+            tried.append(f"{yaw:+g} deg {cand.confidence:.3f}")
+            if cand.success and (not best.success or cand.confidence > best.confidence):
+                best = replace(cand, transform=np.asarray(cand.transform, np.float64) @ A,
+                               src_corr_points=(cand.src_corr_points.astype(np.float64) @ A[:3, :3]).astype(
+                                   np.float32),
+                               message=_joined(cand.message, f"yaw hypothesis {yaw:+g} deg kept"))
+        best.message = _joined(best.message, "yaw hypotheses: " + ", ".join(tried))
+        return best
 
     def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes
                       ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
@@ -358,6 +394,10 @@ class Registrar:
                               timings=dict(timer.times), success=failure is None, failure=failure,
                               message="; ".join(notes), scores=quality)
         return result, outputs
+
+
+def _joined(*parts: str) -> str:
+    return "; ".join(p for p in parts if p)
 
 
 def _inverted(result: Registration) -> Registration:
