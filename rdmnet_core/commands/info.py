@@ -37,6 +37,7 @@ def model_info(path: Path) -> Dict[str, Any]:
             "architecture": {"init_dim": bb.init_dim, "num_stages": bb.num_stages,
                              "input_voxel_size_m": cfg.input_voxel_size, "init_voxel_size_m": bb.init_voxel_size},
             "inference": {"estimator": cfg.inference.estimator, "symmetric": cfg.inference.symmetric,
+                          "yaw_hypotheses_deg": list(cfg.inference.yaw_hypotheses_deg),
                           "lgr_selection_radius_m": cfg.model.fine_matching.selection_radius},
             "epoch": ckpt.meta.get("epoch"), "iteration": ckpt.meta.get("iteration"),
             "provenance": ckpt.meta.get("provenance") or {}, "calibration": ckpt.meta.get("calibration")}
@@ -45,7 +46,9 @@ def model_info(path: Path) -> Dict[str, Any]:
 def _inference_line(inf: Dict[str, Any]) -> str:
     radius = inf["lgr_selection_radius_m"]
     return ", ".join([inf["estimator"]] + ([f"coarse-to-fine hypothesis at {radius} m"] if radius else [])
-                     + ["symmetric (both orders, the likelier kept)" if inf["symmetric"] else "given order"])
+                     + ["symmetric (both orders, the likelier kept)" if inf["symmetric"] else "given order"]
+                     + ([f"yaw hypotheses {inf['yaw_hypotheses_deg']} deg below the threshold"]
+                        if inf.get("yaw_hypotheses_deg") else []))
 
 
 def _format(info: Dict[str, Any]) -> str:
