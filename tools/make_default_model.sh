@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# Regenerate the shipped default model (rdmnet_core/weights/rdmnet_default.pth) from the previous release's weights:
+# Build the candidate next default model from the previous release's weights (not what is shipped today: the shipped
+# file keeps the previous release's weights, README "Training"):
 #   1. simulate the training and validation sequences (fixed paths, sensors and seeds);
 #   2. expand the real KITTI seq 00 scans of ../shared/data (scans 0-69 train, 70-99 validate only);
 #   3. fine-tune rdmnet_small from the previous release (trained on simulated HDL-64E only; its file is taken from
 #      the git history, commit 40f6f10) with config/train_default_forward.yaml, 1500 steps, resumable: pairs in the
 #      training order at 6 / 10 / 12 m, three sensors, the real scans one pair in three with ICP-refined ground truth;
 #   4. export the deployable file with its provenance (training config, commits, data recipe, wall time, validations)
-#      and the LGR and inference settings of config/rdmnet_small.yaml (coarse-to-fine LGR, symmetric registration);
+#      and the LGR and inference settings of config/rdmnet_small.yaml (coarse-to-fine LGR, symmetric registration,
+#      yaw hypotheses);
 #   5. calibrate the network's confidence on held-out pairs (rdmnet calibrate) into the final file.
 #
 #   tools/make_default_model.sh WORK_DIR [TIME_BUDGET_S]      # rerun the same line to resume where it stopped

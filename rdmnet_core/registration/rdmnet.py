@@ -35,10 +35,11 @@ from typing import Any, Dict, Iterator, Optional, Tuple, Union
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from ..calibration import ConfidenceCalibration, calibration_from_meta
 from ..fit import FitConfig, ReferenceFit
-from ..geometry import inverse
+from ..geometry import inverse, make_transform
 from ..model.config import RDMNetConfig, load_rdmnet_config
 from ..types import FailureReason, Registration
 from .base import register_pretransformed
@@ -317,9 +318,7 @@ class Registrar:
         highest confidence wins, expressed in the untouched source frame."""
         tried = [f"given {best.confidence:.3f}"]
         for yaw in self.config.inference.yaw_hypotheses_deg:
-            c, s_ = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
-            A = np.eye(4)
-            A[:2, :2] = [[c, -s_], [s_, c]]
+            A = make_transform(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
             R = torch.as_tensor(A[:3, :3], dtype=src_t.dtype, device=src_t.device)
             cand, _ = self._orders(ref_t, src_t @ R.T, timer, notes, symmetric)
             tried.append(f"{yaw:+g} deg {cand.confidence:.3f}")
