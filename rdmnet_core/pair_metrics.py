@@ -8,6 +8,9 @@ Over the set:
 - RR, registration recall = fraction of pairs with RRE < 5 deg and RTE < 2 m;
 - RRE / RTE means over the *successful* pairs only (RDMNet eval.py; its test.py averages all pairs, also given here);
 - IR = mean per-pair IR; FMR, feature matching recall = fraction of pairs with IR >= 5 %.
+- translation bias (m) = mean over the successful pairs of (t_est - t_gt) . t_gt / |t_gt|: negative when the
+  estimates fall short of the motion (a registrar pulled towards zero motion), positive when they overshoot. Not in
+  the papers; it says how much of the RTE is systematic. Pairs that moved less than 0.1 m have no direction: left out.
 IR and FMR exist only for registrars that output correspondences (RDMNet); for the others they are reported as
 missing with a note, never as zero.
 """
@@ -68,6 +71,21 @@ def pair_errors(estimates: np.ndarray, ground_truth: np.ndarray) -> Tuple[np.nda
     return rre, rte
 
 
+def translation_bias(estimates: np.ndarray, ground_truth: np.ndarray, select: Optional[np.ndarray] = None
+                     ) -> float:
+    """Mean signed translation error along the true translation direction (m) over the ``select``ed pairs that moved
+    at least 0.1 m (NaN if none): < 0 = short of the motion."""
+    E = np.asarray(estimates, np.float64).reshape(-1, 4, 4)
+    G = np.asarray(ground_truth, np.float64).reshape(-1, 4, 4)
+    t = G[:, :3, 3]
+    dist = np.linalg.norm(t, axis=1)
+    keep = dist >= 0.1 if select is None else (dist >= 0.1) & np.asarray(select, bool)
+    if not keep.any():
+        return float("nan")
+    along = np.einsum("ij,ij->i", E[keep, :3, 3] - t[keep], t[keep]) / dist[keep]
+    return float(along.mean())
+
+
 def registration_set_metrics(estimates: np.ndarray, ground_truth: np.ndarray,
                              correspondences: Optional[Sequence[Optional[Tuple[np.ndarray, np.ndarray]]]] = None,
                              ir_radius: float = IR_RADIUS_M, fmr_min_ir: float = FMR_MIN_IR) -> Dict[str, object]:
@@ -92,6 +110,7 @@ def registration_set_metrics(estimates: np.ndarray, ground_truth: np.ndarray,
         "rre_all_mean_deg": float(rre.mean()), "rte_all_mean_m": float(rte.mean()),
         "rre_median_deg": float(np.median(rre)), "rte_median_m": float(np.median(rte)),
         "criterion": f"RRE < {RR_MAX_RRE_DEG:g} deg and RTE < {RR_MAX_RTE_M:g} m",
+        "translation_bias_m": translation_bias(estimates, ground_truth, ok),
     })
     if correspondences is None or all(c is None for c in correspondences):
         out["ir"] = out["fmr"] = None

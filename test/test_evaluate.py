@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 from rdmnet_core.cli import main as cli_main
 from rdmnet_core.evaluation import pose_error, trajectory_metrics
 from rdmnet_core.geometry import inverse
-from rdmnet_core.pair_metrics import (inlier_ratio, kitti_pair_indices, pair_errors, registration_set_metrics)
+from rdmnet_core.pair_metrics import (inlier_ratio, kitti_pair_indices, pair_errors, registration_set_metrics,
+                                      translation_bias)
 from rdmnet_core.sinks.pose_files import read_kitti_poses, write_kitti_poses, write_tum_poses
 from rdmnet_core.sources import open_source
 from rdmnet_core.sources.kitti import read_velodyne_bin
@@ -72,6 +73,25 @@ def test_pair_errors_match_evaluation_pose_error_and_rr_thresholds():
     assert registration_set_metrics(np.zeros((0, 4, 4)), np.zeros((0, 4, 4)))["pairs"] == 0
     with pytest.raises(ValueError):
         pair_errors(np.zeros((2, 4, 4)), np.zeros((3, 4, 4)))
+
+
+def test_translation_bias_is_the_signed_error_along_the_motion():
+    """Estimates 12 cm short of 10 m forward / 9 m sideways motions (plus errors across them, which must not count)
+    give -12 cm; a pair that failed (5 m short) and a pair that did not move stay out."""
+    G = np.tile(np.eye(4), (4, 1, 1))
+    G[0, :3, 3] = [10.0, 0.0, 0.0]
+    G[1, :3, 3] = [0.0, -9.0, 0.0]
+    G[2, :3, 3] = [8.0, 0.0, 0.0]
+    E = G.copy()
+    E[0, :3, 3] = [9.88, 0.3, -0.1]
+    E[1, :3, 3] = [-0.2, -8.88, 0.05]
+    E[2, :3, 3] = [3.0, 0.0, 0.0]   # 5 m short: not a successful registration
+    E[3, :3, 3] = [0.04, 0.0, 0.0]  # no motion: no direction to be short of
+    m = registration_set_metrics(E, G)
+    assert m["successful"] == 3
+    assert m["translation_bias_m"] == pytest.approx(-0.12, abs=1e-9)
+    assert translation_bias(E, G) == pytest.approx((-0.12 - 0.12 - 5.0) / 3, abs=1e-9)
+    assert np.isnan(translation_bias(E[3:], G[3:]))
 
 
 def test_inlier_ratio_and_fmr_on_real_kitti_correspondences(kitti09):

@@ -33,8 +33,8 @@ def score(path: str, checkpoint: str, options: List[str], device: str) -> Dict[s
         elif opt == "icp":
             argv += ["--gt-icp"]
     m = evaluate.pairs_from_argv(argv)
-    keep = ("pairs", "rr", "rre_deg", "rte_m", "ir", "fmr", "seconds_per_pair", "gt", "rule", "gt_icp_correction",
-            "pair_indices")
+    keep = ("pairs", "rr", "rre_deg", "rte_m", "translation_bias_m", "ir", "fmr", "seconds_per_pair", "gt", "rule",
+            "gt_icp_correction", "pair_indices")
     out = {k: m[k] for k in keep if k in m}
     out["directions"] = m["directions"]
     return out
@@ -68,7 +68,8 @@ def main() -> int:
             entry["models"][m["name"]] = r
             d = r["directions"]
             print(f"{name} | {m['name']}: both {100 * r['rr']:.1f} % / {r['rre_deg']:.3f} deg / "
-                  f"{100 * r['rte_m']:.1f} cm; forward {100 * d['forward']['rr']:.1f} %, reverse "
+                  f"{100 * r['rte_m']:.1f} cm (bias {100 * r['translation_bias_m']:+.1f} cm); forward "
+                  f"{100 * d['forward']['rr']:.1f} %, reverse "
                   f"{100 * d['reverse']['rr']:.1f} %", flush=True)
         sets.append(entry)
     with open(a.json, "w") as fh:

@@ -440,8 +440,8 @@ def format_pairs(m: Dict[str, Any], per_pair: bool = False) -> str:
 def _set_line(label: str, m: Dict[str, Any]) -> str:
     return (f"{label}: {m['pairs']} pairs, RR {100 * m['rr']:.2f} % ({m['criterion']}), "
             f"RRE {_f(m['rre_deg'], '.3f')} deg, RTE {_f(m['rte_m'] * 100 if np.isfinite(m['rte_m']) else None, '.1f')} "
-            f"cm (successful pairs); all pairs: median RRE {m['rre_median_deg']:.3f} deg, median RTE "
-            f"{m['rte_median_m']:.3f} m")
+            f"cm, translation bias {_f(100 * m['translation_bias_m'], '+.1f')} cm (successful pairs); all pairs: "
+            f"median RRE {m['rre_median_deg']:.3f} deg, median RTE {m['rte_median_m']:.3f} m")
 
 
 def main(args) -> int:
