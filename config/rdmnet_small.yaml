@@ -66,3 +66,4 @@ inference:
   num_threads: 0
   symmetric: true          # also register the swapped order, keep the likelier answer (2 network passes)
   yaw_hypotheses_deg: [60.0, -60.0]  # answers below the calibrated threshold: the source turned by these, again
+  shift_hypotheses_m: [8.0, -8.0]    # and moved forward by these (a 10 m pair -> 2 m, a 0 m one -> 8 m: trained range)

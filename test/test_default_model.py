@@ -144,4 +144,39 @@ def test_default_model_registers_a_real_pair_beyond_its_training_yaw(registrar, 
     reg = registrar.register(scans[0].points, scans[5].points)
     rte, rre = _errors(reg.transform, T_gt)
     assert reg.success and rte < 0.5 and rre < 0.5, f"{rte:.3f} m, {rre:.3f} deg ({reg.message})"
-    assert reg.confidence >= registrar.confidence_threshold and "yaw hypotheses" in reg.message
+    assert reg.confidence >= registrar.confidence_threshold and "hypotheses: " in reg.message
+
+
+def test_a_forward_shift_hypothesis_answers_in_the_untouched_source_frame(registrar, kitti09):
+    """The hypotheses move the source before the network sees it; the answer must come back in the caller's frame.
+    Real KITTI 09 frames 10 -> 14 (1.6 m): from a previous answer that failed, the source moved 8 m forward
+    (inference.shift_hypotheses_m) is a 9.6 m pair the network registers; mapped back, the transform is within the
+    model-only bounds of the truth, and its correspondences, mapped back too, have the inliers counted in the shifted
+    frame (a rigid map keeps residuals; unmapped source points would be 8 m off: no inliers; +-2 for float32
+    rounding at the radius)."""
+    import torch
+
+    from rdmnet_core.model.rdmnet import StageTimer
+    from rdmnet_core.ops.grid_subsample import grid_subsample_cloud_numpy
+    from rdmnet_core.sources import open_source
+    from rdmnet_core.types import FailureReason, Registration
+
+    source = open_source(kitti09)
+    scans = list(source)
+    gt = source.ground_truth.poses
+    T_gt = inverse(gt[4]) @ gt[0]
+    shifted = registrar.with_inference(symmetric=False, yaw_hypotheses_deg=(), shift_hypotheses_m=(8.0,))
+    assert [label for label, _ in shifted._hypotheses()] == ["+8 m"]
+    voxel = shifted.config.input_voxel_size
+    src_t, ref_t = (torch.from_numpy(grid_subsample_cloud_numpy(s.points[:, :3].astype(np.float32), voxel))
+                    for s in (scans[0], scans[4]))
+    failed = Registration(transform=np.eye(4), success=False, failure=FailureReason.TOO_FEW_INLIERS)
+    with torch.inference_mode():
+        reg = shifted._try_hypotheses(ref_t, src_t, StageTimer(), [], False, failed)
+    assert reg.success and "hypothesis +8 m kept" in reg.message, reg.message
+    rte, rre = _errors(reg.transform, T_gt)
+    assert rte < MODEL_ONLY_RTE_M and rre < MODEL_ONLY_RRE_DEG, f"{rte:.3f} m, {rre:.3f} deg"
+    residual = np.linalg.norm(reg.ref_corr_points - (reg.src_corr_points @ reg.transform[:3, :3].T
+                                                     + reg.transform[:3, 3]), axis=1)
+    inliers = int((residual < shifted.config.inference.inlier_radius).sum())
+    assert reg.num_inliers > 100 and abs(inliers - reg.num_inliers) <= 2, (inliers, reg.num_inliers)

@@ -38,6 +38,7 @@ def model_info(path: Path) -> Dict[str, Any]:
                              "input_voxel_size_m": cfg.input_voxel_size, "init_voxel_size_m": bb.init_voxel_size},
             "inference": {"estimator": cfg.inference.estimator, "symmetric": cfg.inference.symmetric,
                           "yaw_hypotheses_deg": list(cfg.inference.yaw_hypotheses_deg),
+                          "shift_hypotheses_m": list(cfg.inference.shift_hypotheses_m),
                           "lgr_selection_radius_m": cfg.model.fine_matching.selection_radius},
             "epoch": ckpt.meta.get("epoch"), "iteration": ckpt.meta.get("iteration"),
             "provenance": ckpt.meta.get("provenance") or {}, "calibration": ckpt.meta.get("calibration")}
@@ -48,7 +49,9 @@ def _inference_line(inf: Dict[str, Any]) -> str:
     return ", ".join([inf["estimator"]] + ([f"coarse-to-fine hypothesis at {radius} m"] if radius else [])
                      + ["symmetric (both orders, the likelier kept)" if inf["symmetric"] else "given order"]
                      + ([f"yaw hypotheses {inf['yaw_hypotheses_deg']} deg below the threshold"]
-                        if inf.get("yaw_hypotheses_deg") else []))
+                        if inf.get("yaw_hypotheses_deg") else [])
+                     + ([f"forward shift hypotheses {inf['shift_hypotheses_m']} m below the threshold"]
+                        if inf.get("shift_hypotheses_m") else []))
 
 
 def _format(info: Dict[str, Any]) -> str:

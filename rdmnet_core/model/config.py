@@ -188,6 +188,9 @@ class InferenceConfig:
     # When the answer is failed or below the calibrated confidence threshold, the pair again with the source turned
     # about z by each of these angles (deg): the network knows the yaw range of its training augmentation only.
     yaw_hypotheses_deg: Tuple[float, ...] = ()
+    # With them, the source moved along its x axis (the vehicle's forward axis, REP-103) by each of these distances
+    # (m): a network that collapses to near-zero motion on a self-similar road registers the pair from a shifted start.
+    shift_hypotheses_m: Tuple[float, ...] = ()
 
     def validate(self) -> None:
         if self.estimator not in ("lgr", "ransac"):

@@ -31,7 +31,7 @@ import logging
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Dict, Iterator, Optional, Tuple, Union
+from typing import Any, Dict, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -42,7 +42,7 @@ from ..fit import FitConfig, ReferenceFit
 from ..geometry import inverse, make_transform
 from ..model.config import RDMNetConfig, load_rdmnet_config
 from ..types import FailureReason, Registration
-from .base import register_pretransformed
+from .base import moved, register_pretransformed
 
 __all__ = ["Registrar", "RegistrationInputError", "resolve_device", "compute_confidence"]
 
@@ -202,11 +202,11 @@ class Registrar:
     def ordered(self) -> "Registrar":
         """This registrar for a caller that orders each pair itself and brings its own hypotheses (the odometry
         engine: older keyframe onto the newer scan, the training order, pre-rotated by its motion prior in
-        recovery): one network pass, neither the symmetric second one nor the yaw hypotheses."""
+        recovery): one network pass, neither the symmetric second one nor the hypotheses."""
         inf = self.config.inference
-        if not inf.symmetric and not inf.yaw_hypotheses_deg:
+        if not inf.symmetric and not inf.yaw_hypotheses_deg and not inf.shift_hypotheses_m:
             return self
-        return self.with_inference(symmetric=False, yaw_hypotheses_deg=())
+        return self.with_inference(symmetric=False, yaw_hypotheses_deg=(), shift_hypotheses_m=())
 
     # -- inference ---------------------------------------------------------------------------------------------
     def register(self, src, ref, initial_guess: Optional[np.ndarray] = None, voxelize: bool = True,
@@ -235,7 +235,8 @@ class Registrar:
         and the message saying which order won. It costs a second network pass; a caller that knows the
         chronological order (the odometry engine) orders the pair itself and passes ``symmetric=False``. An answer
         that is failed or below the calibrated threshold is tried again with the source turned by each of
-        ``inference.yaw_hypotheses_deg`` (:meth:`_yaw_hypotheses`). The outputs are always those of the given
+        ``inference.yaw_hypotheses_deg`` and moved forward by each of ``inference.shift_hypotheses_m``
+        (:meth:`_try_hypotheses`). The outputs are always those of the given
         order's first pass."""
         symmetric = self.config.inference.symmetric if symmetric is None else bool(symmetric)
         with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
@@ -291,9 +292,9 @@ class Registrar:
 
         result, outputs = self._orders(ref_t, src_t, timer, notes, symmetric)
         threshold = self.confidence_threshold
-        if outputs and inf.yaw_hypotheses_deg and (not result.success or (
+        if outputs and (inf.yaw_hypotheses_deg or inf.shift_hypotheses_m) and (not result.success or (
                 threshold is not None and result.confidence < threshold)):
-            result = self._yaw_hypotheses(ref_t, src_t, timer, notes, symmetric, result)
+            result = self._try_hypotheses(ref_t, src_t, timer, notes, symmetric, result)
         result.timings = dict(timer.times, total=time.perf_counter() - t_start)
         return result, outputs
 
@@ -310,24 +311,32 @@ class Registrar:
                                  f"(confidence given {direct.confidence:.3f}, swapped {swapped.confidence:.3f})")
         return result, outputs
 
-    def _yaw_hypotheses(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
+    def _hypotheses(self) -> List[Tuple[str, np.ndarray]]:
+        """(label, A) of every hypothesis: the source is registered as A p (yaw turns, then forward shifts)."""
+        inf = self.config.inference
+        out = [(f"{yaw:+g} deg", make_transform(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3)))
+               for yaw in inf.yaw_hypotheses_deg]
+        out += [(f"{dx:+g} m", make_transform(np.eye(3), np.array([dx, 0.0, 0.0]))) for dx in inf.shift_hypotheses_m]
+        return out
+
+    def _try_hypotheses(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
                         best: Registration) -> Registration:
-        """The pair again with the source turned about z by each of ``inference.yaw_hypotheses_deg``, run when the
-        answer is failed or below the calibrated threshold: the network was trained on pairs within +-45 deg of yaw
-        (augmentation) and fails beyond (real seq 00 scans 72 -> 77, 57 deg: 37 deg off). The answer with the
-        highest confidence wins, expressed in the untouched source frame."""
+        """The pair again from each of :meth:`_hypotheses`, run when the answer is failed or below the calibrated
+        threshold. Yaw: the network was trained on pairs within +-45 deg of yaw (augmentation) and fails beyond (real
+        seq 00 scans 72 -> 77, 57 deg: 37 deg off). Forward shift: on a self-similar road it can collapse to near-zero
+        motion (simulated VLP-16 pair 110 -> 114: 8 m short; from a source 8 m ahead: 0.1 deg / 12 cm). The answer
+        with the highest confidence wins, expressed in the untouched source frame."""
         tried = [f"given {best.confidence:.3f}"]
-        for yaw in self.config.inference.yaw_hypotheses_deg:
-            A = make_transform(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3))
+        for label, A in self._hypotheses():
             R = torch.as_tensor(A[:3, :3], dtype=src_t.dtype, device=src_t.device)
-            cand, _ = self._orders(ref_t, src_t @ R.T, timer, notes, symmetric)
-            tried.append(f"{yaw:+g} deg {cand.confidence:.3f}")
+            t = torch.as_tensor(A[:3, 3], dtype=src_t.dtype, device=src_t.device)
+            cand, _ = self._orders(ref_t, src_t @ R.T + t, timer, notes, symmetric)
+            tried.append(f"{label} {cand.confidence:.3f}")
             if cand.success and (not best.success or cand.confidence > best.confidence):
                 best = replace(cand, transform=np.asarray(cand.transform, np.float64) @ A,
-                               src_corr_points=(cand.src_corr_points.astype(np.float64) @ A[:3, :3]).astype(
-                                   np.float32),
-                               message=_joined(cand.message, f"yaw hypothesis {yaw:+g} deg kept"))
-        best.message = _joined(best.message, "yaw hypotheses: " + ", ".join(tried))
+                               src_corr_points=moved(cand.src_corr_points, inverse(A)),
+                               message=_joined(cand.message, f"hypothesis {label} kept"))
+        best.message = _joined(best.message, "hypotheses: " + ", ".join(tried))
         return best
 
     def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes
