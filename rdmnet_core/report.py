@@ -523,11 +523,13 @@ def render_model_targets(results: Path) -> List[str]:
     for s in data["sets"]:
         for name, m in s["models"].items():
             d = m["directions"]
+            bias = m.get("translation_bias_m")
             rows.append([s.get("label") or s["name"], name, str(d["forward"]["pairs"]), cell(m), cell(d["forward"]),
-                         cell(d["reverse"]), "ICP-refined" if m.get("gt") == "ICP-refined" else "recorded"])
+                         cell(d["reverse"]), fmt(None if bias is None else 100 * bias, "+.1f"),
+                         "ICP-refined" if m.get("gt") == "ICP-refined" else "recorded"])
     return [source_line(["model_targets.json"], [data]), ""] + md_table(
         ["pairs (no initial guess)", "model", "pairs per direction", "both directions: RR / RRE deg / RTE cm",
-         "forward", "reverse", "ground truth"], rows)
+         "forward", "reverse", "translation bias cm", "ground truth"], rows)
 
 
 # ------------------------------------------------------------------------------------------------- scaling

@@ -161,6 +161,7 @@ def test_a_forward_shift_hypothesis_answers_in_the_untouched_source_frame(regist
     from rdmnet_core.sources import open_source
     from rdmnet_core.types import FailureReason, Registration
 
+    assert tuple(registrar.config.inference.shift_hypotheses_m) == (8.0, -8.0), "the shipped file sets them"
     source = open_source(kitti09)
     scans = list(source)
     gt = source.ground_truth.poses
