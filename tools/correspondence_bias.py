@@ -11,6 +11,8 @@ guess). For the successful registrations it reports
 
     python tools/correspondence_bias.py SET_DIR [--gap K | --all-pairs] [--gt-icp] [--checkpoint FILE] --json OUT
 
+The figures of the README ("Where the remaining RTE comes from") are docs/results/correspondence_bias_*.json.
+
 A large oracle gain with an unchanged bias in the inliers says the correspondences, not the estimator, carry the
 error: a matter of training, not of LGR settings.
 """
@@ -26,7 +28,7 @@ import torch
 from rdmnet_core import Registrar
 from rdmnet_core.commands.evaluate import choose_pairs
 from rdmnet_core.evaluation import interpolate_poses
-from rdmnet_core.model.lgr import weighted_procrustes
+from rdmnet_core.geometry import transform_points, weighted_procrustes
 from rdmnet_core.pair_metrics import icp_refined_ground_truth, registration_set_metrics
 from rdmnet_core.provenance import provenance, with_provenance
 from rdmnet_core.sources import open_source
@@ -35,16 +37,11 @@ RANGE_EDGES_M = (0.0, 10.0, 20.0, 40.0, np.inf)
 
 
 def _procrustes(src: np.ndarray, ref: np.ndarray, w: np.ndarray) -> np.ndarray:
-    if w.sum() <= 0:  # no correspondence kept: a failed registration (infinitely far)
+    if np.count_nonzero(w) < 3:  # nothing to fit: a failed registration (infinitely far)
         T = np.eye(4)
         T[:3, 3] = np.inf
         return T
-    T = weighted_procrustes(torch.from_numpy(src).double(), torch.from_numpy(ref).double(), torch.from_numpy(w))
-    return T.numpy()
-
-
-def _moved(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ T[:3, :3].T + T[:3, 3]
+    return weighted_procrustes(src, ref, w)
 
 
 def main() -> int:
@@ -55,9 +52,10 @@ def main() -> int:
     ap.add_argument("--gt-icp", action="store_true", help="refine each pair's ground truth by ICP (real scans)")
     ap.add_argument("--checkpoint", default=None, help="model file (default: the shipped one)")
     ap.add_argument("--inlier-radius", type=float, default=0.6)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--json", required=True)
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(a.threads)
     source = open_source(a.set)
     scans = list(source)
     gt = source.ground_truth
@@ -79,7 +77,7 @@ def main() -> int:
             src_c = reg.src_corr_points.astype(np.float64)
             w = reg.corr_scores.astype(np.float64)
             T = np.asarray(reg.transform, np.float64)
-            true_res = np.linalg.norm(ref_c - _moved(T_true, src_c), axis=1)
+            true_res = np.linalg.norm(ref_c - transform_points(T_true, src_c), axis=1)
             est["lgr"].append(T)
             est["oracle_0.6"].append(_procrustes(src_c, ref_c, w * (true_res < 0.6)))
             est["oracle_0.3"].append(_procrustes(src_c, ref_c, w * (true_res < 0.3)))
@@ -87,9 +85,9 @@ def main() -> int:
             good = np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 2.0
             dist = np.linalg.norm(T_true[:3, 3])
             if good and dist >= 0.1 and len(ref_c):
-                inl = np.linalg.norm(ref_c - _moved(T, src_c), axis=1) < a.inlier_radius
+                inl = np.linalg.norm(ref_c - transform_points(T, src_c), axis=1) < a.inlier_radius
                 u = T_true[:3, 3] / dist
-                along.append(((ref_c - _moved(T_true, src_c)) @ u)[inl])
+                along.append(((ref_c - transform_points(T_true, src_c)) @ u)[inl])
                 ranges.append(np.linalg.norm(src_c[inl, :2], axis=1))
         print(f"pair {i} <-> {j} done", flush=True)
     G = np.array(truth)
