@@ -26,6 +26,7 @@ IR_RADIUS_M = 0.6
 FMR_MIN_IR = 0.05
 PAIR_DISTANCE_M = 10.0
 PAIR_WINDOW = 100
+BIAS_MIN_DISTANCE_M = 0.1  # a pair that moved less has no direction to be short of (translation_bias)
 
 
 def inlier_ratio(ref_corr: np.ndarray, src_corr: np.ndarray, T_gt: np.ndarray,
@@ -74,12 +75,14 @@ def pair_errors(estimates: np.ndarray, ground_truth: np.ndarray) -> Tuple[np.nda
 def translation_bias(estimates: np.ndarray, ground_truth: np.ndarray, select: Optional[np.ndarray] = None
                      ) -> float:
     """Mean signed translation error along the true translation direction (m) over the ``select``ed pairs that moved
-    at least 0.1 m (NaN if none): < 0 = short of the motion."""
+    at least ``BIAS_MIN_DISTANCE_M`` (NaN if none): < 0 = short of the motion."""
     E = np.asarray(estimates, np.float64).reshape(-1, 4, 4)
     G = np.asarray(ground_truth, np.float64).reshape(-1, 4, 4)
     t = G[:, :3, 3]
     dist = np.linalg.norm(t, axis=1)
-    keep = dist >= 0.1 if select is None else (dist >= 0.1) & np.asarray(select, bool)
+    keep = dist >= BIAS_MIN_DISTANCE_M
+    if select is not None:
+        keep &= np.asarray(select, bool)
     if not keep.any():
         return float("nan")
     along = np.einsum("ij,ij->i", E[keep, :3, 3] - t[keep], t[keep]) / dist[keep]

@@ -27,9 +27,10 @@ import torch
 
 from rdmnet_core import Registrar
 from rdmnet_core.commands.evaluate import choose_pairs
-from rdmnet_core.evaluation import interpolate_poses
+from rdmnet_core.evaluation import RR_MAX_RRE_DEG, RR_MAX_RTE_M, interpolate_poses
 from rdmnet_core.geometry import transform_points, weighted_procrustes
-from rdmnet_core.pair_metrics import icp_refined_ground_truth, registration_set_metrics
+from rdmnet_core.pair_metrics import (BIAS_MIN_DISTANCE_M, icp_refined_ground_truth, pair_errors,
+                                      registration_set_metrics)
 from rdmnet_core.provenance import provenance, with_provenance
 from rdmnet_core.sources import open_source
 
@@ -82,9 +83,10 @@ def main() -> int:
             est["oracle_0.6"].append(_procrustes(src_c, ref_c, w * (true_res < 0.6)))
             est["oracle_0.3"].append(_procrustes(src_c, ref_c, w * (true_res < 0.3)))
             truth.append(T_true)
-            good = np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 2.0
+            rre, rte = (float(e[0]) for e in pair_errors(T, T_true))
+            good = rre < RR_MAX_RRE_DEG and rte < RR_MAX_RTE_M  # the RR criterion: the successful registrations
             dist = np.linalg.norm(T_true[:3, 3])
-            if good and dist >= 0.1 and len(ref_c):
+            if good and dist >= BIAS_MIN_DISTANCE_M and len(ref_c):
                 inl = np.linalg.norm(ref_c - transform_points(T, src_c), axis=1) < a.inlier_radius
                 u = T_true[:3, 3] / dist
                 along.append(((ref_c - transform_points(T_true, src_c)) @ u)[inl])
