@@ -50,6 +50,9 @@ model:
     num_refinement_steps: 5
     selection_radius: 0.9    # coarse-to-fine LGR: hypothesis chosen (and refined twice) at 0.9 m = the 0.6 m radius
     selection_steps: 2       # scaled with the voxel, as the training radii; then 4 steps at 0.6 m (model/lgr.py)
+    plane_steps: 6           # then plane-to-plane Gauss-Newton over the same correspondences: removes the pull of
+    plane_neighbours: 8      # sensor-fixed sampling on planes toward zero motion (model/lgr.py)
+    plane_epsilon: 0.001
 inference:
   voxel_size: null
   estimator: lgr

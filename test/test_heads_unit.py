@@ -397,6 +397,75 @@ def test_coarse_to_fine_lgr_keeps_the_hypothesis_of_many_coarse_correspondences(
     assert torch.equal(same, torch.as_tensor(official, dtype=same.dtype))
 
 
+def _planar_patches(gt: np.ndarray):
+    """Six 8 x 8 patches (0.45 m grid) on the road, a side wall and a wall ahead, in the ref frame, and their source
+    points matched with an in-plane offset per plane (a sensor-fixed sampling pattern: 25 cm short of the motion on
+    road and side wall, 10 cm sideways on the wall ahead): every residual lies in its plane."""
+    u, v = np.meshgrid(np.arange(8) * 0.45, np.arange(8) * 0.45)
+    u, v = u.ravel(), v.ravel()
+    planes = [  # (points of a patch, in-plane offset)
+        (np.stack([4 + u, -2 + v, np.full(64, -1.7)], 1), [-0.25, 0.05, 0.0]),
+        (np.stack([12 + u, 1 + v, np.full(64, -1.7)], 1), [-0.25, 0.05, 0.0]),
+        (np.stack([3 + u, np.full(64, 6.0), -1.5 + v], 1), [-0.25, 0.0, 0.03]),
+        (np.stack([15 + u, np.full(64, 6.0), -1.5 + v], 1), [-0.25, 0.0, 0.03]),
+        (np.stack([np.full(64, 25.0), -4 + u, -1.5 + v], 1), [0.0, 0.1, -0.05]),
+        (np.stack([np.full(64, 25.0), 3 + u, -1.5 + v], 1), [0.0, 0.1, -0.05]),
+    ]
+    ref = np.stack([pts for pts, _ in planes])
+    inv = np.linalg.inv(gt)
+    src = np.stack([(pts + off) @ inv[:3, :3].T + inv[:3, 3] for pts, off in planes])
+    return torch.tensor(ref, dtype=torch.float32), torch.tensor(src, dtype=torch.float32)
+
+
+def test_plane_to_plane_solve_removes_the_in_plane_pull_of_matched_sampling_patterns():
+    """Correspondences that are right along every plane normal but 25 cm short of the motion within the planes (what
+    rings on the road and azimuth steps on walls do to point matches): the LGR's Procrustes answer inherits the
+    shortfall; the plane-to-plane steps over the same correspondences recover the motion to the millimetre (the
+    in-plane terms keep 1/1000 of the normal weight: 0.25 m x 1e-3). plane_steps 0 is the official LGR, unchanged."""
+    gt = Rotation.from_euler("z", 3.0, degrees=True).as_matrix()
+    gt = np.block([[gt, np.array([[1.2], [-0.3], [0.05]])], [np.zeros((1, 3)), np.ones((1, 1))]])
+    ref, src = _planar_patches(gt)
+    b, k = ref.shape[:2]
+    log_scores = torch.full((b, k + 1, k + 1), -20.0)
+    log_scores[:, torch.arange(k), torch.arange(k)] = 0.0  # point i of a patch matches point i
+    masks = torch.ones(b, k, dtype=torch.bool)
+    kw = dict(topk=1, acceptance_radius=0.6, mutual=False, confidence_threshold=0.0, use_dustbin=True,
+              correspondence_threshold=3, num_refinement_steps=5, selection_radius=0.9, selection_steps=2)
+    official = LocalGlobalRegistration(**kw)(ref, src, masks, masks, log_scores)[3].double().numpy()
+    assert _pose_error(official, gt)[1] > 0.1  # the Procrustes answer is short
+    plane = LocalGlobalRegistration(**kw, plane_steps=6)(ref, src, masks, masks, log_scores)[3].double().numpy()
+    ang, trans = _pose_error(plane, gt)
+    assert trans < 0.005 and ang < 0.05, (ang, trans)
+    off = LocalGlobalRegistration(**kw, plane_steps=0)(ref, src, masks, masks, log_scores)[3].double().numpy()
+    assert np.array_equal(off, official)
+
+
+def test_plane_to_plane_solve_keeps_the_input_pose_without_enough_inliers():
+    """Five correspondences (fewer than the 6 a pose needs) or none within the acceptance radius: the LGR pose comes
+    back unchanged; a point with fewer than 3 valid patch neighbours gets a point-to-point (identity) covariance."""
+    gt = np.eye(4)
+    gt[:3, 3] = [1.0, 0.0, 0.0]
+    ref, src = _planar_patches(gt)
+    lgr = LocalGlobalRegistration(topk=1, acceptance_radius=0.6, plane_steps=6)
+    idx = torch.arange(5)
+    cov = lgr.plane_covariances(ref, torch.ones(6, 64, dtype=torch.bool), torch.zeros(5, dtype=torch.long), idx)
+    start = torch.eye(4)
+    start[:3, 3] = torch.tensor([0.9, 0.1, 0.0])
+    kept = lgr.plane_to_plane(ref[0, :5], src[0, :5], torch.ones(5), start, cov, cov)
+    assert torch.equal(kept, start)
+    far = start.clone()
+    far[:3, 3] += 5.0  # nothing within 0.6 m
+    cov64 = lgr.plane_covariances(ref, torch.ones(6, 64, dtype=torch.bool), torch.zeros(64, dtype=torch.long),
+                                  torch.arange(64))
+    assert torch.equal(lgr.plane_to_plane(ref[0], src[0], torch.ones(64), far, cov64, cov64), far)
+    sparse = torch.zeros(6, 64, dtype=torch.bool)
+    sparse[0, :2] = True  # two valid points in patch 0
+    one = lgr.plane_covariances(ref, sparse, torch.zeros(1, dtype=torch.long), torch.zeros(1, dtype=torch.long))
+    torch.testing.assert_close(one[0], torch.eye(3, dtype=one.dtype))
+    normal = torch.linalg.eigh(cov64[10])[1][:, 0]  # road patch: the flat axis is z
+    assert abs(float(normal[2])) > 0.999
+
+
 def test_weighted_procrustes_exact_and_reflection_safe():
     rng = np.random.default_rng(10)
     gt = _random_transform(rng, 170.0)

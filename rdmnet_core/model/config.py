@@ -112,6 +112,11 @@ class FineMatchingConfig:
     # radius first. None / 0 = the official LGR.
     selection_radius: Optional[float] = None  # m
     selection_steps: int = 0
+    # Plane-to-plane final solve (rdmnet_core.model.lgr): Gauss-Newton steps over the same correspondences with
+    # generalized-ICP plane covariances from each point's patch neighbours. 0 = the official LGR.
+    plane_steps: int = 0
+    plane_neighbours: int = 8
+    plane_epsilon: float = 1e-3
 
 
 @dataclass

@@ -12,6 +12,15 @@ coarser than the radius (rdmnet_small's 0.45 m voxels against the 0.6 m radius o
 hypotheses to a radius that few of its correspondences meet; measured on real KITTI 8-10 m pairs: RR 87.5 ->
 95.8 % for the simulated-only model, RTE 33 -> 12.5 cm for a fine-tuned one.
 
+Plane-to-plane final solve (not in the official code; ``plane_steps`` 0 is the official LGR): the LGR pose is
+refined by ``plane_steps`` Gauss-Newton steps over the same correspondences (no new association), each weighted by
+its score and by the plane-to-plane information matrix (C_ref + R C_src R^T)^-1 of generalized ICP, C from the
+``plane_neighbours`` nearest points of its own patch with the eigenvalues set to (``plane_epsilon``, 1, 1). Why: a
+LiDAR samples a plane in a pattern fixed to the sensor (rings on the road, azimuth steps along walls), so points
+matched on a plane are pulled toward zero motion within it; Procrustes counts that pull, the plane-to-plane residual
+only the offset along the normal. Measured on the shipped network's correspondences (one pass per order): real
+KITTI 09 RTE 14.0 -> 5.4 cm, simulated KITTI 08 21.5 -> 12.0 cm, the answers' shortfall along the motion mostly gone.
+
 Everything is batched torch on the input device (the 3x3 SVDs included).
 """
 from __future__ import annotations
@@ -70,6 +79,14 @@ class WeightedProcrustes(nn.Module):
         return weighted_procrustes(src_points, ref_points, weights, self.weight_thresh, self.eps)
 
 
+def _skew(v: Tensor) -> Tensor:
+    """(N, 3) -> (N, 3, 3) cross-product matrices [v]x."""
+    zero = torch.zeros_like(v[:, 0])
+    return torch.stack([torch.stack([zero, -v[:, 2], v[:, 1]], 1),
+                        torch.stack([v[:, 2], zero, -v[:, 0]], 1),
+                        torch.stack([-v[:, 1], v[:, 0], zero], 1)], 1)
+
+
 class LocalGlobalRegistration(nn.Module):
     """Fine correspondences + LGR pose. Inputs are per patch pair b: knn points (B, K, 3), knn masks (B, K) and the
     Sinkhorn log scores (B, K+1, K+1) with dustbins when `use_dustbin` (else (B, K, K)); global_scores (B,) are the
@@ -83,7 +100,8 @@ class LocalGlobalRegistration(nn.Module):
     def __init__(self, topk: int, acceptance_radius: float, mutual: bool = True, confidence_threshold: float = 0.05,
                  use_dustbin: bool = False, correspondence_threshold: int = 3, num_refinement_steps: int = 5,
                  use_global_score: bool = False, correspondence_limit: Optional[int] = None,
-                 selection_radius: Optional[float] = None, selection_steps: int = 0):
+                 selection_radius: Optional[float] = None, selection_steps: int = 0, plane_steps: int = 0,
+                 plane_neighbours: int = 8, plane_epsilon: float = 1e-3):
         super().__init__()
         self.k = int(topk)
         self.acceptance_radius = float(acceptance_radius)
@@ -96,6 +114,9 @@ class LocalGlobalRegistration(nn.Module):
         self.num_refinement_steps = int(num_refinement_steps)
         self.selection_radius = float(acceptance_radius if selection_radius is None else selection_radius)
         self.selection_steps = int(selection_steps)
+        self.plane_steps = int(plane_steps)
+        self.plane_neighbours = int(plane_neighbours)
+        self.plane_epsilon = float(plane_epsilon)
         self.procrustes = WeightedProcrustes()
 
     def compute_correspondence_matrix(self, score_mat: Tensor, ref_knn_masks: Tensor, src_knn_masks: Tensor) -> Tensor:
@@ -135,7 +156,63 @@ class LocalGlobalRegistration(nn.Module):
         src_corr = src_knn_points[b_idx, s_idx]
         scores = score_mat[b_idx, r_idx, s_idx]
         transform = self.local_to_global(ref_corr, src_corr, scores, b_idx)
+        if self.plane_steps > 0 and ref_corr.shape[0] > 0:
+            ref_cov = self.plane_covariances(ref_knn_points, ref_knn_masks, b_idx, r_idx)
+            src_cov = self.plane_covariances(src_knn_points, src_knn_masks, b_idx, s_idx)
+            transform = self.plane_to_plane(ref_corr, src_corr, scores, transform, ref_cov, src_cov)
         return ref_corr, src_corr, scores, transform
+
+    def plane_covariances(self, knn_points: Tensor, knn_masks: Tensor, patch_idx: Tensor, point_idx: Tensor) -> Tensor:
+        """(C, 3, 3) plane-like covariance of each correspondence point from its `plane_neighbours` nearest valid
+        points in its own patch: eigenvalues set to (plane_epsilon, 1, 1) along the PCA axes; the identity (a
+        point-to-point term) where fewer than 3 neighbours exist."""
+        patches = knn_points[patch_idx]  # (C, K, 3)
+        centre = knn_points[patch_idx, point_idx]  # (C, 3)
+        dist = torch.linalg.norm(patches - centre[:, None], dim=2)
+        dist = torch.where(knn_masks[patch_idx], dist, torch.full_like(dist, float("inf")))
+        near_dist, near = torch.topk(dist, min(self.plane_neighbours, patches.shape[1]), dim=1, largest=False)
+        valid = torch.isfinite(near_dist)[..., None]
+        nbrs = torch.gather(patches, 1, near[..., None].expand(-1, -1, 3)).double()
+        count = valid.sum(1).clamp_min(1)  # (C, 1)
+        mean = (nbrs * valid).sum(1) / count
+        dev = (nbrs - mean[:, None]) * valid
+        _, axes = torch.linalg.eigh(dev.transpose(1, 2) @ dev / count[..., None])  # ascending: axes[..., 0] = normal
+        shape = torch.tensor([self.plane_epsilon, 1.0, 1.0], dtype=axes.dtype, device=axes.device)
+        cov = axes @ torch.diag_embed(shape.expand(axes.shape[0], 3)) @ axes.transpose(1, 2)
+        eye = torch.eye(3, dtype=cov.dtype, device=cov.device).expand_as(cov)
+        return torch.where((count >= 3)[..., None], cov, eye)
+
+    def plane_to_plane(self, ref_corr: Tensor, src_corr: Tensor, scores: Tensor, transform: Tensor,
+                       ref_cov: Tensor, src_cov: Tensor) -> Tensor:
+        """`plane_steps` Gauss-Newton steps T <- exp(xi) T minimising sum w_i e_i^T (C_ref + R C_src R^T)^-1 e_i,
+        e_i = T src_i - ref_i, over the correspondences within `acceptance_radius` (re-gated each step). The input
+        transform comes back unchanged if fewer than 6 correspondences are inliers or a step is not finite."""
+        dtype = transform.dtype
+        src, ref, w = src_corr.double(), ref_corr.double(), scores.double()
+        current = transform.double()
+        eye3 = torch.eye(3, dtype=src.dtype, device=src.device)
+        for _ in range(self.plane_steps):
+            rotation = current[:3, :3]
+            moved = src @ rotation.T + current[:3, 3]
+            err = moved - ref
+            inlier = torch.linalg.norm(err, dim=1) < self.acceptance_radius
+            if int(inlier.sum()) < 6:
+                break
+            info = torch.linalg.inv(ref_cov[inlier] + rotation @ src_cov[inlier] @ rotation.T)
+            p, e, wi = moved[inlier], err[inlier], w[inlier]
+            # d(exp(xi) p)/d(omega, v) at xi = 0 is [-[p]x, I].
+            jac = torch.cat([-_skew(p), eye3.expand(p.shape[0], 3, 3)], dim=2)  # (N, 3, 6)
+            jt_info = jac.transpose(1, 2) @ info
+            hessian = (wi[:, None, None] * (jt_info @ jac)).sum(0)
+            grad = (wi[:, None] * (jt_info @ e[..., None])[..., 0]).sum(0)
+            xi = -torch.linalg.solve(hessian + 1e-9 * torch.eye(6, dtype=hessian.dtype, device=hessian.device), grad)
+            if not bool(torch.isfinite(xi).all()):
+                break
+            twist = torch.zeros(4, 4, dtype=xi.dtype, device=xi.device)
+            twist[:3, :3] = _skew(xi[None, :3])[0]
+            twist[:3, 3] = xi[3:]
+            current = torch.linalg.matrix_exp(twist) @ current
+        return current.to(dtype)
 
     def _inlier_scores(self, ref_corr: Tensor, src_corr: Tensor, scores: Tensor, transform: Tensor,
                        radius: float) -> Tensor:
