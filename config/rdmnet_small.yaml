@@ -53,6 +53,7 @@ model:
     plane_steps: 6           # then plane-to-plane Gauss-Newton over the same correspondences: removes the pull of
     plane_neighbours: 8      # sensor-fixed sampling on planes toward zero motion (model/lgr.py)
     plane_epsilon: 0.001
+    plane_kernel: 0.1        # Geman-McClure at 0.1 m off the plane: a few wrong matches cannot decide the pose
 inference:
   voxel_size: null
   estimator: lgr
@@ -70,3 +71,4 @@ inference:
   symmetric: true          # also register the swapped order, keep the likelier answer (2 network passes)
   yaw_hypotheses_deg: [60.0, -60.0]  # answers below the calibrated threshold: the source turned by these, again
   shift_hypotheses_m: [8.0, -8.0]    # and moved forward by these (a 10 m pair -> 2 m, a 0 m one -> 8 m: trained range)
+  refine_passes: 1         # then the pair again from the answer (2 more passes): precise on nearly aligned pairs

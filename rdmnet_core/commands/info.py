@@ -39,7 +39,9 @@ def model_info(path: Path) -> Dict[str, Any]:
             "inference": {"estimator": cfg.inference.estimator, "symmetric": cfg.inference.symmetric,
                           "yaw_hypotheses_deg": list(cfg.inference.yaw_hypotheses_deg),
                           "shift_hypotheses_m": list(cfg.inference.shift_hypotheses_m),
-                          "lgr_selection_radius_m": cfg.model.fine_matching.selection_radius},
+                          "refine_passes": cfg.inference.refine_passes,
+                          "lgr_selection_radius_m": cfg.model.fine_matching.selection_radius,
+                          "lgr_plane_steps": cfg.model.fine_matching.plane_steps},
             "epoch": ckpt.meta.get("epoch"), "iteration": ckpt.meta.get("iteration"),
             "provenance": ckpt.meta.get("provenance") or {}, "calibration": ckpt.meta.get("calibration")}
 
@@ -47,11 +49,14 @@ def model_info(path: Path) -> Dict[str, Any]:
 def _inference_line(inf: Dict[str, Any]) -> str:
     radius = inf["lgr_selection_radius_m"]
     return ", ".join([inf["estimator"]] + ([f"coarse-to-fine hypothesis at {radius} m"] if radius else [])
+                     + ([f"{inf['lgr_plane_steps']} plane-to-plane steps"] if inf.get("lgr_plane_steps") else [])
                      + ["symmetric (both orders, the likelier kept)" if inf["symmetric"] else "given order"]
                      + ([f"yaw hypotheses {inf['yaw_hypotheses_deg']} deg below the threshold"]
                         if inf.get("yaw_hypotheses_deg") else [])
                      + ([f"forward shift hypotheses {inf['shift_hypotheses_m']} m below the threshold"]
-                        if inf.get("shift_hypotheses_m") else []))
+                        if inf.get("shift_hypotheses_m") else [])
+                     + ([f"{inf['refine_passes']} refinement pass(es) from the answer"]
+                        if inf.get("refine_passes") else []))
 
 
 def _format(info: Dict[str, Any]) -> str:

@@ -117,6 +117,7 @@ class FineMatchingConfig:
     plane_steps: int = 0
     plane_neighbours: int = 8
     plane_epsilon: float = 1e-3
+    plane_kernel: Optional[float] = None  # m along the normal (Geman-McClure); None = plain least squares
 
 
 @dataclass
@@ -196,8 +197,13 @@ class InferenceConfig:
     # With them, the source moved along its x axis (the vehicle's forward axis, REP-103) by each of these distances
     # (m): a network that collapses to near-zero motion on a self-similar road registers the pair from a shifted start.
     shift_hypotheses_m: Tuple[float, ...] = ()
+    # Then this many more passes from the answer: the source moved by it, registered again (the same orders), the
+    # result composed. The network is most precise on nearly aligned pairs. Each pass costs the first's time.
+    refine_passes: int = 0
 
     def validate(self) -> None:
+        if self.refine_passes < 0:
+            raise ValueError(f"inference.refine_passes must be >= 0, got {self.refine_passes}")
         if self.estimator not in ("lgr", "ransac"):
             raise ValueError(f"inference.estimator must be 'lgr' or 'ransac', got {self.estimator!r}")
         if self.voxel_size is not None and not self.voxel_size > 0:

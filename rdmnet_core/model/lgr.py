@@ -101,7 +101,7 @@ class LocalGlobalRegistration(nn.Module):
                  use_dustbin: bool = False, correspondence_threshold: int = 3, num_refinement_steps: int = 5,
                  use_global_score: bool = False, correspondence_limit: Optional[int] = None,
                  selection_radius: Optional[float] = None, selection_steps: int = 0, plane_steps: int = 0,
-                 plane_neighbours: int = 8, plane_epsilon: float = 1e-3):
+                 plane_neighbours: int = 8, plane_epsilon: float = 1e-3, plane_kernel: Optional[float] = None):
         super().__init__()
         self.k = int(topk)
         self.acceptance_radius = float(acceptance_radius)
@@ -117,6 +117,7 @@ class LocalGlobalRegistration(nn.Module):
         self.plane_steps = int(plane_steps)
         self.plane_neighbours = int(plane_neighbours)
         self.plane_epsilon = float(plane_epsilon)
+        self.plane_kernel = None if plane_kernel is None else float(plane_kernel)
         self.procrustes = WeightedProcrustes()
 
     def compute_correspondence_matrix(self, score_mat: Tensor, ref_knn_masks: Tensor, src_knn_masks: Tensor) -> Tensor:
@@ -185,7 +186,11 @@ class LocalGlobalRegistration(nn.Module):
     def plane_to_plane(self, ref_corr: Tensor, src_corr: Tensor, scores: Tensor, transform: Tensor,
                        ref_cov: Tensor, src_cov: Tensor) -> Tensor:
         """`plane_steps` Gauss-Newton steps T <- exp(xi) T minimising sum w_i e_i^T (C_ref + R C_src R^T)^-1 e_i,
-        e_i = T src_i - ref_i, over the correspondences within `acceptance_radius` (re-gated each step). The input
+        e_i = T src_i - ref_i, over the correspondences within `acceptance_radius` (re-gated each step). With
+        `plane_kernel` (m) each step is reweighted by a Geman-McClure kernel of the Mahalanobis residual, scaled so
+        that an offset of `plane_kernel` along a shared normal keeps 1/4 of its weight: a wrong match 0.3 m off its
+        plane weighs as much as one 7 m off in a point-to-point sum (1/plane_epsilon), and a few of them decide the
+        pose of a pair with few correspondences (real seq 00 turns: 0.6 -> 3 deg without the kernel). The input
         transform comes back unchanged if fewer than 6 correspondences are inliers or a step is not finite."""
         dtype = transform.dtype
         src, ref, w = src_corr.double(), ref_corr.double(), scores.double()
@@ -200,6 +205,10 @@ class LocalGlobalRegistration(nn.Module):
                 break
             info = torch.linalg.inv(ref_cov[inlier] + rotation @ src_cov[inlier] @ rotation.T)
             p, e, wi = moved[inlier], err[inlier], w[inlier]
+            if self.plane_kernel is not None:
+                scale2 = self.plane_kernel ** 2 / (2.0 * self.plane_epsilon)
+                mahalanobis2 = (e[:, None, :] @ info @ e[..., None])[:, 0, 0]
+                wi = wi / (1.0 + mahalanobis2 / scale2) ** 2
             # d(exp(xi) p)/d(omega, v) at xi = 0 is [-[p]x, I].
             jac = torch.cat([-_skew(p), eye3.expand(p.shape[0], 3, 3)], dim=2)  # (N, 3, 6)
             jt_info = jac.transpose(1, 2) @ info

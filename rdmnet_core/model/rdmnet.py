@@ -107,7 +107,7 @@ class RDMNet(nn.Module):
             fm.topk, fm.acceptance_radius, fm.mutual, fm.confidence_threshold, fm.use_dustbin,
             fm.correspondence_threshold, fm.num_refinement_steps, selection_radius=fm.selection_radius,
             selection_steps=fm.selection_steps, plane_steps=fm.plane_steps, plane_neighbours=fm.plane_neighbours,
-            plane_epsilon=fm.plane_epsilon)
+            plane_epsilon=fm.plane_epsilon, plane_kernel=fm.plane_kernel)
 
     @property
     def nms_neighbor_limit(self) -> int:

@@ -202,11 +202,12 @@ class Registrar:
     def ordered(self) -> "Registrar":
         """This registrar for a caller that orders each pair itself and brings its own hypotheses (the odometry
         engine: older keyframe onto the newer scan, the training order, pre-rotated by its motion prior in
-        recovery): one network pass, neither the symmetric second one nor the hypotheses."""
+        recovery) and refines the answer itself (GICP): one network pass, neither the symmetric second one, the
+        hypotheses nor the refinement passes."""
         inf = self.config.inference
-        if not inf.symmetric and not inf.yaw_hypotheses_deg and not inf.shift_hypotheses_m:
+        if not inf.symmetric and not inf.yaw_hypotheses_deg and not inf.shift_hypotheses_m and not inf.refine_passes:
             return self
-        return self.with_inference(symmetric=False, yaw_hypotheses_deg=(), shift_hypotheses_m=())
+        return self.with_inference(symmetric=False, yaw_hypotheses_deg=(), shift_hypotheses_m=(), refine_passes=0)
 
     # -- inference ---------------------------------------------------------------------------------------------
     def register(self, src, ref, initial_guess: Optional[np.ndarray] = None, voxelize: bool = True,
@@ -236,8 +237,8 @@ class Registrar:
         chronological order (the odometry engine) orders the pair itself and passes ``symmetric=False``. An answer
         that is failed or below the calibrated threshold is tried again with the source turned by each of
         ``inference.yaw_hypotheses_deg`` and moved forward by each of ``inference.shift_hypotheses_m``
-        (:meth:`_try_hypotheses`). The outputs are always those of the given
-        order's first pass."""
+        (:meth:`_try_hypotheses`). Then ``inference.refine_passes`` more passes start from the answer
+        (:meth:`_refine`). The outputs are always those of the given order's first pass."""
         symmetric = self.config.inference.symmetric if symmetric is None else bool(symmetric)
         with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
             return self._register(src, ref, voxelize, timer, symmetric)
@@ -295,6 +296,8 @@ class Registrar:
         if outputs and (inf.yaw_hypotheses_deg or inf.shift_hypotheses_m) and (not result.success or (
                 threshold is not None and result.confidence < threshold)):
             result = self._try_hypotheses(ref_t, src_t, timer, notes, symmetric, result)
+        for _ in range(inf.refine_passes if outputs and result.success else 0):
+            result = self._refine(ref_t, src_t, timer, notes, symmetric, result)
         result.timings = dict(timer.times, total=time.perf_counter() - t_start)
         return result, outputs
 
@@ -338,6 +341,26 @@ class Registrar:
                                message=_joined(cand.message, f"hypothesis {label} kept"))
         best.message = _joined(best.message, "hypotheses: " + ", ".join(tried))
         return best
+
+    def _refine(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
+                first: Registration) -> Registration:
+        """One refinement pass: the source moved by the answer T and registered again (both orders with
+        ``symmetric``); the new answer D composed as D T, its correspondences mapped back into the untouched source
+        frame. Kept if it succeeds with at least the first answer's confidence. Why: the network registers a nearly
+        aligned pair far more precisely than a 10 m one (its patches then hold the same surfaces); measured on the
+        held-out real seq 00 9 m pairs (both orders): RRE 0.49 -> 0.31 deg, RTE 11.1 -> 8.4 cm; the 57 deg turn
+        72 -> 77 from 3.0 to 0.25 deg."""
+        T = np.asarray(first.transform, np.float64)
+        R = torch.as_tensor(T[:3, :3], dtype=src_t.dtype, device=src_t.device)
+        t = torch.as_tensor(T[:3, 3], dtype=src_t.dtype, device=src_t.device)
+        cand, _ = self._orders(ref_t, src_t @ R.T + t, timer, notes, symmetric)
+        if not cand.success or cand.confidence < first.confidence:
+            first.message = _joined(first.message, f"refinement pass not kept (confidence {cand.confidence:.3f})")
+            return first
+        return replace(cand, transform=np.asarray(cand.transform, np.float64) @ T,
+                       src_corr_points=moved(cand.src_corr_points, inverse(T)),
+                       message=_joined(first.message, f"refined by a pass from the answer (confidence "
+                                                      f"{first.confidence:.3f} -> {cand.confidence:.3f})"))
 
     def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes
                       ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
