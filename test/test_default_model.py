@@ -20,12 +20,13 @@ def registrar(shipped_model):
     return Registrar.from_checkpoint(device="cpu")
 
 
-# Bounds on the real pairs, from the worst measured pair (rdmnet evaluate --all-pairs --refine; README per-pair
-# table; the same on AVX2 and AVX-512 kernels to < 1 mm): model only 21.2 cm / 0.268 deg -> 0.30 m / 0.40 deg
-# (1.4x / 1.5x); refined 2.6 cm / 0.068 deg -> 4 cm / 0.12 deg (1.5x / 1.8x). A regression of the network or the
-# refiner that moves any pair by a few cm or a tenth of a degree fails.
-MODEL_ONLY_RTE_M = 0.30
-MODEL_ONLY_RRE_DEG = 0.40
+# Bounds on the real pairs, from the worst measured pair (rdmnet evaluate --all-pairs --refine --per-pair, official
+# ground truth): model only (plane-to-plane LGR and a refinement pass) 3.3 cm / 0.092 deg -> 5 cm / 0.15 deg
+# (1.5x / 1.6x; the Procrustes LGR of the release before: 21.2 cm / 0.268 deg); refined 2.6 cm / 0.068 deg -> 4 cm
+# / 0.12 deg (1.5x / 1.8x). A regression of the network or the refiner that moves any pair by a few cm or a tenth
+# of a degree fails.
+MODEL_ONLY_RTE_M = 0.05
+MODEL_ONLY_RRE_DEG = 0.15
 REFINED_RTE_M = 0.04
 REFINED_RRE_DEG = 0.12
 
@@ -46,8 +47,8 @@ def test_default_model_file_is_small_safe_and_self_describing(registrar, shipped
 
 
 def test_default_model_on_real_kitti_pairs(registrar, kitti09, shipped_model):
-    """Every pair of the 5 real frames. The network alone stays well inside the RR criterion (measured: up to
-    21 cm / 0.27 deg); the default registrar (network + GICP refinement, what replay and the node run) meets
+    """Every pair of the 5 real frames. The network alone is as fine as GICP here (measured: up to 3.3 cm /
+    0.09 deg against the official ground truth); the default registrar (network + GICP refinement, what replay and the node run) meets
     the issue's targets for real pairs: RTE <= 10 cm, RRE <= 0.3 deg."""
     from rdmnet_core.registration import RegistrarConfig, make_registrar
     from rdmnet_core.sources import open_source
@@ -97,8 +98,8 @@ def test_default_model_registers_real_pairs_in_either_order(registrar, kitti00):
     """The network learned the direction of travel of its training pairs (earlier scan as source): with the later
     scan as source it puts the car on the wrong side of the pair, e.g. 17 m off on seq 00 scans 16 -> 21, where the
     earlier scan as source is right to 8 cm. The shipped registrar is symmetric (inference.symmetric: it also runs
-    the swapped order and keeps the likelier answer), so both orders of a real 9 m pair come out right and as
-    each other's inverse. Truth: KITTI's poses refined by ICP of the raw scans (the benchmark's ground truth;
+    the swapped order and keeps the likelier answer), so both orders of a real 9 m pair come out right and, before
+    the refinement pass (which starts each order from its own frame), as each other's inverse. Truth: KITTI's poses refined by ICP of the raw scans (the benchmark's ground truth;
     the raw poses are off by ~15 cm here). Bounds: the RR criterion would be 2 m / 5 deg; the given-order answer
     measured 8 cm / 0.15 deg, bounded at 0.3 m / 0.5 deg (3.7x / 3.3x)."""
     from rdmnet_core.pair_metrics import icp_refined_ground_truth
@@ -116,12 +117,16 @@ def test_default_model_registers_real_pairs_in_either_order(registrar, kitti00):
     for name, reg, T_gt in (("earlier onto later", forward, T_ij), ("later onto earlier", reverse, inverse(T_ij))):
         rte, rre = _errors(reg.transform, T_gt)
         assert reg.success and rte < 0.30 and rre < 0.50, f"{name}: {rte:.3f} m, {rre:.3f} deg ({reg.message})"
-    rte, rre = _errors(reverse.transform, inverse(forward.transform))
+    # Before the refinement pass both orders hold the same two network passes and keep the same one
+    symmetric = registrar.with_inference(refine_passes=0)
+    unrefined = symmetric.register(scans[i].points, scans[j].points)
+    rte, rre = _errors(symmetric.register(scans[j].points, scans[i].points).transform, inverse(unrefined.transform))
     assert rte < 0.02 and rre < 0.05, "the two orders give the same answer"
-    # The engine orders its pairs itself: one network pass, the given order
+    # The engine orders its pairs itself: one network pass, the given order, no refinement pass
     ordered = registrar.ordered().register(scans[i].points, scans[j].points)
-    assert "symmetric" not in ordered.message and "symmetric" in forward.message
-    assert np.allclose(ordered.transform, forward.transform, atol=1e-9) or "swapped order kept" in forward.message
+    assert "symmetric" not in ordered.message and "refined by" not in ordered.message
+    assert "symmetric" in unrefined.message
+    assert np.allclose(ordered.transform, unrefined.transform, atol=1e-9) or "swapped order kept" in unrefined.message
 
 
 def test_default_model_registers_a_real_pair_beyond_its_training_yaw(registrar, kitti00):
@@ -147,11 +152,41 @@ def test_default_model_registers_a_real_pair_beyond_its_training_yaw(registrar, 
     assert reg.confidence >= registrar.confidence_threshold and "hypotheses: " in reg.message
 
 
+def test_a_refinement_pass_from_the_answer_registers_a_real_turn_finely(registrar, kitti00):
+    """Real seq 00 scans 76 -> 81 (8.6 m inside the 57 deg turn of the held-out stretch): in one pass the network
+    answers 2.4 deg / 32 cm off (84 inliers). The shipped registrar then runs a refinement pass
+    (inference.refine_passes: the source moved by the answer, registered again, composed): the nearly aligned pair
+    comes out 0.38 deg / 24 cm off with 290 inliers. Bounds 1.0 deg / 0.5 m (2.6x / 2x the measurement); the
+    answer must beat the single pass, and its correspondences, mapped back into the caller's source frame, have
+    the inliers the registrar counted in the moved one (+-2 at the radius; unmapped they would be 8.6 m off)."""
+    from rdmnet_core.pair_metrics import icp_refined_ground_truth
+    from rdmnet_core.sources import open_source
+
+    assert registrar.config.inference.refine_passes == 1, "the shipped model file sets inference.refine_passes"
+    assert registrar.ordered().config.inference.refine_passes == 0, "the engine refines with GICP instead"
+    source = open_source(kitti00(76, 6))  # scans 76-81 of the shared stretch
+    scans = list(source)
+    gt = source.ground_truth.poses
+    T_gt = icp_refined_ground_truth(scans[5].points, scans[0].points, inverse(gt[5]) @ gt[0])
+    one_pass = registrar.ordered()
+    refined = one_pass.with_inference(refine_passes=1)
+    first = one_pass.register(scans[0].points, scans[5].points)
+    reg = refined.register(scans[0].points, scans[5].points)
+    assert reg.success and "refined by a pass from the answer" in reg.message, reg.message
+    rte, rre = _errors(reg.transform, T_gt)
+    assert rte < 0.5 and rre < 1.0, f"{rte:.3f} m, {rre:.3f} deg"
+    assert rre < _errors(first.transform, T_gt)[1] and reg.confidence >= first.confidence
+    residual = np.linalg.norm(reg.ref_corr_points - (reg.src_corr_points @ reg.transform[:3, :3].T
+                                                     + reg.transform[:3, 3]), axis=1)
+    inliers = int((residual < refined.config.inference.inlier_radius).sum())
+    assert reg.num_inliers > 100 and abs(inliers - reg.num_inliers) <= 2, (inliers, reg.num_inliers)
+
+
 def test_a_forward_shift_hypothesis_answers_in_the_untouched_source_frame(registrar, kitti09):
     """The hypotheses move the source before the network sees it; the answer must come back in the caller's frame.
     Real KITTI 09 frames 10 -> 14 (1.6 m): from a previous answer that failed, the source moved 8 m forward
-    (inference.shift_hypotheses_m) is a 9.6 m pair the network registers; mapped back, the transform is within the
-    model-only bounds of the truth, and its correspondences, mapped back too, have the inliers counted in the shifted
+    (inference.shift_hypotheses_m) is a 9.6 m pair the network registers in one pass; mapped back, the transform
+    is within 10 cm / 0.2 deg of the truth (measured 4.1 cm / 0.086 deg; 8 m unmapped), and its correspondences, mapped back too, have the inliers counted in the shifted
     frame (a rigid map keeps residuals; unmapped source points would be 8 m off: no inliers; +-2 for float32
     rounding at the radius)."""
     import torch
@@ -176,7 +211,7 @@ def test_a_forward_shift_hypothesis_answers_in_the_untouched_source_frame(regist
         reg = shifted._try_hypotheses(ref_t, src_t, StageTimer(), [], False, failed)
     assert reg.success and "hypothesis +8 m kept" in reg.message, reg.message
     rte, rre = _errors(reg.transform, T_gt)
-    assert rte < MODEL_ONLY_RTE_M and rre < MODEL_ONLY_RRE_DEG, f"{rte:.3f} m, {rre:.3f} deg"
+    assert rte < 0.10 and rre < 0.20, f"{rte:.3f} m, {rre:.3f} deg"  # one pass from 9.6 m: 4.1 cm / 0.086 deg
     residual = np.linalg.norm(reg.ref_corr_points - (reg.src_corr_points @ reg.transform[:3, :3].T
                                                      + reg.transform[:3, 3]), axis=1)
     inliers = int((residual < shifted.config.inference.inlier_radius).sum())

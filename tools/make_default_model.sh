@@ -7,8 +7,8 @@
 #      the git history, commit 40f6f10) with config/train_default_forward.yaml, 1500 steps, resumable: pairs in the
 #      training order at 6 / 10 / 12 m, three sensors, the real scans one pair in three with ICP-refined ground truth;
 #   4. export the deployable file with its provenance (training config, commits, data recipe, wall time, validations)
-#      and the LGR and inference settings of config/rdmnet_small.yaml (coarse-to-fine LGR, symmetric registration,
-#      yaw and forward-shift hypotheses);
+#      and the LGR and inference settings of config/rdmnet_small.yaml (coarse-to-fine LGR, plane-to-plane solve,
+#      symmetric registration, yaw and forward-shift hypotheses, a refinement pass);
 #   5. calibrate the network's confidence on held-out pairs (rdmnet calibrate) into the final file.
 #
 #   tools/make_default_model.sh WORK_DIR [TIME_BUDGET_S]      # rerun the same line to resume where it stopped
@@ -103,8 +103,8 @@ json.dump({"command": "tools/make_default_model.sh", "simulated": sims,
            "calibration_sets": ["real00_val", "val07", "cal_vlp08 (kitti-08, seed 808, vlp16, 60 scans)"]},
           open(sys.argv[1], "w"), indent=1)
 PY
-# The LGR and inference settings of today's rdmnet_small.yaml (coarse-to-fine hypothesis, symmetric registration,
-# yaw and forward-shift hypotheses).
+# The LGR and inference settings of today's rdmnet_small.yaml (coarse-to-fine hypothesis, plane-to-plane solve,
+# symmetric registration, yaw and forward-shift hypotheses, a refinement pass).
 "$RDMNET" export "$RUN/checkpoints/last.pth" "$WORK/rdmnet_uncalibrated.pth" --recipe "$WORK/recipe.json" \
   --matching-config rdmnet_small.yaml
 "$RDMNET" calibrate "$WORK/rdmnet_uncalibrated.pth" --output "$WORK/rdmnet_default.pth" --json "$WORK/calibration.json" \
