@@ -192,3 +192,14 @@ def test_threads_are_restored(golden_dir, raw_pair):
     before = torch.get_num_threads()
     reg.register(raw_pair[0][:50], raw_pair[1])  # fails fast (too few points), still inside the thread scope
     assert torch.get_num_threads() == before
+
+
+def test_inference_settings_are_checked_when_a_registrar_is_made(registrar):
+    """A negative number of refinement passes or an unknown estimator is a clear error at construction (and in
+    with_inference), not a silently skipped step."""
+    with pytest.raises(ValueError, match="refine_passes"):
+        registrar.with_inference(refine_passes=-1)
+    with pytest.raises(ValueError, match="estimator"):
+        registrar.with_inference(estimator="icp")
+    assert registrar.with_inference(refine_passes=2).config.inference.refine_passes == 2
+    assert registrar.with_inference(refine_passes=2).ordered().config.inference.refine_passes == 0

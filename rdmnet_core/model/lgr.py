@@ -18,8 +18,9 @@ its score and by the plane-to-plane information matrix (C_ref + R C_src R^T)^-1 
 ``plane_neighbours`` nearest points of its own patch with the eigenvalues set to (``plane_epsilon``, 1, 1). Why: a
 LiDAR samples a plane in a pattern fixed to the sensor (rings on the road, azimuth steps along walls), so points
 matched on a plane are pulled toward zero motion within it; Procrustes counts that pull, the plane-to-plane residual
-only the offset along the normal. Measured on the shipped network's correspondences (one pass per order): real
-KITTI 09 RTE 14.0 -> 5.4 cm, simulated KITTI 08 21.5 -> 12.0 cm, the answers' shortfall along the motion mostly gone.
+only the offset along the normal. Measured on the shipped network's correspondences (one pass per order, with the
+0.1 m kernel of rdmnet_small.yaml): real KITTI 09 RTE 14.0 -> 3.8 cm, simulated KITTI 08 21.5 -> 11.4 cm, the
+answers' shortfall along the motion mostly gone.
 
 Everything is batched torch on the input device (the 3x3 SVDs included).
 """

@@ -348,8 +348,8 @@ class Registrar:
         ``symmetric``); the new answer D composed as D T, its correspondences mapped back into the untouched source
         frame. Kept if it succeeds with at least the first answer's confidence. Why: the network registers a nearly
         aligned pair far more precisely than a 10 m one (its patches then hold the same surfaces); measured on the
-        held-out real seq 00 9 m pairs (both orders): RRE 0.49 -> 0.31 deg, RTE 11.1 -> 8.4 cm; the 57 deg turn
-        72 -> 77 from 3.0 to 0.25 deg."""
+        held-out real seq 00 9 m pairs (both directions): RRE 0.46 -> 0.28 deg, RTE 10.9 -> 8.4 cm; the pair
+        76 -> 81 in the 57 deg turn from 2.4 to 0.38 deg."""
         T = np.asarray(first.transform, np.float64)
         R = torch.as_tensor(T[:3, :3], dtype=src_t.dtype, device=src_t.device)
         t = torch.as_tensor(T[:3, 3], dtype=src_t.dtype, device=src_t.device)
