@@ -11,10 +11,12 @@ guess). For the successful registrations it reports
 
     python tools/correspondence_bias.py SET_DIR [--gap K | --all-pairs] [--gt-icp] [--checkpoint FILE] --json OUT
 
-The figures of the README ("Where the remaining RTE comes from") are docs/results/correspondence_bias_*.json.
+The figures of the README ("Where the RTE came from") are docs/results/correspondence_bias_*.json, measured with
+the Procrustes LGR of the release before the plane-to-plane solve (the "lgr" row is whatever the model file sets).
 
-A large oracle gain with an unchanged bias in the inliers says the correspondences, not the estimator, carry the
-error: a matter of training, not of LGR settings.
+A large oracle gain with an unchanged bias in the inliers says the correspondences carry the error; it does not
+say in which direction: that bias lay within the sampled planes, which a plane-to-plane estimator ignores
+(model/lgr.py).
 """
 from __future__ import annotations
 

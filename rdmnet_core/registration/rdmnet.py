@@ -331,14 +331,10 @@ class Registrar:
         with the highest confidence wins, expressed in the untouched source frame."""
         tried = [f"given {best.confidence:.3f}"]
         for label, A in self._hypotheses():
-            R = torch.as_tensor(A[:3, :3], dtype=src_t.dtype, device=src_t.device)
-            t = torch.as_tensor(A[:3, 3], dtype=src_t.dtype, device=src_t.device)
-            cand, _ = self._orders(ref_t, src_t @ R.T + t, timer, notes, symmetric)
+            cand = self._orders_from(A, ref_t, src_t, timer, notes, symmetric)
             tried.append(f"{label} {cand.confidence:.3f}")
             if cand.success and (not best.success or cand.confidence > best.confidence):
-                best = replace(cand, transform=np.asarray(cand.transform, np.float64) @ A,
-                               src_corr_points=moved(cand.src_corr_points, inverse(A)),
-                               message=_joined(cand.message, f"hypothesis {label} kept"))
+                best = replace(cand, message=_joined(cand.message, f"hypothesis {label} kept"))
         best.message = _joined(best.message, "hypotheses: " + ", ".join(tried))
         return best
 
@@ -350,17 +346,22 @@ class Registrar:
         aligned pair far more precisely than a 10 m one (its patches then hold the same surfaces); measured on the
         held-out real seq 00 9 m pairs (both directions): RRE 0.46 -> 0.28 deg, RTE 10.9 -> 8.4 cm; the pair
         76 -> 81 in the 57 deg turn from 2.4 to 0.38 deg."""
-        T = np.asarray(first.transform, np.float64)
-        R = torch.as_tensor(T[:3, :3], dtype=src_t.dtype, device=src_t.device)
-        t = torch.as_tensor(T[:3, 3], dtype=src_t.dtype, device=src_t.device)
-        cand, _ = self._orders(ref_t, src_t @ R.T + t, timer, notes, symmetric)
+        cand = self._orders_from(np.asarray(first.transform, np.float64), ref_t, src_t, timer, notes, symmetric)
         if not cand.success or cand.confidence < first.confidence:
             first.message = _joined(first.message, f"refinement pass not kept (confidence {cand.confidence:.3f})")
             return first
-        return replace(cand, transform=np.asarray(cand.transform, np.float64) @ T,
-                       src_corr_points=moved(cand.src_corr_points, inverse(T)),
-                       message=_joined(first.message, f"refined by a pass from the answer (confidence "
-                                                      f"{first.confidence:.3f} -> {cand.confidence:.3f})"))
+        return replace(cand, message=_joined(first.message, f"refined by a pass from the answer (confidence "
+                                                            f"{first.confidence:.3f} -> {cand.confidence:.3f})"))
+
+    def _orders_from(self, A: np.ndarray, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool
+                     ) -> Registration:
+        """:meth:`_orders` with the source registered as A p (a hypothesis, or the answer of a refinement pass), the
+        answer expressed in the untouched source frame: D A, the correspondences mapped back by A^-1."""
+        R = torch.as_tensor(A[:3, :3], dtype=src_t.dtype, device=src_t.device)
+        t = torch.as_tensor(A[:3, 3], dtype=src_t.dtype, device=src_t.device)
+        cand, _ = self._orders(ref_t, src_t @ R.T + t, timer, notes, symmetric)
+        return replace(cand, transform=np.asarray(cand.transform, np.float64) @ A,
+                       src_corr_points=moved(cand.src_corr_points, inverse(A)))
 
     def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes
                       ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
