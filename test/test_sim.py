@@ -286,6 +286,9 @@ def test_cli_writes_kitti_layout_and_bag(tmp_path):
     assert np.allclose(kitti.ground_truth.poses[:, :3, :4], lidar, atol=1e-9)
     assert np.allclose(lidar[1, :3, 3], [2.0, 0.0, 0.0], atol=0.05)  # 10 m/s, stride 2 = 0.2 s
     assert np.allclose(np.loadtxt(out / "times.txt"), [0.0, 0.2, 0.4], atol=1e-6)
+    import yaml
+
+    assert yaml.safe_load((out / "simulation.yaml").read_text())["max_grade"] == 0.15  # the default bound, recorded
     kscans = list(kitti)
     bag = open_source(out / "bag")
     bscans = list(bag)
@@ -385,3 +388,35 @@ def test_smoothed_path_removes_rotation_rate_steps_and_keeps_the_path():
     assert np.all(np.diff(smooth.times) > 0)
     with pytest.raises(TrajectoryError):
         traj.smoothed(0.0)
+
+
+def test_recorded_paths_are_made_drivable_where_their_heights_are_artefacts(shared_data):
+    """KITTI 08's ground truth climbs 8 m over its first 5.6 m of travel with the vehicle level (the GNSS/INS
+    settling): as recorded, the simulator would build a 55 deg ramp street there. Trajectory.drivable removes the
+    steps beyond the grade bound from every later height and leaves every other path exactly as recorded."""
+    from rdmnet_core.sim.trajectory import HEIGHT_NOISE_BAND, MAX_GRADE
+
+    gt_dir = shared_data / "kitti_odometry_gt_poses"
+    recorded = make_trajectory("kitti-08", 0, gt_dir=gt_dir, max_grade=None)
+    road = make_trajectory("kitti-08", 0, gt_dir=gt_dir)
+    z0, z = recorded.poses[:, 2, 3], road.poses[:, 2, 3]
+    assert z0[60] - z0[16] > 7.5 and abs(z[60] - z[16]) < 1.0
+    s = road.arc_length()
+    first = slice(0, 400)  # every pair of samples of the first 400: within the grade bound plus the noise band
+    dz = np.abs(z[first, None] - z[None, first])
+    assert np.all(dz <= MAX_GRADE * np.abs(s[first, None] - s[None, first]) + HEIGHT_NOISE_BAND + 1e-9)
+    # Only heights change, and after the artefact (frame 104) the path keeps its shape, 10 m lower.
+    assert np.array_equal(road.poses[:, :2], recorded.poses[:, :2]) and np.array_equal(road.poses[:, 3], recorded.poses[:, 3])
+    assert np.ptp(z0[105:] - z[105:]) < 1e-9 and 9.5 < z0[-1] - z[-1] < 10.5
+    # Real roads pass untouched: the training paths and the sequences without artefacts, bit for bit.
+    for name in ("kitti-00", "kitti-02", "kitti-05", "kitti-09"):
+        assert np.array_equal(make_trajectory(name, 0, gt_dir=gt_dir).poses,
+                              make_trajectory(name, 0, gt_dir=gt_dir, max_grade=None).poses), name
+    with pytest.raises(TrajectoryError):
+        recorded.drivable(0.0)
+    # The simulator drives the drivable path unless told otherwise; simulation.yaml records the bound.
+    sim, _ = build_simulator(_request(2, trajectory="kitti-08", start_index=16, stride=44, trajectory_dir=gt_dir))
+    assert np.array_equal(sim.trajectory.poses, road.poses)
+    sim, _ = build_simulator(_request(2, trajectory="kitti-08", start_index=16, stride=44, trajectory_dir=gt_dir,
+                                      max_grade=None))
+    assert np.array_equal(sim.trajectory.poses, recorded.poses)

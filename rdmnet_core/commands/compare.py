@@ -121,13 +121,13 @@ def ensure_simulated(spec: SimSpec, work_dir: Path, progress: bool = True, share
 
     out = work_dir / spec.name
     meta_path = out / "simulation.yaml"
-    if meta_path.is_file():
-        meta = yaml.safe_load(meta_path.read_text()) or {}
-        if (meta.get("sensor"), meta.get("trajectory"), meta.get("num_scans"), meta.get("seed")) == \
-                (spec.sensor, spec.trajectory, spec.scans, spec.seed):
-            return out
     request = SimulationRequest(sensor=spec.sensor, trajectory=spec.trajectory, scans=spec.scans, seed=spec.seed,
                                 shared=shared)
+    if meta_path.is_file():
+        meta = yaml.safe_load(meta_path.read_text()) or {}
+        if (meta.get("sensor"), meta.get("trajectory"), meta.get("num_scans"), meta.get("seed"),
+                meta.get("max_grade")) == (spec.sensor, spec.trajectory, spec.scans, spec.seed, request.max_grade):
+            return out
     try:
         write_sequence(request, out, bag=False, overwrite=True, progress=progress)
     except (ValueError, FileNotFoundError) as exc:  # TrajectoryError is a ValueError

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..resources import add_shared_argument
 from ..sim.sequence import SimulationRequest, build_simulator, write_sequence
+from ..sim.trajectory import MAX_GRADE
 
 LOG = logging.getLogger("rdmnet.simulate")
 
@@ -46,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fire each column from its own pose; adds per-point time to the PointCloud2")
     parser.add_argument("--moving-cars", type=float, default=0.0, metavar="PER_KM",
                         help="oncoming traffic density in cars per km of road (default 0: static world)")
+    parser.add_argument("--max-grade", type=float, default=MAX_GRADE,
+                        help=f"height steps of recorded paths beyond this grade (a ground-truth artefact, e.g. "
+                             f"KITTI 08's first 60 frames) removed: no ramp streets (default {MAX_GRADE:g}; "
+                             f"0 = the heights as recorded)")
     parser.add_argument("--no-bag", action="store_true", help="write only the KITTI layout")
     parser.add_argument("--frame-id", default="lidar", help="frame_id of the clouds (default lidar)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output")
@@ -61,7 +66,8 @@ def request_from_args(args, num_scans: int) -> SimulationRequest:
     return SimulationRequest(sensor=args.sensor, trajectory=args.trajectory, scans=num_scans, seed=args.seed,
                              start_index=args.start_index, stride=args.stride, speed=args.speed,
                              motion_distortion=bool(args.motion_distortion), moving_cars_per_km=float(args.moving_cars),
-                             frame_id=args.frame_id, trajectory_dir=args.trajectory_dir, shared=args.shared)
+                             frame_id=args.frame_id, trajectory_dir=args.trajectory_dir, shared=args.shared,
+                             max_grade=args.max_grade if args.max_grade > 0 else None)
 
 
 def build(args, num_scans: int):

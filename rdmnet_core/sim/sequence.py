@@ -9,6 +9,8 @@ from typing import Optional, Tuple, Union
 
 import numpy as np
 
+from .trajectory import MAX_GRADE
+
 
 @dataclass
 class SimulationRequest:
@@ -24,6 +26,7 @@ class SimulationRequest:
     motion_distortion: bool = False
     moving_cars_per_km: float = 0.0
     frame_id: str = "lidar"
+    max_grade: Optional[float] = MAX_GRADE  # recorded paths made drivable (Trajectory.drivable); None: as recorded
     trajectory_dir: Optional[Union[str, Path]] = None  # KITTI GT pose files; default: the shared data folder's
     shared: Optional[Union[str, Path]] = None  # the shared data folder (default $RDMNET_SHARED)
 
@@ -61,7 +64,7 @@ def build_simulator(req: SimulationRequest):
     sensor = get_sensor(req.sensor)
     need = req.start_index + (req.scans - 1) * req.stride + 1
     traj = make_trajectory(req.trajectory, need, seed=req.seed, gt_dir=req.trajectory_dir, speed=req.speed,
-                           shared=req.shared)
+                           shared=req.shared, max_grade=req.max_grade)
     indices = traj.subset(req.start_index, req.scans, req.stride)
     # The world stays the trajectory's frame (the same seed gives the same streets for any start or length);
     # the writers express all poses relative to the first scan.
@@ -82,7 +85,7 @@ def write_sequence(req: SimulationRequest, output: Union[str, Path], bag: bool =
     sim, indices = prebuilt if prebuilt is not None else build_simulator(req)
     meta = {"sensor": req.sensor, "seed": req.seed, "trajectory": req.trajectory, "start_index": req.start_index,
             "stride": req.stride, "motion_distortion": bool(req.motion_distortion), "frame_id": req.frame_id,
-            "moving_cars_per_km": float(req.moving_cars_per_km),
+            "moving_cars_per_km": float(req.moving_cars_per_km), "max_grade": req.max_grade,
             "scene_primitives": sim.scene.num_primitives}
     writer = SequenceWriter(output, bag=bag, overwrite=overwrite, metadata=meta)
     runs = sim.run(indices)

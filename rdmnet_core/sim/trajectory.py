@@ -40,6 +40,11 @@ def _orthonormalised(T: np.ndarray) -> np.ndarray:
 KITTI_TR = _orthonormalised(_KITTI_TR_RAW)
 
 KITTI_SEQUENCES = tuple(f"kitti-{i:02d}" for i in range(11))
+
+# Bounds of a drivable height profile (Trajectory.drivable): steeper than any KITTI road, far below the
+# ground-truth artefacts it removes.
+MAX_GRADE = 0.15
+HEIGHT_NOISE_BAND = 0.10  # m
 GENERATED = ("straight", "loop")
 
 
@@ -116,6 +121,35 @@ class Trajectory:
             out[k, :3, 3] = (w[:, None] * poses[a:b, :3, 3]).sum(0) / w.sum()
             out[k, :3, :3] = rot[a:b].mean(weights=w).as_matrix()
         return Trajectory(np.interp(grid, s, times), out, f"{self.name} smoothed {sigma_m:g} m")
+
+    def drivable(self, max_grade: float = MAX_GRADE, noise_band: float = HEIGHT_NOISE_BAND) -> "Trajectory":
+        """The path with the height steps removed that no vehicle can drive: between any two samples the height
+        changes by at most ``max_grade`` times the distance travelled in the plane, plus ``noise_band`` [m] for the
+        ground truth's own vertical noise. A step beyond that bound is removed from every later height too (the
+        path keeps its shape after the artefact, one offset lower).
+
+        The simulator builds the road along the path's own height, so a height the vehicle cannot have driven
+        becomes a road no vehicle drives: KITTI 08's ground truth rises 8.1 m over 5.6 m of travel (frames 16-60,
+        the attitude level throughout: the GNSS/INS settling), which made a 55 deg ramp street, and KITTI 07 sinks
+        0.2 m while standing at a light (frames 690-726). KITTI's real grades stay below 13 %; with the defaults
+        no height of KITTI 00-06, 09 or 10 changes, nor of 07 before frame 691."""
+        if max_grade <= 0 or noise_band < 0:
+            raise TrajectoryError("max_grade must be > 0 and noise_band >= 0")
+        z, s = self.poses[:, 2, 3], self.arc_length()
+        out = z.copy()
+        removed = 0.0
+        # Running bounds over all earlier samples i: out_j <= out_i + g (s_j - s_i) + band and >= out_i - g (...) - band.
+        low_line, high_line = out[0] - max_grade * s[0], out[0] + max_grade * s[0]
+        for j in range(1, len(z)):
+            upper = max_grade * s[j] + noise_band + low_line
+            lower = -max_grade * s[j] - noise_band + high_line
+            out[j] = min(max(z[j] - removed, lower), upper)
+            removed = z[j] - out[j]
+            low_line = min(low_line, out[j] - max_grade * s[j])
+            high_line = max(high_line, out[j] + max_grade * s[j])
+        poses = self.poses.copy()
+        poses[:, 2, 3] = out
+        return Trajectory(self.times, poses, self.name)
 
     def rebased(self, index: int) -> "Trajectory":
         """Same path expressed in the LiDAR frame of sample ``index`` (so that sample is the identity)."""
@@ -223,19 +257,25 @@ def loop_trajectory(num: int, dt: float = 0.1, speed: float = 8.0, seed: int = 0
 
 
 def make_trajectory(name: str, num_frames: int, seed: int = 0, gt_dir: Optional[Union[str, Path]] = None,
-                    speed: Optional[float] = None, shared: Optional[Union[str, Path]] = None) -> Trajectory:
+                    speed: Optional[float] = None, shared: Optional[Union[str, Path]] = None,
+                    max_grade: Optional[float] = MAX_GRADE) -> Trajectory:
     """``kitti-00`` .. ``kitti-10`` (from ``gt_dir``, else the shared data folder), ``straight``, ``loop`` or a path
-    to a KITTI pose file."""
+    to a KITTI pose file. Ground-truth paths are made :meth:`Trajectory.drivable` with ``max_grade`` (None: their
+    heights as recorded); the generated ones are drivable by construction (grade <= 3 %)."""
     if name in KITTI_SEQUENCES:
         d = Path(gt_dir) if gt_dir is not None else default_gt_dir(shared)
         path = d / f"{name[-2:]}.txt"
         if not path.is_file():
             raise TrajectoryError(f"KITTI GT poses not found: {path} (set --trajectory-dir, --shared or RDMNET_SHARED)")
-        return load_kitti_gt(path)
+        return _recorded(load_kitti_gt(path), max_grade)
     if name == "straight":
         return straight_trajectory(max(num_frames, 2), speed=speed or 10.0, seed=seed)
     if name == "loop":
         return loop_trajectory(max(num_frames, 2), speed=speed or 8.0, seed=seed)
     if os.path.isfile(name):
-        return load_kitti_gt(name)
+        return _recorded(load_kitti_gt(name), max_grade)
     raise TrajectoryError(f"unknown trajectory {name!r}; use {', '.join(KITTI_SEQUENCES + GENERATED)} or a file")
+
+
+def _recorded(traj: Trajectory, max_grade: Optional[float]) -> Trajectory:
+    return traj if max_grade is None else traj.drivable(max_grade)
