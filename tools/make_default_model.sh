@@ -83,8 +83,10 @@ fi
 cal=$WORK/data/cal_vlp08
 if [ ! -f "$cal/poses.txt" ]; then
   rm -rf "$cal.tmp"
+  # --max-grade 0: the heights as recorded, as when the shipped file was calibrated (its frames 16-60 are KITTI
+  # 08's ramp artefact, see Trajectory.drivable; a wrong-answer-rich stretch, which calibration wants anyway).
   "$RDMNET" simulate --output "$cal.tmp" --trajectory kitti-08 --seed 808 --sensor vlp16 --scans 60 --stride 2 \
-    --motion-distortion --no-bag --no-progress
+    --motion-distortion --no-bag --no-progress --max-grade 0
   mv "$cal.tmp" "$cal"
 fi
 # The data recipe goes into the model file's provenance (rdmnet info prints it).
