@@ -213,8 +213,34 @@ def test_evaluate_pairs_icp_on_real_kitti(kitti09, tmp_path, capsys):
     assert m["pairs"] == 3 and m["pair_indices"] == [[0, 2], [1, 3], [2, 4]]
     assert m["rr"] == 1.0 and m["rte_m"] < 0.1 and m["rre_deg"] < 0.2
     assert m["ir"] is None and "IR / FMR: n/a" in capsys.readouterr().out
+    # A real recording is scored against the benchmark's ICP-refined pair truth unless told otherwise.
+    assert m["gt"] == "ICP-refined" and m["gt_choice"] == "default (auto)" and not m["simulated"]
+    assert m["gt_icp_correction"]["max_rte_m"] < 0.05  # 0.8 m pairs: the recorded poses are good to cm
     # The 10 m KITTI rule finds no pair in 1.6 m of driving: a clear error, not an empty table.
     assert cli_main(["evaluate", str(kitti09), "--pairs", "--registrar", "icp", "--no-progress"]) == 2
+
+
+def test_evaluate_pairs_scores_simulations_against_their_exact_poses(kitti09, tmp_path, capsys):
+    """The default ground truth: exact poses for a folder `rdmnet simulate` wrote, ICP-refined for a recording;
+    --gt-recorded takes the recorded poses of either."""
+    sim = tmp_path / "sim"
+    assert cli_main(["simulate", "--output", str(sim), "--scans", "3", "--sensor", "vlp16", "--trajectory", "straight",
+                     "--seed", "2", "--stride", "2", "--no-bag", "--no-progress"]) == 0
+    out = tmp_path / "sim.json"
+    assert cli_main(["evaluate", str(sim), "--pairs", "--pair-gap", "1", "--registrar", "icp", "--no-progress",
+                     "--json", str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert m["simulated"] and m["gt"] == "recorded" and "gt_icp_correction" not in m
+    assert m["rr"] == 1.0 and m["rte_m"] < 0.1  # 2 m pairs of a straight drive, exact truth
+    assert "a simulation: exact" in capsys.readouterr().out
+    out = tmp_path / "rec.json"
+    assert cli_main(["evaluate", str(kitti09), "--pairs", "--pair-gap", "2", "--registrar", "icp", "--gt-recorded",
+                     "--no-progress", "--json", str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert m["gt"] == "recorded" and m["gt_choice"] == "given" and "gt_icp_correction" not in m
+    assert "a recording: --gt-icp" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # one ground truth or the other
+        cli_main(["evaluate", str(kitti09), "--pairs", "--gt-icp", "--gt-recorded"])
 
 
 def test_evaluate_pairs_both_directions_against_icp_refined_ground_truth(kitti09, kitti00, tmp_path, capsys):
@@ -248,7 +274,7 @@ def test_evaluate_all_pairs_with_refinement_reports_both(kitti09, tmp_path, caps
     """--all-pairs on the 5 real frames: 10 pairs; --refine keeps the shipped network's (model-only) metrics beside
     the refined ones, pair by pair, each against the official ground truth."""
     out = tmp_path / "pairs.json"
-    rc = cli_main(["evaluate", str(kitti09), "--pairs", "--all-pairs", "--refine",
+    rc = cli_main(["evaluate", str(kitti09), "--pairs", "--all-pairs", "--refine", "--gt-recorded",
                    "--per-pair", "--no-progress", "--json", str(out)])
     assert rc == 0
     m = json.loads(out.read_text())

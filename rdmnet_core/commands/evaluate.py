@@ -22,7 +22,9 @@ later one (``forward``, the official pairs), the later onto the earlier (``rever
 it registers a new scan onto an older keyframe) or each pair both ways (``both``: the set's figures over all
 registrations, and each direction's apart). ``--gt-icp`` scores against the benchmark's pair ground truth: the
 recorded poses refined by point-to-point ICP of the raw scans (0.5 m, RDMNet's setting); KITTI's GPS/INS poses alone
-are off by a median 15 cm on 8-10 m pairs, more than the accuracy being measured.
+are off by a median 15 cm on 8-10 m pairs, more than the accuracy being measured. It is the default for real
+recordings; simulated sequences (a ``simulation.yaml`` beside the scans) are scored against their exact poses, and
+``--gt-recorded`` scores any sequence against its poses as recorded.
 """
 from __future__ import annotations
 
@@ -65,8 +67,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also GICP-refine each estimate; reports model-only and refined metrics side by side")
     g.add_argument("--direction", choices=("forward", "reverse", "both"), default="forward",
                    help="forward: earlier scan onto the later (official); reverse: later onto earlier; both")
-    g.add_argument("--gt-icp", action="store_true",
-                   help="ground truth of each pair refined by ICP of the raw scans (the KITTI benchmark's protocol)")
+    gt = g.add_mutually_exclusive_group()
+    gt.add_argument("--gt-icp", dest="gt_mode", action="store_const", const="icp", default="auto",
+                    help="ground truth of each pair refined by ICP of the raw scans (the KITTI benchmark's protocol; "
+                         "default for real recordings)")
+    gt.add_argument("--gt-recorded", dest="gt_mode", action="store_const", const="recorded",
+                    help="the poses as recorded (default for simulations, whose ground truth is exact)")
     g.add_argument("--per-pair", action="store_true", help="print RRE / RTE of every pair")
     g.add_argument("--max-pairs", type=int, help="at most this many pairs")
     g.add_argument("--registrar", choices=("rdmnet", "icp"), default="rdmnet", help="registrar (default rdmnet)")
@@ -339,6 +345,13 @@ def pairs_from_argv(argv: List[str]) -> Dict[str, Any]:
     return _run_pairs(parser.parse_args(argv))
 
 
+def is_simulation(path: Path) -> bool:
+    """Whether ``path`` (a KITTI folder or a bag) was written by ``rdmnet simulate``: its ground truth is exact."""
+    path = Path(path)
+    folder = path if path.is_dir() else path.parent
+    return any((d / "simulation.yaml").is_file() for d in (folder, folder.parent))
+
+
 def _run_pairs(args) -> Dict[str, Any]:
     from ..registration import RegistrarConfig, make_registrar
     from ..sources import open_source
@@ -367,9 +380,12 @@ def _run_pairs(args) -> Dict[str, Any]:
     registrar = make_registrar(cfg)
     reverse = [(b, a) for a, b in pairs]
     ordered = {"forward": pairs, "reverse": reverse, "both": pairs + reverse}[args.direction]
+    simulated = is_simulation(args.input)
+    gt_icp = args.gt_mode == "icp" or (args.gt_mode == "auto" and not simulated)
     metrics = evaluate_registration_set(source, registrar, ordered, args.ir_radius, progress=not args.no_progress,
-                                        gt_icp=args.gt_icp)
-    metrics.update({"direction": args.direction, "gt": "ICP-refined" if args.gt_icp else "recorded",
+                                        gt_icp=gt_icp)
+    metrics.update({"direction": args.direction, "gt": "ICP-refined" if gt_icp else "recorded",
+                    "gt_choice": "default (auto)" if args.gt_mode == "auto" else "given", "simulated": simulated,
                     "sequence": str(args.input), "registrar": args.registrar, "refine": cfg.refines,
                     "checkpoint": args.checkpoint or ("(shipped default)" if args.registrar == "rdmnet" else None),
                     "rule": "every pair" if args.all_pairs else f"every {args.pair_gap} frames" if args.pair_gap
@@ -423,6 +439,9 @@ def format_pairs(m: Dict[str, Any], per_pair: bool = False) -> str:
         c = m["gt_icp_correction"]
         s += (f"ground truth refined by ICP: recorded poses off by a median {100 * c['median_rte_m']:.1f} cm / "
               f"{c['median_rre_deg']:.3f} deg (max {100 * c['max_rte_m']:.1f} cm / {c['max_rre_deg']:.3f} deg)\n")
+    elif m.get("gt") == "recorded":
+        s += ("ground truth: the poses as recorded (" + ("a simulation: exact" if m.get("simulated") else
+              "a recording: --gt-icp for the benchmark's ICP-refined pair ground truth") + ")\n")
     if m.get("ir") is None:
         s += f"IR / FMR: n/a ({m.get('ir_note')})"
     else:

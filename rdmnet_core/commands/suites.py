@@ -167,7 +167,9 @@ def same_set_pairs(path: str, name: str, description: str, distance: float = 10.
     for _, kind, refine, _ in PAIR_REGISTRARS:
         if (kind, refine) in runs:
             continue
-        argv = [path, "--pairs", "--registrar", kind, "--pair-distance", str(distance), "--device", device]
+        # Against the poses as recorded, real sets too (the table says so; the model-targets table uses ICP's).
+        argv = [path, "--pairs", "--registrar", kind, "--pair-distance", str(distance), "--device", device,
+                "--gt-recorded"]
         runs[(kind, refine)] = evaluate.pairs_from_argv(argv + (["--refine"] if refine else [])
                                                         + ([] if progress else ["--no-progress"])
                                                         + (["--all-pairs"] if all_pairs else []))
