@@ -32,6 +32,8 @@ def score(path: str, checkpoint: str, options: List[str], device: str) -> Dict[s
             argv += ["--all-pairs"]
         elif opt == "icp":
             argv += ["--gt-icp"]
+    if "icp" not in options:
+        argv += ["--gt-recorded"]  # what the set's options say, whatever evaluate's default for the folder
     m = evaluate.pairs_from_argv(argv)
     keep = ("pairs", "rr", "rre_deg", "rte_m", "translation_bias_m", "ir", "fmr", "seconds_per_pair", "gt", "rule",
             "gt_icp_correction", "pair_indices")
