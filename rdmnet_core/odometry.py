@@ -1129,15 +1129,6 @@ class OdometryEngine:
             rec = self._recovery_job(scan, points, self._recovery_references(), reason, T_pred)
             if rec.best is not None:
                 self._stats["recoveries"]["succeeded"] += 1
-                if reason == DEG_NO_PRIOR and rec.keyframe is kf:
-                    # The second scan: GICP from no motion too. Where it lands in the network's basin, the two are
-                    # the same answer up to GICP's convergence, and the fit picks the finer one.
-                    still = self._best_seeded(points, m, kf, [(0.0, typical)], check_prior=False)
-                    if (still is not None and still.fit > rec.best.fit
-                            and self._agrees(still.transform, rec.best.transform)):
-                        return self._accept(scan, points, m, kf, still, dt, SRC_TRACKING,
-                                            message=f"{reason}: {rec.note}; GICP from no motion agrees and fits "
-                                                    f"better ({still.fit:.3f})")
                 # A re-localised scan anchors what follows, so it becomes a keyframe; the second scan of a stream
                 # (no velocity yet, registered against the first) only needs the usual promotion rule: forcing it
                 # would shift every later keyframe against the engine with GICP for no gain.
