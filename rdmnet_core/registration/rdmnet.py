@@ -297,7 +297,10 @@ class Registrar:
                 threshold is not None and result.confidence < threshold)):
             result = self._try_hypotheses(ref_t, src_t, timer, notes, symmetric, result)
         for _ in range(inf.refine_passes if outputs and result.success else 0):
-            result = self._refine(ref_t, src_t, timer, notes, symmetric, result)
+            refined = self._refine(ref_t, src_t, timer, notes, symmetric, result)
+            if refined is result:  # not kept: a further pass would start from the same answer and repeat it
+                break
+            result = refined
         result.timings = dict(timer.times, total=time.perf_counter() - t_start)
         return result, outputs
 
