@@ -12,7 +12,7 @@ import platform
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 _REPO = Path(__file__).resolve().parents[1]
 _COMMAND: Optional[List[str]] = None  # the ``rdmnet ...`` command line being run (set by rdmnet_core.cli.main)
@@ -96,6 +96,61 @@ def _device_info(device: Optional[str]) -> Dict[str, Any]:
     return out
 
 
+SHARED_VAR = "$RDMNET_SHARED"  # how a command names the shared data folder (rdmnet_core.resources.SHARED_ENV)
+
+
+def _shared_root(argv: Sequence[str]) -> Optional[Path]:
+    """The shared data folder of this run: its ``--shared DIR`` option, else ``$RDMNET_SHARED``; None when
+    neither is given (a path into it then stays as written, nothing is guessed)."""
+    for i, arg in enumerate(argv):
+        if arg == "--shared" and i + 1 < len(argv):
+            return Path(argv[i + 1]).resolve()
+        if arg.startswith("--shared="):
+            return Path(arg.split("=", 1)[1]).resolve()
+    env = os.environ.get(SHARED_VAR[1:])
+    return Path(env).resolve() if env else None
+
+
+def _portable_path(text: str, roots: Sequence[Tuple[Path, str]]) -> str:
+    """``text`` relative to the first root it lies under (written as that root's prefix), else unchanged."""
+    if not text.startswith("/"):
+        return text
+    path = Path(os.path.normpath(text))
+    for root, prefix in roots:
+        try:
+            rel = path.relative_to(root).as_posix()
+        except ValueError:
+            continue
+        return (prefix + "/" + rel if rel != "." else prefix) if prefix else (rel if rel != "." else ".")
+    return text
+
+
+def portable_command(argv: Sequence[str], repo: Path = _REPO, cwd: Optional[Path] = None) -> str:
+    """The command line as it can be rerun from a checkout on another machine: absolute paths into the shared
+    data folder become ``$RDMNET_SHARED/...``, those into the repository or the working directory become relative
+    to it, also inside ``NAME=PATH`` arguments (``--set k08=/abs/sim/k08``). A script of the repository is named
+    as ``python tools/x.py``; an installed entry point (``.venv/bin/rdmnet``) by its name. Paths elsewhere (a
+    scratch folder the user chose) are kept as given: they are the user's, not this machine's layout."""
+    if not argv:
+        return ""
+    cwd = (cwd or Path.cwd()).resolve()
+    shared = _shared_root(argv)
+    # The most specific root first: the shared folder may sit inside the checkout or the working directory.
+    roots = sorted([(r, p) for r, p in ((shared, SHARED_VAR), (repo.resolve(), ""), (cwd, "")) if r is not None],
+                   key=lambda rp: len(rp[0].parts), reverse=True)
+    head = argv[0]
+    script = Path(head) if os.path.isabs(head) else cwd / head
+    if head.endswith(".py") and script.is_file():
+        rel = _portable_path(str(script.resolve()), roots)
+        first = ["python", rel if not rel.startswith("/") else os.path.basename(head)]
+    else:
+        first = [os.path.basename(head)]
+    out = []
+    for arg in argv[1:]:
+        out.append("=".join(_portable_path(part, roots) for part in arg.split("=")))
+    return " ".join(first + out)
+
+
 def provenance(argv: Optional[List[str]] = None, device: Optional[str] = None,
                threads: Optional[int] = None, **extra: Any) -> Dict[str, Any]:
     """The provenance block: command line, package version and commit, machine (CPU model, cores, torch threads,
@@ -113,10 +168,8 @@ def provenance(argv: Optional[List[str]] = None, device: Optional[str] = None,
         except ImportError:
             pass
     cmd = list(argv if argv is not None else _COMMAND if _COMMAND is not None else sys.argv)
-    if cmd:
-        cmd[0] = os.path.basename(cmd[0])
     block = {
-        "command": " ".join(cmd),
+        "command": portable_command(cmd),
         "package_version": package_version(),
         "git_commit": git_commit(),
         "date_utc": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
@@ -145,5 +198,6 @@ def result_rows(data: Any) -> List[Dict[str, Any]]:
     return list(data.get("rows", []))
 
 
-__all__ = ["cpu_model", "distribution_version", "git_commit", "package_version", "provenance", "result_rows", "set_command",
+__all__ = ["cpu_model", "distribution_version", "git_commit", "package_version", "portable_command", "provenance",
+           "result_rows", "set_command",
            "with_provenance"]

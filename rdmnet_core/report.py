@@ -1,4 +1,4 @@
-"""Tables of the README and docs/BENCHMARKS.md generated from the raw results committed under ``docs/results/``.
+"""Tables of the README and docs/*.md generated from the raw results committed under ``docs/results/``.
 
 A generated table sits between two markers in the Markdown::
 
@@ -9,6 +9,9 @@ A generated table sits between two markers in the Markdown::
 :func:`regenerate` rewrites only those blocks (keeping the opening marker's indentation, so a table can sit in a
 list item); everything else in the file is left as written. ``rdmnet report --check`` fails when a committed block
 differs from what the committed JSON gives, so a changed figure is a changed result file in the diff.
+
+The repository is the checkout given (``--repo``) or the one holding the current directory, never the folder
+this module is installed in: an installed package has no README, and a second checkout must check its own.
 """
 from __future__ import annotations
 
@@ -21,9 +24,9 @@ from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tupl
 
 from .provenance import result_rows
 
-REPO = Path(__file__).resolve().parents[1]
 RESULTS = Path("docs") / "results"
-DOCS = ("README.md", "docs/BENCHMARKS.md")
+README = "README.md"
+DOCS_DIR = "docs"
 
 BLOCK_RE = re.compile(r"^(?P<indent>[ \t]*)<!-- report:(?P<name>[\w.-]+) -->\n(?P<body>.*?)^[ \t]*<!-- /report -->",
                       re.S | re.M)
@@ -31,6 +34,23 @@ BLOCK_RE = re.compile(r"^(?P<indent>[ \t]*)<!-- report:(?P<name>[\w.-]+) -->\n(?
 
 class ReportError(ValueError):
     """A block names no known table, or the result file behind it is missing or malformed."""
+
+
+def find_repo(start: Optional[Path] = None) -> Path:
+    """The checkout holding ``start`` (default: the current directory): the nearest folder upwards with both
+    ``README.md`` and ``docs/results/``. A clear error outside a checkout (``--repo`` names one)."""
+    here = Path(start or Path.cwd()).resolve()
+    for folder in (here, *here.parents):
+        if (folder / README).is_file() and (folder / RESULTS).is_dir():
+            return folder
+    raise ReportError(f"{here} is not inside a checkout of this repository (no README.md beside docs/results/); "
+                      "run from the checkout or give --repo DIR")
+
+
+def doc_files(root: Path) -> List[str]:
+    """The Markdown files whose blocks ``rdmnet report`` keeps: README.md and every docs/*.md, wherever a table
+    moves among them (a file without markers is reported as having none)."""
+    return [README] + sorted(p.relative_to(root).as_posix() for p in (root / DOCS_DIR).glob("*.md"))
 
 
 # ------------------------------------------------------------------------------------------------- formatting
@@ -152,6 +172,50 @@ def render_engine_v3_compare(results: Path) -> List[str]:
     methods = ["rdmnet", "icp", "kiss-icp"]
     return [source_line(["engine_v3_compare.json"], [data]), ""] + \
         odometry_table(result_rows(data), ENGINE_V2_LABELS, methods, [METHOD_TITLES[m] for m in methods])
+
+
+# The README's headline: the default against every peer named by the issue. A peer with no row in the file gets
+# "not yet run" in its column (MAD-ICP has no adapter yet), so a missing benchmark is visible, not omitted.
+HEADLINE_METHODS = (("rdmnet", "default"), ("icp", "engine + GICP"), ("kiss-icp", "KISS-ICP"),
+                    ("genz-icp", "GenZ-ICP"), ("mad-icp", "MAD-ICP"))
+
+
+HEADLINE_LABELS = {  # self-contained names: the headline table stands alone on the README's first page
+    "k06_10hz": "sim HDL-64E, KITTI 06 path, 10 Hz",
+    "k06_1.25hz": "sim HDL-64E, KITTI 06 path, 1.25 Hz (~9 m steps)",
+    "k01_2.5hz": "sim HDL-64E, KITTI 01 highway, 2.5 Hz (~10 m steps)",
+    "k06_10hz_vlp16": "sim VLP-16, KITTI 06 path, 10 Hz",
+    "k06_1.25hz_os1": "sim OS1-64, KITTI 06 path, 1.25 Hz",
+    "real00": "real KITTI 00, 100 scans (~1.8 m steps)",
+    "real00_every5": "real KITTI 00, every 5th scan (~9 m steps)",
+}
+
+
+def render_headline(results: Path) -> List[str]:
+    """engine_v3_compare.json as one compact table: KITTI drift % (deg/100 m) of each method per sequence, the
+    lowest in bold, and the default's CPU ms per scan."""
+    data = load(results, "engine_v3_compare.json")
+    rows = result_rows(data)
+    by = {(r["sequence"], r["method"]): r for r in rows}
+    present = {r["method"] for r in rows}
+    order: List[str] = []
+    for r in rows:
+        if r["sequence"] not in order:
+            order.append(r["sequence"])
+    out = []
+    for seq in order:
+        cells = [by.get((seq, m)) for m, _ in HEADLINE_METHODS]
+        drifts = [_drift(c)[0] for c in cells]
+        finite = [d for d in drifts if d is not None]
+        best = min(finite) if len(finite) > 1 else None
+        line = [HEADLINE_LABELS.get(seq, seq)]
+        for (method, _), c, d in zip(HEADLINE_METHODS, cells, drifts):
+            line.append("not yet run" if method not in present else drift_cell(c, d is not None and d == best))
+        default = cells[0]
+        line.append(fmt(default.get("cpu_ms_per_scan") if default and "error" not in default else None, ".0f"))
+        out.append(line)
+    header = ["sequence"] + [f"{t} drift % (deg/100 m)" for _, t in HEADLINE_METHODS] + ["default CPU ms/scan"]
+    return [source_line(["engine_v3_compare.json"], [data]), ""] + md_table(header, out)
 
 
 # ------------------------------------------------------------------------------------------------- deskewing
@@ -717,6 +781,7 @@ def render_fleet_on_paper(results: Path) -> List[str]:
 RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "engine_v2_compare": render_engine_v2_compare,
     "engine_v3_compare": render_engine_v3_compare,
+    "headline": render_headline,
     "deskew": render_deskew,
     "deskew_smooth": render_deskew_smooth,
     "deskew_default": render_deskew_default,
@@ -761,14 +826,19 @@ def regenerate(text: str, results: Path) -> Tuple[str, List[str]]:
     return new, names
 
 
-def run_report(root: Path = REPO, files: Sequence[str] = DOCS, results: Optional[Path] = None,
+def run_report(root: Optional[Path] = None, files: Optional[Sequence[str]] = None, results: Optional[Path] = None,
                check: bool = False) -> Tuple[bool, List[str]]:
-    """Regenerate (or with ``check`` only compare) the blocks of ``files`` under ``root``; (all up to date,
-    messages: one per file, with a unified diff for each file that differs)."""
+    """Regenerate (or with ``check`` only compare) the blocks of ``files`` (default :func:`doc_files`) under
+    ``root`` (default :func:`find_repo` of the current directory); (all up to date, messages: one per file, with
+    a unified diff for each file that differs)."""
+    root = find_repo() if root is None else Path(root)
+    files = list(files) if files else doc_files(root)
     results = results or (root / RESULTS)
     ok, msgs = True, []
     for rel in files:
         path = root / rel
+        if not path.is_file():
+            raise ReportError(f"{path} is missing (files are relative to the repository {root})")
         old = path.read_text()
         new, names = regenerate(old, results)
         if new == old:
@@ -785,4 +855,4 @@ def run_report(root: Path = REPO, files: Sequence[str] = DOCS, results: Optional
     return ok, msgs
 
 
-__all__ = ["BLOCK_RE", "RENDERERS", "ReportError", "regenerate", "render", "run_report"]
+__all__ = ["BLOCK_RE", "RENDERERS", "ReportError", "doc_files", "find_repo", "regenerate", "render", "run_report"]

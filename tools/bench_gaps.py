@@ -18,7 +18,7 @@ import argparse
 import json
 import sys
 
-from rdmnet_core.provenance import with_provenance
+from rdmnet_core.provenance import portable_command, with_provenance
 from rdmnet_core.commands.suites import gap_rows, gap_summary
 
 
@@ -41,7 +41,8 @@ def main() -> int:
     print(json.dumps(summary, indent=1))
     if a.json:
         with open(a.json, "w") as fh:
-            json.dump(with_provenance({"command": " ".join(sys.argv), "summary": summary, "rows": rows}), fh, indent=1)
+            json.dump(with_provenance({"command": portable_command(sys.argv), "summary": summary, "rows": rows}), fh,
+                      indent=1)
     return 0
 
 

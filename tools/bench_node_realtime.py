@@ -25,6 +25,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _portable(argv):
+    """The command as it reruns from a checkout (repository-relative, ``$RDMNET_SHARED/...``)."""
+    sys.path.insert(0, str(REPO))
+    from rdmnet_core.provenance import portable_command
+
+    return portable_command(argv)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("bag")
@@ -93,7 +101,7 @@ def main() -> int:
         rclpy.shutdown(context=ctx)
     with lock:
         lat = np.array([odoms[s] - clouds[s] for s in clouds if s in odoms]) * 1e3
-        out = {"command": " ".join(sys.argv), "play_rc": play.returncode, "clouds_seen": len(clouds),
+        out = {"command": _portable(sys.argv), "play_rc": play.returncode, "clouds_seen": len(clouds),
                "answered": int(sum(s in odoms for s in clouds)),
                "answered_pct": 100.0 * sum(s in odoms for s in clouds) / max(1, len(clouds)),
                "latency_ms": {"p50": float(np.percentile(lat, 50)) if len(lat) else None,

@@ -1,7 +1,8 @@
-"""``rdmnet report``: regenerate the README's and docs/BENCHMARKS.md's result tables from docs/results/*.json.
+"""``rdmnet report``: regenerate the result tables of README.md and docs/*.md from docs/results/*.json.
 
 Only the blocks between ``<!-- report:NAME -->`` and ``<!-- /report -->`` are rewritten. ``--check`` writes
-nothing and exits 1 when a committed block differs from what the committed JSON gives (with the diff).
+nothing and exits 1 when a committed block differs from what the committed JSON gives (with the diff). The
+repository is ``--repo DIR`` or the checkout holding the current directory (not where the package is installed).
 """
 from __future__ import annotations
 
@@ -13,19 +14,19 @@ EPILOG = __doc__
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ..report import DOCS, REPO
-
-    p.add_argument("files", nargs="*", default=list(DOCS), help=f"Markdown files under --root (default: {' '.join(DOCS)})")
-    p.add_argument("--root", type=Path, default=REPO, help="repository root (default: this checkout)")
-    p.add_argument("--results", type=Path, help="result folder (default ROOT/docs/results)")
+    p.add_argument("files", nargs="*", help="Markdown files relative to --repo (default: README.md and docs/*.md)")
+    p.add_argument("--repo", "--root", dest="repo", type=Path,
+                   help="the checkout (default: the one holding the current directory)")
+    p.add_argument("--results", type=Path, help="result folder (default REPO/docs/results)")
     p.add_argument("--check", action="store_true", help="only compare; exit 1 when a generated block is stale")
 
 
 def main(args) -> int:
-    from ..report import ReportError, run_report
+    from ..report import ReportError, find_repo, run_report
 
     try:
-        ok, msgs = run_report(args.root, args.files, args.results, check=args.check)
+        root = find_repo(args.repo) if args.repo is not None else find_repo()
+        ok, msgs = run_report(root, args.files or None, args.results, check=args.check)
     except (ReportError, FileNotFoundError) as exc:
         print(f"rdmnet report: {exc}", file=sys.stderr)
         return 2
