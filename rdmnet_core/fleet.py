@@ -14,6 +14,11 @@ Failures stay with their log: a log that cannot be opened or raises (``failed``)
 or has undecodable scans (``data_lost``, as `rdmnet replay`'s exit status 4) gets its row with the error, and the
 batch goes on. A worker process that dies is replaced and its log retried
 once (Ray: ``max_retries=1``). A rerun skips every log whose results folder is complete (``force`` redoes them).
+
+Safety: the batch folder must lie apart from the recordings (:func:`check_output_apart`); DIR/NAME is replaced
+only when it holds nothing but an earlier replay's results (:func:`is_replay_results`), else that log fails;
+a log named like the batch's own entries (``_batch``) gets its parent folder's name prepended. A log running
+past ``log_timeout`` fails with reason ``timeout`` and the others go on.
 """
 from __future__ import annotations
 
@@ -51,6 +56,14 @@ def _is_log_dir(path: Path) -> bool:
     from .sources.kitti import is_kitti_folder
 
     return is_kitti_folder(path) or (path / "metadata.yaml").is_file()
+
+
+# Names a log's results folder must not take: they are the batch's own entries in DIR (see the layout above).
+RESERVED_NAMES = (WORK_DIR, SUMMARY_JSON, SUMMARY_MD)
+# The keys every summary.json a replay writes holds (rdmnet_core.replay_run.run_replay): how a results folder of
+# this package is told apart from anything else before it is replaced.
+_REPLAY_SUMMARY_KEYS = ("outputs", "registrar", "scans_in", "engine_stats")
+TIMEOUT = "timeout"  # the row "reason" of a log stopped by --log-timeout
 
 
 def _is_results_dir(path: Path) -> bool:
@@ -115,7 +128,9 @@ def result_names(logs: Sequence[Path]) -> List[str]:
         groups: Dict[str, List[int]] = {}
         for i in range(len(logs)):
             groups.setdefault(name(i), []).append(i)
-        clashes = [ids for ids in groups.values() if len(ids) > 1]
+        # A log named like the batch's own entries (DIR/_batch is the work folder) clashes with them: it gets
+        # its parent folders prepended as any clash does, so its results never land on the work folder.
+        clashes = [ids for n, ids in groups.items() if len(ids) > 1 or n in RESERVED_NAMES]
         grown = False
         for ids in clashes:
             for i in ids:
@@ -130,6 +145,9 @@ def result_names(logs: Sequence[Path]) -> List[str]:
         if names.count(n) > 1:
             counts[n] = counts.get(n, 0) + 1
             names[i] = f"{n}__{counts[n]}"
+    for i, n in enumerate(names):  # reserved and no parent left to prepend (a log at the file-system root)
+        if n in RESERVED_NAMES:
+            names[i] = f"log__{n}"
     return names
 
 
@@ -139,7 +157,50 @@ def is_complete(folder: Path) -> bool:
         summary = json.loads((folder / "summary.json").read_text())
     except (OSError, ValueError):
         return False
-    return all((folder / name).exists() for name in summary.get("outputs", []))
+    if not is_replay_results(folder):  # someone else's folder with a summary.json is no finished log of ours
+        return False
+    return all((folder / name).exists() for name in summary["outputs"])
+
+
+def is_replay_results(folder: Path) -> bool:
+    """Whether ``folder`` holds only a results folder this package wrote (so replacing it loses nothing else): a
+    real directory (not a link) whose summary.json is a replay's (its keys) and lists every entry in it.
+    Missing outputs are allowed (an earlier run's folder someone pruned); foreign entries are not."""
+    if folder.is_symlink() or not folder.is_dir():
+        return False
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+        entries = {p.name for p in folder.iterdir()}
+    except (OSError, ValueError):
+        return False
+    if not isinstance(summary, dict) or not all(k in summary for k in _REPLAY_SUMMARY_KEYS):
+        return False
+    outputs = summary["outputs"]
+    return isinstance(outputs, list) and "summary.json" in outputs and entries <= set(map(str, outputs))
+
+
+def _under(a: Path, b: Path) -> bool:
+    """``a`` is ``b`` or lies inside it (both resolved)."""
+    return a == b or b in a.parents
+
+
+def check_output_apart(output: Path, named: Iterable, logs: Iterable) -> None:
+    """FleetError unless the batch folder ``output`` is apart from its inputs (symlinks resolved): it must not be,
+    contain or lie inside any log, nor be or contain a folder named on the command line. Writing DIR/NAME where a
+    recording lies would replace it (``batch data --output data`` on data/drive1/ would put drive1's results
+    over its scans). An output inside a searched folder that is no log itself is fine (discover_logs leaves
+    results and batch folders out)."""
+    out = Path(output).resolve()
+    for kind, paths in (("input", named), ("log", logs)):
+        for raw in paths:
+            p = Path(raw).resolve()
+            inside = _under(out, p) if kind == "log" else out == p
+            if inside or _under(p, out):
+                where = "is" if out == p else "lies inside" if inside else "contains"
+                resolved = f" (resolved: {out} / {p})" if (str(out), str(p)) != (str(output), str(raw)) else ""
+                raise FleetError(f"--output {output} {where} the {kind} {raw}{resolved}: choose a batch folder "
+                                 "apart from the recordings (its results folders would "
+                                 "replace them)")
 
 
 # ------------------------------------------------------------------------------------------------------ one log
@@ -222,6 +283,17 @@ def _maybe_inject_fault(name: str) -> None:
             os._exit(70)
 
 
+class _NotOurs(RuntimeError):
+    """DIR/NAME exists and is not a results folder of this package: the log fails rather than delete it."""
+
+
+def _check_replaceable(final: Path) -> None:
+    if os.path.lexists(final) and not is_replay_results(final):
+        raise _NotOurs(f"{final} exists and is not a results folder written by rdmnet (no replay summary.json "
+                       "listing all it holds, or a link / file): left untouched; move it away or choose another "
+                       "--output")
+
+
 def process_log(spec: Dict[str, Any], on_scan: Optional[Callable[[], None]] = None) -> Dict[str, Any]:
     """Replay one log into ``spec['out_root']/spec['name']`` and return its table row; never raises for a bad log.
 
@@ -251,14 +323,16 @@ def process_log(spec: Dict[str, Any], on_scan: Optional[Callable[[], None]] = No
     error = tb = None
     result = metrics = None
     try:
+        _check_replaceable(final)  # before the work: a folder that is not ours fails this log at once
         run = run_replay(spec["path"], partial, spec["odom_cfg"], spec["reg_cfg"], topic=spec.get("topic"),
                          gt_topic=spec.get("gt_topic"), max_scans=spec.get("max_scans"), progress=False,
                          on_scan=on_scan)
         result, metrics = run.result, run.metrics
-        if final.exists():
-            shutil.rmtree(final)  # --force, or an incomplete folder of an earlier run
+        _check_replaceable(final)  # again: something may have appeared there while the log ran
+        if os.path.lexists(final):
+            shutil.rmtree(final)  # --force, or an incomplete results folder of an earlier run: ours only
         partial.replace(final)
-    except ReplayError as exc:
+    except (ReplayError, _NotOurs) as exc:
         error = str(exc)
     except Exception as exc:  # noqa: BLE001 - a bad log must not stop the batch; its row carries the error
         error = f"{type(exc).__name__}: {exc}"
@@ -352,15 +426,36 @@ def _crash_row(spec: Dict[str, Any], what: str) -> Dict[str, Any]:
     return row
 
 
+def _timeout_row(spec: Dict[str, Any], log_timeout: float, elapsed: float) -> Dict[str, Any]:
+    row = _crash_row(spec, f"timeout: no result after {elapsed:.0f} s (--log-timeout {log_timeout:g}); its "
+                           "worker was stopped (a stalled read, e.g. a hung mount, or a log longer than the limit)")
+    row.update({"reason": TIMEOUT, "wall_s": elapsed})
+    return row
+
+
+def _stop(proc) -> None:
+    """Terminate, then kill ``proc``; a process stuck in the kernel (a dead NFS mount) is left behind as a daemon
+    rather than waited for: the batch must go on."""
+    proc.terminate()
+    proc.join(timeout=5)
+    if proc.is_alive():
+        proc.kill()
+        proc.join(timeout=5)
+
+
 def run_local(specs: List[Dict[str, Any]], workers: int, progress: _Progress, verbose: bool = False,
-              on_row: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[int, Dict[str, Any]]:
-    """Run ``specs`` on ``workers`` spawned processes; a worker that dies is replaced and its log retried once."""
+              on_row: Optional[Callable[[Dict[str, Any]], None]] = None,
+              log_timeout: float = 0.0) -> Dict[int, Dict[str, Any]]:
+    """Run ``specs`` on ``workers`` spawned processes; a worker that dies is replaced and its log retried once.
+    A log running longer than ``log_timeout`` seconds (0: no limit) has its worker stopped and fails with reason
+    ``timeout`` (not retried: a stalled source stalls again); a fresh worker takes the next log."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
     ctx = mp.get_context("spawn")  # no fork of a process that may hold torch / OpenMP threads
     pending = deque(specs)
     attempts: Dict[int, int] = {}
+    started: Dict[int, float] = {}  # monotonic start of each log's current attempt
     rows: Dict[int, Dict[str, Any]] = {}
     pool: List[_Worker] = []
 
@@ -377,6 +472,7 @@ def run_local(specs: List[Dict[str, Any]], workers: int, progress: _Progress, ve
         if pending:
             w.task = pending.popleft()
             attempts[w.task["index"]] = attempts.get(w.task["index"], 0) + 1
+            started[w.task["index"]] = time.monotonic()
             w.conn.send(w.task)
         else:
             w.task = None
@@ -421,6 +517,16 @@ def run_local(specs: List[Dict[str, Any]], workers: int, progress: _Progress, ve
                         finish(spec["index"], _crash_row(spec, f"worker process died twice (exit code {code})"))
                     if pending:
                         assign(start())
+                elif w.task is not None and log_timeout > 0 and \
+                        time.monotonic() - started[w.task["index"]] > log_timeout:
+                    spec, elapsed = w.task, time.monotonic() - started[w.task["index"]]
+                    _stop(w.proc)
+                    w.conn.close()
+                    pool.remove(w)
+                    progress.write(f"{spec['name']}: no result after {elapsed:.0f} s: stopped (--log-timeout)")
+                    finish(spec["index"], _timeout_row(spec, log_timeout, elapsed))
+                    if pending:
+                        assign(start())
     finally:
         for w in pool:
             if w.proc.is_alive() and w.task is not None:
@@ -436,7 +542,10 @@ def run_local(specs: List[Dict[str, Any]], workers: int, progress: _Progress, ve
 
 
 def _ray_process_log(spec: Dict[str, Any], counter=None) -> Dict[str, Any]:
-    """The Ray task: :func:`process_log`, counting scans on the progress actor (fire and forget)."""
+    """The Ray task: :func:`process_log`, counting scans on the progress actor (fire and forget); it tells the
+    actor when it starts, so the driver times a log from its start, not from its submission (tasks queue)."""
+    if counter is not None:
+        counter.started.remote(spec["index"])
     on_scan = (lambda: counter.add.remote(1)) if counter is not None else None
     return process_log(spec, on_scan=on_scan)
 
@@ -444,12 +553,32 @@ def _ray_process_log(spec: Dict[str, Any], counter=None) -> Dict[str, Any]:
 class _ScanCounter:
     def __init__(self) -> None:
         self.total = 0
+        self.attempts: Dict[int, int] = {}  # log index -> attempts started (a retry starts the clock again)
 
     def add(self, n: int) -> None:
         self.total += n
 
     def get(self) -> int:
         return self.total
+
+    def started(self, index: int) -> None:
+        self.attempts[index] = self.attempts.get(index, 0) + 1
+
+    def starts(self) -> Dict[int, int]:
+        return dict(self.attempts)
+
+
+def check_results_present(row: Dict[str, Any], out_root: Path) -> Dict[str, Any]:
+    """``row`` as reported by a worker, failed unless the results it claims (ok / data_lost) are a complete
+    results folder where this process looks (a Ray worker on another node writes to its own disk unless the
+    batch folder is on storage shared by every node)."""
+    folder = Path(out_root) / row["name"]
+    if row.get("status") in ("ok", "data_lost") and not is_complete(folder):
+        row = dict(row, status="failed", reason="results_missing",
+                   error=f"the worker on {row.get('host') or 'another host'} reported {row['status']}, but "
+                         f"{folder} holds no complete results (summary.json) on {socket.gethostname()}, where "
+                         "this batch looks: put the batch folder on storage every Ray node shares")
+    return row
 
 
 def import_ray():
@@ -462,10 +591,13 @@ def import_ray():
 
 
 def run_ray(specs: List[Dict[str, Any]], address: Optional[str], num_cpus: Optional[int], threads: int,
-            progress: _Progress, on_row: Optional[Callable[[Dict[str, Any]], None]] = None
-            ) -> Dict[int, Dict[str, Any]]:
+            progress: _Progress, on_row: Optional[Callable[[Dict[str, Any]], None]] = None,
+            log_timeout: float = 0.0) -> Dict[int, Dict[str, Any]]:
     """One Ray task per log (``num_cpus=threads``, retried once when its worker dies). Connects to ``address``, or
-    starts a local Ray with ``num_cpus`` CPUs, unless this process already has Ray initialized (then uses it)."""
+    starts a local Ray with ``num_cpus`` CPUs, unless this process already has Ray initialized (then uses it).
+    A task running longer than ``log_timeout`` seconds (0: no limit) from its start is cancelled (its worker
+    killed, no retry) and its log fails with reason ``timeout``. Every row claiming results is checked against
+    the batch folder as this process sees it (:func:`check_results_present`)."""
     ray = import_ray()
     started = False
     if not ray.is_initialized():
@@ -485,20 +617,41 @@ def run_ray(specs: List[Dict[str, Any]], address: Optional[str], num_cpus: Optio
     rows: Dict[int, Dict[str, Any]] = {}
     try:
         task = ray.remote(num_cpus=threads, max_retries=1, retry_exceptions=False)(_ray_process_log)
-        counter = ray.remote(num_cpus=0)(_ScanCounter).remote() if progress.enabled else None
+        counter = (ray.remote(num_cpus=0)(_ScanCounter).remote() if progress.enabled or log_timeout > 0
+                   else None)
         refs = {task.remote(spec, counter): spec for spec in specs}
         seen_scans = 0
+        clock: Dict[int, tuple] = {}  # log index -> (attempts started, when this process first saw the last one)
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
-            if counter is not None:
+            if counter is not None and progress.enabled:
                 total = ray.get(counter.get.remote())
                 progress.scans(total - seen_scans)
                 seen_scans = total
+            expired = []
+            if log_timeout > 0:
+                now = time.monotonic()  # this process's clock: the nodes' clocks need not agree with it
+                for index, count in ray.get(counter.starts.remote()).items():
+                    if clock.get(index, (None,))[0] != count:
+                        clock[index] = (count, now)
+                expired = [ref for ref, spec in refs.items() if ref not in done and spec["index"] in clock
+                           and now - clock[spec["index"]][1] > log_timeout]
+            for ref in expired:
+                spec = refs.pop(ref)
+                ray.cancel(ref, force=True)  # kills its worker; a cancelled task is not retried
+                elapsed = time.monotonic() - clock[spec["index"]][1]
+                progress.write(f"{spec['name']}: no result after {elapsed:.0f} s: cancelled (--log-timeout)")
+                row = _timeout_row(spec, log_timeout, elapsed)
+                rows[spec["index"]] = row
+                progress.log_done(row)
+                if on_row is not None:
+                    on_row(row)
             for ref in done:
                 spec = refs.pop(ref)
                 try:
                     row = ray.get(ref)
                     row["attempts"] = None  # Ray retries on its own; the count is not reported back
+                    row = check_results_present(row, Path(spec["out_root"]))
                 except ray.exceptions.RayError as exc:
                     row = _crash_row(spec, f"Ray task failed after one retry: {type(exc).__name__}: "
                                            f"{str(exc).splitlines()[0] if str(exc) else ''}")
@@ -539,7 +692,8 @@ def markdown_table(table: Dict[str, Any]) -> str:
                      f"{_fmt(r.get('drift_percent'), 2)} | {_fmt(r.get('end_error_percent'), 2)} | "
                      f"{_fmt(r.get('wall_s'), 1)} | {_fmt(r.get('cpu_s'), 1)} | {notes} |")
     t = table["totals"]
-    lines += ["", f"{t['logs']} logs: {t['ok']} ok, {t['data_lost']} with data lost, {t['failed']} failed "
+    timeouts = f" ({t['timeout']} timed out)" if t.get("timeout") else ""
+    lines += ["", f"{t['logs']} logs: {t['ok']} ok, {t['data_lost']} with data lost, {t['failed']} failed{timeouts} "
                   f"({t['resumed']} done before this run). {t['scans_in']} scans, {t['registered']} registered, "
                   f"{t['degraded']} degraded, {t['skipped']} skipped.",
               f"This run: {t['processed_logs']} logs, {t['processed_scans']} scans in {t['wall_s']:.1f} s wall "
@@ -556,6 +710,7 @@ def build_table(rows: List[Dict[str, Any]], wall_s: float, executor: str, config
         "ok": sum(r["status"] == "ok" for r in rows),
         "data_lost": sum(r["status"] == "data_lost" for r in rows),
         "failed": sum(r["status"] == "failed" for r in rows),
+        "timeout": sum(r.get("reason") == TIMEOUT for r in rows),  # of the failed: stopped by --log-timeout
         "resumed": sum(bool(r.get("resumed")) for r in rows),
         "scans_in": sum(int(r.get("scans_in") or 0) for r in rows),
         "registered": sum(int(r.get("registered") or 0) for r in rows),
@@ -590,4 +745,5 @@ def previous_rows(out_root: Path) -> Dict[str, Dict[str, Any]]:
 
 __all__ = ["discover_logs", "result_names", "is_complete", "process_log", "run_local", "run_ray", "build_table",
            "write_table", "markdown_table", "log_status", "row_from_results", "previous_rows", "FleetError",
-           "import_ray"]
+           "import_ray", "check_output_apart", "check_results_present", "is_replay_results", "RESERVED_NAMES",
+           "TIMEOUT"]

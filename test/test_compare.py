@@ -112,7 +112,7 @@ def compare_run(kiss, kitti09, tmp_path_factory):
 
 def test_compare_table_rows_and_metrics(compare_run, capsys):
     rc, rows, md, work = compare_run
-    assert rc == 0
+    assert rc == 1  # the rdmnet rows failed (missing checkpoint): the table is written, the command fails
     assert [(r["sequence"].split()[0], r["method"]) for r in rows] == [
         ("sim-vlp16-kitti-00-12-s3", "icp"), ("sim-vlp16-kitti-00-12-s3", "kiss-icp"),
         ("sim-vlp16-kitti-00-12-s3", "rdmnet"), ("kitti09-frames10-14", "icp"),
@@ -160,6 +160,23 @@ def test_format_table_shows_missing_drift_as_dash():
 def test_compare_bad_arguments(tmp_path):
     assert cli_main(["compare", "--no-sim", "--no-real", "--sequence", "nopath", "--work-dir", str(tmp_path)]) == 2
     assert cli_main(["compare", "--sim", "hdl64:x", "--work-dir", str(tmp_path)]) == 2
+
+
+def test_compare_exit_status_is_nonzero_when_one_row_fails(kitti09, tmp_path, capsys):
+    """One good sequence (real KITTI 09 frames, icp) beside one that does not exist: the table shows both rows,
+    the good one with its metrics, and the command exits 1 (it used to exit 0 when any row succeeded)."""
+    rows_json = tmp_path / "rows.json"
+    rc = cli_main(["compare", "--no-sim", "--no-real", "--methods", "icp", "--threads", "1",
+                   "--sequence", f"real={kitti09}", "--sequence", f"gone={tmp_path / 'no_such_sequence'}",
+                   "--work-dir", str(tmp_path / "w"), "--json", str(rows_json)])
+    assert rc == 1
+    rows = {r["sequence"]: r for r in json.loads(rows_json.read_text())["rows"]}
+    assert set(rows) == {"real", "gone"}
+    assert "error" not in rows["real"] and rows["real"]["scans_in"] == 5
+    assert rows["real"]["metrics"]["end_pose_error"]["trans_m"] < 0.3
+    assert "error" in rows["gone"] and "no_such_sequence" in rows["gone"]["error"]
+    table = capsys.readouterr().out
+    assert "real" in table and "gone" in table and "failed: " in table  # still printed in full
 
 
 def test_scaling_icp_points_sweep_and_plot(tmp_path, kitti09):

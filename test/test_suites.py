@@ -70,3 +70,28 @@ def test_hard_suite_covers_the_issue_cases():
     assert any("vlp16" in a for a in args.values())  # sparse sensor
     gaps = [s for s in HARD_SUITE if s.gaps]
     assert gaps and "restart" in gaps[0].extra["kinds"] and set(gaps[0].extra["gap_s"]) == {1.0, 2.0}
+
+
+def test_suite_exit_status_is_nonzero_when_one_row_fails(tmp_path, monkeypatch, capsys):
+    """`rdmnet compare --suite` on a one-sequence suite (4 simulated VLP-16 scans): the icp row runs, the rdmnet
+    row fails (its checkpoint does not exist). Both tables are printed and the suite exits 1 (it used to exit 0
+    when any row succeeded)."""
+    import argparse
+    import json
+
+    from rdmnet_core.commands import compare, suites
+
+    tiny = [suites.SuiteSequence("tiny_vlp16", "4 scans of the KITTI 00 path, VLP-16",
+                                 ["--trajectory", "kitti-00", "--scans", "4", "--sensor", "vlp16", "--seed", "7"])]
+    monkeypatch.setitem(suites.SUITES, "tiny", tiny)  # a real suite, just a short one (the hard one takes minutes)
+    parser = argparse.ArgumentParser()
+    compare.add_arguments(parser)
+    args = parser.parse_args(["--suite", "hard", "--methods", "icp", "rdmnet", "--threads", "1",
+                              "--checkpoint", str(tmp_path / "missing.pth"), "--work-dir", str(tmp_path / "w"),
+                              "--json", str(tmp_path / "suite.json")])
+    args.suite = "tiny"
+    assert compare.main(args) == 1
+    rows = {r["method"]: r for r in json.loads((tmp_path / "suite.json").read_text())["rows"]}
+    assert "error" not in rows["icp"] and rows["icp"]["scans_in"] == 4
+    assert "missing.pth" in rows["rdmnet"]["error"]
+    assert "failed: " in capsys.readouterr().out

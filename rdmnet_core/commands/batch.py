@@ -5,8 +5,9 @@ below apply to every log), in ``DIR/NAME``; ``DIR/batch_summary.json`` / ``.md``
 process pool by default (``--workers``, default one per core, torch threads split between them), on a local Ray
 with ``--ray`` or on an existing Ray cluster with ``--ray-address`` (needs ``pip install 'rdmnet_ros[fleet]'``).
 A rerun skips the logs whose results folder is complete (``--force`` redoes them). Exit status: 0 when every log
-is ok, 1 when any log failed, 4 when none failed but some lost data (skipped scans, truncated / corrupt recording:
-`rdmnet replay`'s 4), 2 when the batch could not start, 130 when interrupted.
+is ok, 1 when any log failed (a timed-out one included), 4 when none failed but some lost data (skipped scans,
+truncated / corrupt recording: `rdmnet replay`'s 4), 2 when the batch could not start (an --output that is,
+contains or lies inside a recording is refused before any work), 130 when interrupted.
 See :mod:`rdmnet_core.fleet`.
 """
 from __future__ import annotations
@@ -46,6 +47,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ray.add_argument("--ray-address", metavar="ADDRESS",
                      help="run on an existing Ray cluster ('auto', 'ray://head:10001', 'head:6379')")
     p.add_argument("--force", action="store_true", help="redo logs whose results folder is already complete")
+    p.add_argument("--log-timeout", type=float, default=0.0, metavar="SECONDS",
+                   help="fail a log (reason 'timeout') that has not finished this many seconds after its worker "
+                        "started it, and go on with the others: stops a log stuck on a stalled read (a hung "
+                        "mount). Default 0 = no limit, because a log's run time grows with its length and the "
+                        "registrar (a long drive with the network on CPU takes hours), so no fixed value is safe; "
+                        "set a few times your longest log's replay time")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -67,6 +74,14 @@ def main(args) -> int:
         return 2
     if args.workers is not None and args.workers < 1 or args.threads is not None and args.threads < 1:
         LOG.error("--workers and --threads must be at least 1")
+        return 2
+    if not args.log_timeout >= 0 or args.log_timeout == float("inf"):  # NaN fails the first test
+        LOG.error("--log-timeout must be a finite number of seconds >= 0 (0: no limit), not %s", args.log_timeout)
+        return 2
+    try:
+        fleet.check_output_apart(out, args.logs, logs)  # before anything is written or removed
+    except fleet.FleetError as exc:
+        LOG.error("%s", exc)
         return 2
     if args.ray or args.ray_address:
         try:
@@ -119,10 +134,10 @@ def main(args) -> int:
     try:
         if specs and (args.ray or cluster):
             rows.update(fleet.run_ray(specs, args.ray_address, None if cluster else workers * threads, threads,
-                                      progress, on_row=on_row))
+                                      progress, on_row=on_row, log_timeout=args.log_timeout))
         elif specs:
             rows.update(fleet.run_local(specs, workers, progress, verbose=getattr(args, "verbose", False),
-                                      on_row=on_row))
+                                      on_row=on_row, log_timeout=args.log_timeout))
     except fleet.FleetError as exc:
         progress.close()
         LOG.error("%s", exc)

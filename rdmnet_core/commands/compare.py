@@ -267,6 +267,8 @@ def main(args) -> int:
 
         args.json.write_text(json.dumps(with_provenance(rows, prov), indent=1, default=str))
         print(f"rows written to {args.json}")
-    return 0 if any("error" not in r for r in rows) else 1
+    # Any failed row fails the command (the table above still shows every row): a comparison with a method
+    # missing is not the comparison asked for, and scripts / CI must see it.
+    return 1 if not rows or any("error" in r for r in rows) else 0
 
 

@@ -308,7 +308,8 @@ def run_suite_command(args, run_compare, format_table) -> int:
     if args.markdown:
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text(format_table(result["rows"], markdown=True))
-    return 0 if any("error" not in r for r in result["rows"]) else 1
+    # As `rdmnet compare`: one failed row fails the suite (both tables are printed first).
+    return 1 if not result["rows"] or any("error" in r for r in result["rows"]) else 0
 
 
 __all__ = ["ALL_METHODS", "HARD_SUITE", "PAIR_REGISTRARS", "same_set_pairs", "SUITES", "SuiteSequence", "build_stream", "gap_rows", "gap_summary",
