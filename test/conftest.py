@@ -1,8 +1,10 @@
 """Shared fixtures: the real recordings in ../shared/data (read-only; never copied into the repo)."""
+import importlib
 import os
 import subprocess
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -15,6 +17,28 @@ if SHARED.is_dir():
 # Device of the golden end-to-end network checks: cpu unless RDMNET_TEST_DEVICE says otherwise (tools/gpu_check.sh
 # sets cuda). A requested device that is absent fails the run: it is never silently replaced by the CPU.
 TEST_DEVICE = os.environ.get("RDMNET_TEST_DEVICE", "cpu")
+
+
+# Modules the tested install ('.[ros,test]', setup.py's extras) provides, with the extra that brings each. Under CI
+# a missing one is a broken install and fails; run by hand without that extra, its tests skip. Optional modules
+# the install does not provide (launch, launch_ros, tf2_ros: a full ROS install only) keep pytest.importorskip.
+INSTALLED_MODULES = {"rclpy": "ros", "ray": "test", "kiss_icp": "test", "genz_icp": "test", "evo": "test",
+                     "pyarrow": "test"}
+
+
+def require_module(name: str) -> ModuleType:
+    """``pytest.importorskip`` for a module the install provides: a failure under CI, a skip otherwise. Usable at
+    module level (a failure there is a collection error, never a silently skipped file)."""
+    extra = INSTALLED_MODULES.get(name)
+    if extra is None:
+        raise ValueError(f"{name!r} is not provided by the install: use pytest.importorskip for optional modules")
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        error = exc  # reported below, outside the handler: one clear line, not a chained traceback
+    if os.environ.get("CI"):
+        pytest.fail(f"{name} is missing, but the '.[{extra}]' install provides it: {error!r}", pytrace=False)
+    pytest.skip(f"{name} not installed (pip install '.[{extra}]')", allow_module_level=True)
 
 
 def _require(path: Path) -> Path:

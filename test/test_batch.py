@@ -183,7 +183,9 @@ def test_ray_missing_is_a_clear_error(logs, tmp_path, monkeypatch, caplog):
 
 def test_local_ray_two_workers(logs, references, tmp_path):
     """Ray as the CLI starts it (local, 2 CPUs): a worker crash is retried by Ray, a rerun skips finished logs."""
-    pytest.importorskip("ray", reason="Ray is not installed (pip install '.[fleet]'); the Ray executor is untested")
+    from conftest import require_module
+
+    require_module("ray")  # the '.[test]' install provides it (and '.[fleet]'): missing in CI fails
     marker = tmp_path / "crash-marker"
     marker.touch()
     out = tmp_path / "ray"

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rdmnet_core.cli import main as cli_main
+from conftest import require_module
 from rdmnet_core.commands.compare import SimSpec, ensure_simulated, format_table
 from rdmnet_core.resources import peak_rss_mb
 from rdmnet_core.evaluation import trajectory_metrics
@@ -15,7 +16,7 @@ from rdmnet_core.sources import open_source
 
 @pytest.fixture(scope="module")
 def kiss():
-    return pytest.importorskip("kiss_icp", reason="KISS-ICP not installed (pip install kiss-icp, the [bench] extra)")
+    return require_module("kiss_icp")
 
 
 def test_kiss_icp_adapter_reproduces_reference_measurement(kiss, kitti09):
@@ -48,10 +49,10 @@ def test_peer_deskewed_pose_belongs_to_the_instant_its_preprocessor_deskews_to(p
     from rdmnet_core.types import Scan
 
     if peer == "kiss":
-        pytest.importorskip("kiss_icp")
+        require_module("kiss_icp")
         from kiss_icp.preprocess import Preprocessor
     else:
-        pytest.importorskip("genz_icp")
+        require_module("genz_icp")
         from genz_icp.preprocess import Preprocessor
     rng = np.random.default_rng(3)
     n = 2000

@@ -15,7 +15,8 @@ def test_demo_writes_a_replay_folder_with_accurate_metrics(tmp_path, capsys, shi
     assert len((odo / "poses_tum.txt").read_text().splitlines()) == 15
     metrics = json.loads((odo / "metrics.json").read_text())
     # 15 scans of a simulated VLP-16 at 10 Hz (~11 m) against exact ground truth. Measured: ATE 7.9 mm, end-pose
-    # error 1.6 cm / 0.13 deg; bounds about 4x / 3x that (a broken chain or the GICP fallback is far off).
+    # error 1.6 cm / 0.13 deg; bounds about 4x / 3x that (a broken chain is far off). GICP alone is as accurate
+    # here (--registrar icp: ATE 8.4 mm, end 2.3 cm / 0.04 deg), so the network's part is checked by its counters.
     assert metrics["trajectory"]["ate"]["rmse_m"] < 0.03
     assert metrics["trajectory"]["end_pose_error"]["trans_m"] < 0.06
     assert metrics["trajectory"]["end_pose_error"]["rot_deg"] < 0.4
@@ -26,6 +27,14 @@ def test_demo_writes_a_replay_folder_with_accurate_metrics(tmp_path, capsys, shi
     assert "registrar rdmnet" in out_text and "registrar icp" not in out_text
     summary = json.loads((odo / "summary.json").read_text())
     assert summary["registrar"] == "rdmnet" and summary["refine"] is True
+    # What the network contributed (the accuracy above GICP tracking reaches alone): the second scan, with no
+    # velocity yet, is the network's recovery, and the one keyframe edge of the ~11 m drive was registered by the
+    # network and arbitrated (GICP's edge kept: measured tracking_won 1). With --registrar icp there is no recovery
+    # and no edge: pose_sources {init 1, tracking 14}, every edge counter 0.
+    assert summary["pose_sources"].get("recovery") == 1, summary["pose_sources"]
+    assert summary["recoveries"]["succeeded"] == 1, summary["recoveries"]
+    edges = summary["edges"]
+    assert edges["network_won"] + edges["tracking_won"] >= 1 and edges["network_failed"] == 0, edges
     assert summary["registered"] == 15 and summary["skipped_total"] == 0
     # A rerun replaces the demo's own results instead of failing.
     assert rdmnet(args) == 0

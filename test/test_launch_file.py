@@ -17,7 +17,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-pytest.importorskip("rclpy")
+from conftest import require_module
+
+require_module("rclpy")  # the '.[ros]' install provides it: missing in CI is a failure, not a skip
 
 from rdmnet_ros import node as rdmnet_node  # noqa: E402
 

@@ -20,7 +20,9 @@ from typing import Dict, List, Optional
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+from conftest import require_module
+
+rclpy = require_module("rclpy")  # the '.[ros]' install provides it: missing in CI fails
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseArray, PoseStamped  # noqa: E402
@@ -276,9 +278,13 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     np.testing.assert_allclose(poses, replay_poses, atol=REPLAY_TOLERANCE)
 
 
-def test_node_with_shipped_defaults_runs_the_network(tmp_path, kitti_bag, shipped_model):
+def test_node_with_shipped_defaults_runs_the_network(tmp_path, kitti_bag, kitti09, shipped_model):
     """Out of the box (params file as shipped: registrar rdmnet, the shipped model, GICP refinement): the node
-    loads the network and follows the real KITTI ground truth over DDS."""
+    loads the network, hands it the second scan (no velocity yet) in its own process, gets its answer back, and
+    follows the real KITTI ground truth over DDS. GICP tracking alone (registrar icp) follows it as well, so the
+    network's part is checked by its counters: with icp there is no recovery at all (recoveries.* all 0)."""
+    from rdmnet_core.sources import open_source
+
     bag, stamps, gt = kitti_bag
     domain = unique_domain_id()
     env = ros_env(domain)
@@ -291,7 +297,26 @@ def test_node_with_shipped_defaults_runs_the_network(tmp_path, kitti_bag, shippe
         obs.wait_for(lambda: len(obs.odometry) >= 5, 60, node, "5 odometry messages")
         obs.wait_for(lambda: obs.diagnostics and obs.diagnostics[-1].get("processed") == "5", 10, node,
                      "diagnostics counting 5 processed scans")
-        assert obs.latest_diag()["registrar"] == "rdmnet"
+        diag = obs.latest_diag()
+        assert diag["registrar"] == "rdmnet"
+        # edge_mode process: the second scan's recovery went to the network's process (tracking answered the scan
+        # meanwhile); the 1.6 m drive has no keyframe edge. Its answer is folded in at the next cloud, so clouds
+        # with an old stamp (skipped, counted) are sent until the diagnostics show it: found, and GICP from it
+        # agreed (succeeded, or stale since tracking had resumed), never failed.
+        assert diag["recoveries.attempted"] == "1", diag
+        probe = _cloud(stamps[0], voxel_downsample(next(iter(open_source(kitti09))).points, 0.5))
+
+        def recovery_done(d: Dict[str, str]) -> int:
+            return sum(int(d.get(f"recoveries.{k}", "0")) for k in ("succeeded", "stale", "failed"))
+
+        deadline = time.monotonic() + 180.0  # the network on the CPU at niceness 19, on a shared machine
+        while not recovery_done(obs.latest_diag()) and time.monotonic() < deadline:
+            assert node.poll() is None, (tmp_path / "node.log").read_text()
+            obs.cloud_pub.publish(probe)
+            time.sleep(1.0)
+        diag = obs.latest_diag()
+        assert int(diag["recoveries.succeeded"]) + int(diag["recoveries.stale"]) == 1, diag
+        assert diag["recoveries.failed"] == "0" and diag["errors"] == "0", diag
     finally:
         rc = stop_process(node)
         obs.close()

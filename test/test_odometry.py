@@ -346,8 +346,11 @@ def test_refinement_recovers_a_perturbed_seed(kitti):
 # ----------------------------------------------------------------------------------------------- the network
 def test_engine_runs_the_rdmnet_registrar(kitti, shipped_model):
     """The engine with the shipped (trained) default network, refinement off, on real KITTI 09 frames 10 -> 11
-    (0.4 m apart): the scan is registered (status OK, not a prior fallback) and the network's own pose is within
-    the measured model-only error of this pair (README per-pair table, pair 0-1: 14.8 cm / 0.14 deg) x ~2."""
+    (0.4 m apart): the second scan (no velocity yet) is the network's to register prior-free, so its pose comes from
+    the network's recovery (GICP alone would track it: pose_source "tracking", no recovery), and the network's own
+    answer (before the recovery's GICP check) is within the measured model-only error of this pair (README per-pair
+    table, pair 0-1: 14.8 cm / 0.14 deg) x ~2. Measured here: 1.1 cm / 0.03 deg."""
+    from rdmnet_core.odometry import SRC_RECOVERY
     from rdmnet_core.registration import RefineConfig
 
     scans, gt = kitti
@@ -359,6 +362,13 @@ def test_engine_runs_the_rdmnet_registrar(kitti, shipped_model):
     assert e0.status == EstimateStatus.INITIALIZING
     assert e1.status == EstimateStatus.OK, e1.message
     assert e1.registration is not None and e1.registration.num_inliers >= 10
+    assert e1.pose_source == SRC_RECOVERY, e1.pose_source
+    rec = engine.stats["recoveries"]
+    assert (rec["attempted"], rec["succeeded"], rec["failed"]) == (1, 1, 0), rec
+    # The recovery's answer is GICP from the network's: seed_transform is the network's own (scan -> scan 0).
+    assert e1.registration.seed_transform is not None
+    rot_deg, trans_m = pose_error(e1.registration.seed_transform, gt[1])
+    assert trans_m < 0.30 and rot_deg < 0.30, (trans_m, rot_deg)
     rot_deg, trans_m = pose_error(e1.pose, gt[1])
     assert trans_m < 0.30 and rot_deg < 0.30, (trans_m, rot_deg)
 

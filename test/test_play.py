@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+from conftest import require_module
+
+rclpy = require_module("rclpy")  # the '.[ros]' install provides it: missing in CI fails
 
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402

@@ -2,7 +2,9 @@
 import numpy as np
 import pytest
 
-pytest.importorskip("rclpy")
+from conftest import require_module
+
+require_module("rclpy")  # the '.[ros]' install provides it: missing in CI is a failure, not a skip
 
 from builtin_interfaces.msg import Time  # noqa: E402
 from geometry_msgs.msg import Pose  # noqa: E402

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from conftest import require_module
 from rdmnet_core.geometry import inverse
 from rdmnet_core.commands.suites import HARD_SUITE, build_stream, turn_indices
 from rdmnet_core.types import Scan
@@ -10,7 +11,7 @@ from rdmnet_core.types import Scan
 def test_genz_icp_peer_on_real_kitti_frames(kitti09):
     """GenZ-ICP with its KITTI preset over the five real KITTI 09 frames (1.6 m). Measured here: 3.9 cm / 0.13 deg
     end-pose error; the bound is about 2.5x that."""
-    pytest.importorskip("genz_icp", reason="GenZ-ICP not installed (pip install genz-icp, the [bench] extra)")
+    require_module("genz_icp")
     from rdmnet_core.evaluation import pose_error
     from rdmnet_core.peers import GenZIcpOdometry, genz_icp_version
     from rdmnet_core.sources.kitti import KittiSource
