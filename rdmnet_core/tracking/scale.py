@@ -1,0 +1,56 @@
+"""Scan scale: the range statistics of a scan and the voxel sizes derived from them (issue #31).
+
+A 5 m room and a 60 m street need voxels two orders of magnitude apart (measured: 0.3 m keyframe voxels tuned to
+KITTI streets let a still HDL-32E indoors creep 10-35 cm; 5 cm fixed it). KISS-ICP derives its voxel from the
+maximum range; the maximum is one stray return (the indoor pair reaches 77 m through a window while its median is
+3.8 m), so the scale here is the median range of the points kept, which every scan of a scene shares.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ScanScale:
+    """Range statistics of one scan [m] (points within the tracker's min/max range only)."""
+
+    points: int
+    median_range: float
+    p90_range: float
+    max_range: float
+
+    @classmethod
+    def of(cls, ranges: np.ndarray) -> "ScanScale":
+        if len(ranges) == 0:
+            raise ValueError("ScanScale of an empty scan")
+        p50, p90 = np.percentile(ranges, [50.0, 90.0])
+        return cls(int(len(ranges)), float(p50), float(p90), float(np.max(ranges)))
+
+
+@dataclass(frozen=True)
+class DerivedSizes:
+    """The sizes a tracker uses, each either derived from a :class:`ScanScale` or given explicitly."""
+
+    voxel_size: float  # m, map voxels (small_gicp GaussianVoxelMap leaf size)
+    source_resolution: float  # m, voxel-grid downsampling of each registered scan
+    still_translation: float  # m, motion over the still window below which the sensor is still
+
+
+def derive_sizes(scale: ScanScale, *, voxel_size, voxel_range_ratio: float, min_voxel_size: float,
+                 max_voxel_size: float, source_resolution, source_voxel_ratio: float,
+                 still_translation, still_range_ratio: float) -> DerivedSizes:
+    """Sizes from ``scale``; an explicit (not None) ``voxel_size`` / ``source_resolution`` / ``still_translation``
+    wins over its derived value. The derived voxel is clamped to [min_voxel_size, max_voxel_size]."""
+    voxel = float(voxel_size) if voxel_size is not None else float(
+        np.clip(voxel_range_ratio * scale.median_range, min_voxel_size, max_voxel_size))
+    source = float(source_resolution) if source_resolution is not None else voxel * source_voxel_ratio
+    # Registration noise grows with range (a fixed angular error moves far points more), so does the still bound;
+    # clamped to [1, 5] cm: below 1 cm is under the sensor's own noise, above 5 cm over the window is real motion.
+    still = float(still_translation) if still_translation is not None else float(
+        np.clip(still_range_ratio * scale.median_range, 0.01, 0.05))
+    return DerivedSizes(voxel, source, still)
+
+
+__all__ = ["ScanScale", "DerivedSizes", "derive_sizes"]

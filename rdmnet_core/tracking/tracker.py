@@ -1,0 +1,286 @@
+"""Scan-to-local-map tracking, scale-adaptive, still when the sensor is still (issue #31; a standalone prototype
+that the engine will call instead of tracking against one keyframe).
+
+``LocalMapTracker(config).register(points, initial_guess)`` aligns a scan (sensor frame) to the local map of recent
+scans (map/odom frame) by small_gicp's voxelized GICP and returns a :class:`TrackResult`; ``update(points, pose)``
+adds the scan to the map; ``reset()`` forgets map, scale and history.
+
+Scale: with no explicit sizes the map voxel, the source resolution and the still bound come from the median range of
+the first scan after a reset (rdmnet_core.tracking.scale), so a 5 m room and a 60 m street need no configuration.
+The maximum correspondence distance follows the recent model deviations (rdmnet_core.tracking.adaptive_threshold)
+between ``voxel_size`` (VGICP pairs a point with the Gaussian of its voxel, so less than a voxel loses true pairs:
+measured 0.85 % vs 0.83 % drift on KITTI at half a voxel) and ``max_correspondence_voxels`` voxels.
+
+Still: :class:`~rdmnet_core.tracking.still.StillDetector` over the tracked poses; while still, ``update`` does not
+insert (``update_map_while_still``), so the map stays what it was when the sensor stopped and each still scan is an
+independent registration to the same map: its errors do not add up.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import ClassVar, Dict, Optional
+
+import numpy as np
+
+from ..config_io import Range, check_ranges
+from .adaptive_threshold import AdaptiveThreshold, model_deviation
+from .local_map import LocalMap
+from .scale import DerivedSizes, ScanScale, derive_sizes
+from .still import StillDetector
+
+LOG = logging.getLogger(__name__)
+
+
+@dataclass
+class LocalMapTrackerConfig:
+    """Options of :class:`LocalMapTracker` (None: derived from the scan's scale, module docstring).
+
+    voxel_size:          m, map voxels; None = voxel_range_ratio x median range, clamped to [min_voxel_size,
+                         max_voxel_size]. Measured on 100 real KITTI seq 00 scans 1.8 m apart (median range 9.7 m):
+                         1.5 m voxels lose the first turn (4.9 % drift), 2.5-3 m track it (0.76-0.90 %).
+    voxel_range_ratio:   0.32: 3.1 m on KITTI, 1.2 m in the 3.8 m-median indoor pair (KITTI drift: 2.9 m 0.91 %,
+                         3.0 m 0.76 %, 3.1 m 0.79 %, 3.5 m 0.86 %: sensitive on this short stretch).
+    source_resolution:   m, voxel grid of the registered scan; None = voxel_size x source_voxel_ratio (1/6: 0.5 m
+                         on KITTI; 0.3 m there was worse, 1.1 % drift, and twice the CPU).
+    num_neighbors:       points per covariance of the source (20: 0.76 % vs 0.83 % drift with 10 on KITTI).
+    min_range/max_range: m, points kept (max_range 0: no limit); drops the zero returns of invalid beams and, set by
+                         the caller, a robot's own body.
+    max_correspondence_distance: m; None = adaptive (module docstring).
+    adaptive_window / adaptive_multiplier: model deviations kept, and the sigma multiple of the distance.
+    max_correspondence_voxels: ceiling of the adaptive distance in voxels.
+    map_horizon:         insertions after which an unobserved voxel is dropped (50 scans; 20 measured the same).
+    still_window:        scans of the still detector (5: half a second at 10 Hz).
+    still_translation:   m; None = still_range_ratio x median range, clamped to [0.01, 0.05].
+    still_rotation_deg:  deg over the window.
+    update_map_while_still: insert still scans anyway (off: they add nothing and would only fuse noise).
+    min_points:          valid points below which a scan is skipped (counted, logged), not registered.
+    """
+
+    voxel_size: Optional[float] = None
+    voxel_range_ratio: float = 0.32
+    min_voxel_size: float = 0.05
+    max_voxel_size: float = 4.0
+    source_resolution: Optional[float] = None
+    source_voxel_ratio: float = 1.0 / 6.0
+    num_neighbors: int = 20
+    min_range: float = 0.3
+    max_range: float = 0.0
+    max_correspondence_distance: Optional[float] = None
+    adaptive_window: int = 20
+    adaptive_multiplier: float = 3.0
+    max_correspondence_voxels: float = 2.0
+    max_iterations: int = 30
+    num_threads: int = 1  # one: deterministic reductions, and the 2-core target machine is shared
+    map_horizon: int = 50
+    still_window: int = 5
+    still_translation: Optional[float] = None
+    still_range_ratio: float = 0.005
+    still_rotation_deg: float = 0.2
+    update_map_while_still: bool = False
+    min_points: int = 100
+
+    # Allowed values (rdmnet_core.config_io; every one also finite; None passes: "derive it").
+    RANGES: ClassVar[Dict[str, Range]] = {
+        "voxel_size": Range(gt=0, le=20),  # beyond 20 m a voxel holds a whole street: no geometry left
+        "voxel_range_ratio": Range(gt=0, le=2),
+        "min_voxel_size": Range(gt=0),
+        "max_voxel_size": Range(gt=0),
+        "source_resolution": Range(gt=0),
+        "source_voxel_ratio": Range(gt=0, le=1),  # a source coarser than the map has too few points to pair
+        "num_neighbors": Range(ge=3),  # a covariance (a plane) needs 3 points
+        "min_range": Range(ge=0),
+        "max_range": Range(ge=0),  # 0: no limit
+        "max_correspondence_distance": Range(gt=0),
+        "adaptive_window": Range(ge=1),
+        "adaptive_multiplier": Range(gt=0),
+        "max_correspondence_voxels": Range(ge=1),  # below one voxel: module docstring
+        "max_iterations": Range(ge=1),
+        "num_threads": Range(ge=1),
+        "map_horizon": Range(ge=1),
+        "still_window": Range(ge=2),  # one step says nothing of still vs slow
+        "still_translation": Range(gt=0),
+        "still_range_ratio": Range(gt=0, le=0.1),
+        "still_rotation_deg": Range(gt=0, le=10),
+        "min_points": Range(ge=3),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self, "tracking")
+        if not self.min_voxel_size <= self.max_voxel_size:
+            raise ValueError("tracking: need min_voxel_size <= max_voxel_size")
+        if self.max_range and not self.max_range > self.min_range:
+            raise ValueError("tracking: need max_range 0 (no limit) or > min_range")
+
+
+@dataclass
+class TrackResult:
+    """One registration. ``pose``: map <- sensor (4x4); the initial guess when not ``converged``.
+
+    fit_error: small_gicp's final GICP cost; inliers / inlier_ratio: source points paired within the distance;
+    still: the detector's state after this scan; reason: why not converged, or what happened (first scan)."""
+
+    pose: np.ndarray
+    converged: bool
+    inliers: int = 0
+    source_points: int = 0
+    fit_error: float = float("nan")
+    iterations: int = 0
+    max_correspondence_distance: float = float("nan")
+    still: bool = False
+    reason: str = ""
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.inliers / self.source_points if self.source_points else 0.0
+
+
+@dataclass
+class TrackerStats:
+    registered: int = 0
+    skipped_scans: int = 0  # bad input: too few valid points (logged)
+    dropped_points: int = 0  # non-finite or outside [min_range, max_range]
+    inserted: int = 0
+    still_updates_skipped: int = 0
+    last_reason: str = ""
+
+
+class LocalMapTracker:
+    """Scan-to-local-map tracker (module docstring)."""
+
+    def __init__(self, config: Optional[LocalMapTrackerConfig] = None) -> None:
+        import small_gicp  # noqa: F401 - fail early with a clear ImportError
+
+        self.config = config or LocalMapTrackerConfig()
+        self.stats = TrackerStats()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the map, the derived scale, the threshold history and the still state."""
+        self.scale: Optional[ScanScale] = None
+        self.sizes: Optional[DerivedSizes] = None
+        self.map: Optional[LocalMap] = None
+        self.threshold: Optional[AdaptiveThreshold] = None
+        self.still_detector: Optional[StillDetector] = None
+        self._poses: list = []  # the last two tracked poses (constant-velocity guess)
+        self._cached = None  # (points array, preprocessed cloud) of the last registered scan
+
+    # -- helpers -----------------------------------------------------------------------------------------------
+    def _valid(self, points) -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"LocalMapTracker: points must be (N, 3), got shape {pts.shape}")
+        r = np.linalg.norm(pts, axis=1)
+        keep = np.isfinite(r) & (r >= self.config.min_range)  # NaN ranges compare false: dropped
+        if self.config.max_range:
+            keep &= r <= self.config.max_range
+        self.stats.dropped_points += int(len(pts) - keep.sum())
+        return pts[keep]
+
+    def _ensure_scale(self, pts: np.ndarray) -> None:
+        if self.sizes is not None:
+            return
+        c = self.config
+        self.scale = ScanScale.of(np.linalg.norm(pts, axis=1))
+        self.sizes = derive_sizes(self.scale, voxel_size=c.voxel_size, voxel_range_ratio=c.voxel_range_ratio,
+                                  min_voxel_size=c.min_voxel_size, max_voxel_size=c.max_voxel_size,
+                                  source_resolution=c.source_resolution, source_voxel_ratio=c.source_voxel_ratio,
+                                  still_translation=c.still_translation, still_range_ratio=c.still_range_ratio)
+        v = self.sizes.voxel_size
+        self.map = LocalMap(v, c.map_horizon)
+        self.threshold = AdaptiveThreshold(c.adaptive_window, c.adaptive_multiplier, v, v * c.max_correspondence_voxels)
+        self.still_detector = StillDetector(c.still_window, self.sizes.still_translation, c.still_rotation_deg)
+        LOG.info("tracking scale: median range %.2f m -> voxel %.3f m, source %.3f m, still %.3f m",
+                 self.scale.median_range, v, self.sizes.source_resolution, self.sizes.still_translation)
+
+    def _preprocess(self, points):
+        import small_gicp
+
+        if self._cached is not None and self._cached[0] is points:
+            return self._cached[1]
+        pts = self._valid(points)
+        if len(pts) < self.config.min_points:
+            return None
+        self._ensure_scale(pts)
+        cloud, _ = small_gicp.preprocess_points(pts, self.sizes.source_resolution,
+                                                num_neighbors=self.config.num_neighbors,
+                                                num_threads=self.config.num_threads)
+        if cloud.size() < 3:
+            return None
+        self._cached = (points, cloud)
+        return cloud
+
+    @staticmethod
+    def _check_pose(pose, name: str) -> np.ndarray:
+        T = np.asarray(pose, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"LocalMapTracker: {name} must be a finite 4x4 matrix, got shape {T.shape}")
+        return T
+
+    def predicted_pose(self) -> np.ndarray:
+        """Constant-velocity guess from the last two tracked poses (identity motion before two)."""
+        if not self._poses:
+            return np.eye(4)
+        if len(self._poses) == 1:
+            return self._poses[-1].copy()
+        prev, last = self._poses[-2], self._poses[-1]
+        return last @ np.linalg.inv(prev) @ last
+
+    @property
+    def still(self) -> bool:
+        return bool(self.still_detector is not None and self.still_detector.still)
+
+    # -- API ---------------------------------------------------------------------------------------------------
+    def register(self, points, initial_guess: Optional[np.ndarray] = None) -> TrackResult:
+        """Align ``points`` (N, 3, sensor frame) to the local map starting at ``initial_guess`` (map <- sensor;
+        None: :meth:`predicted_pose`). A scan with too few valid points is skipped: not converged, pose = guess."""
+        import small_gicp
+
+        guess = self.predicted_pose() if initial_guess is None else self._check_pose(initial_guess, "initial_guess")
+        cloud = self._preprocess(points)
+        if cloud is None:
+            self.stats.skipped_scans += 1
+            self.stats.last_reason = f"fewer than {self.config.min_points} valid points"
+            LOG.warning("tracking: scan skipped: %s", self.stats.last_reason)
+            return TrackResult(guess, False, still=self.still, reason=self.stats.last_reason)
+        if self.map.empty:
+            self._accept(guess)
+            return TrackResult(guess, True, source_points=int(cloud.size()), still=self.still,
+                               reason="first scan: nothing to register to")
+        mcd = (self.config.max_correspondence_distance if self.config.max_correspondence_distance is not None
+               else self.threshold.max_correspondence_distance)
+        res = small_gicp.align(self.map.voxels, cloud, guess, max_correspondence_distance=mcd,
+                               num_threads=self.config.num_threads, max_iterations=self.config.max_iterations)
+        pose = np.array(res.T_target_source, dtype=np.float64)
+        self.stats.registered += 1
+        result = TrackResult(pose, bool(res.converged), int(res.num_inliers), int(cloud.size()), float(res.error),
+                             int(res.iterations), float(mcd))
+        if not result.converged:
+            # small_gicp stops at max_iterations without meeting its epsilons; the pose is still its best
+            # estimate, so it is kept, and the caller sees converged False.
+            result.reason = f"not converged in {res.iterations} iterations"
+        self.threshold.record(model_deviation(np.linalg.inv(guess) @ pose, self.scale.median_range))
+        self._accept(pose)
+        result.still = self.still
+        return result
+
+    def _accept(self, pose: np.ndarray) -> None:
+        self._poses = (self._poses + [pose.copy()])[-2:]
+        self.still_detector.update(pose)
+
+    def update(self, points, pose) -> bool:
+        """Insert the scan (``points``, sensor frame, at ``pose`` map <- sensor) into the map; returns whether it
+        was inserted (not while still, unless ``update_map_while_still``; not a skipped scan)."""
+        T = self._check_pose(pose, "pose")
+        cloud = self._preprocess(points)
+        if cloud is None:
+            return False
+        if self.still and not self.config.update_map_while_still and not self.map.empty:
+            self.stats.still_updates_skipped += 1
+            return False
+        self.map.insert(cloud, T)
+        self.stats.inserted += 1
+        return True
+
+
+__all__ = ["LocalMapTracker", "LocalMapTrackerConfig", "TrackResult", "TrackerStats"]

@@ -1,0 +1,111 @@
+"""rdmnet_core.tracking.LocalMapTracker on real data: still sensors stay still, KITTI drift is bounded (issue #31)."""
+import numpy as np
+import pytest
+
+from rdmnet_core.config_io import ConfigError
+from rdmnet_core.evaluation import pose_error, trajectory_metrics
+from rdmnet_core.pointcloud2 import read_fields, read_pcd
+from rdmnet_core.sources import open_source
+from rdmnet_core.tracking import LocalMapTracker, LocalMapTrackerConfig
+
+
+def _track(tracker, clouds):
+    results = []
+    for pts in clouds:
+        res = tracker.register(pts)
+        tracker.update(pts, res.pose)
+        results.append(res)
+    return results
+
+
+def _max_offsets(results):
+    errs = np.array([pose_error(r.pose, results[0].pose) for r in results])  # (rot deg, trans m)
+    return errs[:, 1].max(), errs[:, 0].max()
+
+
+def test_still_outdoor_norlab(shared_data):
+    files = sorted((shared_data / "norlab_standstill_14scans" / "velodyne").glob("*.bin"))
+    clouds = [np.fromfile(f, np.float32).reshape(-1, 4)[:, :3] for f in files]
+    # min_range 2 m drops the robot's own body (~10 % of the points), which moves with the sensor and would pin the
+    # pose to identity. voxel_size 1 m: the derived 4 m voxels of this sparse 20 m-median scene are biased by 2.8-3.7
+    # cm (measured; a known limit of the range-only scale rule, reported in issue #31).
+    tracker = LocalMapTracker(LocalMapTrackerConfig(min_range=2.0, voxel_size=1.0))
+    results = _track(tracker, clouds)
+    trans, rot = _max_offsets(results)
+    assert trans < 0.02 and rot < 0.2, (trans, rot)  # measured 1.05 cm, 0.052 deg
+    assert results[-1].still and tracker.still
+    assert tracker.stats.still_updates_skipped >= len(clouds) - 2 * tracker.config.still_window
+    assert all(r.converged for r in results)
+
+
+def _indoor_points(shared_data):
+    msg = read_pcd(sorted((shared_data / "velodyne_indoor_pair").glob("*.pcd"))[0])
+    f = read_fields(msg, ["x", "y", "z"])
+    return np.stack([f["x"], f["y"], f["z"]], 1).astype(np.float64)
+
+
+def test_still_indoor_repeated_with_noise_default_config(shared_data):
+    pts = _indoor_points(shared_data)  # includes invalid (0, 0, 0) returns: min_range drops them
+    rng = np.random.default_rng(7)
+    clouds = [pts + rng.normal(0.0, 0.015, pts.shape) for _ in range(20)]
+    tracker = LocalMapTracker()
+    results = _track(tracker, clouds)
+    trans, rot = _max_offsets(results)
+    assert trans < 0.02 and rot < 0.2, (trans, rot)  # measured 0.44 cm, 0.020 deg
+    assert tracker.still and sum(r.still for r in results) >= 20 - tracker.config.still_window
+    # scale-adaptive: the indoor map is far finer than the street's (~3 m)
+    assert tracker.sizes.voxel_size < 1.5 and tracker.sizes.still_translation < 0.03
+    assert tracker.stats.dropped_points > 0
+
+
+def test_kitti00_drift_against_ground_truth(kitti00):
+    source = open_source(kitti00(0, 0))  # all 100 real scans, 174 m, ~1.8 m apart
+    scans = list(source)
+    tracker = LocalMapTracker()
+    results = _track(tracker, [s.points for s in scans])
+    gt = source.ground_truth
+    poses = np.array([r.pose for r in results])
+    m = trajectory_metrics(gt.stamps_ns, poses, gt.stamps_ns, gt.poses)
+    # measured 0.79 % / 1.22 deg per 100 m, end 1.28 m (KISS-ICP on the same scans: 0.87 % / 1.07, end 1.9 m)
+    assert m["kitti_drift"]["trans_percent"] < 1.0
+    assert m["kitti_drift"]["rot_deg_per_100m"] < 2.0
+    assert m["end_pose_error"]["trans_m"] < 2.5
+    assert not any(r.still for r in results)  # a car at ~8 m/s is never still
+    assert 2.5 < tracker.sizes.voxel_size < 3.5  # derived from the street's 9.7 m median range
+    assert sum(r.converged for r in results) >= len(results) - 2
+
+
+def test_kitti09_relative_poses(kitti09):
+    source = open_source(kitti09)
+    scans = list(source)
+    results = _track(LocalMapTracker(), [s.points for s in scans])
+    gt = source.ground_truth
+    for i in range(1, len(scans)):
+        rel_est = np.linalg.inv(results[i - 1].pose) @ results[i].pose
+        rot, trans = pose_error(rel_est, gt.relative(i - 1, i))
+        assert trans < 0.1 and rot < 0.2, (i, trans, rot)
+
+
+def test_config_ranges_and_bad_input(kitti09):
+    with pytest.raises(ConfigError):
+        LocalMapTrackerConfig(voxel_size=-1.0)
+    with pytest.raises(ConfigError):
+        LocalMapTrackerConfig(still_window=1)
+    with pytest.raises(ValueError):
+        LocalMapTrackerConfig(min_voxel_size=2.0, max_voxel_size=1.0)
+    tracker = LocalMapTracker()
+    with pytest.raises(ValueError):
+        tracker.register(np.zeros((10, 2)))
+    pts = next(iter(open_source(kitti09))).points.astype(np.float64)
+    first = tracker.register(pts)
+    tracker.update(pts, first.pose)
+    with pytest.raises(ValueError):
+        tracker.register(pts, initial_guess=np.full((4, 4), np.nan))
+    # a scan of NaNs and near points only: skipped, counted, pose = the guess, never a crash
+    bad = np.vstack([np.full((50, 3), np.nan), np.zeros((50, 3))])
+    res = tracker.register(bad, initial_guess=np.eye(4))
+    assert not res.converged and "valid points" in res.reason and np.allclose(res.pose, np.eye(4))
+    assert tracker.stats.skipped_scans == 1 and tracker.stats.dropped_points >= 100
+    assert tracker.update(bad, np.eye(4)) is False
+    tracker.reset()
+    assert tracker.sizes is None and tracker.map is None
