@@ -41,9 +41,14 @@ setup(
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         # The peer LiDAR odometries that `rdmnet compare` benchmarks against.
         "bench": ["kiss-icp>=1.3", "genz-icp>=0.3"],
+        # No extra for MAD-ICP (the third peer, `rdmnet compare --methods mad-icp`): mad-icp 0.0.10 pins
+        # rosbags==0.9.23 against our rosbags>=0.11 (pip: ResolutionImpossible), and its sdist only builds with
+        # scikit-build-core<0.10 and a system Eigen 3. docs/benchmarks.md ("Installing MAD-ICP") adds it by hand.
         # `rdmnet batch --ray / --ray-address`: fleet replay on a local Ray or a Ray cluster.
         "fleet": ["ray>=2.9"],
-        "test": ["pytest>=7", "pyarrow>=12", "kiss-icp>=1.3", "genz-icp>=0.3", "evo>=1.30", "ray>=2.9"],
+        # kiss-matcher: the rotation-invariant global registration of rdmnet_core/recovery (not yet the engine's)
+        "test": ["pytest>=7", "pyarrow>=12", "kiss-icp>=1.3", "genz-icp>=0.3", "evo>=1.30", "ray>=2.9",
+                 "kiss-matcher>=1.0.2"],
     },
     zip_safe=True,
     maintainer="rdmnet_ros developers",
