@@ -2,7 +2,8 @@
 # generated from the code's dataclasses (`rdmnet config --write` rewrites it). Use:
 # ros2 run rdmnet_ros rdmnet_node --ros-args --params-file config/rdmnet_ros.yaml
 # Groups are dotted ROS names (odometry.keyframe_distance, registrar.icp.max_iterations, ...).
-# Units: metres, radians unless a name says _deg, seconds (REP-103).
+# Units: metres, radians unless a name says _deg, seconds (REP-103). Every number must be finite and
+# within its [range: ...]; the node refuses to start otherwise, naming every bad parameter.
 rdmnet_node:
   ros__parameters:
     input_topic: /points  # sensor_msgs/PointCloud2, sensor-data QoS (best effort)
@@ -10,74 +11,74 @@ rdmnet_node:
     base_frame: base_link  # REP-105 child: the robot body
     publish_tf: true  # broadcast odom -> base_link on /tf (needs tf2_ros; logged when absent)
     invert_tf: false  # broadcast base_link -> odom instead (when another node owns base_link's parent)
-    queue_depth: 1  # scans waiting for inference; when full the oldest is dropped and counted
-    path_max_poses: 10000  # rdmnet/path keeps the newest N poses
+    queue_depth: 1  # scans waiting for inference; when full the oldest is dropped and counted [range: >= 1]
+    path_max_poses: 10000  # rdmnet/path keeps the newest N poses [range: >= 1]
     # s between rdmnet/path messages (steady clock; only when the path changed). A 10000-pose Path costs ~75 ms to
     # build and serialize in Python, too much to repeat for every scan.
-    path_period: 0.5
-    diagnostics_period: 1.0  # s between /diagnostics messages (steady clock, also under use_sim_time)
-    stale_timeout: 5.0  # s without a cloud before diagnostics report STALE
+    path_period: 0.5  # [range: > 0]
+    diagnostics_period: 1.0  # s between /diagnostics messages (steady clock, also under use_sim_time) [range: > 0]
+    stale_timeout: 5.0  # s without a cloud before diagnostics report STALE [range: > 0]
     # With use_sim_time: a /clock jump backwards (the bag is played again) resets the odometry, instead of every
     # following scan being skipped as "stamp_not_increasing".
     reset_on_time_jump: true
     # numpy / scipy OpenBLAS threads of the node process (0: the library default, every core). The per-scan math is
     # small and OpenBLAS's idle workers spin: 144 -> 71 ms of CPU per scan with 1, the same wall time
     # (rdmnet_core/threads.py); that spinning core is the one the network's process and the driver need.
-    blas_threads: 1
+    blas_threads: 1  # [range: >= 0]
     odometry:
       # Keyframes
-      keyframe_distance: 10.0  # m (the paper's pair spacing)
-      keyframe_rotation_deg: 30.0
+      keyframe_distance: 10.0  # m (the paper's pair spacing) [range: > 0]
+      keyframe_rotation_deg: 30.0  # [range: (0, 180]]
       keyframe_lookahead: true  # promote one scan early when the next would exceed the distance
-      keyframe_buffer_size: 3  # keyframe clouds kept (only the newest is registered against)
-      keyframe_history: 100000  # keyframe poses kept for keyframe_poses() (4x4 each; capped)
-      pose_history: 0  # scan poses kept for trajectory(); 0 = none (sinks stream them instead)
+      keyframe_buffer_size: 3  # keyframe clouds kept (only the newest is registered against) [range: >= 1]
+      keyframe_history: 100000  # keyframe poses kept for keyframe_poses() (4x4 each; capped) [range: >= 1]
+      pose_history: 0  # scan poses kept for trajectory(); 0 = none (sinks stream them instead) [range: >= 0]
       # Preprocessing of every scan before registration (the keyframe cloud is kept in this form)
-      voxel_size: 0.3  # m; 0 = no downsampling
-      min_range: 0.0  # m; 0 = no near crop
-      max_range: 0.0  # m; 0 = no far crop
+      voxel_size: 0.3  # m; 0 = no downsampling [range: >= 0]
+      min_range: 0.0  # m; 0 = no near crop [range: >= 0]
+      max_range: 0.0  # m; 0 = no far crop [range: >= 0]
       # m; points with any |coordinate| beyond it are dropped (counted in stats "points_dropped") before the voxel
       # filter: finite garbage (a corrupt driver packet, 3e38) must not reach the voxel keys or the registrar.
       # 1000 m is 4x the range of any automotive LiDAR; 0 = no bound (except 1e12 m, which the voxel keys need).
-      max_abs_coordinate: 1000.0
-      min_points: 100  # after preprocessing; fewer -> skip "too_few_points"
+      max_abs_coordinate: 1000.0  # [range: [0, 1e+12]]
+      min_points: 100  # after preprocessing; fewer -> skip "too_few_points" [range: >= 1]
       # Motion prior
       prior_mode: auto  # auto: the prior as initial_guess | pretransform: the scan moved by it | none
       # Failure detection
-      min_inliers: 10
-      min_confidence: 0.0  # in [0, 1]
+      min_inliers: 10  # [range: >= 0]
+      min_confidence: 0.0  # in [0, 1] [range: [0, 1]]
       # Deviation from the prior allowed: tolerance (registration noise + velocity noise) plus what the vehicle can
       # do on its own over the time t since the last good estimate, a t^2 / 2 (so recovery after a long degraded
       # stretch, when the prior has drifted, is not itself rejected).
-      prior_translation_tolerance: 0.5  # m
-      prior_rotation_tolerance_deg: 2.0
-      max_acceleration: 10.0  # m/s^2 (~1 g)
-      max_angular_acceleration_deg: 180.0  # deg/s^2
-      velocity_smoothing: 0.5  # prior velocity = s * previous + (1 - s) * latest pose delta; 0 = latest only
-      max_speed: 60.0  # m/s, physical plausibility check applied even before the prior is established
-      max_angular_rate_deg: 180.0  # deg/s
+      prior_translation_tolerance: 0.5  # m [range: > 0]
+      prior_rotation_tolerance_deg: 2.0  # [range: > 0]
+      max_acceleration: 10.0  # m/s^2 (~1 g) [range: >= 0]
+      max_angular_acceleration_deg: 180.0  # deg/s^2 [range: >= 0]
+      velocity_smoothing: 0.5  # prior velocity = s * previous + (1 - s) * latest pose delta; 0 = latest only [range: [0, 1)]
+      max_speed: 60.0  # m/s, physical plausibility check applied even before the prior is established [range: > 0]
+      max_angular_rate_deg: 180.0  # deg/s [range: > 0]
       # While degraded, re-anchor the keyframe on the prior's pose after this many consecutive degraded scans, or
       # once the prior is this x keyframe_distance from the keyframe: registration then resumes against a recent
       # cloud, over a short step that also re-measures the velocity the prior runs on.
-      degraded_reanchor_after: 3
-      degraded_keyframe_stretch: 1.5
+      degraded_reanchor_after: 3  # [range: >= 0]
+      degraded_keyframe_stretch: 1.5  # [range: > 0]
       # Motion compensation of every scan before tracking and the network (rdmnet_core.deskew): per-point time from
       # the message's time field, else from the beam azimuth; the pose is at the sweep's reference instant
-      # (``deskew.reference``: middle by default, where KITTI and the simulator stamp their scans). ``deskew: false``
-      # in YAML switches it off.
+      # (``deskew.reference``: the message stamp by default, so every output keeps the input stamp; start / middle /
+      # end move it into the sweep). ``deskew: false`` in YAML switches it off.
       deskew:
         enabled: true
         time_source: auto
-        reference: middle
-        sweep_period: 0.1
+        reference: stamp
+        sweep_period: 0.1  # [range: (0, 1]]
         rotation: cw
-        start_angle_deg: 180.0
-        stamp_angle_deg: 0.0
-        min_field_span: 0.0001
-        max_field_span: 1.0
+        start_angle_deg: 180.0  # [range: [-360, 360]]
+        stamp_angle_deg: 0.0  # [range: [-360, 360]]
+        min_field_span: 0.0001  # [range: >= 0]
+        max_field_span: 1.0  # [range: > 0]
         refine: false
         rotation_rate: auto
-        last_step_max_interval: 0.2
+        last_step_max_interval: 0.2  # [range: > 0]
       # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
       # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
       network_every_scan: false
@@ -85,47 +86,47 @@ rdmnet_node:
       # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
       # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
       edge_mode: process
-      max_pending_jobs: 4  # async / process backlog bound; an edge beyond it keeps the tracking edge (counted)
+      max_pending_jobs: 4  # async / process backlog bound; an edge beyond it keeps the tracking edge (counted) [range: >= 1]
       # async / process: niceness (0-19) of the network's thread or process. Tracking is the real-time path and gets
       # the CPU first; the network takes what is left (on a CPU that is short of cores, edges then lag or are skipped,
       # counted, instead of every scan waiting). 0 = the engine's own priority. Live node on the 2-core CPU measured:
       # 65 % of the scans answered at 0, 78 % at 10, 89 % at 19 (README, "Live node at sensor rate").
-      network_niceness: 19
-      fit_radius: 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
-      min_fit: 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)
+      network_niceness: 19  # [range: [0, 19]]
+      fit_radius: 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by [range: > 0]
+      min_fit: 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery) [range: [0, 1]]
       # A network edge replaces the tracking edge only when it fits better by this much (noise of the score between
       # two answers in the same basin: ~0.005; on the real seq 00 scans a +0.013 win made the chain slightly worse).
-      edge_fit_margin: 0.02
+      edge_fit_margin: 0.02  # [range: [0, 1]]
       # Tracking and network edges further apart than this are a disagreement (counted and reported).
-      disagreement_m: 0.3
-      disagreement_deg: 1.0
+      disagreement_m: 0.3  # [range: > 0]
+      disagreement_deg: 1.0  # [range: > 0]
       # Recovery accepts a network answer only when GICP from it moves it less than this (two methods agree).
-      recovery_max_correction_m: 1.0
-      recovery_max_correction_deg: 3.0
+      recovery_max_correction_m: 1.0  # [range: > 0]
+      recovery_max_correction_deg: 3.0  # [range: > 0]
       # Against the newest keyframe, recovery also tries the keyframe pre-rotated by these yaws (deg): turns beyond
       # the network's +-45 deg training range, one network call each.
-      recovery_yaw_hypotheses_deg: [35.0, -35.0]
+      recovery_yaw_hypotheses_deg: [35.0, -35.0]  # [range: [-180, 180]]
       # A gap in the data: a stamp step over gap_factor x the typical step of the stream (the median of the last
       # steps; so a regular 1.25 Hz log is no gap) and over min_gap_s. Over a gap the network recovers without the
       # prior. The prior is never extrapolated over more than max_prior_dt.
-      gap_factor: 3.0
-      min_gap_s: 0.5
-      max_prior_dt: 3.0  # s
+      gap_factor: 3.0  # [range: > 1]
+      min_gap_s: 0.5  # [range: >= 0]
+      max_prior_dt: 3.0  # s [range: > 0]
       # A stamp this far before the last one is a restarted stream (recovery); a smaller step back is out of order
       # and skipped.
-      stamp_jump_back_s: 1.0
+      stamp_jump_back_s: 1.0  # [range: > 0]
       # The prior tolerance's growth with time (a t^2 / 2 term) is capped: a wrong answer of metres and tens of
       # degrees never passes, whatever dt.
-      prior_tolerance_cap_m: 1.5
-      prior_tolerance_cap_deg: 8.0
+      prior_tolerance_cap_m: 1.5  # [range: >= 0]
+      prior_tolerance_cap_deg: 8.0  # [range: >= 0]
       # Covariance model (registration of a scan against its keyframe at confidence 1)
-      sigma_translation: 0.05  # m
-      sigma_rotation_deg: 0.2
-      min_quality: 0.05  # floor of the quality factor (variance grows as 1 / quality)
-      degraded_inflation: 100.0  # variance factor of a degraded step
+      sigma_translation: 0.05  # m [range: > 0]
+      sigma_rotation_deg: 0.2  # [range: > 0]
+      min_quality: 0.05  # floor of the quality factor (variance grows as 1 / quality) [range: (0, 1]]
+      degraded_inflation: 100.0  # variance factor of a degraded step [range: >= 1]
       # T_base_lidar: [x, y, z, roll, pitch, yaw] (m, rad, fixed axes XYZ), [x, y, z, qx, qy, qz, qw] or 16 row-major
       # numbers ([] is the identity too, but cannot be a ROS parameter)
-      extrinsic_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+      extrinsic_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # [range: finite]
     registrar:
       kind: rdmnet  # rdmnet | icp
       checkpoint: ''  # RDMNet weights; empty = the shipped default model
@@ -137,34 +138,34 @@ rdmnet_node:
       # chain, so the drift stays that of full-resolution tracking (README, "Tracking at sensor rate").
       icp:
         registration_type: GICP  # GICP | PLANE_ICP | ICP
-        downsampling_resolution: 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting
-        source_resolution: 1.0  # m; a source coarser than the reference (0: the same; see registrar.icp)
-        max_correspondence_distance: 1.0  # m
-        num_neighbors: 20  # for covariance / normal estimation
-        max_iterations: 50
+        downsampling_resolution: 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting [range: > 0]
+        source_resolution: 1.0  # m; a source coarser than the reference (0: the same; see registrar.icp) [range: >= 0]
+        max_correspondence_distance: 1.0  # m [range: > 0]
+        num_neighbors: 20  # for covariance / normal estimation [range: >= 3]
+        max_iterations: 50  # [range: >= 1]
         # One thread keeps the optimisation's reductions in a fixed order: the engine is deterministic for a given input.
-        num_threads: 1
+        num_threads: 1  # [range: >= 1]
         # Threads of the k-d tree and the per-point covariances (0 = every core). Each point's covariance is computed on
         # its own, so the result is the same for any count (tested); the downsampling, whose point order would change,
         # always runs on one thread. One by default: on the 2-core CPU measured, with the player and the network busy,
         # two OpenMP threads made the live node's tracking slower (p50 73 -> 120 ms), not faster.
-        preprocess_threads: 1
+        preprocess_threads: 1  # [range: >= 0]
       refine:
         enabled: true
         gicp:
           registration_type: GICP  # GICP | PLANE_ICP | ICP
-          downsampling_resolution: 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting
-          source_resolution: 0.0  # m; a source coarser than the reference (0: the same; see registrar.icp)
-          max_correspondence_distance: 0.5  # m
-          num_neighbors: 20  # for covariance / normal estimation
-          max_iterations: 30
+          downsampling_resolution: 0.3  # m; the 0.3 m voxels of the RDMNet KITTI setting [range: > 0]
+          source_resolution: 0.0  # m; a source coarser than the reference (0: the same; see registrar.icp) [range: >= 0]
+          max_correspondence_distance: 0.5  # m [range: > 0]
+          num_neighbors: 20  # for covariance / normal estimation [range: >= 3]
+          max_iterations: 30  # [range: >= 1]
           # One thread keeps the optimisation's reductions in a fixed order: the engine is deterministic for a given input.
-          num_threads: 1
+          num_threads: 1  # [range: >= 1]
           # Threads of the k-d tree and the per-point covariances (0 = every core). Each point's covariance is computed on
           # its own, so the result is the same for any count (tested); the downsampling, whose point order would change,
           # always runs on one thread. One by default: on the 2-core CPU measured, with the player and the network busy,
           # two OpenMP threads made the live node's tracking slower (p50 73 -> 120 ms), not faster.
-          preprocess_threads: 1
+          preprocess_threads: 1  # [range: >= 0]
         # A refinement that moves the seed further than this did not converge to the same basin: keep the seed.
-        max_correction_m: 1.0
-        max_correction_deg: 5.0
+        max_correction_m: 1.0  # [range: > 0]
+        max_correction_deg: 5.0  # [range: (0, 180]]

@@ -5,23 +5,119 @@ Type rules of :func:`from_dict` (by the field's annotation): ``bool`` takes only
 ``str`` takes a str; ``Optional[X]`` also takes None; ``Tuple[X, ...]`` / ``Tuple[X, Y]`` / ``List[X]`` take a
 list or tuple whose items follow X (fixed-length tuples: that many items); nested dataclasses take a mapping.
 A value of another type raises :class:`ConfigTypeError` (a ``TypeError`` and a ``ValueError``) naming the dotted key.
+
+Ranges: a config dataclass declares the allowed values of each numeric field in a class-level table
+``RANGES: ClassVar[Dict[str, Range]]`` (the items of a numeric tuple each). Every numeric setting must be finite
+(NaN compares false with everything, so a NaN threshold silently disables the check it feeds); :class:`Range` adds
+the sign and bounds. :func:`range_problems` is the one check: :func:`from_dict` runs it on every value of a file
+and :func:`check_ranges` (called by each dataclass's ``__post_init__``) on a tree built in code. Problems are
+collected, not raised one by one: a file's :class:`ConfigError` lists every bad key, with its value and range.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import re
 import types
 import typing
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Type, TypeVar, Union
+from typing import Any, Dict, List, Optional, Sequence, Type, TypeVar, Union
 
 import yaml
 
 T = TypeVar("T")
 
 
-class ConfigTypeError(TypeError, ValueError):
+class ConfigError(ValueError):
+    """Bad config values. ``problems`` has one line per bad key (the dotted key, the value, what is allowed); the
+    message lists all of them, so a file with three mistakes needs one round trip, not three."""
+
+    def __init__(self, problems: Union[str, Sequence[str]], where: str = "") -> None:
+        self.problems: List[str] = [problems] if isinstance(problems, str) else list(problems)
+        self.where = where
+        head = f"{where}: " if where else ""
+        if len(self.problems) == 1:
+            message = head + self.problems[0]
+        else:
+            message = f"{head}{len(self.problems)} bad config values:\n  " + "\n  ".join(self.problems)
+        super().__init__(message)
+
+    def __reduce__(self):  # picklable (the network's child process reports errors to its parent)
+        return type(self), (self.problems, self.where)
+
+
+class ConfigTypeError(ConfigError, TypeError):
     """A config value of the wrong type; the message names the dotted key, the expected and the given type."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """Allowed values of a numeric setting: always finite, and within the bounds given (``gt`` / ``ge`` below,
+    ``lt`` / ``le`` above; none: any finite value)."""
+
+    gt: Optional[float] = None
+    ge: Optional[float] = None
+    lt: Optional[float] = None
+    le: Optional[float] = None
+
+    def __post_init__(self) -> None:
+        if (self.gt is not None and self.ge is not None) or (self.lt is not None and self.le is not None):
+            raise TypeError(f"{self!r}: give at most one lower bound (gt | ge) and one upper bound (lt | le)")
+
+    def allows(self, value: float) -> bool:
+        return (math.isfinite(value) and (self.gt is None or value > self.gt) and (self.ge is None or value >= self.ge)
+                and (self.lt is None or value < self.lt) and (self.le is None or value <= self.le))
+
+    @property
+    def bounds(self) -> str:
+        """"> 0", ">= 1", "[0, 1)", "(0, 180]"; empty without bounds."""
+        lo = f"({self.gt:g}" if self.gt is not None else f"[{self.ge:g}" if self.ge is not None else ""
+        hi = f"{self.lt:g})" if self.lt is not None else f"{self.le:g}]" if self.le is not None else ""
+        if lo and hi:
+            return f"{lo}, {hi}"
+        if lo:
+            return f"{'>' if lo[0] == '(' else '>='} {lo[1:]}"
+        if hi:
+            return f"{'<' if hi[-1] == ')' else '<='} {hi[:-1]}"
+        return ""
+
+    def __str__(self) -> str:
+        return f"finite, {self.bounds}" if self.bounds else "finite"
+
+
+def ranges_of(cls: type) -> Dict[str, Range]:
+    """The ``RANGES`` table of dataclass ``cls`` (inherited ones included); a name that is no field is a typo."""
+    table: Dict[str, Range] = getattr(cls, "RANGES", None) or {}
+    stray = sorted(set(table) - {f.name for f in dataclasses.fields(cls)})
+    if stray:
+        raise TypeError(f"{cls.__name__}.RANGES names no field: {stray}")
+    return table
+
+
+def range_problems(rng: Range, value: Any, key: str) -> List[str]:
+    """What is wrong with ``value`` of setting ``key`` against ``rng`` (empty: nothing); the items of a list or
+    tuple are checked each. None passes (an Optional's "unset"; whether None is allowed is the type check's)."""
+    if value is None:
+        return []
+    if isinstance(value, (list, tuple)):
+        return [p for i, v in enumerate(value) for p in range_problems(rng, v, f"{key}[{i}]")]
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):  # True is no number of anything
+        return [f"config key {key!r}: expected a number ({rng}), got {type(value).__name__} {value!r}"]
+    if rng.allows(value):
+        return []
+    return [f"config key {key!r} = {value!r}: {'not finite' if not math.isfinite(value) else 'out of range'} "
+            f"(allowed: {rng})"]
+
+
+def check_ranges(obj: Any, where: str = "") -> None:
+    """Raise :class:`ConfigError` listing every field of dataclass instance ``obj`` outside its range (its own
+    fields; nested groups check theirs when they are built)."""
+    problems = [p for name, rng in ranges_of(type(obj)).items()
+                for p in range_problems(rng, getattr(obj, name), f"{where}.{name}" if where else name)]
+    if problems:
+        raise ConfigError(problems)
 
 
 def _type_name(hint: Any) -> str:
@@ -110,7 +206,8 @@ def from_dict(cls: Type[T], data: Dict[str, Any], *, where: str = "") -> T:
     """Build dataclass ``cls`` from ``data``; nested dataclasses are built recursively.
 
     Unknown keys raise ``ValueError`` naming the key, so a typo in a YAML file is never silently ignored; values
-    of the wrong type raise :class:`ConfigTypeError` naming the dotted key (rules in the module docstring).
+    of the wrong type raise :class:`ConfigTypeError` naming the dotted key (rules in the module docstring), values
+    outside their ``RANGES`` a :class:`ConfigError`; either lists every bad key of ``data`` (nested groups too).
     """
     if not dataclasses.is_dataclass(cls):
         raise TypeError(f"{cls} is not a dataclass")
@@ -120,12 +217,25 @@ def from_dict(cls: Type[T], data: Dict[str, Any], *, where: str = "") -> T:
     unknown = sorted(set(data) - names)
     if unknown:
         raise ValueError(f"unknown config key(s) {unknown} in {where or cls.__name__}; known: {sorted(names)}")
+    ranges = ranges_of(cls)
     kwargs = {}
+    problems: List[str] = []
+    wrong_type = False
     for f in dataclasses.fields(cls):
         if f.name not in data:
             continue
         key = f"{where}.{f.name}" if where else f.name
-        kwargs[f.name] = check_value(hints.get(f.name), data[f.name], key)
+        try:
+            value = check_value(hints.get(f.name), data[f.name], key)
+        except ConfigError as exc:  # this key (or a group's keys) is wrong: go on, the message lists every one
+            problems.extend(exc.problems)
+            wrong_type = wrong_type or isinstance(exc, ConfigTypeError)
+            continue
+        if f.name in ranges:
+            problems.extend(range_problems(ranges[f.name], value, key))
+        kwargs[f.name] = value
+    if problems:
+        raise (ConfigTypeError if wrong_type else ConfigError)(problems)
     return cls(**kwargs)
 
 

@@ -20,9 +20,19 @@ Per-point times (:func:`sweep_timing`, :func:`point_times`):
   Where the header stamp sits in the sweep differs between drivers (Ouster: first column, times in [0, T];
   velodyne_driver: last packet, times in [-T, 0]; this package's simulator and KITTI: head facing forward, times in
   [-T/2, T/2)). The sweep's start and end are therefore taken from the data (the smallest and the largest time),
-  never assumed from the stamp; the reference instant is then start, middle ((min + max) / 2) or end, and
-  :attr:`SweepTiming.reference_offset_s` says where it lies relative to the stamp. A field spanning less than
-  ``min_field_span`` (drivers that write zeros) or more than ``max_field_span`` is treated as absent.
+  never assumed from the stamp; the reference instant is then the stamp itself (``stamp``, offset 0), start,
+  middle ((min + max) / 2) or end, and :attr:`SweepTiming.reference_offset_s` says where it lies relative to the
+  stamp. A field spanning less than ``min_field_span`` (drivers that write zeros) or more than ``max_field_span``
+  is treated as absent.
+
+  Absolute or relative: the decoder recognises absolute times by magnitude (epoch seconds / nanoseconds, or seconds
+  within 1 s of the stamp on a small clock) and subtracts the stamp; anything else is read as an offset from the
+  stamp. Neither can tell an offset from a time on *another* clock (an Ouster-like float ``t`` in seconds since
+  sensor boot, 3600.0-3600.1 s; epoch seconds of an unsynchronised sensor), so the result is checked here: every
+  driver above puts its stamp within its own sweep, hence a field whose sweep ``[min, max]`` lies more than one
+  ``sweep_period`` from the stamp (0 s) is *untrusted*: not used (``auto`` falls back to the azimuth, ``field`` to
+  off; it would move the pose by the clock difference), counted (:attr:`DeskewStats.untrusted_field`, summary.json
+  / diagnostics) and warned about once (per engine, until its reset).
 * ``azimuth``: for spinning sensors without a time field (raw KITTI ``.bin`` scans, many logs): the angle the head
   has turned since ``start_angle_deg`` in the ``rotation`` direction, over 360 deg, times ``sweep_period``. The
   defaults are those of a Velodyne HDL-64E as KITTI records it and of this package's simulator
@@ -33,22 +43,31 @@ Per-point times (:func:`sweep_timing`, :func:`point_times`):
   (their ``t`` field is preferred anyway); a sensor mounted upside down turns the other way (``rotation: ccw``).
 * ``off``: no time source (or ``time_source: off``): the scan is used as it is.
 
-Reference time default ``middle``: in the simulator and in KITTI the scan stamp *is* mid-sweep (head forward), so the
-published pose keeps the message stamp (offset 0) and ground truth at the stamps stays comparable; it also halves
-the largest ``|t|`` against start / end, so an error in the velocity moves points half as far.
+Reference time default ``stamp``: the deskewed scan is the sensor's view at the message stamp, so the published pose
+(and TF, path, keyframes) carries the input stamp exactly and consumers matching odometry to clouds by stamp
+(message_filters exact sync, TF lookups at the cloud's stamp) find it, whichever driver convention the time field
+follows. In the simulator and in KITTI the stamp *is* mid-sweep (head forward), so there ``stamp`` gives the times
+and poses of ``middle`` (which halves the largest ``|t|``, so an error in the velocity moves points half as far);
+for an Ouster (stamp at the sweep start) the largest ``|t|`` is the whole period instead. ``start`` / ``middle`` /
+``end`` move the published stamp to that instant of the sweep (``reference_offset_s``), e.g. for tools that want
+mid-sweep poses.
 """
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass, field
-from typing import Dict, Optional, Tuple
+from typing import ClassVar, Dict, Optional, Tuple
 
 import numpy as np
 
+from .config_io import Range, check_ranges
 from .types import Scan
 
+LOG = logging.getLogger(__name__)
+
 TIME_SOURCES = ("auto", "field", "azimuth", "off")
-REFERENCES = ("start", "middle", "end")
+REFERENCES = ("stamp", "start", "middle", "end")
 ROTATIONS = ("cw", "ccw")
 ROTATION_RATES = ("auto", "last_step", "smoothed")
 SOURCE_FIELD, SOURCE_AZIMUTH, SOURCE_OFF = "field", "azimuth", "off"
@@ -62,8 +81,10 @@ class DeskewConfig:
     enabled:          False (``deskew: false``) switches deskewing off whatever the source offers.
     time_source:      auto (the message's time field, else azimuth) | field (only a time field) | azimuth (always
                       from the azimuth, ignoring a time field) | off.
-    reference:        instant of the sweep the deskewed scan (and the published pose) refers to: start|middle|end.
-    sweep_period:     rotation period [s] for azimuth-derived times (0.1 at 10 Hz).
+    reference:        instant the deskewed scan (and the published pose) refers to: stamp (the message stamp, which
+                      the output then keeps) | start | middle | end of the sweep (the output stamp moves there).
+    sweep_period:     rotation period [s] for azimuth-derived times (0.1 at 10 Hz); also the trust bound of a time
+                      field: its sweep must lie within one period of the stamp (module docstring).
     rotation:         direction the head turns seen from above (z up, REP-103): cw (Velodyne, Ouster) | ccw.
     start_angle_deg:  azimuth (deg, counter-clockwise from x forward) where the sweep begins and ends.
     stamp_angle_deg:  azimuth the head faces at the scan stamp (azimuth-derived times only): 0 = KITTI, simulator.
@@ -82,7 +103,7 @@ class DeskewConfig:
 
     enabled: bool = True
     time_source: str = "auto"
-    reference: str = "middle"
+    reference: str = "stamp"
     sweep_period: float = 0.1
     rotation: str = "cw"
     start_angle_deg: float = 180.0
@@ -93,7 +114,19 @@ class DeskewConfig:
     rotation_rate: str = "auto"
     last_step_max_interval: float = 0.2
 
+    # Allowed values (rdmnet_core.config_io; every one also finite). Angles wrap, but one beyond a full turn is a
+    # mistake (a unit, a sign), not a setting.
+    RANGES: ClassVar[Dict[str, Range]] = {
+        "sweep_period": Range(gt=0, le=1),  # no spinning LiDAR turns slower than 1 Hz
+        "start_angle_deg": Range(ge=-360, le=360),
+        "stamp_angle_deg": Range(ge=-360, le=360),
+        "min_field_span": Range(ge=0),  # 0: any non-constant field
+        "max_field_span": Range(gt=0),
+        "last_step_max_interval": Range(gt=0),  # "never the last step" is rotation_rate: smoothed
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self, "deskew")
         if self.time_source not in TIME_SOURCES:
             raise ValueError(f"deskew.time_source must be one of {TIME_SOURCES}, got {self.time_source!r}")
         if self.reference not in REFERENCES:
@@ -102,13 +135,7 @@ class DeskewConfig:
             raise ValueError(f"deskew.rotation_rate must be one of {ROTATION_RATES}, got {self.rotation_rate!r}")
         if self.rotation not in ROTATIONS:
             raise ValueError(f"deskew.rotation must be one of {ROTATIONS}, got {self.rotation!r}")
-        for name in ("sweep_period", "start_angle_deg", "stamp_angle_deg", "min_field_span", "max_field_span",
-                     "last_step_max_interval"):
-            if not np.isfinite(float(getattr(self, name))):
-                raise ValueError(f"deskew.{name} must be finite")
-        if not 0.0 < float(self.sweep_period) <= 1.0:
-            raise ValueError(f"deskew.sweep_period must be in (0, 1] s, got {self.sweep_period}")
-        if not 0.0 <= float(self.min_field_span) < float(self.max_field_span):
+        if not float(self.min_field_span) < float(self.max_field_span):
             raise ValueError("deskew: need 0 <= min_field_span < max_field_span")
         self.enabled = bool(self.enabled)
         self.refine = bool(self.refine)
@@ -127,12 +154,15 @@ class SweepTiming:
     reference_offset_s: reference instant minus the scan stamp [s]; the deskewed scan and the pose estimated from
                         it belong to ``stamp_ns + reference_offset_ns``. 0 when off.
     detail:             why this source (for logs), e.g. why a present time field was not used.
+    untrusted_field:    a time field was present but its sweep lies more than a sweep period from the stamp (another
+                        clock), so it was not used (counted by :class:`DeskewStats`).
     """
 
     times: Optional[np.ndarray]
     source: str
     reference_offset_s: float = 0.0
     detail: str = ""
+    untrusted_field: bool = False
 
     @property
     def reference_offset_ns(self) -> int:
@@ -155,10 +185,22 @@ def _field_usable(scan: Scan, config: DeskewConfig) -> Tuple[bool, str]:
     return True, ""
 
 
+def _field_trusted(scan: Scan, config: DeskewConfig) -> Tuple[bool, str]:
+    """Whether the (usable) field's sweep ``[min, max]`` lies within one ``sweep_period`` of the stamp: every driver
+    stamps a cloud at an instant of its own sweep, so a sweep further away is on another clock (module docstring)."""
+    t = np.asarray(scan.time)
+    lo, hi = float(t.min()), float(t.max())
+    gap = max(lo, -hi, 0.0)  # seconds from the stamp (0) to the nearest end of the sweep; 0 when it contains it
+    if gap > float(config.sweep_period):
+        return False, (f"time field sweep [{lo:.3f}, {hi:.3f}] s lies {gap:.3f} s from the stamp (> sweep_period "
+                       f"{config.sweep_period:g} s): another clock, not trusted")
+    return True, ""
+
+
 def _field_timing(scan: Scan, config: DeskewConfig) -> SweepTiming:
     t = np.asarray(scan.time, dtype=np.float64)
     lo, hi = float(t.min()), float(t.max())
-    ref = {"start": lo, "middle": 0.5 * (lo + hi), "end": hi}[config.reference]
+    ref = {"stamp": 0.0, "start": lo, "middle": 0.5 * (lo + hi), "end": hi}[config.reference]
     return SweepTiming(t - ref, SOURCE_FIELD, ref, f"time field, {hi - lo:.4f} s span")
 
 
@@ -183,10 +225,10 @@ def _azimuth_timing(scan: Scan, config: DeskewConfig) -> SweepTiming:
     else:
         d = np.subtract(az, start, out=az)
     d += np.float32(TWO_PI) * (d < 0)  # [0, 2 pi]: the angle turned since the start
-    ref = {"start": 0.0, "middle": 0.5 * T, "end": T}[config.reference]
+    stamp = _turned_scalar(config.stamp_angle_deg, config) * T / TWO_PI  # seconds from the sweep start
+    ref = {"stamp": stamp, "start": 0.0, "middle": 0.5 * T, "end": T}[config.reference]
     d *= np.float32(T / TWO_PI)
     d -= np.float32(ref)
-    stamp = _turned_scalar(config.stamp_angle_deg, config) * T / TWO_PI
     return SweepTiming(d.astype(np.float64), SOURCE_AZIMUTH, ref - stamp, "from azimuth")
 
 
@@ -198,15 +240,20 @@ def sweep_timing(scan: Scan, config: DeskewConfig) -> SweepTiming:
         return SweepTiming(None, SOURCE_OFF, 0.0, "empty scan")
     mode = config.time_source
     why = ""
+    untrusted = False
     if mode in ("auto", "field"):
         ok, why = _field_usable(scan, config)
         if ok:
+            ok, why = _field_trusted(scan, config)
+            untrusted = not ok
+        if ok:
             return _field_timing(scan, config)
         if mode == "field":
-            return SweepTiming(None, SOURCE_OFF, 0.0, why)
+            return SweepTiming(None, SOURCE_OFF, 0.0, why, untrusted)
     if mode == "auto" and getattr(scan, "motion_compensated", False):
-        return SweepTiming(None, SOURCE_OFF, 0.0, "source scans are motion-compensated")
+        return SweepTiming(None, SOURCE_OFF, 0.0, "source scans are motion-compensated", untrusted)
     timing = _azimuth_timing(scan, config)
+    timing.untrusted_field = untrusted
     if why:
         timing.detail = f"{timing.detail} ({why})"
     return timing
@@ -317,17 +364,28 @@ class DeskewStats:
     last_reference_offset_s: float = 0.0
     total_ms: float = 0.0
     refined: int = 0  # scans deskewed a second time with their own tracked motion (``refine``)
+    # Scans whose time field was on another clock (SweepTiming.untrusted_field), deskewed from the azimuth or not at
+    # all; the first is logged as a warning, the rest only counted (one per scan would flood a 10 Hz log).
+    untrusted_field: int = 0
+    _warned_untrusted: bool = field(default=False, repr=False)
 
     def update(self, timing: SweepTiming, elapsed_s: float = 0.0) -> None:
         self.counts[timing.source] = self.counts.get(timing.source, 0) + 1
         self.last_source, self.last_detail = timing.source, timing.detail
         self.last_reference_offset_s = timing.reference_offset_s
         self.total_ms += 1e3 * float(elapsed_s)
+        if timing.untrusted_field:
+            self.untrusted_field += 1
+            if not self._warned_untrusted:
+                self._warned_untrusted = True
+                LOG.warning("deskew: per-point time field ignored, deskewing %s instead (%s); further such scans are "
+                            "only counted (untrusted_time_field)", timing.source, timing.detail)
 
     def reset(self) -> None:
         self.counts = {k: 0 for k in self.counts}
         self.last_source, self.last_detail, self.last_reference_offset_s, self.total_ms = "", "", 0.0, 0.0
         self.refined = 0
+        self.untrusted_field = 0
 
     def as_dict(self) -> Dict[str, object]:
         """summary.json ``deskew`` section."""
@@ -338,7 +396,7 @@ class DeskewStats:
                 "stamp_angle_deg": c.stamp_angle_deg, "scans_by_source": dict(self.counts),
                 "last_source": self.last_source, "last_detail": self.last_detail,
                 "reference_offset_s": self.last_reference_offset_s, "refine": c.refine, "refined": self.refined,
-                "rotation_rate": c.rotation_rate,
+                "rotation_rate": c.rotation_rate, "untrusted_time_field": self.untrusted_field,
                 "mean_ms": self.total_ms / n if n else 0.0}
 
     def diagnostic_values(self) -> Dict[str, str]:
@@ -346,7 +404,8 @@ class DeskewStats:
         d = {"deskew": "on" if self.config.active else "off", "deskew source": self.last_source or "none yet",
              "deskew reference": self.config.reference,
              "deskew reference offset [ms]": f"{1e3 * self.last_reference_offset_s:.1f}",
-             "deskew refine": "on" if self.config.refine else "off", "deskew scans refined": str(self.refined)}
+             "deskew refine": "on" if self.config.refine else "off", "deskew scans refined": str(self.refined),
+             "deskew scans with untrusted time field": str(self.untrusted_field)}
         for k, v in self.counts.items():
             d[f"deskew scans ({k})"] = str(v)
         return d

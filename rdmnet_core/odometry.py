@@ -32,12 +32,13 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, ClassVar, Deque, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .arrays import column_max, column_min, rows_all
+from .config_io import Range, check_ranges
 from .deskew import DeskewConfig, DeskewStats, deskew_scan, sweep_timing
 from .fit import FitConfig, ReferenceFit
 from .geometry import from_quaternion_xyzw, inverse, make_transform, rigid, rotation_angle
@@ -121,8 +122,8 @@ class OdometryConfig:
     degraded_keyframe_stretch: float = 1.5
     # Motion compensation of every scan before tracking and the network (rdmnet_core.deskew): per-point time from
     # the message's time field, else from the beam azimuth; the pose is at the sweep's reference instant
-    # (``deskew.reference``: middle by default, where KITTI and the simulator stamp their scans). ``deskew: false``
-    # in YAML switches it off.
+    # (``deskew.reference``: the message stamp by default, so every output keeps the input stamp; start / middle /
+    # end move it into the sweep). ``deskew: false`` in YAML switches it off.
     deskew: Union[DeskewConfig, bool] = field(default_factory=DeskewConfig)
     # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
     # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
@@ -173,15 +174,57 @@ class OdometryConfig:
     # numbers ([] is the identity too, but cannot be a ROS parameter)
     extrinsic_base_lidar: Tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
+    # Allowed values (rdmnet_core.config_io; every one also finite). 0 only where a comment above gives it a meaning
+    # ("0 = none / no crop / no bound / off"); elsewhere 0 would silently disable what the setting controls.
+    RANGES: ClassVar[Dict[str, Range]] = {
+        "keyframe_distance": Range(gt=0),
+        "keyframe_rotation_deg": Range(gt=0, le=180),  # a rotation angle is at most 180 deg: above, never reached
+        "keyframe_buffer_size": Range(ge=1),
+        "keyframe_history": Range(ge=1),  # the deque keeps at least one anyway
+        "pose_history": Range(ge=0),
+        "voxel_size": Range(ge=0),
+        "min_range": Range(ge=0),
+        "max_range": Range(ge=0),
+        "max_abs_coordinate": Range(ge=0, le=1e12),  # the voxel keys' own bound
+        "min_points": Range(ge=1),  # an empty cloud is never registered
+        "min_inliers": Range(ge=0),  # 0: no inlier check
+        "min_confidence": Range(ge=0, le=1),
+        "prior_translation_tolerance": Range(gt=0),
+        "prior_rotation_tolerance_deg": Range(gt=0),
+        "max_acceleration": Range(ge=0),  # 0: the tolerance does not grow with time
+        "max_angular_acceleration_deg": Range(ge=0),
+        "velocity_smoothing": Range(ge=0, lt=1),  # 1 would freeze the prior's velocity forever
+        "max_speed": Range(gt=0),
+        "max_angular_rate_deg": Range(gt=0),
+        "degraded_reanchor_after": Range(ge=0),  # 0: re-anchor by distance only
+        "degraded_keyframe_stretch": Range(gt=0),
+        "max_pending_jobs": Range(ge=1),  # 0 would skip every network edge
+        "network_niceness": Range(ge=0, le=19),  # nice(2)'s range
+        "fit_radius": Range(gt=0),
+        "min_fit": Range(ge=0, le=1),  # a fraction of points; 0: any fit
+        "edge_fit_margin": Range(ge=0, le=1),  # 0: any better fit wins
+        "disagreement_m": Range(gt=0),
+        "disagreement_deg": Range(gt=0),
+        "recovery_max_correction_m": Range(gt=0),
+        "recovery_max_correction_deg": Range(gt=0),
+        "recovery_yaw_hypotheses_deg": Range(ge=-180, le=180),  # each; () = none
+        "gap_factor": Range(gt=1),  # <= 1 would make every step above the median a gap
+        "min_gap_s": Range(ge=0),  # 0: gap_factor alone decides
+        "max_prior_dt": Range(gt=0),
+        "stamp_jump_back_s": Range(gt=0),
+        "prior_tolerance_cap_m": Range(ge=0),  # 0: no growth, as max_acceleration 0
+        "prior_tolerance_cap_deg": Range(ge=0),
+        "sigma_translation": Range(gt=0),  # a covariance must stay positive definite
+        "sigma_rotation_deg": Range(gt=0),
+        "min_quality": Range(gt=0, le=1),  # variance / quality: 0 would be infinite
+        "degraded_inflation": Range(ge=1),  # a degraded step is never more certain than a good one
+        "extrinsic_base_lidar": Range(),  # each number; its shape is parse_extrinsic's
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)  # first: the checks below assume finite numbers
         if self.prior_mode not in PRIOR_MODES:
             raise ValueError(f"prior_mode {self.prior_mode!r} not in {PRIOR_MODES}")
-        if self.keyframe_distance <= 0 or self.keyframe_rotation_deg <= 0:
-            raise ValueError("keyframe_distance and keyframe_rotation_deg must be > 0")
-        if not 0.0 <= self.velocity_smoothing < 1.0:
-            raise ValueError("velocity_smoothing must be in [0, 1)")
-        if self.keyframe_buffer_size < 1:
-            raise ValueError("keyframe_buffer_size must be >= 1")
         parse_extrinsic(self.extrinsic_base_lidar)  # validate early
         if isinstance(self.deskew, bool):
             self.deskew = DeskewConfig(enabled=self.deskew)
@@ -189,10 +232,6 @@ class OdometryConfig:
             self.deskew = DeskewConfig(**self.deskew)
         if self.edge_mode not in EDGE_MODES:
             raise ValueError(f"edge_mode {self.edge_mode!r} not in {EDGE_MODES}")
-        if self.max_prior_dt <= 0 or self.stamp_jump_back_s <= 0:
-            raise ValueError("max_prior_dt and stamp_jump_back_s must be > 0")
-        if not 0 <= self.network_niceness <= 19:
-            raise ValueError(f"network_niceness must be in [0, 19], got {self.network_niceness}")
 
 
 def parse_extrinsic(values: Optional[Sequence[float]]) -> np.ndarray:
@@ -510,7 +549,7 @@ class OdometryEngine:
         timing = None
         if self.config.deskew.enabled:
             # The pose belongs to the sweep's reference instant: every stamp below (order checks, dt, the output)
-            # is that instant's.
+            # is that instant's. With ``reference: stamp`` (default) the offset is 0: the input stamp, exactly.
             timing = sweep_timing(scan, self.config.deskew)
             if timing.reference_offset_ns:
                 scan = dataclasses.replace(scan, stamp_ns=scan.stamp_ns + timing.reference_offset_ns)

@@ -26,11 +26,11 @@ import warnings
 from dataclasses import dataclass, field
 from io import StringIO
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Tuple, Type, TypeVar, Union
+from typing import Any, ClassVar, Dict, Iterable, List, Optional, Tuple, Type, TypeVar, Union
 
 import yaml
 
-from .config_io import ConfigTypeError, from_dict, load_yaml
+from .config_io import ConfigError, ConfigTypeError, Range, check_ranges, from_dict, load_yaml, ranges_of
 from .deskew import DeskewConfig
 from .odometry import OdometryConfig
 from .registration import RegistrarConfig
@@ -72,16 +72,18 @@ class NodeConfig:
     # (rdmnet_core/threads.py); that spinning core is the one the network's process and the driver need.
     blas_threads: int = 1
 
+    # Allowed values (rdmnet_core.config_io; every one also finite).
+    RANGES: ClassVar[Dict[str, Range]] = {
+        "queue_depth": Range(ge=1),  # 0 would drop every scan
+        "path_max_poses": Range(ge=1),
+        "path_period": Range(gt=0),
+        "diagnostics_period": Range(gt=0),
+        "stale_timeout": Range(gt=0),
+        "blas_threads": Range(ge=0),  # 0: the library default
+    }
+
     def __post_init__(self) -> None:
-        if self.blas_threads < 0:
-            raise ValueError(f"blas_threads must be >= 0, got {self.blas_threads}")
-        if self.queue_depth < 1:
-            raise ValueError(f"queue_depth must be >= 1, got {self.queue_depth}")
-        if self.path_max_poses < 1:
-            raise ValueError(f"path_max_poses must be >= 1, got {self.path_max_poses}")
-        for name in ("path_period", "diagnostics_period", "stale_timeout"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        check_ranges(self)
 
 
 def _live_odometry() -> OdometryConfig:
@@ -114,6 +116,9 @@ class ReplayRecord:
     topic: Optional[str] = None
     gt_topic: Optional[str] = None
     max_scans: Optional[int] = None
+
+    # Checked when a file is loaded (from_dict), not here: a replay writes this record after it has started.
+    RANGES: ClassVar[Dict[str, Range]] = {"max_scans": Range(ge=1)}  # None: every scan
 
 
 @dataclass
@@ -191,7 +196,9 @@ def settings_from_dict(cls: Type[T], data: Dict[str, Any], where: str = "") -> T
     except (TypeError, ValueError) as exc:  # keys in messages stay dotted tree names; the file is said once, first
         if not where:
             raise
-        raise (ConfigTypeError if isinstance(exc, ConfigTypeError) else ValueError)(f"{where}: {exc}") from exc
+        if isinstance(exc, ConfigError):  # keeps its class and its list of problems
+            raise type(exc)(exc.problems, where=where) from exc
+        raise ValueError(f"{where}: {exc}") from exc
 
 
 def load_settings(path: Union[str, Path, None] = None, cls: Type[T] = EngineSettings) -> T:  # type: ignore[assignment]
@@ -304,12 +311,16 @@ def _scalar(value: Any) -> str:
 
 def _emit(obj: Any, indent: int, lines: List[str], skip: Iterable[str] = ()) -> None:
     comments = _field_comments(type(obj))
+    ranges = ranges_of(type(obj))
     pad = "  " * indent
     for f in dataclasses.fields(obj):
         if f.name in skip:
             continue
         value = getattr(obj, f.name)
         above, trailing = comments.get(f.name, ([], ""))
+        if f.name in ranges:  # the file says what the loader accepts
+            allowed = f"[range: {ranges[f.name].bounds or 'finite'}]"
+            trailing = f"{trailing} {allowed}" if trailing else allowed
         lines.extend(f"{pad}# {c}".rstrip() for c in above)
         if dataclasses.is_dataclass(value):
             lines.append(f"{pad}{f.name}:" + (f"  # {trailing}" if trailing else ""))
@@ -330,12 +341,13 @@ def to_yaml(obj: Any, header: str = "", indent: int = 0, skip: Iterable[str] = (
 ENGINE_HEADER = ("Engine and registrar defaults: `rdmnet config` prints this file, generated from the code's "
                  "dataclasses\n(edit those, then `rdmnet config --write`). `rdmnet replay --config FILE` reads these "
                  "sections; a\nreplay writes its effective tree as config.yaml (a valid --config). Unknown keys, "
-                 "wrong types: errors.")
+                 "wrong types,\nnon-finite numbers and numbers outside their [range: ...]: errors, every one named.")
 NODE_HEADER = ("Parameters of rdmnet_node, every one with its default: `rdmnet config --node` prints this file,\n"
                "generated from the code's dataclasses (`rdmnet config --write` rewrites it). Use:\n"
                "ros2 run rdmnet_ros rdmnet_node --ros-args --params-file config/rdmnet_ros.yaml\n"
                "Groups are dotted ROS names (odometry.keyframe_distance, registrar.icp.max_iterations, ...).\n"
-               "Units: metres, radians unless a name says _deg, seconds (REP-103).")
+               "Units: metres, radians unless a name says _deg, seconds (REP-103). Every number must be finite and\n"
+               "within its [range: ...]; the node refuses to start otherwise, naming every bad parameter.")
 
 
 def engine_yaml(settings: Optional[EngineSettings] = None) -> str:
@@ -354,4 +366,4 @@ __all__ = ["NodeConfig", "NodeSettings", "EngineSettings", "ReplayRecord", "DEPR
            "settings_from_dict", "load_settings", "load_engine_config", "flatten", "unflatten", "flatten_mapping",
            "resolve_aliases",
            "canonical_name", "check_parameter_names", "is_float_parameter", "to_yaml", "engine_yaml", "node_yaml",
-           "ConfigTypeError"]
+           "ConfigTypeError", "ConfigError"]

@@ -1,5 +1,6 @@
 """Deskewing (rdmnet_core.deskew): SE(3) convention, time sources, reference instants, against the simulator's
 motion distortion and on a real KITTI HDL-64E scan."""
+import logging
 from dataclasses import replace
 from types import SimpleNamespace as NS
 
@@ -95,8 +96,8 @@ def kitti_points(kitti09):
     return np.fromfile(kitti09 / "velodyne" / "000010.bin", np.float32).reshape(-1, 4)[:, :3].copy()
 
 
-@pytest.mark.parametrize("reference,lo,hi,offset", [("middle", -0.05, 0.05, 0.0), ("start", 0.0, 0.1, -0.05),
-                                                    ("end", -0.1, 0.0, 0.05)])
+@pytest.mark.parametrize("reference,lo,hi,offset", [("stamp", -0.05, 0.05, 0.0), ("middle", -0.05, 0.05, 0.0),
+                                                    ("start", 0.0, 0.1, -0.05), ("end", -0.1, 0.0, 0.05)])
 def test_azimuth_times_on_kitti_scan(kitti_points, reference, lo, hi, offset):
     scan = Scan(0, kitti_points)
     times, source = point_times(scan, DeskewConfig(reference=reference))
@@ -156,6 +157,10 @@ def test_field_times_units_and_stamp_position(kitti_points, driver, name, dataty
         assert timing.reference_offset_s == pytest.approx(offset + (ref_frac - 0.5) * 0.1, abs=tol)
         np.testing.assert_allclose(timing.times, (frac - ref_frac) * 0.1, atol=tol)
         assert timing.reference_offset_ns == round(timing.reference_offset_s * 1e9)
+    # reference stamp (the default): the decoded times as they are, the stamp kept whatever the driver convention.
+    timing = sweep_timing(scan, DeskewConfig())
+    assert timing.source == "field" and timing.reference_offset_ns == 0 and not timing.untrusted_field
+    np.testing.assert_array_equal(timing.times, scan.time)
 
 
 def test_time_source_choice_and_stats(kitti_points):
@@ -178,10 +183,115 @@ def test_time_source_choice_and_stats(kitti_points):
     stats.update(sweep_timing(good, DeskewConfig(enabled=False)))
     d = stats.as_dict()
     assert d["scans_by_source"] == {"field": 1, "azimuth": 2, "off": 1}
-    assert d["reference"] == "middle" and d["last_source"] == "off"
+    assert d["reference"] == "stamp" and d["last_source"] == "off" and d["untrusted_time_field"] == 0
     assert stats.diagnostic_values()["deskew scans (azimuth)"] == "2"
     stats.reset()
     assert sum(stats.as_dict()["scans_by_source"].values()) == 0
+
+
+# ------------------------------------------------------------------------------------------------ (f) output stamps
+@pytest.fixture(scope="module")
+def kitti_sweeps(kitti09):
+    """The first three kitti09 scans (real HDL-64E geometry), stamped with times.txt on an epoch base."""
+    times = [float(t) for t in (kitti09 / "times.txt").read_text().split()]
+    out = []
+    for k, frame in enumerate((kitti09 / "frames.txt").read_text().split()[:3]):
+        pts = np.fromfile(kitti09 / "velodyne" / f"{frame}.bin", np.float32).reshape(-1, 4)[:, :3].copy()
+        out.append((STAMP + int(round(times[k] * 1e9)), pts))
+    return out
+
+
+def _turn_fraction(points):
+    """Fraction [0, 1) of a clockwise turn starting behind the sensor at which the head sees each point."""
+    return np.mod(np.pi - np.arctan2(points[:, 1], points[:, 0]), 2 * np.pi) / (2 * np.pi)
+
+
+def _engine(**deskew):
+    from rdmnet_core.odometry import OdometryConfig, OdometryEngine
+    from rdmnet_core.registration import GicpConfig, GicpRegistrar
+
+    return OdometryEngine(OdometryConfig(pose_history=10, deskew=DeskewConfig(**deskew)), GicpRegistrar(GicpConfig()))
+
+
+@pytest.mark.parametrize("reference", [None, "middle"])
+def test_engine_output_stamp_with_ouster_time_field(kitti_sweeps, reference):
+    """Ouster-like clouds (uint32 ``t``, ns since the stamp, 0-99 ms: the stamp is the first column). By default
+    (reference stamp) every estimate, the trajectory and the keyframe carry the cloud's stamp exactly, so
+    exact-time sync and TF at the cloud stamp find them; ``reference: middle`` still moves them to mid-sweep
+    (+49.5 ms), as before."""
+    eng = _engine(**({} if reference is None else {"reference": reference}))
+    stamps = []
+    for i, (stamp, pts) in enumerate(kitti_sweeps):
+        scan = decode_pointcloud2(_msg(pts, "t", np.round(_turn_fraction(pts) * 99e6), UINT32, stamp), index=i)
+        assert scan.time.min() < 1e-3 and scan.time.max() > 0.098  # a whole turn of real points
+        mid_ms = 1e3 * (scan.time.min() + scan.time.max()) / 2
+        assert mid_ms == pytest.approx(49.5, abs=0.5)
+        offset_ms = 0.0 if reference is None else mid_ms
+        est = eng.process(scan).estimate
+        assert est is not None, i
+        stamps.append(est.stamp_ns)
+        assert abs(est.stamp_ns - stamp - offset_ms * 1e6) <= 1e3, (i, est.stamp_ns - stamp)  # within 1 us
+        assert est.keyframe_stamp_ns == stamps[0] or est.scan_index == 0
+    if reference is None:
+        assert stamps == [s for s, _ in kitti_sweeps]  # exact, to the ns
+    np.testing.assert_array_equal(eng.trajectory()[0], stamps)
+    d = eng.stats["deskew"]
+    assert d["scans_by_source"]["field"] == 3 and d["untrusted_time_field"] == 0
+    assert d["reference_offset_s"] == pytest.approx(offset_ms * 1e-3, abs=1e-6)  # the last scan's
+
+
+def test_time_field_on_another_clock_is_not_trusted(kitti_sweeps, caplog):
+    """A float ``t`` in seconds since sensor boot (3600.0-3600.1 s): not epoch-sized and not near the stamp, so the
+    decoder reads it as an offset from the stamp, an hour away. Not trusted: deskewed from the azimuth instead, the
+    stamp kept, every scan counted (summary.json, diagnostics), one warning for the stream."""
+    eng = _engine()
+    with caplog.at_level(logging.WARNING, logger="rdmnet_core.deskew"):
+        for i, (stamp, pts) in enumerate(kitti_sweeps):
+            boot = 3600.0 + _turn_fraction(pts) * 0.1
+            scan = decode_pointcloud2(_msg(pts, "t", boot, FLOAT64, stamp), index=i)
+            # read as relative seconds (the frames lack a few points right behind the car: not exactly 3600.0)
+            assert scan.time.min() == pytest.approx(3600.0, abs=1e-3) and scan.time.max() < 3600.1
+            est = eng.process(scan).estimate
+            assert est is not None and est.stamp_ns == stamp, i
+    d = eng.stats["deskew"]
+    assert d["untrusted_time_field"] == 3 and d["scans_by_source"] == {"field": 0, "azimuth": 3, "off": 0}
+    assert "another clock" in d["last_detail"]
+    assert eng.deskew_stats.diagnostic_values()["deskew scans with untrusted time field"] == "3"
+    warned = [r for r in caplog.records if r.name == "rdmnet_core.deskew" and r.levelno == logging.WARNING]
+    assert len(warned) == 1 and "time field ignored" in warned[0].getMessage()
+
+
+@pytest.mark.parametrize("lo,hi,trusted", [
+    (0.0, 0.099, True),      # Ouster: stamp at the sweep start
+    (-0.1, 0.0, True),       # velodyne_driver: stamp at the last packet
+    (-0.15, -0.05, True),    # stamp 50 ms after the sweep (driver latency): within one period
+    (0.15, 0.25, False),     # sweep starting 150 ms after the stamp
+    (-0.35, -0.25, False),
+    (3600.0, 3600.1, False),  # seconds since sensor boot, read as offsets
+])
+def test_time_field_trust_bound(kitti_points, lo, hi, trusted):
+    scan = Scan(STAMP, kitti_points[:5000], time=np.linspace(lo, hi, 5000))
+    timing = sweep_timing(scan, DeskewConfig())
+    assert timing.untrusted_field is (not trusted) and timing.reference_offset_s == 0.0
+    assert timing.source == ("field" if trusted else "azimuth")
+    only_field = sweep_timing(scan, DeskewConfig(time_source="field", reference="middle"))
+    assert only_field.source == ("field" if trusted else "off") and only_field.untrusted_field is (not trusted)
+    assert only_field.reference_offset_s == (pytest.approx((lo + hi) / 2) if trusted else 0.0)
+    # The bound is the configured period: at 2 Hz (0.5 s) only the hour-away sweep is out.
+    assert sweep_timing(scan, DeskewConfig(sweep_period=0.5)).untrusted_field is (lo > 1.0)
+
+
+def test_absolute_times_on_a_disagreeing_clock_are_not_trusted(kitti_points):
+    """Hesai-like float64 epoch seconds from a sensor clock 5 s behind the header's: the decoder subtracts the stamp
+    (absolute seconds), the sweep then lies 5 s before the stamp: not trusted, the stamp is not moved 5 s."""
+    pts = kitti_points[:5000]
+    f = np.linspace(0.0, 1.0, len(pts))
+    scan = decode_pointcloud2(_msg(pts, "timestamp", STAMP * 1e-9 - 5.0 + f * 0.1 - 0.05, FLOAT64, STAMP))
+    assert scan.time.max() == pytest.approx(-4.95, abs=1e-4)
+    for reference in ("stamp", "middle"):
+        timing = sweep_timing(scan, DeskewConfig(reference=reference))
+        assert timing.untrusted_field and timing.source == "azimuth"
+        assert timing.reference_offset_s == pytest.approx(0.0, abs=1e-12)  # KITTI-like azimuth: stamp = mid-sweep
 
 
 @pytest.mark.parametrize("kwargs", [dict(time_source="stamp"), dict(reference="begin"), dict(rotation="left"),

@@ -6,10 +6,11 @@ import os
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any, Optional, Tuple
+from typing import Any, ClassVar, Dict, Optional, Tuple
 
 import numpy as np
 
+from ..config_io import Range, check_ranges
 from ..types import FailureReason, Registration
 from .base import as_guess
 
@@ -33,6 +34,20 @@ class GicpConfig:
     # always runs on one thread. One by default: on the 2-core CPU measured, with the player and the network busy,
     # two OpenMP threads made the live node's tracking slower (p50 73 -> 120 ms), not faster.
     preprocess_threads: int = 1
+
+    # Allowed values (rdmnet_core.config_io; every one also finite).
+    RANGES: ClassVar[Dict[str, Range]] = {
+        "downsampling_resolution": Range(gt=0),  # a voxel grid needs a voxel size
+        "source_resolution": Range(ge=0),  # 0: the reference's
+        "max_correspondence_distance": Range(gt=0),  # 0: no correspondence, no registration
+        "num_neighbors": Range(ge=3),  # a covariance (a plane) needs 3 points
+        "max_iterations": Range(ge=1),
+        "num_threads": Range(ge=1),
+        "preprocess_threads": Range(ge=0),  # 0: every core
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 def _content_key(points: np.ndarray) -> Tuple[Tuple[int, ...], bytes]:

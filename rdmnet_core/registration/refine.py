@@ -4,10 +4,11 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+from typing import ClassVar, Dict, Optional, Tuple
 
 import numpy as np
 
+from ..config_io import Range, check_ranges
 from ..geometry import inverse, rotation_angle
 from ..types import Registration
 from .base import PairRegistrar
@@ -30,6 +31,13 @@ class RefineConfig:
     # A refinement that moves the seed further than this did not converge to the same basin: keep the seed.
     max_correction_m: float = 1.0
     max_correction_deg: float = 5.0
+
+    # Allowed values (rdmnet_core.config_io; every one also finite). 0 would keep every seed: refinement off, which
+    # is ``enabled: false``.
+    RANGES: ClassVar[Dict[str, Range]] = {"max_correction_m": Range(gt=0), "max_correction_deg": Range(gt=0, le=180)}
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
 
 
 class Refiner:
