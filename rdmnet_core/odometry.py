@@ -513,10 +513,25 @@ class OdometryEngine:
         ``skipped`` / ``degraded_reasons`` (reason -> count), ``skipped_total``, ``pose_sources`` (which path gave
         each pose), ``edges`` (arbitration of keyframe edges), ``recoveries``, ``stamp_jumps``, ``prior_dropped``
         (scans tracked without the prior check once it had rejected every answer for ``degraded_reanchor_after``
-        scans, :meth:`_without_prior`). A copy."""
+        scans, :meth:`_without_prior`), ``network`` (where the network runs and, in edge_mode process, its
+        process's state / restarts / deaths / lost jobs; the edges and recoveries it could not do are counted as
+        ``skipped_network_down`` in their groups). A copy."""
         s = {k: (dict(v) if isinstance(v, dict) else v) for k, v in self._stats.items()}
         s["skipped_total"] = sum(s["skipped"].values())
         s["pending_jobs"] = len(self._pending)
+        for group in ("edges", "recoveries"):
+            s[group].setdefault("skipped_network_down", 0)
+        # The network's worker (survives reset()): edge_mode process supervises a child process
+        # (rdmnet_core.network_jobs: state starting / up / down / stopped, restarts, deaths, jobs lost, pid); in
+        # sync / async the network runs in this process and is up whenever there is one.
+        if self._network is None:
+            s["network"] = {"mode": "none", "state": "none"}
+        elif self.config.edge_mode != "process":
+            s["network"] = {"mode": self.config.edge_mode, "state": "up"}
+        elif self._remote is None:
+            s["network"] = {"mode": "process", "state": "stopped", "restarts": 0, "deaths": 0, "jobs_lost": 0}
+        else:
+            s["network"] = {"mode": "process", **self._remote.stats()}
         s["deskew"] = self._deskew_stats.as_dict()
         return s
 
@@ -1073,8 +1088,14 @@ class OdometryEngine:
                 LOG.warning("keyframe worker backlog full (%d jobs): edge kept from tracking", len(self._pending))
             return None
         if mode == "process":
+            from .network_jobs import NetworkDown
+
             self.start_workers()
-            fut = self._remote.submit(*remote)
+            try:
+                fut = self._remote.submit(*remote)
+            except NetworkDown as exc:  # tracking goes on without the network until its process is back
+                self._network_skipped(kind, str(exc))
+                return None
         else:
             if self._executor is None:
                 from concurrent.futures import ThreadPoolExecutor
@@ -1087,6 +1108,16 @@ class OdometryEngine:
         if kind == "recovery":
             self._recovery_pending = True
         return None
+
+    def _network_skipped(self, kind: str, why: str) -> None:
+        """A keyframe edge (kept from tracking) or a recovery the network's process could not do: counted as
+        ``edges`` / ``recoveries`` ``skipped_network_down``."""
+        from .network_jobs import NETWORK_DOWN
+
+        group = self._stats["edges" if kind == "edge" else "recoveries"]
+        group[f"skipped_{NETWORK_DOWN}"] = group.get(f"skipped_{NETWORK_DOWN}", 0) + 1
+        LOG.warning("%s skipped (%s): %s", "keyframe edge" if kind == "edge" else "network recovery",
+                    NETWORK_DOWN, why)
 
     def start_workers(self) -> None:
         """Start the network's child process now (edge_mode process), not at the first keyframe: loading it
@@ -1104,13 +1135,22 @@ class OdometryEngine:
         self._apply_finished_jobs()
 
     def _apply_finished_jobs(self) -> None:
-        """async / process: fold in the edges and recoveries that finished since the last scan, in order."""
+        """async / process: fold in the edges and recoveries that finished since the last scan, in order (and
+        restart the network's process once its backoff is over, if it died)."""
+        from concurrent.futures import BrokenExecutor
+
+        if self._remote is not None:
+            self._remote.poll()
         while self._pending and self._pending[0][2].done():
             generation, kind, fut, finish = self._pending.pop(0)
             if kind == "recovery":
                 self._recovery_pending = False
             if generation != self._generation:
                 continue  # from before a reset
+            if fut.cancelled() or isinstance(fut.exception(), BrokenExecutor):
+                # Its process died under it (or the engine is closing): dropped and counted, never raised here.
+                self._network_skipped(kind, "the job was lost with the network's process")
+                continue
             try:
                 result = finish(fut.result())
             except Exception:  # noqa: BLE001

@@ -10,7 +10,7 @@ import collections
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Deque, Dict, List, Optional
+from typing import Any, Deque, Dict, List, Optional
 
 OK, WARN, ERROR, STALE = 0, 1, 2, 3  # diagnostic_msgs/DiagnosticStatus levels (as bytes in the message)
 
@@ -180,6 +180,24 @@ def snapshot_values(snap: HealthSnapshot) -> Dict[str, str]:
         values["last_error"] = snap.last_error
     values.update(snap.extra)
     return values
+
+
+def add_network_status(snap: HealthSnapshot, network: Dict[str, Any]) -> None:
+    """The network worker's state (the engine's ``stats["network"]``) as ``network.*`` values. While its process
+    is down, or still loading after a restart, keyframe edges and recoveries go without the network: the level is
+    at least WARN then (an ERROR or STALE report stays one) and the message says so."""
+    for key, value in sorted(network.items()):
+        snap.extra[f"network.{key}"] = str(value)
+    state, restarts = network.get("state"), int(network.get("restarts", 0))
+    if state == "down":
+        problem = f"network process down (restarts so far: {restarts}): edges and recoveries skipped"
+    elif state == "starting" and restarts:
+        problem = f"network process restarting (restart {restarts})"
+    else:
+        return
+    if snap.level == OK:
+        snap.level = WARN
+    snap.message = problem if snap.message == "ok" else f"{snap.message}; {problem}"
 
 
 def diagnostic_array(snap: HealthSnapshot, stamp, name: str, hardware_id: str):

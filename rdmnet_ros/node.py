@@ -51,7 +51,7 @@ from rdmnet_core.settings import (NodeConfig, NodeSettings, canonical_name, chec
 from rdmnet_core.types import EstimateStatus, OdometryEstimate
 
 from . import conversions
-from .diagnostics import LiveHealth, diagnostic_array
+from .diagnostics import LiveHealth, add_network_status, diagnostic_array
 
 NODE_NAME = "rdmnet_node"
 # Output topics, relative to the node's namespace (rviz/rdmnet.rviz shows them).
@@ -61,6 +61,11 @@ TOPIC_PATH = "rdmnet/path"
 TOPIC_KEYFRAMES = "rdmnet/keyframes"
 TOPIC_DIAGNOSTICS = "/diagnostics"
 SERVICE_RESET = "rdmnet/reset"
+SKIP_SHUTDOWN = "shutdown"  # scans still queued when the node is destroyed (counted, never silently lost)
+SKIP_RESET = "reset"  # scans queued when a reset was requested (they belong to the trajectory being discarded)
+# destroy_node waits this long for the worker to finish its scan: one registration, a sync-mode recovery included
+# (a few network calls of ~1.5 s on a CPU), before it closes the engine anyway.
+WORKER_JOIN_TIMEOUT_S = 10.0
 # Parameters every rclpy node has, or that ROS tools set; not ours to validate.
 _ROS_PARAMETERS = ("use_sim_time", "start_type_description_service")
 
@@ -180,6 +185,8 @@ class RdmnetNode(Node):
 
     # -- executor side: never blocks -------------------------------------------------------------------------
     def _on_cloud(self, msg: PointCloud2) -> None:
+        if self._stop.is_set():  # shutting down: the intake is closed (destroy_node)
+            return
         now = time.monotonic()
         self.health.on_received(now)
         with self._queue_cv:
@@ -190,25 +197,34 @@ class RdmnetNode(Node):
             self._queue_cv.notify()
 
     def _on_reset(self, _request, response):
+        # Answers at once: the worker may be inside a registration (a network call of a second or more) and holds
+        # the engine until it is done. As for a /clock jump, the worker resets before its next scan; the queued
+        # scans belong to the discarded trajectory and are dropped now (counted).
         with self._queue_cv:
             pending = len(self._queue)
             self._queue.clear()
+            self._reset_pending.set()
+            self._queue_cv.notify()  # an idle worker resets now, not at the next cloud
         for _ in range(pending):
-            self.health.on_skipped("reset")
-        self._reset_engine()
-        self.get_logger().info(f"odometry reset ({pending} queued scans discarded)")
+            self.health.on_skipped(SKIP_RESET)
+        self.get_logger().info(f"odometry reset requested ({pending} queued scans discarded)")
         response.success = True
-        response.message = f"odometry reset; {pending} queued scans discarded"
+        response.message = (f"odometry reset: {pending} queued scans discarded; a scan being registered finishes "
+                            "on the old trajectory, the next one starts the new one at the origin")
         return response
 
     def _on_time_jump(self, jump) -> None:
         # Runs inside the /clock callback and must not block: the worker performs the reset before its next scan.
         self.get_logger().info(f"time jumped back by {-jump.delta.nanoseconds * 1e-9:.3f} s: resetting odometry")
-        self._reset_pending.set()
+        with self._queue_cv:
+            self._reset_pending.set()
+            self._queue_cv.notify()
 
     def _reset_engine(self) -> None:
+        """On the worker thread, between scans (a reset request or a /clock jump sets ``_reset_pending``)."""
         with self._engine_lock:
             self.engine.reset()
+            self._engine_snapshot = (self.engine.stats, self.engine.deskew_stats.diagnostic_values())
             self._keyframe_msgs.clear()
             self._publish_keyframes(self.get_clock().now().to_msg())
         with self._path_lock:
@@ -241,6 +257,7 @@ class RdmnetNode(Node):
             for key, count in sorted(stats.get(group, {}).items()):
                 snap.extra[f"{group}.{key}"] = str(count)
         snap.extra["keyframe_jobs_pending"] = str(stats.get("pending_jobs", 0))
+        add_network_status(snap, stats.get("network", {}))  # network.state etc.; WARN while its process is down
         snap.extra.update(deskew)
         self.diag_pub.publish(
             diagnostic_array(snap, self.get_clock().now().to_msg(), f"{self.get_name()}: odometry",
@@ -251,14 +268,20 @@ class RdmnetNode(Node):
     def _work(self) -> None:
         while not self._stop.is_set():
             with self._queue_cv:
-                while not self._queue and not self._stop.is_set():
+                while not self._queue and not self._stop.is_set() and not self._reset_pending.is_set():
                     self._queue_cv.wait(timeout=0.5)
                 if self._stop.is_set():
                     return
-                msg, received_at = self._queue.popleft()
+                item = self._queue.popleft() if self._queue else None
             if self._reset_pending.is_set():
                 self._reset_pending.clear()
-                self._reset_engine()
+                try:
+                    self._reset_engine()
+                except Exception as err:  # noqa: BLE001 - the worker thread must survive
+                    self.health.on_error(f"reset: {type(err).__name__}: {err}")
+            if item is None:
+                continue
+            msg, received_at = item
             try:
                 self._process(msg, received_at)
             except Exception as err:  # noqa: BLE001 - last line of defence: the worker thread must survive
@@ -362,12 +385,24 @@ class RdmnetNode(Node):
         self.keyframes_pub.publish(arr)
 
     def destroy_node(self) -> None:
-        self._stop.set()
+        """Stop the intake, let the worker finish the scan it is on (bounded), then close the engine (its network
+        process included): the engine is never closed under a running ``process()``, unless that scan outlasts
+        ``WORKER_JOIN_TIMEOUT_S`` (logged). Scans still queued are counted as skipped ``shutdown``."""
+        self._stop.set()  # _on_cloud takes no more; the worker stops after its current scan
         with self._queue_cv:
+            queued = len(self._queue)
+            self._queue.clear()
             self._queue_cv.notify_all()
-        if self._worker.is_alive():
-            self._worker.join(timeout=10.0)
+        for _ in range(queued):
+            self.health.on_skipped(SKIP_SHUTDOWN)
+        if self._worker.is_alive() and self._worker is not threading.current_thread():
+            self._worker.join(timeout=WORKER_JOIN_TIMEOUT_S)
+            if self._worker.is_alive():
+                self.get_logger().error(f"worker still inside a scan after {WORKER_JOIN_TIMEOUT_S:.0f} s: closing "
+                                        "the engine under it (that scan's result is lost)")
         self.engine.close()
+        if queued:
+            self.get_logger().info(f"shutdown: {queued} queued scans not processed")
         super().destroy_node()
 
 

@@ -535,3 +535,86 @@ def test_transform_message_and_inversion():
     inv = transform_msg(est, "odom", "base_link", invert=True)
     assert (inv.header.frame_id, inv.child_frame_id) == ("base_link", "odom")
     np.testing.assert_allclose(as_matrix(inv), inverse(T), atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------------- reset, shutdown
+def test_reset_answers_during_a_long_registration_and_destroy_waits_for_the_scan(kitti09, shipped_model):
+    """In-process node with the shipped network in ``edge_mode: sync``: the second scan (no velocity yet) is
+    registered by the network prior-free inside the engine, a call of a second or more on a CPU. The reset service,
+    called meanwhile over DDS, answers at once (the reset takes effect before the next scan); destroy_node during
+    such a registration waits for that scan, then closes the engine, and every scan still queued is counted."""
+    from rclpy.parameter import Parameter
+
+    from rdmnet_core.sources import open_source
+    from rdmnet_ros.node import SKIP_SHUTDOWN, WORKER_JOIN_TIMEOUT_S, RdmnetNode
+
+    scans = list(open_source(kitti09))
+    frames = [voxel_downsample(s.points, 0.3) for s in scans[:4]]  # what the engine's 0.3 m voxels keep anyway
+    t = [s.stamp_ns for s in scans]
+    domain = unique_domain_id()
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    node = obs = executor = None
+    try:
+        node = RdmnetNode(context=context, parameter_overrides=[
+            Parameter("odometry.edge_mode", value="sync"), Parameter("queue_depth", value=5)])
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        threading.Thread(target=executor.spin, daemon=True).start()
+        obs = Observer(domain)
+        obs.wait_for(lambda: obs.node.count_subscribers("/points") > 0
+                     and obs.node.count_publishers("/rdmnet/odometry") > 0, 30, what="the node")
+        assert obs.reset_client.wait_for_service(timeout_sec=10)
+        time.sleep(0.5)  # discovery in the other direction
+        obs.cloud_pub.publish(_cloud(t[0], frames[0]))
+        obs.wait_for(lambda: len(obs.odometry) >= 1, 20, what="the first odometry")
+        obs.cloud_pub.publish(_cloud(t[1], frames[1]))
+        obs.wait_for(lambda: node.health.received == 2, 10, what="the second scan")
+        time.sleep(0.3)  # the worker is past decoding and inside the network's registration
+        asked = time.monotonic()
+        response = obs.reset_client.call_async(Trigger.Request())
+        obs.wait_for(lambda: response.done(), 10, what="the reset response")
+        answered = time.monotonic() - asked
+        with obs.lock:
+            published_by_then = len(obs.odometry)
+        obs.wait_for(lambda: len(obs.odometry) >= 2, 30, what="the odometry of the scan being registered")
+        finished = time.monotonic() - asked
+        assert response.result().success
+        assert answered < 1.0, answered
+        # Answered while the worker was still registering: that scan's odometry came after the answer.
+        assert published_by_then == 1 and finished > answered, (answered, finished)
+        assert "next one starts the new one" in response.result().message  # and says when the reset happens
+        # The reset took effect before the next scan: the first scan's stamp is accepted again, as the origin.
+        obs.cloud_pub.publish(_cloud(t[0], frames[0]))
+        obs.wait_for(lambda: len(obs.odometry) >= 3, 20, what="odometry after the reset")
+        assert stamp_to_ns(obs.odometry[2].header.stamp) == t[0]
+        np.testing.assert_allclose(msg_to_pose(obs.odometry[2].pose.pose), np.eye(4), atol=1e-12)
+        # /diagnostics says where the network runs and that it is up (edge_mode process: its process's state).
+        obs.wait_for(lambda: obs.diagnostics and obs.diagnostics[-1].get("network.state") == "up", 10,
+                     what="network.state in the diagnostics")
+        assert obs.latest_diag()["network.mode"] == "sync"
+
+        # Shutdown during the same long registration, with two scans queued behind it.
+        for k in (1, 2, 3):
+            obs.cloud_pub.publish(_cloud(t[k], frames[k]))
+            time.sleep(0.05)
+        obs.wait_for(lambda: node.health.received == 6, 10, what="three more scans")
+        time.sleep(0.3)
+        executor.shutdown(timeout_sec=2.0)
+        started = time.monotonic()
+        node.destroy_node()  # must not raise
+        took = time.monotonic() - started
+        destroyed, node = node, None
+        assert not destroyed._worker.is_alive() and took < WORKER_JOIN_TIMEOUT_S, took
+        snap = destroyed.health.snapshot()
+        assert snap.errors == 0, snap.last_error
+        assert snap.received == snap.processed + snap.dropped + snap.skipped_total == 6, snap
+        assert snap.skipped.get(SKIP_SHUTDOWN, 0) >= 1 and snap.processed >= 4, snap
+    finally:
+        if obs is not None:
+            obs.close()
+        if node is not None:
+            if executor is not None:
+                executor.shutdown(timeout_sec=2.0)
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
