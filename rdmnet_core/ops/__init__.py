@@ -3,7 +3,8 @@
 Pure numpy/scipy on CPU tensors, pure torch elsewhere (CUDA); both give the same bits.
 """
 from .grid_subsample import grid_subsample
-from .pyramid import Pyramid, PyramidError, build_pyramid
+from .pyramid import Pyramid, PyramidError, build_cloud_pyramid, build_pyramid, stack_pyramids
 from .radius_search import radius_search
 
-__all__ = ["grid_subsample", "radius_search", "build_pyramid", "Pyramid", "PyramidError"]
+__all__ = ["grid_subsample", "radius_search", "build_pyramid", "build_cloud_pyramid", "stack_pyramids", "Pyramid",
+           "PyramidError"]

@@ -18,7 +18,7 @@ import torch
 from .grid_subsample import grid_subsample
 from .radius_search import radius_search
 
-__all__ = ["Pyramid", "PyramidError", "build_pyramid"]
+__all__ = ["Pyramid", "PyramidError", "build_pyramid", "build_cloud_pyramid", "stack_pyramids"]
 
 
 class PyramidError(ValueError):
@@ -119,7 +119,79 @@ def build_pyramid(
         raise PyramidError(f"need {num_stages} neighbor limits, got {list(neighbor_limits)}")
     points = torch.cat([ref_points, src_points], 0).to(torch.float32).contiguous()
     lengths = torch.tensor([ref_points.shape[0], src_points.shape[0]], dtype=torch.int64, device=points.device)
+    return _build_stacked(points, lengths, num_stages, voxel_size, radius, neighbor_limits, backend)
 
+
+def build_cloud_pyramid(
+    points: torch.Tensor,
+    num_stages: int = 5,
+    voxel_size: float = 0.3,
+    radius: float = 1.275,
+    neighbor_limits: Sequence[int] = (65, 62, 68, 70, 80),
+    *,
+    backend: Optional[str] = None,
+) -> Pyramid:
+    """The pyramid of ONE cloud (lengths (1,) per stage), same settings as `build_pyramid`. Every op of the
+    pyramid works cloud by cloud, so `stack_pyramids(build_cloud_pyramid(ref), build_cloud_pyramid(src))` is
+    `build_pyramid(ref, src)` bit for bit: a cloud used in several pairs (an odometry keyframe) is built once."""
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise PyramidError(f"points must be (N, 3), got {tuple(points.shape)}")
+    if points.shape[0] == 0:
+        raise PyramidError("points is empty")
+    if len(neighbor_limits) != num_stages or num_stages < 1:
+        raise PyramidError(f"need {num_stages} neighbor limits, got {list(neighbor_limits)}")
+    points = points.to(torch.float32).contiguous()
+    lengths = torch.tensor([points.shape[0]], dtype=torch.int64, device=points.device)
+    return _build_stacked(points, lengths, num_stages, voxel_size, radius, neighbor_limits, backend)
+
+
+def _restack(ref: torch.Tensor, src: torch.Tensor, n_ref: int, n_src: int, sentinel: int) -> torch.Tensor:
+    """Two one-cloud neighbour tables (supports 0..n_ref-1 / 0..n_src-1, sentinel = own support count) as the
+    rows of one stacked table over [ref; src] supports (sentinel `sentinel` = n_ref + n_src): the src indices
+    shift by n_ref (its sentinel n_src lands on n_ref + n_src), the ref sentinel is replaced, and the narrower
+    table is padded, as the stacked search does (width = the wider of the two, each min(limit, max count))."""
+    width = max(ref.shape[1], src.shape[1])
+    out = torch.full((ref.shape[0] + src.shape[0], width), sentinel, dtype=torch.int64, device=ref.device)
+    out[:ref.shape[0], :ref.shape[1]] = torch.where(ref == n_ref, sentinel, ref)
+    out[ref.shape[0]:, :src.shape[1]] = src + n_ref
+    return out
+
+
+def stack_pyramids(ref: Pyramid, src: Pyramid) -> Pyramid:
+    """The pair pyramid [ref; src] of two one-cloud pyramids (`build_cloud_pyramid`, same settings), identical
+    to `build_pyramid(ref_points, src_points)`. The inputs are not modified (a cached keyframe pyramid can be
+    stacked with many sources, on either side). Upsampling tables stay lazy; the nearest-upsampling columns
+    already computed on both clouds are stacked instead of searched again."""
+    for name, p in (("ref", ref), ("src", src)):
+        if any(int(n.numel()) != 1 for n in p.lengths):
+            raise PyramidError(f"{name} is not a one-cloud pyramid (lengths {[n.tolist() for n in p.lengths]})")
+    if ref.num_stages != src.num_stages:
+        raise PyramidError(f"ref has {ref.num_stages} stages, src {src.num_stages}")
+    if ref._up_searches != src._up_searches:
+        raise PyramidError("ref and src pyramids were built with different radii or neighbour limits")
+    n_ref = [int(n[0]) for n in ref.lengths]
+    n_src = [int(n[0]) for n in src.lengths]
+    n_all = [a + b for a, b in zip(n_ref, n_src)]
+    pyr = Pyramid(upsampling_searches=list(ref._up_searches) if ref._up_searches is not None else None,
+                  upsampling=None if ref._up_searches is not None else [
+                      _restack(a, b, n_ref[i + 1], n_src[i + 1], n_all[i + 1])
+                      for i, (a, b) in enumerate(zip(ref.upsampling, src.upsampling))])
+    for i in range(ref.num_stages):
+        pyr.points.append(torch.cat([ref.points[i], src.points[i]], 0))
+        pyr.lengths.append(torch.cat([ref.lengths[i], src.lengths[i]], 0))
+        pyr.neighbors.append(_restack(ref.neighbors[i], src.neighbors[i], n_ref[i], n_src[i], n_all[i]))
+    for i in range(ref.num_stages - 1):
+        pyr.subsampling.append(_restack(ref.subsampling[i], src.subsampling[i], n_ref[i], n_src[i], n_all[i]))
+    if pyr._up_searches is not None:
+        for stage in sorted(set(ref._nearest) & set(src._nearest)):
+            a, b = ref._nearest[stage], src._nearest[stage]
+            pyr._nearest[stage] = torch.cat([torch.where(a == n_ref[stage + 1], n_all[stage + 1], a),
+                                             b + n_ref[stage + 1]], 0)
+    return pyr
+
+
+def _build_stacked(points: torch.Tensor, lengths: torch.Tensor, num_stages: int, voxel_size: float, radius: float,
+                   neighbor_limits: Sequence[int], backend: Optional[str]) -> Pyramid:
     pyr = Pyramid(backend=backend)
     voxel = float(voxel_size)
     for i in range(num_stages):

@@ -29,7 +29,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional, Tuple, Union
 
@@ -44,7 +44,7 @@ from ..model.config import RDMNetConfig, load_rdmnet_config
 from ..types import FailureReason, Registration
 from .base import moved, register_pretransformed
 
-__all__ = ["Registrar", "RegistrationInputError", "resolve_device", "compute_confidence"]
+__all__ = ["Registrar", "RegistrationInputError", "PreparedCloud", "resolve_device", "compute_confidence"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,25 @@ MAX_COORDINATE = 1.0e5  # m
 
 class RegistrationInputError(ValueError):
     """An input array is not a point cloud (shape / dtype)."""
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedCloud:
+    """One cloud made ready for the network by :meth:`Registrar.prepare`: its checked (and voxelized) input points
+    and its own neighbourhood pyramid, which depend on that cloud alone. Passed to :meth:`Registrar.register` in
+    place of an array (either side, any number of pairs), it skips that work; the answers are identical.
+
+    ``failure`` / ``reason``: why the cloud cannot be registered (the message of a registration with it is
+    ``"<src|ref> <reason>"``, the same as for the raw array); ``pyramid`` is then None. ``settings``: the
+    registrar settings it was made with (voxel sizes, radii, limits, device), checked on use."""
+
+    points: torch.Tensor  # (N, 3) float32 on the registrar's device: the network's stage-1 input
+    pyramid: Any  # rdmnet_core.ops.Pyramid of this cloud alone (lengths (1,) per stage), None on failure
+    dropped: int  # non-finite rows removed
+    voxelized: bool
+    settings: Tuple
+    failure: Optional[FailureReason] = None
+    reason: str = ""
 
 
 def resolve_device(device: Union[str, torch.device, None] = "auto") -> torch.device:
@@ -111,6 +130,14 @@ def _as_cloud(name: str, points) -> Tuple[np.ndarray, int]:
     if dropped:
         xyz = xyz[finite]
     return xyz, dropped
+
+
+def _range_problem(xyz: np.ndarray) -> Optional[str]:
+    """Why a cloud is not a LiDAR scan in metres (reason without the cloud's name), or None."""
+    if xyz.size and float(np.abs(xyz).max()) > MAX_COORDINATE:
+        return (f"has coordinates beyond {MAX_COORDINATE:g} m (max |x| {float(np.abs(xyz).max()):.3g}): not a "
+                f"LiDAR scan in metres")
+    return None
 
 
 def _degeneracy(points: np.ndarray) -> Optional[str]:
@@ -210,15 +237,80 @@ class Registrar:
         return self.with_inference(symmetric=False, yaw_hypotheses_deg=(), shift_hypotheses_m=(), refine_passes=0)
 
     # -- inference ---------------------------------------------------------------------------------------------
+    def _prepared_settings(self, voxelize: bool) -> Tuple:
+        bb = self.config.model.backbone
+        return (self.config.input_voxel_size if voxelize else None, bb.num_stages, bb.init_voxel_size,
+                bb.init_radius, tuple(bb.neighbor_limits), str(self.device))
+
+    def prepare(self, points, voxelize: bool = True) -> PreparedCloud:
+        """The per-cloud part of a registration, done once: checks (non-finite rows, range, point count,
+        degeneracy), the initial voxelization and the cloud's pyramid (grid subsampling, radius neighbours). Use
+        it for a cloud registered more than once (an odometry keyframe against every new scan): ``register(src,
+        prepared_ref)`` then only builds the other cloud's pyramid, with the same answer as ``register(src, ref)``
+        (every pyramid op works cloud by cloud; the pair pyramid is the two stacked). Raises
+        :class:`RegistrationInputError` for arrays that are not point clouds; unusable clouds come back with
+        ``failure`` set (a registration with one fails with that reason)."""
+        with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
+            return self._prepare(points, voxelize)
+
+    def _prepare(self, points, voxelize: bool) -> PreparedCloud:
+        from ..ops import grid_subsample
+
+        xyz, dropped = _as_cloud("cloud", points)
+        settings = self._prepared_settings(voxelize)
+
+        def failed(failure: FailureReason, reason: str, pts: torch.Tensor) -> PreparedCloud:
+            return PreparedCloud(pts, None, dropped, voxelize, settings, failure, reason)
+
+        cloud = torch.from_numpy(xyz).to(self.device)
+        why = _range_problem(xyz)
+        if why:
+            return failed(FailureReason.OUT_OF_RANGE, why, cloud)
+        if voxelize:
+            if cloud.shape[0] == 0:
+                return failed(FailureReason.NO_POINTS, "has no finite points", cloud)
+            cloud, _ = grid_subsample(cloud, torch.tensor([cloud.shape[0]], dtype=torch.int64, device=self.device),
+                                      self.config.input_voxel_size)
+        problem = self._cloud_problem(cloud)
+        if problem:
+            return failed(*problem, cloud)
+        return PreparedCloud(cloud, self._cloud_pyramid(cloud), dropped, voxelize, settings)
+
+    def _cloud_pyramid(self, cloud: torch.Tensor):
+        """One cloud's pyramid, with the nearest-upsampling columns the decoder reads (stages 2..4) computed now so
+        that a cached pyramid holds them too."""
+        from ..ops import build_cloud_pyramid
+
+        bb = self.config.model.backbone
+        pyr = build_cloud_pyramid(cloud, bb.num_stages, bb.init_voxel_size, bb.init_radius, list(bb.neighbor_limits))
+        for stage in range(1, bb.num_stages - 1):
+            pyr.nearest_upsampling(stage)
+        return pyr
+
+    def _cloud_problem(self, cloud: torch.Tensor) -> Optional[Tuple[FailureReason, str]]:
+        """Why a voxelized cloud cannot go to the network (reason without the cloud's name), or None."""
+        inf = self.config.inference
+        if cloud.shape[0] < inf.min_points:
+            return (FailureReason.TOO_FEW_POINTS, f"has {cloud.shape[0]} points after voxelization, fewer than "
+                    f"inference.min_points={inf.min_points}")
+        why = _degeneracy(cloud.cpu().numpy())
+        if why:
+            return FailureReason.DEGENERATE, f"is degenerate: {why}"
+        return None
+
     def register(self, src, ref, initial_guess: Optional[np.ndarray] = None, voxelize: bool = True,
                  symmetric: Optional[bool] = None) -> Registration:
         """Register ``src`` onto ``ref`` (both (N, 3+) arrays in their own sensor frames; columns beyond xyz are
-        ignored), ``src`` moved by ``initial_guess`` first. ``voxelize=True`` applies the initial voxelization
+        ignored; or :class:`PreparedCloud` from :meth:`prepare`, the same answer), ``src`` moved by
+        ``initial_guess`` first (a prepared ``src`` takes no guess: its voxelization was done unmoved). ``voxelize=True`` applies the initial voxelization
         (``config.input_voxel_size``, 0.3 m for KITTI) that the network was trained on; ``voxelize=False`` feeds the
         points to the first stage as given. ``symmetric`` (None: ``inference.symmetric``) also registers ``ref``
         onto ``src`` and keeps the answer more likely right (see :meth:`register_with_outputs`)."""
         if initial_guess is None:
             return self.register_with_outputs(src, ref, voxelize, symmetric=symmetric)[0]
+        if isinstance(src, PreparedCloud) and not np.allclose(np.asarray(initial_guess, np.float64), np.eye(4)):
+            raise ValueError("a prepared src cannot be moved by an initial_guess (it was voxelized unmoved): pass "
+                             "the raw src array, or prepare the moved scan")
         return register_pretransformed(lambda s, r: self.register_with_outputs(s, r, voxelize,
                                                                                symmetric=symmetric)[0],
                                        src, ref, initial_guess)
@@ -257,60 +349,88 @@ class Registrar:
         t_start = time.perf_counter()
         timer = StageTimer(self.device) if timer is None else timer
         timer.times.clear()
-        src_xyz, src_dropped = _as_cloud("src", src)
-        ref_xyz, ref_dropped = _as_cloud("ref", ref)
+        sides: Dict[str, Any] = {}
+        for name, cloud in (("src", src), ("ref", ref)):
+            if isinstance(cloud, PreparedCloud):
+                if cloud.settings != self._prepared_settings(voxelize):
+                    raise ValueError(f"{name}: prepared with settings {cloud.settings}, this call needs "
+                                     f"{self._prepared_settings(voxelize)} (voxelize={voxelize}, this registrar)")
+                sides[name] = cloud
+            else:
+                sides[name] = _as_cloud(name, cloud)
+        dropped = {n: c.dropped if isinstance(c, PreparedCloud) else c[1] for n, c in sides.items()}
+        raw = [n for n in ("ref", "src") if not isinstance(sides[n], PreparedCloud)]
         notes = []
-        if src_dropped or ref_dropped:
-            notes.append(f"dropped non-finite points: src {src_dropped}, ref {ref_dropped}")
+        if dropped["src"] or dropped["ref"]:
+            notes.append(f"dropped non-finite points: src {dropped['src']}, ref {dropped['ref']}")
+        for name in ("ref", "src"):  # a prepared cloud's own problem first (it was checked when prepared)
+            if name not in raw and sides[name].failure is not None:
+                return self._failed(sides[name].failure, f"{name} {sides[name].reason}", dict(timer.times))
 
-        for name, cloud in (("ref", ref_xyz), ("src", src_xyz)):
-            if cloud.size and float(np.abs(cloud).max()) > MAX_COORDINATE:
-                return self._failed(FailureReason.OUT_OF_RANGE,
-                                    f"{name} has coordinates beyond {MAX_COORDINATE:g} m (max |x| "
-                                    f"{float(np.abs(cloud).max()):.3g}): not a LiDAR scan in metres",
-                                    dict(timer.times))
+        for name in raw:
+            why = _range_problem(sides[name][0])
+            if why:
+                return self._failed(FailureReason.OUT_OF_RANGE, f"{name} {why}", dict(timer.times))
 
+        clouds: Dict[str, torch.Tensor] = {n: sides[n].points for n in ("ref", "src") if n not in raw}
         with timer("voxelize"):
-            ref_t = torch.from_numpy(ref_xyz).to(self.device)
-            src_t = torch.from_numpy(src_xyz).to(self.device)
-            if voxelize:
-                for name, cloud in (("ref", ref_t), ("src", src_t)):
-                    if cloud.shape[0] == 0:
+            for name in raw:
+                clouds[name] = torch.from_numpy(sides[name][0]).to(self.device)
+            if voxelize and raw:
+                for name in raw:
+                    if clouds[name].shape[0] == 0:
                         return self._failed(FailureReason.NO_POINTS, f"{name} has no finite points",
                                             dict(timer.times))
-                lengths = torch.tensor([ref_t.shape[0], src_t.shape[0]], dtype=torch.int64, device=self.device)
-                pts, lens = grid_subsample(torch.cat([ref_t, src_t], 0), lengths, self.config.input_voxel_size)
-                n_ref = int(lens[0])
-                ref_t, src_t = pts[:n_ref], pts[n_ref:]
-        for name, cloud in (("ref", ref_t), ("src", src_t)):
-            if cloud.shape[0] < inf.min_points:
-                return self._failed(FailureReason.TOO_FEW_POINTS,
-                                    f"{name} has {cloud.shape[0]} points after voxelization, fewer than "
-                                    f"inference.min_points={inf.min_points}", dict(timer.times))
-            why = _degeneracy(cloud.cpu().numpy())
-            if why:
-                return self._failed(FailureReason.DEGENERATE, f"{name} is degenerate: {why}", dict(timer.times))
+                # cloud by cloud inside (the same points as one cloud at a time, which prepare does)
+                lengths = torch.tensor([clouds[n].shape[0] for n in raw], dtype=torch.int64, device=self.device)
+                pts, lens = grid_subsample(torch.cat([clouds[n] for n in raw], 0), lengths,
+                                           self.config.input_voxel_size)
+                start = 0
+                for name, n in zip(raw, lens.tolist()):
+                    clouds[name] = pts[start:start + n]
+                    start += n
+        for name in raw:
+            problem = self._cloud_problem(clouds[name])
+            if problem:
+                return self._failed(problem[0], f"{name} {problem[1]}", dict(timer.times))
+        ref_t, src_t = clouds["ref"], clouds["src"]
+        pyramids = {n: sides[n].pyramid for n in ("ref", "src") if n not in raw}
+        ref_pyr, src_pyr = pyramids.get("ref"), pyramids.get("src")
 
-        result, outputs = self._orders(ref_t, src_t, timer, notes, symmetric)
+        result, outputs = self._orders(ref_t, src_t, timer, notes, symmetric, ref_pyr, src_pyr)
         threshold = self.confidence_threshold
         if outputs and (inf.yaw_hypotheses_deg or inf.shift_hypotheses_m) and (not result.success or (
                 threshold is not None and result.confidence < threshold)):
-            result = self._try_hypotheses(ref_t, src_t, timer, notes, symmetric, result)
+            result = self._try_hypotheses(ref_t, src_t, timer, notes, symmetric, result, ref_pyr)
         for _ in range(inf.refine_passes if outputs and result.success else 0):
-            refined = self._refine(ref_t, src_t, timer, notes, symmetric, result)
+            refined = self._refine(ref_t, src_t, timer, notes, symmetric, result, ref_pyr)
             if refined is result:  # not kept: a further pass would start from the same answer and repeat it
                 break
             result = refined
         result.timings = dict(timer.times, total=time.perf_counter() - t_start)
         return result, outputs
 
-    def _orders(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool
-                ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
-        """The given order, and with ``symmetric`` the swapped one too: the answer with the higher confidence."""
-        direct, outputs = self._network_pass(ref_t, src_t, timer, list(notes))
+    def _orders(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
+                ref_pyr=None, src_pyr=None) -> Tuple[Registration, Dict[str, torch.Tensor]]:
+        """The given order, and with ``symmetric`` the swapped one too: the answer with the higher confidence.
+        ``ref_pyr`` / ``src_pyr``: the clouds' own pyramids when already built (prepared clouds); each cloud's is
+        built at most once, and both orders stack the same two."""
+        from ..ops import stack_pyramids
+        from ..ops.grid_subsample import map_clouds
+
+        with timer("pyramid"):
+            missing = [t for t, p in ((ref_t, ref_pyr), (src_t, src_pyr)) if p is None]
+            # the two clouds side by side when torch may use 2 threads, as the stacked build does
+            built = iter(map_clouds(self._cloud_pyramid, [(t,) for t in missing], sum(t.shape[0] for t in missing)))
+            ref_pyr = next(built) if ref_pyr is None else ref_pyr
+            src_pyr = next(built) if src_pyr is None else src_pyr
+            pyramid = stack_pyramids(ref_pyr, src_pyr)
+        direct, outputs = self._network_pass(ref_t, src_t, timer, list(notes), pyramid)
         if not (symmetric and outputs):  # no outputs: the network did not run (too few coarse nodes)
             return direct, outputs
-        swapped, _ = self._network_pass(src_t, ref_t, timer, list(notes))
+        with timer("pyramid"):
+            pyramid = stack_pyramids(src_pyr, ref_pyr)
+        swapped, _ = self._network_pass(src_t, ref_t, timer, list(notes), pyramid)
         keep_swapped = swapped.success and (not direct.success or swapped.confidence > direct.confidence)
         result = _inverted(swapped) if keep_swapped else direct
         result.message = _joined(result.message, f"symmetric: {'swapped' if keep_swapped else 'given'} order kept "
@@ -326,7 +446,7 @@ class Registrar:
         return out
 
     def _try_hypotheses(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
-                        best: Registration) -> Registration:
+                        best: Registration, ref_pyr=None) -> Registration:
         """The pair again from each of :meth:`_hypotheses`, run when the answer is failed or below the calibrated
         threshold. Yaw: the network was trained on pairs within +-45 deg of yaw (augmentation) and fails beyond (real
         seq 00 scans 72 -> 77, 57 deg: 37 deg off). Forward shift: on a self-similar road it can collapse to near-zero
@@ -334,7 +454,7 @@ class Registrar:
         with the highest confidence wins, expressed in the untouched source frame."""
         tried = [f"given {best.confidence:.3f}"]
         for label, A in self._hypotheses():
-            cand = self._orders_from(A, ref_t, src_t, timer, notes, symmetric)
+            cand = self._orders_from(A, ref_t, src_t, timer, notes, symmetric, ref_pyr)
             tried.append(f"{label} {cand.confidence:.3f}")
             if cand.success and (not best.success or cand.confidence > best.confidence):
                 best = replace(cand, message=_joined(cand.message, f"hypothesis {label} kept"))
@@ -342,40 +462,37 @@ class Registrar:
         return best
 
     def _refine(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
-                first: Registration) -> Registration:
+                first: Registration, ref_pyr=None) -> Registration:
         """One refinement pass: the source moved by the answer T and registered again (both orders with
         ``symmetric``); the new answer D composed as D T, its correspondences mapped back into the untouched source
         frame. Kept if it succeeds with at least the first answer's confidence. Why: the network registers a nearly
         aligned pair far more precisely than a 10 m one (its patches then hold the same surfaces); measured on the
         held-out real seq 00 9 m pairs (both directions): RRE 0.46 -> 0.28 deg, RTE 10.9 -> 8.4 cm; the pair
         76 -> 81 in the 57 deg turn from 2.4 to 0.38 deg."""
-        cand = self._orders_from(np.asarray(first.transform, np.float64), ref_t, src_t, timer, notes, symmetric)
+        cand = self._orders_from(np.asarray(first.transform, np.float64), ref_t, src_t, timer, notes, symmetric,
+                                 ref_pyr)
         if not cand.success or cand.confidence < first.confidence:
             first.message = _joined(first.message, f"refinement pass not kept (confidence {cand.confidence:.3f})")
             return first
         return replace(cand, message=_joined(first.message, f"refined by a pass from the answer (confidence "
                                                             f"{first.confidence:.3f} -> {cand.confidence:.3f})"))
 
-    def _orders_from(self, A: np.ndarray, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool
-                     ) -> Registration:
+    def _orders_from(self, A: np.ndarray, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
+                     ref_pyr=None) -> Registration:
         """:meth:`_orders` with the source registered as A p (a hypothesis, or the answer of a refinement pass), the
         answer expressed in the untouched source frame: D A, the correspondences mapped back by A^-1."""
         R = torch.as_tensor(A[:3, :3], dtype=src_t.dtype, device=src_t.device)
         t = torch.as_tensor(A[:3, 3], dtype=src_t.dtype, device=src_t.device)
-        cand, _ = self._orders(ref_t, src_t @ R.T + t, timer, notes, symmetric)
+        cand, _ = self._orders(ref_t, src_t @ R.T + t, timer, notes, symmetric, ref_pyr)  # the moved src: new pyramid
         return replace(cand, transform=np.asarray(cand.transform, np.float64) @ A,
                        src_corr_points=moved(cand.src_corr_points, inverse(A)))
 
-    def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes
+    def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, pyramid
                       ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
-        """The network and the pose estimator on voxelized, checked clouds: ``src_t`` onto ``ref_t``."""
-        from ..ops import build_pyramid
-
+        """The network and the pose estimator on voxelized, checked clouds: ``src_t`` onto ``ref_t``, ``pyramid``
+        their stacked pair pyramid."""
         inf = self.config.inference
         bb = self.config.model.backbone
-        with timer("pyramid"):
-            pyramid = build_pyramid(ref_t, src_t, bb.num_stages, bb.init_voxel_size, bb.init_radius,
-                                    list(bb.neighbor_limits))
         nodes = [int(x) for x in pyramid.lengths[-1].tolist()]
         if min(nodes) < inf.min_nodes:
             return self._failed(FailureReason.TOO_FEW_NODES,
