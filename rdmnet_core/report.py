@@ -20,9 +20,10 @@ import json
 import math
 import re
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from .provenance import result_rows
+from .tables import fmt, md_table
 
 RESULTS = Path("docs") / "results"
 README = "README.md"
@@ -54,17 +55,6 @@ def doc_files(root: Path) -> List[str]:
 
 
 # ------------------------------------------------------------------------------------------------- formatting
-def fmt(v: Any, spec: str = ".2f") -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return format(v, spec)
-
-
-def md_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> List[str]:
-    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
-        ["| " + " | ".join(r) + " |" for r in rows]
-
-
 def source_line(files: Sequence[str], data: Sequence[Any]) -> str:
     """Where a table comes from: the result files and their provenance (commit, date, machine) when recorded."""
     parts = []

@@ -192,7 +192,9 @@ def plot_sweep(rows: List[Dict[str, Any]], x_key: str, xlabel: str, path: Path, 
 
 
 def format_rows(rows: List[Dict[str, Any]], x_key: str, x_name: str) -> str:
-    lines = [f"| method | {x_name} | CPU ms | wall ms | peak RSS MB | device, threads |", "|---|---|---|---|---|---|"]
+    from .tables import md_table
+
+    body = []
     for r in rows:
         x = r[x_key]
         x = f"{x:.0f}" if isinstance(x, float) else str(x)
@@ -200,9 +202,9 @@ def format_rows(rows: List[Dict[str, Any]], x_key: str, x_name: str) -> str:
             x += f" (net input {r['network_input_points']}, superpoints {r['superpoints']})"
         if x_key == "superpoints_mean":
             x += f" (ref, src {r['superpoints']})"
-        lines.append(f"| {r['method']} | {x} | {r['cpu_ms']:.0f} | {r['latency_ms']:.0f} | {r['peak_rss_mb']:.0f} | "
-                     f"{r['device']}, {r['threads']} |")
-    return "\n".join(lines) + "\n"
+        body.append([r["method"], x, f"{r['cpu_ms']:.0f}", f"{r['latency_ms']:.0f}", f"{r['peak_rss_mb']:.0f}",
+                     f"{r['device']}, {r['threads']}"])
+    return "\n".join(md_table(["method", x_name, "CPU ms", "wall ms", "peak RSS MB", "device, threads"], body)) + "\n"
 
 
 def run_scaling(args) -> int:

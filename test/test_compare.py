@@ -8,7 +8,7 @@ import pytest
 
 from rdmnet_core.cli import main as cli_main
 from conftest import require_module
-from rdmnet_core.commands.compare import SimSpec, ensure_simulated, format_table
+from rdmnet_core.benchmarks.compare import SimSpec, ensure_simulated, format_table
 from rdmnet_core.resources import peak_rss_mb
 from rdmnet_core.evaluation import trajectory_metrics
 from rdmnet_core.sources import open_source

@@ -156,7 +156,7 @@ def test_evaluate_results_folder_matches_replay_metrics(replay_folder, tmp_path,
 
 def test_evaluate_pose_files_in_every_format_agree(replay_folder, kitti09, tmp_path):
     """TUM vs KITTI folder, KITTI (stamp-less) vs KITTI folder, and vs the bare cam0 pose file + calib: same ATE."""
-    from rdmnet_core.commands.evaluate import evaluate_pose_file
+    from rdmnet_core.benchmarks.trajectories import evaluate_pose_file
     from rdmnet_core.sinks.pose_files import read_tum_poses
 
     stamps, poses = read_tum_poses(replay_folder / "poses_tum.txt")
@@ -177,7 +177,7 @@ def test_evaluate_pose_files_in_every_format_agree(replay_folder, kitti09, tmp_p
 
 def test_evaluate_ground_truth_against_itself_is_zero_and_drift_on_long_sequence(shared_data, tmp_path):
     """A real 4.5 km KITTI 00 ground truth: itself gives 0; a 1 % scale error gives ~1 % drift, ~0 deg/100 m."""
-    from rdmnet_core.commands.evaluate import evaluate_pose_file
+    from rdmnet_core.benchmarks.trajectories import evaluate_pose_file
 
     gt = shared_data / "kitti_odometry_gt_poses" / "00.txt"
     poses = read_kitti_poses(gt)

@@ -4,7 +4,7 @@ import pytest
 
 from conftest import require_module
 from rdmnet_core.geometry import inverse
-from rdmnet_core.commands.suites import HARD_SUITE, build_stream, turn_indices
+from rdmnet_core.benchmarks.suites import HARD_SUITE, build_stream, turn_indices
 from rdmnet_core.types import Scan
 
 
@@ -80,7 +80,8 @@ def test_suite_exit_status_is_nonzero_when_one_row_fails(tmp_path, monkeypatch, 
     import argparse
     import json
 
-    from rdmnet_core.commands import compare, suites
+    from rdmnet_core.benchmarks import suites
+    from rdmnet_core.commands import compare
 
     tiny = [suites.SuiteSequence("tiny_vlp16", "4 scans of the KITTI 00 path, VLP-16",
                                  ["--trajectory", "kitti-00", "--scans", "4", "--sensor", "vlp16", "--seed", "7"])]

@@ -44,6 +44,7 @@ from rdmnet_core.deskew import DeskewConfig, deskew_scan
 from rdmnet_core.evaluation import trajectory_metrics
 from rdmnet_core.odometry import OdometryConfig, OdometryEngine
 from rdmnet_core.registration import RegistrarConfig, make_registrar, make_tracker
+from rdmnet_core.tables import fmt
 from rdmnet_core.types import Scan
 
 
@@ -196,8 +197,8 @@ def main() -> None:
             Path(a.output).write_text(json.dumps(results, indent=1))
 
     def show(key, r):
-        def f(v, fmt="6.3f"):
-            return "   n/a" if v is None else format(v, fmt)
+        def f(v):
+            return fmt(v, "6.3f", missing="   n/a")
         print(f"{key:42s} t_err {f(r['trans_percent'])} %  r_err {f(r['rot_deg_per_100m'])} deg/100m"
               f"  ATE {f(r['ate_rmse_m'])} m  ({r['cpu_s_per_scan'] * 1e3:.0f} ms CPU/scan)", flush=True)
 

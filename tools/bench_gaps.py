@@ -19,7 +19,7 @@ import json
 import sys
 
 from rdmnet_core.provenance import portable_command, with_provenance
-from rdmnet_core.commands.suites import gap_rows, gap_summary
+from rdmnet_core.benchmarks.suites import gap_rows, gap_summary
 
 
 def main() -> int:

@@ -18,23 +18,20 @@ import logging
 import time
 from typing import Any, Dict, List
 
-from rdmnet_core.commands import evaluate
+from rdmnet_core.benchmarks.pairs import PairSetRequest, run_pair_set
 from rdmnet_core.provenance import provenance, with_provenance
 
 
 def score(path: str, checkpoint: str, options: List[str], device: str) -> Dict[str, Any]:
-    argv = [path, "--pairs", "--registrar", "rdmnet", "--checkpoint", checkpoint, "--direction", "both",
-            "--device", device, "--no-progress"]
+    # gt_mode: what the set's options say, whatever evaluate's default for the folder
+    request = PairSetRequest(path, registrar="rdmnet", checkpoint=checkpoint, direction="both", device=device,
+                             progress=False, gt_mode="icp" if "icp" in options else "recorded")
     for opt in options:
         if opt.startswith("gap="):
-            argv += ["--pair-gap", opt[4:]]
+            request.pair_gap = int(opt[4:])
         elif opt == "all":
-            argv += ["--all-pairs"]
-        elif opt == "icp":
-            argv += ["--gt-icp"]
-    if "icp" not in options:
-        argv += ["--gt-recorded"]  # what the set's options say, whatever evaluate's default for the folder
-    m = evaluate.pairs_from_argv(argv)
+            request.all_pairs = True
+    m = run_pair_set(request)
     keep = ("pairs", "rr", "rre_deg", "rte_m", "translation_bias_m", "ir", "fmr", "seconds_per_pair", "gt", "rule",
             "gt_icp_correction", "pair_indices")
     out = {k: m[k] for k in keep if k in m}

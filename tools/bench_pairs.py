@@ -19,7 +19,7 @@ import json
 import logging
 
 from rdmnet_core.provenance import provenance, with_provenance
-from rdmnet_core.commands.suites import same_set_pairs
+from rdmnet_core.benchmarks.suites import same_set_pairs
 
 
 def main() -> int:

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from rdmnet_core import Registrar
-from rdmnet_core.commands.evaluate import choose_pairs
+from rdmnet_core.benchmarks.pairs import choose_pairs
 from rdmnet_core.evaluation import RR_MAX_RRE_DEG, RR_MAX_RTE_M, interpolate_poses
 from rdmnet_core.geometry import transform_points, weighted_procrustes
 from rdmnet_core.pair_metrics import (BIAS_MIN_DISTANCE_M, icp_refined_ground_truth, pair_errors,

@@ -17,60 +17,32 @@ ground truth (LiDAR frame): KITTI drift over 100..800 m segments, ATE after SE(3
 
 Methods: ``rdmnet`` (the product: RDMNet keyframe registration, needs a checkpoint; default the shipped model),
 ``icp`` (the same odometry engine with the small_gicp GICP registrar, the classical baseline), ``kiss-icp``,
-``genz-icp`` (its KITTI preset). ``--suite hard`` runs the hard-case suite of :mod:`rdmnet_core.commands.suites` instead.
-Simulated sequences are written once into ``--work-dir`` with ``rdmnet simulate`` and reused when their
-parameters match.
+``genz-icp`` (its KITTI preset). ``--suite hard`` runs the hard-case suite of :mod:`rdmnet_core.benchmarks.suites`
+instead. Simulated sequences are written once into ``--work-dir`` with ``rdmnet simulate`` and reused when their
+parameters match. The work is library code (:mod:`rdmnet_core.benchmarks.compare`); this command parses its options
+into a :class:`~rdmnet_core.benchmarks.compare.CompareRequest`.
 """
+from __future__ import annotations
 from __future__ import annotations
 
 import argparse
 import json
 import logging
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List
 
-import numpy as np
-
-from ..comparison import evaluate_run, run_method  # noqa: F401 - the library side of this command
-from ..resources import SharedDataError, WorkerError, add_shared_argument, run_worker, shared_data
+from ..benchmarks.compare import (DEFAULT_SIMS, METHODS, OPT_IN_METHODS, REAL_SET, CompareRequest, SimSpec,
+                                  format_table, parse_sequence, run_compare)
+from ..resources import SharedDataError, add_shared_argument
 
 LOG = logging.getLogger("rdmnet.compare")
 
-METHODS = ("rdmnet", "icp", "kiss-icp", "genz-icp")
-DEFAULT_SIMS = ("hdl64:kitti-00:500:1", "vlp16:kitti-05:500:2")
-REAL_SET = "kitti_09_frames_0010-0014"  # in the shared data folder (--shared / RDMNET_SHARED)
-
-
-@dataclass
-class SimSpec:
-    """A simulated sequence: ``SENSOR:TRAJECTORY:SCANS[:SEED]`` (e.g. ``hdl64:kitti-00:500:1``)."""
-
-    sensor: str
-    trajectory: str
-    scans: int
-    seed: int = 0
-
-    @classmethod
-    def parse(cls, text: str) -> "SimSpec":
-        parts = text.split(":")
-        if len(parts) not in (3, 4):
-            raise ValueError(f"--sim {text!r}: expected SENSOR:TRAJECTORY:SCANS[:SEED], e.g. hdl64:kitti-00:500:1")
-        try:
-            return cls(parts[0], parts[1], int(parts[2]), int(parts[3]) if len(parts) == 4 else 0)
-        except ValueError as exc:
-            raise ValueError(f"--sim {text!r}: SCANS and SEED must be integers") from exc
-
-    @property
-    def name(self) -> str:
-        return f"sim-{self.sensor}-{self.trajectory}-{self.scans}-s{self.seed}"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--methods", nargs="+", choices=METHODS, default=None,
-                   help="methods to run (default: all)")
+    p.add_argument("--methods", nargs="+", choices=METHODS + OPT_IN_METHODS, default=None,
+                   help=f"methods to run (default: all but {', '.join(OPT_IN_METHODS)}, which runs only when named)")
     p.add_argument("--suite", choices=("hard",), help="run a named suite of sequences instead (hard: low rate, "
-                   "gaps at turns, highway, sharp turns, VLP-16, restarted stream; rdmnet_core.commands.suites)")
+                   "gaps at turns, highway, sharp turns, VLP-16, restarted stream; rdmnet_core.benchmarks.suites)")
     p.add_argument("--sim", action="append", default=None, metavar="SENSOR:TRAJECTORY:SCANS[:SEED]",
                    help=f"simulated sequence (repeatable; default {' and '.join(DEFAULT_SIMS)})")
     p.add_argument("--no-sim", action="store_true", help="no simulated sequences")
@@ -104,145 +76,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--plot-dir", type=Path, default=Path("."), help="where the two PNG plots go")
 
 
-def _run_subprocess(spec: Dict[str, Any]) -> Dict[str, Any]:
-    """One (sequence, method) in its own process (rdmnet_core.comparison.run_method); a failure is a row."""
-    try:
-        return run_worker("rdmnet_core.comparison", spec, f"{spec['method']} on {spec['source']}")
-    except WorkerError as exc:
-        return {"method": spec["method"], "error": exc.detail, "stderr_tail": exc.stderr_tail}
+def compare_request(args) -> CompareRequest:
+    """The comparison the options ask for (ValueError for a malformed --sim or --sequence)."""
+    return CompareRequest(methods=list(args.methods or METHODS),
+                          sims=[] if args.no_sim else [SimSpec.parse(t) for t in (args.sim or DEFAULT_SIMS)],
+                          sequences=[parse_sequence(t) for t in args.sequence], real=not args.no_real,
+                          shared=args.shared, work_dir=args.work_dir, gt_topic=args.gt_topic,
+                          max_scans=args.max_scans, checkpoint=args.checkpoint, config=args.config,
+                          device=args.device, threads=args.threads)
 
 
-def ensure_simulated(spec: SimSpec, work_dir: Path, progress: bool = True, shared: Optional[str] = None) -> Path:
-    """The KITTI-layout folder of ``spec`` under ``work_dir``, simulated unless an identical one exists
-    (``shared``: the shared data folder, for KITTI trajectories)."""
-    import yaml
+def _write(args, result: Any, rows: List[Dict[str, Any]], prov: Dict[str, Any], what: str) -> None:
+    """--json (``result`` with the provenance ``prov`` of this run) and --markdown (the table of ``rows``)."""
+    if args.json:
+        from ..provenance import with_provenance
 
-    from ..sim.sequence import SimulationRequest, write_sequence
-
-    out = work_dir / spec.name
-    meta_path = out / "simulation.yaml"
-    request = SimulationRequest(sensor=spec.sensor, trajectory=spec.trajectory, scans=spec.scans, seed=spec.seed,
-                                shared=shared)
-    if meta_path.is_file():
-        meta = yaml.safe_load(meta_path.read_text()) or {}
-        if (meta.get("sensor"), meta.get("trajectory"), meta.get("num_scans"), meta.get("seed"),
-                meta.get("max_grade")) == (spec.sensor, spec.trajectory, spec.scans, spec.seed, request.max_grade):
-            return out
-    try:
-        write_sequence(request, out, bag=False, overwrite=True, progress=progress)
-    except (ValueError, FileNotFoundError) as exc:  # TrajectoryError is a ValueError
-        raise RuntimeError(f"simulating {spec.name} failed: {exc}") from exc
-    return out
-
-
-def _fmt(v: Optional[float], spec: str) -> str:
-    return "-" if v is None or not np.isfinite(v) else format(v, spec)
-
-
-def table_rows(rows: List[Dict[str, Any]]) -> List[List[str]]:
-    out = []
-    for r in rows:
-        if "error" in r:
-            err = r["error"]
-            head, sep, rest = err.partition(": ")
-            if sep and " " not in head:  # "package.module.SomeError: message" -> "SomeError: message"
-                err = f"{head.rsplit('.', 1)[-1]}: {rest}"
-            err = err.split(". ")[0]
-            err = err if len(err) <= 90 else err[:87] + "..."
-            out.append([r["sequence"], r["label"], "-", "-", "-", "-", "-", "-", "-", "-", "-", "failed: " + err])
-            continue
-        m = r.get("metrics", {})
-        drift = m.get("kitti_drift") or {}
-        end = m.get("end_pose_error") or {}
-        out.append([
-            r["sequence"], r["label"], str(r["scans_in"]), _fmt(m.get("path_length_m"), ".0f"),
-            _fmt(drift.get("trans_percent"), ".2f"), _fmt(drift.get("rot_deg_per_100m"), ".3f"),
-            _fmt((m.get("ate") or {}).get("rmse_m"), ".3f"),
-            f"{_fmt(end.get('trans_m'), '.3f')} / {_fmt(end.get('rot_deg'), '.3f')}",
-            _fmt(r["scans_per_s"], ".1f"), _fmt(r.get("cpu_ms_per_scan"), ".0f"), _fmt(r["peak_rss_mb"], ".0f"),
-            f"{r.get('device', '')}, {r.get('threads') or 'default'} threads"])
-    return out
-
-
-HEADER = ["sequence", "method", "scans", "path m", "drift %", "drift deg/100m", "ATE m", "end err m / deg",
-          "scans/s", "CPU ms/scan", "peak MB", "device"]
-
-
-def format_table(rows: List[Dict[str, Any]], markdown: bool = False) -> str:
-    body = table_rows(rows)
-    if markdown:
-        lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
-        return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in body]) + "\n"
-    widths = [max(len(h), *(len(r[i]) for r in body)) if body else len(h) for i, h in enumerate(HEADER)]
-    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
-    return "\n".join([fmt.format(*HEADER)] + [fmt.format(*r) for r in body]) + "\n"
-
-
-def method_label(method: str, checkpoint: Optional[str], refine: bool = False) -> str:
-    if method == "rdmnet":
-        label = f"rdmnet ({Path(checkpoint).name})" if checkpoint else "rdmnet (shipped model)"
-        return label + (" + GICP refine" if refine else "")
-    if method == "icp":
-        return "icp (this engine + GICP)"
-    from ..peers import genz_icp_version, kiss_icp_version
-
-    if method == "genz-icp":
-        return f"genz-icp {genz_icp_version() or '(not installed)'}"
-    return f"kiss-icp {kiss_icp_version() or '(not installed)'}"
-
-
-def run_compare(args) -> List[Dict[str, Any]]:
-    """All (sequence, method) rows of the comparison table, metrics included."""
-    from tqdm import tqdm
-
-    work: Path = args.work_dir
-    work.mkdir(parents=True, exist_ok=True)
-    sequences: List[tuple] = []
-    if not args.no_sim:
-        for text in (args.sim or DEFAULT_SIMS):
-            spec = SimSpec.parse(text)
-            sequences.append((spec.name, str(ensure_simulated(spec, work, shared=args.shared))))
-    for text in args.sequence:
-        name, sep, path = text.partition("=")
-        if not sep or not path:
-            raise ValueError(f"--sequence {text!r}: expected NAME=PATH")
-        sequences.append((name, path))
-    if not args.no_real:
-        try:
-            real = shared_data(REAL_SET, args.shared)
-        except SharedDataError as exc:
-            raise SharedDataError(f"the real KITTI frames: {exc} (or pass --no-real)") from exc
-        sequences.append(("kitti09-frames10-14 (real)", str(real)))
-    rows: List[Dict[str, Any]] = []
-    jobs = [(s, m) for s in sequences for m in args.methods]
-    for (name, path), method in tqdm(jobs, desc="compare", unit="run"):
-        poses = work / "runs" / f"{name.split()[0]}__{method}.tum"
-        poses.parent.mkdir(parents=True, exist_ok=True)
-        spec = {"method": method, "source": path, "poses": str(poses), "checkpoint": args.checkpoint,
-                "config": args.config, "device": args.device, "threads": args.threads,
-                "max_scans": args.max_scans, "gt_topic": args.gt_topic}
-        row = _run_subprocess(spec)
-        row.update({"sequence": name, "source": path,
-                    "label": method_label(method, args.checkpoint, bool(row.get("refine")))})
-        if "error" not in row:
-            row["metrics"] = evaluate_run(poses, path, args.gt_topic)
-            row["poses"] = str(poses)
-        else:
-            LOG.error("%s on %s failed: %s", method, name, row["error"])
-        rows.append(row)
-    return rows
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(with_provenance(result, prov), indent=1, default=str))
+        print(f"{what} written to {args.json}")
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(format_table(rows, markdown=True))
 
 
 def main(args) -> int:
-    if args.suite:
-        from .suites import run_suite_command
-
-        return run_suite_command(args, run_compare, format_table)
-    if args.methods is None:
-        args.methods = list(METHODS)
-    if args.scaling:
+    if args.scaling and not args.suite:
         from ..scaling import run_scaling
 
+        if args.methods is None:
+            args.methods = list(METHODS)
         try:
             return run_scaling(args)
         except SharedDataError as exc:
@@ -252,23 +114,23 @@ def main(args) -> int:
 
     prov = provenance(device=args.device, threads=args.threads or None)  # the code and time of this run
     try:
-        rows = run_compare(args)
+        request = compare_request(args)
+        if args.suite:
+            from ..benchmarks.suites import run_suite
+
+            result = run_suite(args.suite, request)
+            rows = result["rows"]
+        else:
+            result = rows = run_compare(request)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
         LOG.error("%s", exc)
         return 2
     print()
     print(format_table(rows))
-    if args.markdown:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(format_table(rows, markdown=True))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        from ..provenance import with_provenance
-
-        args.json.write_text(json.dumps(with_provenance(rows, prov), indent=1, default=str))
-        print(f"rows written to {args.json}")
+    if args.suite:
+        print(json.dumps(result["gap_summary"], indent=1))
+    _write(args, result, rows, prov, "suite" if args.suite else "rows")
     # Any failed row fails the command (the table above still shows every row): a comparison with a method
-    # missing is not the comparison asked for, and scripts / CI must see it.
+    # missing is not the comparison asked for, and scripts / CI must see it; a suite likewise (both of its tables
+    # are printed first).
     return 1 if not rows or any("error" in r for r in rows) else 0
-
-

@@ -1,6 +1,7 @@
 """Benchmark suites with exact ground truth: the streams where a motion prior fails (``rdmnet compare --suite``).
 
-Two building blocks, shared by ``rdmnet compare --suite hard`` and ``tools/bench_gaps.py``:
+Two building blocks, shared by ``rdmnet compare --suite hard`` and ``tools/bench_gaps.py`` (and the same-set
+registration pairs of ``tools/bench_pairs.py``):
 
 * **Odometry sequences** simulated with ``rdmnet simulate`` and run through ``rdmnet compare`` (every method in its
   own subprocess, on the same scans): low-rate logs (1-2.5 Hz, 5-10 m between scans) on sharp-turn stretches of
@@ -12,21 +13,25 @@ Two building blocks, shared by ``rdmnet compare --suite hard`` and ``tools/bench
 """
 from __future__ import annotations
 
-import argparse
-import copy
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+
+from .compare import METHODS, CompareRequest, run_compare
+from .pairs import PairSetRequest, run_pair_set
+
+if TYPE_CHECKING:
+    from ..sim.sequence import SimulationRequest
 
 LOG = logging.getLogger("rdmnet.suites")
 
 RECOVERED_M, RECOVERED_DEG = 0.5, 1.0
-ALL_METHODS = ("rdmnet", "icp", "kiss-icp", "genz-icp")
+ALL_METHODS = METHODS  # every method of the comparison
 
 
 # ------------------------------------------------------------------------------------------------- gap streams
@@ -76,13 +81,16 @@ def build_stream(scans, kind: str, starts: Sequence[int], gap_scans: int):
 def run_stream(method: str, stream, registrar_cache: dict, threads: int = 0) -> Tuple[Dict[int, np.ndarray], float]:
     """Poses by original index of ``method`` over ``stream`` (in this process) and its CPU seconds."""
     poses: Dict[int, np.ndarray] = {}
-    if method in ("kiss-icp", "genz-icp"):
-        from ..peers import GenZIcpOdometry, KissIcpConfig, KissIcpOdometry
+    if method in ("kiss-icp", "genz-icp", "mad-icp"):
+        from ..peers import GenZIcpOdometry, KissIcpConfig, KissIcpOdometry, MadIcpConfig, MadIcpOdometry
 
-        odo = KissIcpOdometry(KissIcpConfig(max_num_threads=threads)) if method == "kiss-icp" else GenZIcpOdometry()
+        odo = (KissIcpOdometry(KissIcpConfig(max_num_threads=threads)) if method == "kiss-icp" else
+               MadIcpOdometry(MadIcpConfig(num_threads=threads)) if method == "mad-icp" else GenZIcpOdometry())
         t0 = time.process_time()
         for i, sc in stream:
-            poses[i] = odo.process(sc)
+            pose = odo.process(sc)
+            if pose is not None:  # MAD-ICP skips (and counts) a scan with no point in its range window
+                poses[i] = pose
         return poses, time.process_time() - t0
     from ..odometry import OdometryConfig, OdometryEngine
     from ..registration import RegistrarConfig, make_registrar, make_tracker
@@ -160,19 +168,15 @@ def same_set_pairs(path: str, name: str, description: str, distance: float = 10.
                    progress: bool = False, all_pairs: bool = False) -> Dict[str, Any]:
     """Every registrar of :data:`PAIR_REGISTRARS` on the very same raw pairs of ``path`` (KITTI pair rule at
     ``distance`` on the ground truth, or with ``all_pairs`` every (i, j > i) pair of a short sequence; no initial
-    guess), through ``rdmnet evaluate --pairs``'s own code."""
-    from . import evaluate
-
+    guess), through ``rdmnet evaluate --pairs``'s own code (:func:`~rdmnet_core.benchmarks.pairs.run_pair_set`)."""
     runs: Dict[Tuple[str, bool], Dict[str, Any]] = {}
     for _, kind, refine, _ in PAIR_REGISTRARS:
         if (kind, refine) in runs:
             continue
         # Against the poses as recorded, real sets too (the table says so; the model-targets table uses ICP's).
-        argv = [path, "--pairs", "--registrar", kind, "--pair-distance", str(distance), "--device", device,
-                "--gt-recorded"]
-        runs[(kind, refine)] = evaluate.pairs_from_argv(argv + (["--refine"] if refine else [])
-                                                        + ([] if progress else ["--no-progress"])
-                                                        + (["--all-pairs"] if all_pairs else []))
+        runs[(kind, refine)] = run_pair_set(PairSetRequest(path, registrar=kind, pair_distance=distance,
+                                                           device=device, gt_mode="recorded", refine=refine,
+                                                           progress=progress, all_pairs=all_pairs))
     pair_sets = {json.dumps(m["pair_indices"]) for m in runs.values()}
     if len(pair_sets) != 1:
         raise RuntimeError(f"{name}: the registrars were scored on different pairs")
@@ -200,6 +204,34 @@ class SuiteSequence:
     gaps: bool = False  # a gap-stream source (10 Hz) rather than an odometry sequence
     extra: Dict[str, Any] = field(default_factory=dict)
 
+    def request(self) -> "SimulationRequest":
+        """The :class:`~rdmnet_core.sim.sequence.SimulationRequest` of :attr:`simulate` (``rdmnet simulate``'s
+        options; a suite sequence always has motion distortion)."""
+        from ..sim.sequence import SimulationRequest
+
+        args = list(self.simulate)
+        values: Dict[str, Any] = {}
+        if len(args) % 2:
+            raise ValueError(f"suite sequence {self.name}: options {args} are not OPTION VALUE pairs")
+        for option, text in zip(args[::2], args[1::2]):
+            if option not in SIMULATE_OPTIONS:
+                raise ValueError(f"suite sequence {self.name}: {option} is not a simulate option a suite sequence "
+                                 f"may give (one of {', '.join(SIMULATE_OPTIONS)})")
+            key, kind = SIMULATE_OPTIONS[option]
+            try:
+                values[key] = kind(text)
+            except ValueError:
+                raise ValueError(f"suite sequence {self.name}: {option} {text!r} is not a {kind.__name__}") from None
+        return SimulationRequest(motion_distortion=True, **values)
+
+
+# The `rdmnet simulate` options of a suite sequence (its command line is recorded with the suite's results): the
+# SimulationRequest field each sets and the field's type.
+SIMULATE_OPTIONS: Dict[str, Tuple[str, type]] = {
+    "--trajectory": ("trajectory", str), "--start-index": ("start_index", int), "--stride": ("stride", int),
+    "--scans": ("scans", int), "--seed": ("seed", int), "--sensor": ("sensor", str), "--speed": ("speed", float),
+    "--moving-cars": ("moving_cars_per_km", float)}
+
 
 # Short stretches chosen from the KITTI ground-truth paths (heading change over 100 frames): KITTI 00 frames 400-600
 # and KITTI 05 from 1180 hold the sharpest corners,
@@ -218,8 +250,8 @@ HARD_SUITE: List[SuiteSequence] = [
                   ["--trajectory", "kitti-00", "--start-index", "380", "--stride", "8", "--scans", "30",
                    "--seed", "1616", "--sensor", "vlp16"]),
     SuiteSequence("k00_10hz_turns", "KITTI 00 path at 10 Hz through a corner: gaps of 1 and 2 s at its two "
-                  "sharpest turns, plain and with the stream restarted", ["--trajectory", "kitti-00", "--start-index", "390", "--scans", "130",
-                                                "--seed", "1610"],
+                  "sharpest turns, plain and with the stream restarted",
+                  ["--trajectory", "kitti-00", "--start-index", "390", "--scans", "130", "--seed", "1610"],
                   gaps=True, extra={"kinds": ["gap", "restart"], "gap_s": [1.0, 2.0], "gaps": 2, "after": 5}),
 ]
 SUITES = {"hard": HARD_SUITE}
@@ -245,40 +277,39 @@ def sequence_stats(path: str) -> Dict[str, Any]:
 
 def simulate_sequence(seq: SuiteSequence, work_dir: Path, progress: bool = False) -> Path:
     """The KITTI-layout folder of ``seq`` under ``work_dir``; simulated unless it was made with the same arguments."""
-    from . import simulate
+    from ..sim.sequence import write_sequence
+    from ..sources.base import SourceError
 
     out = work_dir / "seq" / seq.name
+    # The stamp is the `rdmnet simulate` command line that makes the same folder (as older suite runs wrote it).
     argv = ["--output", str(out), "--motion-distortion", "--no-bag", "--overwrite"] + list(seq.simulate)
     stamp = out / "suite_args.json"
     if stamp.is_file() and json.loads(stamp.read_text()) == argv and (out / "poses.txt").is_file():
         return out
-    parser = argparse.ArgumentParser()
-    simulate.add_arguments(parser)
-    rc = simulate.main(parser.parse_args(argv + ([] if progress else ["--no-progress"])))
-    if rc != 0:
-        raise RuntimeError(f"simulating {seq.name} failed (rdmnet simulate {' '.join(argv)})")
+    try:
+        write_sequence(seq.request(), out, bag=False, overwrite=True, progress=progress)
+    except (ValueError, FileNotFoundError, SourceError) as exc:  # TrajectoryError is a ValueError
+        raise RuntimeError(f"simulating {seq.name} failed (rdmnet simulate {' '.join(argv)}): {exc}") from exc
     stamp.write_text(json.dumps(argv))
     return out
 
 
-def run_suite(name: str, args, run_compare) -> Dict[str, Any]:
-    """Every sequence of suite ``name``, every method on the same scans: compare rows and gap rows.
-    ``run_compare``: ``rdmnet compare``'s runner (passed in by that command, which imports this module)."""
-    methods = list(args.methods or ALL_METHODS)
-    work = Path(args.work_dir)
+def run_suite(name: str, request: CompareRequest) -> Dict[str, Any]:
+    """Every sequence of suite ``name``, every method of ``request`` on the same scans: the comparison rows of its
+    odometry sequences (``request``'s own sequences are not run) and the gap rows of its gap-stream sources."""
+    methods = list(request.methods)
+    work = Path(request.work_dir)
     t0 = time.perf_counter()
     seqs = SUITES[name]
     paths = {s.name: simulate_sequence(s, work) for s in seqs}
-    cargs = copy.copy(args)
-    cargs.no_sim, cargs.no_real, cargs.methods = True, True, methods
-    cargs.sequence = [f"{s.name}={paths[s.name]}" for s in seqs if not s.gaps]
-    rows = run_compare(cargs)
+    odometry = [(s.name, str(paths[s.name])) for s in seqs if not s.gaps]
+    rows = run_compare(replace(request, methods=methods, sims=[], real=False, sequences=odometry))
     gaps: List[Dict[str, Any]] = []
     for s in seqs:
         if s.gaps:
             e = s.extra
             gaps += gap_rows(str(paths[s.name]), e["kinds"], methods, e["gaps"], e["gap_s"], e["after"],
-                             threads=args.threads, name=s.name)
+                             threads=request.threads, name=s.name)
     return {"suite": name, "methods": methods,
             "sequences": [{"name": s.name, "description": s.description, "gaps": s.gaps,
                            "simulate": ["rdmnet", "simulate", "--motion-distortion"] + s.simulate,
@@ -287,30 +318,6 @@ def run_suite(name: str, args, run_compare) -> Dict[str, Any]:
             "wall_s": time.perf_counter() - t0}
 
 
-def run_suite_command(args, run_compare, format_table) -> int:
-    """``rdmnet compare --suite NAME``: run it, print both tables, write the JSON (with provenance).
-    ``run_compare`` / ``format_table``: those of ``rdmnet compare``, the command this one is part of."""
-    from ..provenance import provenance, with_provenance
-
-    prov = provenance(device=args.device, threads=args.threads or None)  # the code and time of this run
-    try:
-        result = run_suite(args.suite, args, run_compare)
-    except (ValueError, RuntimeError, FileNotFoundError) as exc:
-        LOG.error("%s", exc)
-        return 2
-    print()
-    print(format_table(result["rows"]))
-    print(json.dumps(result["gap_summary"], indent=1))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(with_provenance(result, prov), indent=1, default=str))
-        print(f"suite written to {args.json}")
-    if args.markdown:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(format_table(result["rows"], markdown=True))
-    # As `rdmnet compare`: one failed row fails the suite (both tables are printed first).
-    return 1 if not result["rows"] or any("error" in r for r in result["rows"]) else 0
-
-
-__all__ = ["ALL_METHODS", "HARD_SUITE", "PAIR_REGISTRARS", "same_set_pairs", "SUITES", "SuiteSequence", "build_stream", "gap_rows", "gap_summary",
-           "run_stream", "run_suite", "run_suite_command", "sequence_stats", "simulate_sequence", "turn_indices"]
+__all__ = ["ALL_METHODS", "HARD_SUITE", "PAIR_REGISTRARS", "SIMULATE_OPTIONS", "SUITES", "SuiteSequence",
+           "build_stream", "gap_rows", "gap_summary", "run_stream", "run_suite", "same_set_pairs", "sequence_stats",
+           "simulate_sequence", "turn_indices"]
