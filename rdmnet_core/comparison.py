@@ -57,6 +57,13 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
         info["version"] = genz_icp_version()
         info["device"] = _device_name("cpu")
         engine = None
+    elif method == "mad-icp":
+        from .peers import MadIcpConfig, MadIcpOdometry, mad_icp_version
+
+        step = MadIcpOdometry(MadIcpConfig(num_threads=threads)).process  # its KITTI configuration
+        info["version"] = mad_icp_version()
+        info["device"] = _device_name("cpu")
+        engine = None
     else:
         from .odometry import OdometryEngine
         from .settings import load_engine_config

@@ -7,6 +7,9 @@ after ``register_frame`` is the LiDAR pose in the frame of the first scan, which
 GenZ-ICP (Lee et al., RA-L 2025; ``pip install genz-icp``, point-to-plane / point-to-point ICP weighted by
 planarity, built on KISS-ICP) is driven the same way (``genz_icp.genz_icp.GenZICP``), with the settings of its
 documented KITTI preset (``genz_icp/config/pretuned/kitti.yaml``) unless another preset or YAML file is named.
+
+MAD-ICP (Ferrari et al., RA-L 2024; ``mad-icp`` 0.0.10, built from source: docs/benchmarks.md) is driven through
+its pybind pipeline with its ``kitti`` dataset configuration and ``default`` parameters unless others are named.
 """
 from __future__ import annotations
 
@@ -137,5 +140,145 @@ class GenZIcpOdometry:
         return np.array(self._genz.last_pose, dtype=np.float64)
 
 
-__all__ = ["GenZIcpConfig", "GenZIcpOdometry", "KissIcpConfig", "KissIcpOdometry", "PeerUnavailableError",
-           "genz_icp_version", "kiss_icp_version"]
+def mad_icp_version() -> Optional[str]:
+    return distribution_version("mad-icp")
+
+
+MAD_ICP_INSTALL = ("MAD-ICP is not installed: it builds from source (C++, Eigen 3, OpenMP) and pins dependencies "
+                   "that conflict with this package (rosbags==0.9.23); see docs/benchmarks.md, 'Installing MAD-ICP'")
+
+
+@dataclass
+class MadIcpConfig:
+    """MAD-ICP settings, as its own runner (``mad_icp.apps.mad_icp``) reads them: a dataset configuration (one of
+    its presets, ``kitti`` = HDL-64E: range 0.7..120 m, 10 Hz, no deskewing, the KITTI vertical-angle correction;
+    or a YAML file of the same keys) and a parameter set (``default``: b_max 0.2 m, b_min 0.1 m, b_ratio 0.02,
+    p_th 0.8, rho_ker 0.1; or a YAML file). ``None`` keeps the preset's value."""
+
+    dataset: str = "kitti"
+    params: str = "default"
+    deskew: Optional[bool] = None
+    apply_correction: Optional[bool] = None
+    num_threads: int = 0  # 0 = its runner's default (num_cores 4)
+    num_keyframes: int = 4  # its runner's default (local map of 4 keyframes)
+    realtime: bool = False  # its runner's default: every ICP iteration runs, whatever the time
+
+
+_MAD_DATASET_KEYS = ("min_range", "max_range", "sensor_hz", "deskew")
+_MAD_PARAM_KEYS = ("b_max", "b_min", "b_ratio", "p_th", "rho_ker")
+_MAD_VERTICAL_OFFSET_RAD = np.radians(0.205)  # its KITTI reader's correction of the HDL-64E's beam angles
+
+
+def _mad_settings(name: str, presets: dict, keys: tuple, what: str) -> dict:
+    """A MAD-ICP preset by name, or a YAML file with the same keys (as its runner resolves ``--dataset-config`` /
+    ``--mad-icp-params``); a clear error naming what is missing."""
+    from pathlib import Path
+
+    import yaml
+
+    path = Path(name)
+    if path.is_file():
+        settings = yaml.safe_load(path.read_text()) or {}
+    elif name in presets:
+        settings = dict(presets[name])
+    else:
+        raise ValueError(f"MAD-ICP {what} {name!r}: neither a file nor one of its presets {sorted(map(str, presets))}")
+    missing = [k for k in keys if k not in settings]
+    if missing:
+        raise ValueError(f"MAD-ICP {what} {name!r} lacks {missing}")
+    return settings
+
+
+def _kitti_vertical_correction(points: np.ndarray) -> np.ndarray:
+    """MAD-ICP's (and KISS-ICP's) KITTI correction: every point rotated by 0.205 deg about the horizontal axis
+    perpendicular to it (``p x z``), i.e. its elevation raised by 0.205 deg. Points on the z axis have no such
+    axis and stay as they are (MAD-ICP's own reader would turn them into NaN)."""
+    axis = np.stack([points[:, 1], -points[:, 0], np.zeros(len(points))], axis=1)  # p x (0, 0, 1)
+    norm = np.linalg.norm(axis, axis=1, keepdims=True)
+    axis = np.divide(axis, norm, out=np.zeros_like(axis), where=norm > 0)
+    # Rodrigues with the axis perpendicular to p (k . p = 0): p cos(a) + (k x p) sin(a)
+    a = _MAD_VERTICAL_OFFSET_RAD
+    return np.where(norm > 0, points * np.cos(a) + np.cross(axis, points) * np.sin(a), points)
+
+
+class MadIcpOdometry:
+    """MAD-ICP (Ferrari et al., RA-L 2024, "MAD-ICP: It Is All About Matching Data") over a stream of :class:`Scan`:
+    ``process(scan) -> 4x4`` LiDAR pose relative to the first scan.
+
+    Driven through its pybind pipeline (``mad_icp.src.pybind.pypeline.Pipeline``) exactly as its runner does:
+    the reader's range filter (and, with ``apply_correction``, the KITTI beam-angle correction), then
+    ``Pipeline.compute``; ``currentPose()`` is the LiDAR pose in the frame of the first scan (the runner only
+    conjugates it into the KITTI camera frame when it writes files; our ground truth is the LiDAR's)."""
+
+    def __init__(self, config: Optional[MadIcpConfig] = None) -> None:
+        try:
+            from mad_icp.configurations.datasets.dataset_configurations import DatasetConfiguration_lut
+            from mad_icp.configurations.mad_params import MADConfiguration_lut
+            from mad_icp.src.pybind.pypeline import Pipeline, VectorEigen3d
+        except ImportError as exc:
+            raise PeerUnavailableError(MAD_ICP_INSTALL) from exc
+        self.config = c = config or MadIcpConfig()
+        data = _mad_settings(c.dataset, DatasetConfiguration_lut, _MAD_DATASET_KEYS, "dataset configuration")
+        params = _mad_settings(c.params, MADConfiguration_lut, _MAD_PARAM_KEYS, "parameter set")
+        self.min_range, self.max_range = float(data["min_range"]), float(data["max_range"])
+        self.deskew = bool(data["deskew"] if c.deskew is None else c.deskew)
+        # Its runner: data_cf.get("apply_correction", False)
+        self.apply_correction = bool(data.get("apply_correction", False) if c.apply_correction is None
+                                     else c.apply_correction)
+        threads = c.num_threads or 4
+        self.settings = {"min_range": self.min_range, "max_range": self.max_range,
+                         "sensor_hz": float(data["sensor_hz"]), "deskew": self.deskew,
+                         "apply_correction": self.apply_correction, "num_threads": threads,
+                         "num_keyframes": c.num_keyframes, "realtime": c.realtime,
+                         **{k: float(params[k]) for k in _MAD_PARAM_KEYS}}
+        s = self.settings
+        self._vector = VectorEigen3d
+        self._mad = Pipeline(s["sensor_hz"], s["deskew"], s["b_max"], s["rho_ker"], s["p_th"], s["b_min"],
+                             s["b_ratio"], int(c.num_keyframes), int(threads), bool(c.realtime))
+        self.processed = 0
+        self.empty_skipped = 0  # scans with no point inside the range window (not given to MAD-ICP)
+        self.last_stamp_ns: Optional[int] = None  # the instant the last pose belongs to
+
+    def process(self, scan: Scan) -> Optional[np.ndarray]:
+        """The LiDAR pose after ``scan``; None for a scan with no point in the range window (counted in
+        ``empty_skipped``, logged, not given to MAD-ICP)."""
+        points = np.asarray(scan.points, np.float64)
+        r = np.linalg.norm(points, axis=1)
+        keep = (r >= self.min_range) & (r <= self.max_range)
+        points = points[keep]
+        if len(points) == 0:
+            # MAD-ICP would build a tree of nothing and divide by zero leaves: a counted, logged skip instead.
+            self.empty_skipped += 1
+            import logging
+
+            logging.getLogger("rdmnet.peers").warning("MAD-ICP: scan %d has no point within %.1f..%.1f m; skipped",
+                                                      scan.index, self.min_range, self.max_range)
+            return None
+        if self.apply_correction:
+            points = _kitti_vertical_correction(points)
+        # Its stamp is only stored (the motion model runs on sensor_hz); give it the header time in seconds.
+        self._mad.compute(scan.stamp_ns * 1e-9, self._vector(np.ascontiguousarray(points)))
+        # It deskews from its third scan on (it needs two poses for the velocity): the first two are as given.
+        deskewed = self.processed >= 2
+        self.processed += 1
+        self.last_stamp_ns = scan.stamp_ns + (self._deskew_offset_ns(scan, keep) if deskewed else 0)
+        return np.array(self._mad.currentPose(), dtype=np.float64)
+
+    def _deskew_offset_ns(self, scan: Scan, keep: np.ndarray) -> int:
+        """MAD-ICP deskews by azimuth, not by a time field (``Pipeline::deskew``): it assumes a clockwise sweep
+        from azimuth +pi to -pi and leaves the points at -pi where they are, so its pose belongs to the instant
+        the sweep passes azimuth -pi. With a time field that instant is the time of the points in its last
+        azimuth chunk (1024 chunks); 0 (the header stamp) when it does not deskew or there is no time field."""
+        if not self.deskew or scan.time is None:
+            return 0
+        pts = np.asarray(scan.points, np.float64)[keep]
+        t = np.asarray(scan.time, np.float64)[keep]
+        az = np.arctan2(pts[:, 1], pts[:, 0])
+        last_chunk = az < -np.pi + 2 * np.pi / 1024
+        if not last_chunk.any():
+            return 0
+        return int(round(float(np.median(t[last_chunk])) * 1e9))
+
+
+__all__ = ["GenZIcpConfig", "GenZIcpOdometry", "KissIcpConfig", "KissIcpOdometry", "MadIcpConfig",
+           "MadIcpOdometry", "PeerUnavailableError", "genz_icp_version", "kiss_icp_version", "mad_icp_version"]
