@@ -23,16 +23,18 @@ def _max_offsets(results):
     return errs[:, 1].max(), errs[:, 0].max()
 
 
-def test_still_outdoor_norlab(shared_data):
+def test_still_outdoor_norlab_default_config(shared_data):
     files = sorted((shared_data / "norlab_standstill_14scans" / "velodyne").glob("*.bin"))
     clouds = [np.fromfile(f, np.float32).reshape(-1, 4)[:, :3] for f in files]
-    # min_range 2 m drops the robot's own body (~10 % of the points), which moves with the sensor and would pin the
-    # pose to identity. voxel_size 1 m: the derived 4 m voxels of this sparse 20 m-median scene are biased by 2.8-3.7
-    # cm (measured; a known limit of the range-only scale rule, reported in issue #31).
-    tracker = LocalMapTracker(LocalMapTrackerConfig(min_range=2.0, voxel_size=1.0))
+    tracker = LocalMapTracker()  # defaults: body, voxels and refinement all derived from the scan
     results = _track(tracker, clouds)
     trans, rot = _max_offsets(results)
-    assert trans < 0.02 and rot < 0.2, (trans, rot)  # measured 1.05 cm, 0.052 deg
+    # measured 1.42 cm, 0.048 deg; the coarse 4 m voxels alone 3.6 cm (refine_voxel_ratio 0)
+    assert trans < 0.02 and rot < 0.2, (trans, rot)
+    # the robot's body (~10 % of the points, within ~2 m) is dropped by the derived min range (0.1 x 20.6 m)
+    assert 1.8 < tracker.sizes.min_range < 2.5
+    assert tracker.stats.dropped_points >= 0.08 * sum(len(c) for c in clouds)
+    assert tracker.stats.refined >= len(clouds) - 2 and all(r.refined for r in results[1:])
     assert results[-1].still and tracker.still
     assert tracker.stats.still_updates_skipped >= len(clouds) - 2 * tracker.config.still_window
     assert all(r.converged for r in results)
@@ -51,7 +53,7 @@ def test_still_indoor_repeated_with_noise_default_config(shared_data):
     tracker = LocalMapTracker()
     results = _track(tracker, clouds)
     trans, rot = _max_offsets(results)
-    assert trans < 0.02 and rot < 0.2, (trans, rot)  # measured 0.44 cm, 0.020 deg
+    assert trans < 0.0025 and rot < 0.05, (trans, rot)  # measured 0.09 cm, 0.008 deg (unrefined 0.32 cm, 0.024)
     assert tracker.still and sum(r.still for r in results) >= 20 - tracker.config.still_window
     # scale-adaptive: the indoor map is far finer than the street's (~3 m)
     assert tracker.sizes.voxel_size < 1.5 and tracker.sizes.still_translation < 0.03
@@ -72,6 +74,9 @@ def test_kitti00_drift_against_ground_truth(kitti00):
     assert m["end_pose_error"]["trans_m"] < 2.5
     assert not any(r.still for r in results)  # a car at ~8 m/s is never still
     assert 2.5 < tracker.sizes.voxel_size < 3.5  # derived from the street's 9.7 m median range
+    # 1.8 m steps are never slow: no refinement (it raised the drift to 1.0-1.1 %), no fine map kept
+    assert tracker.stats.refined == 0 and tracker.fine_map is None
+    assert tracker.stats.dropped_points == 0  # the derived 0.97 m min range drops nothing of a street
     assert sum(r.converged for r in results) >= len(results) - 2
 
 
@@ -93,6 +98,10 @@ def test_config_ranges_and_bad_input(kitti09):
         LocalMapTrackerConfig(still_window=1)
     with pytest.raises(ValueError):
         LocalMapTrackerConfig(min_voxel_size=2.0, max_voxel_size=1.0)
+    with pytest.raises(ConfigError):
+        LocalMapTrackerConfig(min_range_ratio=0.9)  # would drop the scene itself
+    with pytest.raises(ConfigError):
+        LocalMapTrackerConfig(refine_voxel_ratio=1.5)
     tracker = LocalMapTracker()
     with pytest.raises(ValueError):
         tracker.register(np.zeros((10, 2)))

@@ -1,12 +1,13 @@
 """LocalMapTracker (rdmnet_core.tracking) vs KISS-ICP, side by side on real data, one thread each.
 
-    OMP_NUM_THREADS=1 .venv/bin/python tools/bench_tracker.py [--kitti-count 0] [--still-repeats 20]
+    OMP_NUM_THREADS=1 .venv/bin/python tools/bench_tracker.py [--kitti-count 0] [--still-repeats 20] [--ratio-sweep]
 
 KITTI: all 100 real seq 00 scans of kitti00_keyframes_000-099 (expanded to a temporary KITTI folder; ~1.8 m
 apart), drift (rdmnet_core.evaluation.trajectory_metrics), end error, median CPU ms per scan (process time).
 Still: norlab_standstill_14scans (a robot standing still outdoors; points within 2 m, its body, dropped for both)
 and one velodyne_indoor_pair scan repeated with 1.5 cm Gaussian noise: the largest distance / angle from the start.
-Both trackers use their constant-velocity prediction.
+Both trackers use their constant-velocity prediction. "norlab raw" feeds the tracker the scans with the body (its
+default derived min range must drop it). --ratio-sweep: KITTI drift of the tracker at 0.8-1.2 x voxel_range_ratio.
 """
 from __future__ import annotations
 
@@ -60,7 +61,9 @@ def still_scans(args):
     indoor = indoor[np.isfinite(indoor).all(1) & (np.linalg.norm(indoor, axis=1) > 0.3)]
     rng = np.random.default_rng(0)
     noisy = [indoor + rng.normal(0, 0.015, indoor.shape) for _ in range(args.still_repeats)]
-    return {"norlab": [Scan(i, p) for i, p in enumerate(body)], "indoor x noise": [Scan(i, p) for i, p in
+    raw = [np.fromfile(f, np.float32).reshape(-1, 4)[:, :3] for f in norlab]
+    return {"norlab": [Scan(i, p) for i, p in enumerate(body)], "norlab raw": [Scan(i, p) for i, p in enumerate(raw)],
+            "indoor x noise": [Scan(i, p) for i, p in
                                                                                    enumerate(noisy)]}
 
 
@@ -68,6 +71,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--kitti-count", type=int, default=0, help="scans (0 = all 100)")
     ap.add_argument("--still-repeats", type=int, default=20)
+    ap.add_argument("--ratio-sweep", action="store_true", help="KITTI drift at 0.8-1.2 x voxel_range_ratio")
     args = ap.parse_args()
     peers = {"LocalMapTracker": lambda: Ours(), "KISS-ICP": lambda: KissIcpOdometry(KissIcpConfig(max_num_threads=1))}
     with tempfile.TemporaryDirectory() as tmp:
@@ -84,9 +88,17 @@ def main() -> None:
             d = m.get("kitti_drift") or {"trans_percent": float("nan"), "rot_deg_per_100m": float("nan")}
             print(f"{name:16s} {d['trans_percent']:8.3f} {d['rot_deg_per_100m']:9.3f} "
                   f"{m['end_pose_error']['trans_m']:7.2f} {m['end_pose_error']['rot_deg']:8.2f} {ms:12.1f}")
+        if args.ratio_sweep:
+            base = LocalMapTrackerConfig().voxel_range_ratio
+            for f in (0.8, 0.9, 0.95, 1.05, 1.1, 1.2):
+                poses, ms = run(Ours(voxel_range_ratio=base * f), scans)
+                d = trajectory_metrics(gt.stamps_ns, poses, gt.stamps_ns, gt.poses)["kitti_drift"]
+                print(f"  ratio x{f:4.2f} {d['trans_percent']:8.3f} {d['rot_deg_per_100m']:9.3f}")
     for label, scans in still_scans(args).items():
         print(f"still: {label}, {len(scans)} scans")
         for name, make in peers.items():
+            if label == "norlab raw" and name != "LocalMapTracker":
+                continue  # KISS-ICP has no derived min range: its body-free row is "norlab"
             poses, ms = run(make(), scans)
             errs = np.array([pose_error(p, poses[0]) for p in poses])  # (rot deg, trans m)
             print(f"  {name:16s} max {100 * errs[:, 1].max():6.2f} cm {errs[:, 0].max():6.3f} deg, "

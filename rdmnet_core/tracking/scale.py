@@ -36,13 +36,17 @@ class DerivedSizes:
     voxel_size: float  # m, map voxels (small_gicp GaussianVoxelMap leaf size)
     source_resolution: float  # m, voxel-grid downsampling of each registered scan
     still_translation: float  # m, motion over the still window below which the sensor is still
+    min_range: float = 0.0  # m, points nearer than this are dropped (a robot's own body, the sensor's housing)
+    refine_voxel_size: float = 0.0  # m, voxels of the slow-motion fine map (0: no refinement)
 
 
 def derive_sizes(scale: ScanScale, *, voxel_size, voxel_range_ratio: float, min_voxel_size: float,
                  max_voxel_size: float, source_resolution, source_voxel_ratio: float,
-                 still_translation, still_range_ratio: float) -> DerivedSizes:
+                 still_translation, still_range_ratio: float, min_range: float = 0.0,
+                 min_range_ratio: float = 0.0, refine_voxel_ratio: float = 0.0) -> DerivedSizes:
     """Sizes from ``scale``; an explicit (not None) ``voxel_size`` / ``source_resolution`` / ``still_translation``
-    wins over its derived value. The derived voxel is clamped to [min_voxel_size, max_voxel_size]."""
+    wins over its derived value. The derived voxel is clamped to [min_voxel_size, max_voxel_size]. The min range is
+    the larger of ``min_range`` and ``min_range_ratio`` x median range; the fine voxel ``refine_voxel_ratio`` x voxel."""
     voxel = float(voxel_size) if voxel_size is not None else float(
         np.clip(voxel_range_ratio * scale.median_range, min_voxel_size, max_voxel_size))
     source = float(source_resolution) if source_resolution is not None else voxel * source_voxel_ratio
@@ -50,7 +54,11 @@ def derive_sizes(scale: ScanScale, *, voxel_size, voxel_range_ratio: float, min_
     # clamped to [1, 5] cm: below 1 cm is under the sensor's own noise, above 5 cm over the window is real motion.
     still = float(still_translation) if still_translation is not None else float(
         np.clip(still_range_ratio * scale.median_range, 0.01, 0.05))
-    return DerivedSizes(voxel, source, still)
+    # A body or housing sits within a fixed distance of the sensor while the scene's median lies one to two orders
+    # further out: 0.1 x median is 2.1 m on the norlab robot (its body reaches ~2 m), 1 m in a KITTI street (no
+    # return nearer than ~2.5 m) and 0.4 m in a 4 m room, so only what no scene needs is dropped.
+    near = max(float(min_range), float(min_range_ratio) * scale.median_range)
+    return DerivedSizes(voxel, source, still, near, voxel * float(refine_voxel_ratio))
 
 
 __all__ = ["ScanScale", "DerivedSizes", "derive_sizes"]

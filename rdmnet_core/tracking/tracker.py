@@ -14,6 +14,10 @@ measured 0.85 % vs 0.83 % drift on KITTI at half a voxel) and ``max_corresponden
 Still: :class:`~rdmnet_core.tracking.still.StillDetector` over the tracked poses; while still, ``update`` does not
 insert (``update_map_while_still``), so the map stays what it was when the sensor stopped and each still scan is an
 independent registration to the same map: its errors do not add up.
+
+Slow motion: the coarse voxels that give a moving car its basin bias a still robot by centimetres (their Gaussians
+mix several surfaces), so while the coarse step is under one fine voxel (``refine_voxel_ratio``) the pose is refined
+on a finer map of the slow scans; it is dropped at the first faster step and seeded again when the sensor slows.
 """
 from __future__ import annotations
 
@@ -55,6 +59,14 @@ class LocalMapTrackerConfig:
     still_rotation_deg:  deg over the window.
     update_map_while_still: insert still scans anyway (off: they add nothing and would only fuse noise).
     min_points:          valid points below which a scan is skipped (counted, logged), not registered.
+    min_range_ratio:     points nearer than this x the first scan's median range are dropped too (0.1: 2.1 m on
+                         the norlab robot, whose body reaches ~2 m; 1 m on KITTI, 0.4 m in a 4 m room).
+    refine_voxel_ratio:  fine map voxel / voxel_size (0: off). While the coarse step is under one fine voxel
+                         (standing, creeping), the coarse result is refined against a fine map seeded when the
+                         motion became slow: the coarse 4 m voxels' Gaussians hold the still norlab robot 2.6-3.6 cm
+                         off; refined with 0.2 (0.8 m) 1.4 cm, 0.25 1.7 cm, off 3.6 cm. Faster, the fine map is
+                         dropped: refining at KITTI's 1.8 m steps raised its drift from 0.79 to 1.0-1.1 % (0.2-0.33).
+    refine_source_ratio: fine source resolution / fine voxel (0.5; 1.0 measured 2.1 cm on norlab).
     """
 
     voxel_size: Optional[float] = None
@@ -79,6 +91,9 @@ class LocalMapTrackerConfig:
     still_rotation_deg: float = 0.2
     update_map_while_still: bool = False
     min_points: int = 100
+    min_range_ratio: float = 0.1
+    refine_voxel_ratio: float = 0.2
+    refine_source_ratio: float = 0.5
 
     # Allowed values (rdmnet_core.config_io; every one also finite; None passes: "derive it").
     RANGES: ClassVar[Dict[str, Range]] = {
@@ -103,6 +118,9 @@ class LocalMapTrackerConfig:
         "still_range_ratio": Range(gt=0, le=0.1),
         "still_rotation_deg": Range(gt=0, le=10),
         "min_points": Range(ge=3),
+        "min_range_ratio": Range(ge=0, le=0.5),  # over half the median range drops the scene itself
+        "refine_voxel_ratio": Range(ge=0, le=1),  # a fine map coarser than the map refines nothing
+        "refine_source_ratio": Range(gt=0, le=1),
     }
 
     def __post_init__(self) -> None:
@@ -128,6 +146,7 @@ class TrackResult:
     iterations: int = 0
     max_correspondence_distance: float = float("nan")
     still: bool = False
+    refined: bool = False  # the slow-motion fine map refined the pose
     reason: str = ""
 
     @property
@@ -142,6 +161,7 @@ class TrackerStats:
     dropped_points: int = 0  # non-finite or outside [min_range, max_range]
     inserted: int = 0
     still_updates_skipped: int = 0
+    refined: int = 0  # registrations refined on the fine map (slow motion)
     last_reason: str = ""
 
 
@@ -163,7 +183,9 @@ class LocalMapTracker:
         self.threshold: Optional[AdaptiveThreshold] = None
         self.still_detector: Optional[StillDetector] = None
         self._poses: list = []  # the last two tracked poses (constant-velocity guess)
-        self._cached = None  # (points array, preprocessed cloud) of the last registered scan
+        self._cached = None  # [points array, preprocessed cloud, valid points, fine cloud or None] of the last scan
+        self.fine_map: Optional[LocalMap] = None  # exists only while the motion is slow (refine_voxel_ratio)
+        self._slow = False  # the last registered scan's coarse step was under one fine voxel
 
     # -- helpers -----------------------------------------------------------------------------------------------
     def _valid(self, points) -> np.ndarray:
@@ -171,7 +193,8 @@ class LocalMapTracker:
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"LocalMapTracker: points must be (N, 3), got shape {pts.shape}")
         r = np.linalg.norm(pts, axis=1)
-        keep = np.isfinite(r) & (r >= self.config.min_range)  # NaN ranges compare false: dropped
+        near = self.sizes.min_range if self.sizes is not None else self.config.min_range
+        keep = np.isfinite(r) & (r >= near)  # NaN ranges compare false: dropped
         if self.config.max_range:
             keep &= r <= self.config.max_range
         self.stats.dropped_points += int(len(pts) - keep.sum())
@@ -185,13 +208,16 @@ class LocalMapTracker:
         self.sizes = derive_sizes(self.scale, voxel_size=c.voxel_size, voxel_range_ratio=c.voxel_range_ratio,
                                   min_voxel_size=c.min_voxel_size, max_voxel_size=c.max_voxel_size,
                                   source_resolution=c.source_resolution, source_voxel_ratio=c.source_voxel_ratio,
-                                  still_translation=c.still_translation, still_range_ratio=c.still_range_ratio)
+                                  still_translation=c.still_translation, still_range_ratio=c.still_range_ratio,
+                                  min_range=c.min_range, min_range_ratio=c.min_range_ratio,
+                                  refine_voxel_ratio=c.refine_voxel_ratio)
         v = self.sizes.voxel_size
         self.map = LocalMap(v, c.map_horizon)
         self.threshold = AdaptiveThreshold(c.adaptive_window, c.adaptive_multiplier, v, v * c.max_correspondence_voxels)
         self.still_detector = StillDetector(c.still_window, self.sizes.still_translation, c.still_rotation_deg)
-        LOG.info("tracking scale: median range %.2f m -> voxel %.3f m, source %.3f m, still %.3f m",
-                 self.scale.median_range, v, self.sizes.source_resolution, self.sizes.still_translation)
+        LOG.info("tracking scale: median range %.2f m -> voxel %.3f m, source %.3f m, still %.3f m, min range "
+                 "%.2f m, fine voxel %.3f m", self.scale.median_range, v, self.sizes.source_resolution,
+                 self.sizes.still_translation, self.sizes.min_range, self.sizes.refine_voxel_size)
 
     def _preprocess(self, points):
         import small_gicp
@@ -201,14 +227,30 @@ class LocalMapTracker:
         pts = self._valid(points)
         if len(pts) < self.config.min_points:
             return None
-        self._ensure_scale(pts)
+        if self.sizes is None:
+            self._ensure_scale(pts)
+            near = np.linalg.norm(pts, axis=1) < self.sizes.min_range  # the derived bound, on the first scan too
+            self.stats.dropped_points += int(near.sum())
+            pts = pts[~near]
+            if len(pts) < self.config.min_points:
+                return None
         cloud, _ = small_gicp.preprocess_points(pts, self.sizes.source_resolution,
                                                 num_neighbors=self.config.num_neighbors,
                                                 num_threads=self.config.num_threads)
         if cloud.size() < 3:
             return None
-        self._cached = (points, cloud)
+        self._cached = [points, cloud, pts, None]
         return cloud
+
+    def _fine_cloud(self):
+        """The cached scan at the fine source resolution (computed once, only when the fine map needs it)."""
+        import small_gicp
+
+        if self._cached[3] is None:
+            self._cached[3], _ = small_gicp.preprocess_points(
+                self._cached[2], self.sizes.refine_voxel_size * self.config.refine_source_ratio,
+                num_neighbors=self.config.num_neighbors, num_threads=self.config.num_threads)
+        return self._cached[3]
 
     @staticmethod
     def _check_pose(pose, name: str) -> np.ndarray:
@@ -244,6 +286,7 @@ class LocalMapTracker:
             LOG.warning("tracking: scan skipped: %s", self.stats.last_reason)
             return TrackResult(guess, False, still=self.still, reason=self.stats.last_reason)
         if self.map.empty:
+            self._slow = bool(self.sizes.refine_voxel_size)  # seed the fine map; the first fast step drops it
             self._accept(guess)
             return TrackResult(guess, True, source_points=int(cloud.size()), still=self.still,
                                reason="first scan: nothing to register to")
@@ -255,6 +298,20 @@ class LocalMapTracker:
         self.stats.registered += 1
         result = TrackResult(pose, bool(res.converged), int(res.num_inliers), int(cloud.size()), float(res.error),
                              int(res.iterations), float(mcd))
+        # Slow: the coarse step from the last tracked pose moves the scene by less than one fine voxel (measured,
+        # not predicted: the second scan's prediction is "no motion" whatever the vehicle does).
+        self._slow = bool(self.sizes.refine_voxel_size and model_deviation(
+            np.linalg.inv(self._poses[-1]) @ pose, self.scale.median_range) < self.sizes.refine_voxel_size)
+        if self._slow and self.fine_map is not None and not self.fine_map.empty:
+            # Refinement from the coarse pose; one fine voxel of correspondence distance is its basin, which the
+            # coarse result is well within at this speed.
+            fine = small_gicp.align(self.fine_map.voxels, self._fine_cloud(), pose,
+                                    max_correspondence_distance=self.fine_map.voxel_size,
+                                    num_threads=self.config.num_threads, max_iterations=self.config.max_iterations)
+            if fine.converged and fine.num_inliers >= self.config.min_points:
+                result.pose = pose = np.array(fine.T_target_source, dtype=np.float64)
+                result.refined = True
+                self.stats.refined += 1
         if not result.converged:
             # small_gicp stops at max_iterations without meeting its epsilons; the pose is still its best
             # estimate, so it is kept, and the caller sees converged False.
@@ -275,11 +332,17 @@ class LocalMapTracker:
         cloud = self._preprocess(points)
         if cloud is None:
             return False
+        if not self._slow:
+            self.fine_map = None  # stale as soon as the sensor moves faster; seeded again when it slows down
         if self.still and not self.config.update_map_while_still and not self.map.empty:
             self.stats.still_updates_skipped += 1
             return False
         self.map.insert(cloud, T)
         self.stats.inserted += 1
+        if self._slow:
+            if self.fine_map is None:
+                self.fine_map = LocalMap(self.sizes.refine_voxel_size, self.config.map_horizon)
+            self.fine_map.insert(self._fine_cloud(), T)
         return True
 
 
