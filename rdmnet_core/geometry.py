@@ -1,4 +1,5 @@
-"""SE(3) helpers in numpy (float64): composition, inversion, quaternions, errors, weighted Procrustes."""
+"""SE(3) helpers in numpy (float64): composition, inversion, quaternions, errors, weighted Procrustes, twists
+(the exact exponential map and its adjoint)."""
 from __future__ import annotations
 
 from typing import Optional, Tuple
@@ -107,3 +108,45 @@ def weighted_procrustes(src: np.ndarray, ref: np.ndarray, weights: Optional[np.n
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
     return make_transform(R, cr - R @ cs)
+
+
+# ------------------------------------------------------------------------ twists (the SE(3) exponential map)
+def skew(w: np.ndarray) -> np.ndarray:
+    """3x3 cross-product matrix: ``skew(w) @ v == np.cross(w, v)``."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def twist_log(T: np.ndarray) -> np.ndarray:
+    """Twist (rho, phi) with ``T = exp([rho, phi]^)``, the exact SE(3) logarithm: the constant body velocity x dt
+    that produces ``T``. Not :func:`log_se3_vector`, which keeps the translation as it is (rho != t once phi != 0)."""
+    phi = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    theta = float(np.linalg.norm(phi))
+    K = skew(phi)
+    if theta < 1e-6:
+        c = 1.0 / 12.0
+    else:
+        c = (1.0 - theta * np.sin(theta) / (2.0 * (1.0 - np.cos(theta)))) / theta**2
+    V_inv = np.eye(3) - 0.5 * K + c * (K @ K)
+    return np.concatenate([V_inv @ T[:3, 3], phi])
+
+
+def twist_exp(xi: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`twist_log`: the transform a constant body twist ``xi`` (rho, phi) produces."""
+    rho, phi = np.asarray(xi[:3], float), np.asarray(xi[3:6], float)
+    theta = float(np.linalg.norm(phi))
+    K = skew(phi)
+    if theta < 1e-6:
+        V = np.eye(3) + 0.5 * K + (K @ K) / 6.0
+    else:
+        V = np.eye(3) + (1 - np.cos(theta)) / theta**2 * K + (theta - np.sin(theta)) / theta**3 * (K @ K)
+    return make_transform(Rotation.from_rotvec(phi).as_matrix(), V @ rho)
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """6x6 adjoint for (translation, rotation) ordering: exp(Ad(T) xi) T = T exp(xi)."""
+    R, t = T[:3, :3], T[:3, 3]
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = R
+    Ad[:3, 3:] = skew(t) @ R
+    Ad[3:, 3:] = R
+    return Ad

@@ -1,0 +1,191 @@
+"""The engine's settings (:class:`OdometryConfig`, every number with its allowed range) and the extrinsic's parsing.
+
+settings.py writes config/odometry.yaml from this class's source, comments included (inspect / ast): the comment
+above or beside each field is its documentation there.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar, Dict, Optional, Sequence, Tuple, Union
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..config_io import Range, check_ranges
+from ..deskew import DeskewConfig
+from ..geometry import from_quaternion_xyzw, make_transform
+from .names import EDGE_MODES, PRIOR_MODES
+
+
+@dataclass
+class OdometryConfig:
+    # Keyframes
+    keyframe_distance: float = 10.0  # m (the paper's pair spacing)
+    keyframe_rotation_deg: float = 30.0
+    keyframe_lookahead: bool = True  # promote one scan early when the next would exceed the distance
+    keyframe_buffer_size: int = 3  # keyframe clouds kept (only the newest is registered against)
+    keyframe_history: int = 100000  # keyframe poses kept for keyframe_poses() (4x4 each; capped)
+    pose_history: int = 0  # scan poses kept for trajectory(); 0 = none (sinks stream them instead)
+    # Preprocessing of every scan before registration (the keyframe cloud is kept in this form)
+    voxel_size: float = 0.3  # m; 0 = no downsampling
+    min_range: float = 0.0  # m; 0 = no near crop
+    max_range: float = 0.0  # m; 0 = no far crop
+    # m; points with any |coordinate| beyond it are dropped (counted in stats "points_dropped") before the voxel
+    # filter: finite garbage (a corrupt driver packet, 3e38) must not reach the voxel keys or the registrar.
+    # 1000 m is 4x the range of any automotive LiDAR; 0 = no bound (except 1e12 m, which the voxel keys need).
+    max_abs_coordinate: float = 1000.0
+    min_points: int = 100  # after preprocessing; fewer -> skip "too_few_points"
+    # Motion prior
+    prior_mode: str = "auto"  # auto: the prior as initial_guess | pretransform: the scan moved by it | none
+    # Failure detection
+    min_inliers: int = 10
+    min_confidence: float = 0.0  # in [0, 1]
+    # Deviation from the prior allowed: tolerance (registration noise + velocity noise) plus what the vehicle can
+    # do on its own over the time t since the last good estimate, a t^2 / 2 (so recovery after a long degraded
+    # stretch, when the prior has drifted, is not itself rejected).
+    prior_translation_tolerance: float = 0.5  # m
+    prior_rotation_tolerance_deg: float = 2.0
+    max_acceleration: float = 10.0  # m/s^2 (~1 g)
+    max_angular_acceleration_deg: float = 180.0  # deg/s^2
+    velocity_smoothing: float = 0.5  # prior velocity = s * previous + (1 - s) * latest pose delta; 0 = latest only
+    max_speed: float = 60.0  # m/s, physical plausibility check applied even before the prior is established
+    max_angular_rate_deg: float = 180.0  # deg/s
+    # While degraded, re-anchor the keyframe on the prior's pose after this many consecutive degraded scans, or
+    # once the prior is this x keyframe_distance from the keyframe: registration then resumes against a recent
+    # cloud, over a short step that also re-measures the velocity the prior runs on.
+    degraded_reanchor_after: int = 3
+    degraded_keyframe_stretch: float = 1.5
+    # Motion compensation of every scan before tracking and the network (rdmnet_core.deskew): per-point time from
+    # the message's time field, else from the beam azimuth; the pose is at the sweep's reference instant
+    # (``deskew.reference``: the message stamp by default, so every output keeps the input stamp; start / middle /
+    # end move it into the sweep). ``deskew: false`` in YAML switches it off.
+    deskew: Union[DeskewConfig, bool] = field(default_factory=DeskewConfig)
+    # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
+    # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
+    network_every_scan: bool = False
+    # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
+    # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
+    # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
+    edge_mode: str = "sync"
+    max_pending_jobs: int = 4  # async / process backlog bound; an edge beyond it keeps the tracking edge (counted)
+    # async / process: niceness (0-19) of the network's thread or process. Tracking is the real-time path and gets
+    # the CPU first; the network takes what is left (on a CPU that is short of cores, edges then lag or are skipped,
+    # counted, instead of every scan waiting). 0 = the engine's own priority. Live node on the 2-core CPU measured:
+    # 65 % of the scans answered at 0, 78 % at 10, 89 % at 19 (README, "Live node at sensor rate").
+    network_niceness: int = 19
+    fit_radius: float = 0.3  # m, rdmnet_core.fit: the one measure of fit every candidate is scored by
+    min_fit: float = 0.2  # below it a registration is no alignment at all (lost tracking, failed recovery)
+    # A network edge replaces the tracking edge only when it fits better by this much (noise of the score between
+    # two answers in the same basin: ~0.005; on the real seq 00 scans a +0.013 win made the chain slightly worse).
+    edge_fit_margin: float = 0.02
+    # Tracking and network edges further apart than this are a disagreement (counted and reported).
+    disagreement_m: float = 0.3
+    disagreement_deg: float = 1.0
+    # Recovery accepts a network answer only when GICP from it moves it less than this (two methods agree).
+    recovery_max_correction_m: float = 1.0
+    recovery_max_correction_deg: float = 3.0
+    # Against the newest keyframe, recovery also tries the keyframe pre-rotated by these yaws (deg): turns beyond
+    # the network's +-45 deg training range, one network call each.
+    recovery_yaw_hypotheses_deg: Tuple[float, ...] = (35.0, -35.0)
+    # A gap in the data: a stamp step over gap_factor x the typical step of the stream (the median of the last
+    # steps; so a regular 1.25 Hz log is no gap) and over min_gap_s. Over a gap the network recovers without the
+    # prior. The prior is never extrapolated over more than max_prior_dt.
+    gap_factor: float = 3.0
+    min_gap_s: float = 0.5
+    max_prior_dt: float = 3.0  # s
+    # A stamp this far before the last one is a restarted stream (recovery); a smaller step back is out of order
+    # and skipped.
+    stamp_jump_back_s: float = 1.0
+    # The prior tolerance's growth with time (a t^2 / 2 term) is capped: a wrong answer of metres and tens of
+    # degrees never passes, whatever dt.
+    prior_tolerance_cap_m: float = 1.5
+    prior_tolerance_cap_deg: float = 8.0
+    # Covariance model (registration of a scan against its keyframe at confidence 1)
+    sigma_translation: float = 0.05  # m
+    sigma_rotation_deg: float = 0.2
+    min_quality: float = 0.05  # floor of the quality factor (variance grows as 1 / quality)
+    degraded_inflation: float = 100.0  # variance factor of a degraded step
+    # T_base_lidar: [x, y, z, roll, pitch, yaw] (m, rad, fixed axes XYZ), [x, y, z, qx, qy, qz, qw] or 16 row-major
+    # numbers ([] is the identity too, but cannot be a ROS parameter)
+    extrinsic_base_lidar: Tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    # Allowed values (rdmnet_core.config_io; every one also finite). 0 only where a comment above gives it a meaning
+    # ("0 = none / no crop / no bound / off"); elsewhere 0 would silently disable what the setting controls.
+    RANGES: ClassVar[Dict[str, Range]] = {
+        "keyframe_distance": Range(gt=0),
+        "keyframe_rotation_deg": Range(gt=0, le=180),  # a rotation angle is at most 180 deg: above, never reached
+        "keyframe_buffer_size": Range(ge=1),
+        "keyframe_history": Range(ge=1),  # the deque keeps at least one anyway
+        "pose_history": Range(ge=0),
+        "voxel_size": Range(ge=0),
+        "min_range": Range(ge=0),
+        "max_range": Range(ge=0),
+        "max_abs_coordinate": Range(ge=0, le=1e12),  # the voxel keys' own bound
+        "min_points": Range(ge=1),  # an empty cloud is never registered
+        "min_inliers": Range(ge=0),  # 0: no inlier check
+        "min_confidence": Range(ge=0, le=1),
+        "prior_translation_tolerance": Range(gt=0),
+        "prior_rotation_tolerance_deg": Range(gt=0),
+        "max_acceleration": Range(ge=0),  # 0: the tolerance does not grow with time
+        "max_angular_acceleration_deg": Range(ge=0),
+        "velocity_smoothing": Range(ge=0, lt=1),  # 1 would freeze the prior's velocity forever
+        "max_speed": Range(gt=0),
+        "max_angular_rate_deg": Range(gt=0),
+        "degraded_reanchor_after": Range(ge=0),  # 0: re-anchor by distance only
+        "degraded_keyframe_stretch": Range(gt=0),
+        "max_pending_jobs": Range(ge=1),  # 0 would skip every network edge
+        "network_niceness": Range(ge=0, le=19),  # nice(2)'s range
+        "fit_radius": Range(gt=0),
+        "min_fit": Range(ge=0, le=1),  # a fraction of points; 0: any fit
+        "edge_fit_margin": Range(ge=0, le=1),  # 0: any better fit wins
+        "disagreement_m": Range(gt=0),
+        "disagreement_deg": Range(gt=0),
+        "recovery_max_correction_m": Range(gt=0),
+        "recovery_max_correction_deg": Range(gt=0),
+        "recovery_yaw_hypotheses_deg": Range(ge=-180, le=180),  # each; () = none
+        "gap_factor": Range(gt=1),  # <= 1 would make every step above the median a gap
+        "min_gap_s": Range(ge=0),  # 0: gap_factor alone decides
+        "max_prior_dt": Range(gt=0),
+        "stamp_jump_back_s": Range(gt=0),
+        "prior_tolerance_cap_m": Range(ge=0),  # 0: no growth, as max_acceleration 0
+        "prior_tolerance_cap_deg": Range(ge=0),
+        "sigma_translation": Range(gt=0),  # a covariance must stay positive definite
+        "sigma_rotation_deg": Range(gt=0),
+        "min_quality": Range(gt=0, le=1),  # variance / quality: 0 would be infinite
+        "degraded_inflation": Range(ge=1),  # a degraded step is never more certain than a good one
+        "extrinsic_base_lidar": Range(),  # each number; its shape is parse_extrinsic's
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)  # first: the checks below assume finite numbers
+        if self.prior_mode not in PRIOR_MODES:
+            raise ValueError(f"prior_mode {self.prior_mode!r} not in {PRIOR_MODES}")
+        parse_extrinsic(self.extrinsic_base_lidar)  # validate early
+        if isinstance(self.deskew, bool):
+            self.deskew = DeskewConfig(enabled=self.deskew)
+        elif isinstance(self.deskew, dict):  # dataclasses.asdict() round trips
+            self.deskew = DeskewConfig(**self.deskew)
+        if self.edge_mode not in EDGE_MODES:
+            raise ValueError(f"edge_mode {self.edge_mode!r} not in {EDGE_MODES}")
+
+
+def parse_extrinsic(values: Optional[Sequence[float]]) -> np.ndarray:
+    """4x4 ``T_base_lidar`` from 0, 6 (x y z roll pitch yaw, rad), 7 (x y z qx qy qz qw) or 16 (row-major) numbers."""
+    if values is None or len(values) == 0:
+        return np.eye(4)
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if v.size == 6:
+        return make_transform(Rotation.from_euler("xyz", v[3:]).as_matrix(), v[:3])
+    if v.size == 7:
+        if not np.isclose(np.linalg.norm(v[3:]), 1.0, atol=1e-3):
+            raise ValueError(f"extrinsic quaternion {v[3:].tolist()} is not unit length")
+        return from_quaternion_xyzw(v[3:] / np.linalg.norm(v[3:]), v[:3])
+    if v.size == 16:
+        T = v.reshape(4, 4)
+        R = T[:3, :3]
+        if not (np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.isclose(np.linalg.det(R), 1.0, atol=1e-6)
+                and np.allclose(T[3], [0, 0, 0, 1])):
+            raise ValueError("extrinsic 4x4 is not a rigid transform")
+        return T.copy()
+    raise ValueError(f"extrinsic needs 0, 6, 7 or 16 numbers, got {v.size}")
+

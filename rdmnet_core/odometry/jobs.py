@@ -1,0 +1,188 @@
+"""Where the network's jobs (keyframe edges, recoveries: :mod:`rdmnet_core.network_jobs`) run, per ``edge_mode``:
+
+* ``sync``: inside ``process()`` (replay: deterministic, nothing dropped);
+* ``async``: on one worker thread of lowered priority, folded in when they finish;
+* ``process``: in a supervised child process holding its own copy of the network (the live node), restarted after
+  a backoff when it dies (:class:`~rdmnet_core.network_jobs.ProcessNetworkJobs`); meanwhile jobs are skipped and
+  counted as ``network_down``.
+
+The queue is bounded (``max_pending_jobs``) and ordered: results are folded in in submission order.
+"""
+from __future__ import annotations
+
+import logging
+from concurrent.futures import BrokenExecutor, ThreadPoolExecutor, wait
+from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
+
+import numpy as np
+
+from ..fit import FitConfig
+from ..network_jobs import NETWORK_DOWN, NetworkDown, NetworkJobs, ProcessNetworkJobs, RecoverySettings, \
+    lower_priority
+from ..types import Scan
+from . import arbitration, recovery
+from .config import OdometryConfig
+from .keyframes import Keyframe
+from .stats import EngineStats
+
+LOG = logging.getLogger(__package__)  # the engine's one logger, named as before the split
+
+EDGE, RECOVERY = "edge", "recovery"  # the kinds of job
+
+
+def network_and_tracker(registrar: Any, tracker: Any = None) -> Tuple[Any, Any, Any]:
+    """(network or None, tracker, the GicpConfig refining the network's answers) of the engine's ``registrar``: a
+    classical registrar (no ``is_learned``) is itself the tracker and there is no network; a learned one (or a
+    RefinedRegistrar around it, which brings its refiner's GICP) is the network, tracked by ``tracker``
+    (default: ``make_tracker()``)."""
+    from ..registration import RefineConfig, RefinedRegistrar, make_tracker
+
+    if not getattr(registrar, "is_learned", False):
+        return None, registrar, None
+    base = registrar.base if isinstance(registrar, RefinedRegistrar) else registrar
+    # The engine orders every network pair itself (older keyframe onto the newer scan): one pass each.
+    network = base.ordered() if hasattr(base, "ordered") else base
+    gicp = registrar.refiner.config.gicp if isinstance(registrar, RefinedRegistrar) else RefineConfig().gicp
+    return network, tracker if tracker is not None else make_tracker(), gicp
+
+
+class JobRunner:
+    """The engine's network jobs: ``run_or_submit`` one, ``finished()`` the results due, ``drain``, ``close``.
+    ``network``: the RDMNet registrar; ``refine_gicp_config``: the GICP refining its answers. Counts into the
+    ``stats`` given to :meth:`reset` (a new set after every engine reset)."""
+
+    def __init__(self, c: OdometryConfig, network: Any, refine_gicp_config: Any, fit_config: FitConfig) -> None:
+        from ..registration import GicpRegistrar
+
+        self.config = c
+        self._network, self._refine_gicp_config, self._fit_config = network, refine_gicp_config, fit_config
+        self._recovery = RecoverySettings(c.recovery_max_correction_m, c.recovery_max_correction_deg, c.min_fit)
+        # The jobs in this process, with a GICP of their own: they may run on the worker thread.
+        self.local = NetworkJobs(network, GicpRegistrar(refine_gicp_config), fit_config, self._recovery)
+        self._executor: Optional[ThreadPoolExecutor] = None  # async: started at the first job
+        self.remote: Optional[ProcessNetworkJobs] = None  # process: started at the first job, or by start()
+        self._generation = 0
+        self._stats = EngineStats()
+        self.reset(self._stats)
+
+    def reset(self, stats: EngineStats) -> None:
+        """Abandon the queued jobs (their results are dropped); count into ``stats`` from now on. The worker
+        thread / process itself stays."""
+        self._generation += 1
+        self._stats = stats
+        self._pending: List[Tuple[int, str, Any, Callable]] = []  # (generation, kind, future, finish)
+        self.recovery_pending = False
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    def run_or_submit(self, kind: str, local: tuple, remote: tuple, finish: Callable[[Any], Any]) -> Any:
+        """One network job: ``local`` = (callable, *args) in this process, ``remote`` = (job name, *args) for the
+        child process; ``finish`` turns the job's output into the engine's result. sync: run now and return the
+        result; async / process: queue it (None), applied when :meth:`finished` yields it."""
+        c = self.config
+        mode = c.edge_mode
+        if mode == "sync":
+            return finish(local[0](*local[1:]))
+        e = self._stats.edges
+        if len(self._pending) >= c.max_pending_jobs:
+            if kind == EDGE:
+                e.skipped_backlog += 1
+                LOG.warning("keyframe worker backlog full (%d jobs): edge kept from tracking", len(self._pending))
+            return None
+        if mode == "process":
+            self.start()
+            try:
+                fut = self.remote.submit(*remote)
+            except NetworkDown as exc:  # tracking goes on without the network until its process is back
+                self.skipped(kind, str(exc))
+                return None
+        else:
+            if self._executor is None:
+                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdmnet-keyframes",
+                                                    initializer=lower_priority, initargs=(c.network_niceness,))
+            fut = self._executor.submit(*local)
+        self._pending.append((self._generation, kind, fut, finish))
+        e.max_backlog = max(e.max_backlog, len(self._pending))
+        if kind == RECOVERY:
+            self.recovery_pending = True
+        return None
+
+    def edge_job(self, previous: Keyframe, keyframe: Keyframe, tracking: Any) -> Optional[arbitration.EdgeResult]:
+        """The network's candidates for the edge previous -> keyframe, arbitrated against ``tracking``'s: run now
+        (sync: the result) or queued (None)."""
+        return self.run_or_submit(
+            EDGE, (self.local.candidates, keyframe.points, previous.points, previous.fit),
+            ("candidates", keyframe.points, previous.points),
+            lambda cands: arbitration.arbitrate(self.config, previous, keyframe, tracking, cands))
+
+    def recovery_job(self, scan: Scan, points: np.ndarray, keyframes: Tuple[Keyframe, ...], reason: str,
+                 T_pred: Optional[np.ndarray] = None) -> Optional[recovery.RecoveryResult]:
+        """Re-localise the scan without the prior (recovery.hypotheses: the network against the newest reference,
+        then the older ones); an answer counts when GICP from it agrees and the fit is plausible. Run now (sync: the
+        result) or queued (None)."""
+        tried = recovery.hypotheses(keyframes, T_pred, self.config.recovery_yaw_hypotheses_deg)
+        refs = [kf.points for kf in keyframes]
+        return self.run_or_submit(
+            RECOVERY, (self.local.recover, points, refs, tried, [kf.fit for kf in keyframes]),
+            ("recover", points, refs, tried),
+            lambda found: recovery.outcome(found, tried, keyframes, scan, points, reason))
+
+    def skipped(self, kind: str, why: str) -> None:
+        """A keyframe edge (kept from tracking) or a recovery the network's process could not do: counted as
+        ``edges`` / ``recoveries`` ``skipped_network_down``."""
+        group = self._stats.edges if kind == EDGE else self._stats.recoveries
+        group.skipped_network_down += 1
+        LOG.warning("%s skipped (%s): %s", "keyframe edge" if kind == EDGE else "network recovery", NETWORK_DOWN, why)
+
+    def finished(self) -> Iterator[Tuple[str, Any]]:
+        """async / process: (kind, finished result) of the jobs done since the last call, in submission order (and
+        a restart of the network's process once its backoff is over, if it died)."""
+        if self.remote is not None:
+            self.remote.poll()
+        while self._pending and self._pending[0][2].done():
+            generation, kind, fut, finish = self._pending.pop(0)
+            if kind == RECOVERY:
+                self.recovery_pending = False
+            if generation != self._generation:
+                continue  # from before a reset
+            if fut.cancelled() or isinstance(fut.exception(), BrokenExecutor):
+                # Its process died under it (or the engine is closing): dropped and counted, never raised here.
+                self.skipped(kind, "the job was lost with the network's process")
+                continue
+            try:
+                result = finish(fut.result())
+            except Exception:  # noqa: BLE001
+                LOG.exception("keyframe worker job failed")
+                continue
+            yield kind, result
+
+    def wait(self, timeout: Optional[float] = None) -> None:
+        """Wait for every queued job to finish (at most ``timeout`` s)."""
+        wait([p[2] for p in self._pending], timeout=timeout)
+
+    def start(self) -> None:
+        """Start the network's child process now (edge_mode process; loading it takes seconds)."""
+        if self.config.edge_mode == "process" and self.remote is None:
+            self.remote = ProcessNetworkJobs(self._network, self._refine_gicp_config, self._fit_config,
+                                             self._recovery, niceness=self.config.network_niceness)
+
+    def close(self) -> None:
+        """Stop the worker (pending jobs finish, their results are dropped)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+        if self.remote is not None:
+            self.remote.shutdown()
+            self.remote = None
+
+    def network_stats(self) -> Dict[str, Any]:
+        """Where the network runs; in edge_mode process its child's state (starting / up / down / stopped),
+        restarts, deaths, jobs lost, pid (rdmnet_core.network_jobs). In sync / async it runs in this process and is
+        up whenever there is one."""
+        if self.config.edge_mode != "process":
+            return {"mode": self.config.edge_mode, "state": "up"}
+        if self.remote is None:
+            return {"mode": "process", "state": "stopped", "restarts": 0, "deaths": 0, "jobs_lost": 0}
+        return {"mode": "process", **self.remote.stats()}
