@@ -59,6 +59,11 @@ odometry:
   # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
   # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
   network_every_scan: false
+  # What tracks every scan (issue #31). keyframe: GICP of the scan against the newest keyframe's cloud.
+  # local_map: rdmnet_core.tracking.LocalMapTracker, the scan against a voxel map of the recent tracked scans
+  # (sizes from the scan's median range), seeded by the motion prior; its "still" state (the sensor standing)
+  # stops keyframe promotion and recovery. Keyframes, the network's edges and the acceptance checks are the same.
+  tracker: keyframe
   # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
   # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
   # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
@@ -83,6 +88,17 @@ odometry:
   # Against the newest keyframe, recovery also tries the keyframe pre-rotated by these yaws (deg): turns beyond
   # the network's +-45 deg training range, one network call each.
   recovery_yaw_hypotheses_deg: [35.0, -35.0]  # [range: [-180, 180]]
+  # When those tries fail, global registration (rdmnet_core.recovery: KISS-Matcher, then the network from yaw
+  # hypotheses round the circle, each verified by GICP and the fit) against the last accepted scan and the newest
+  # keyframe: the heading no longer matters (real seq 00: 82 deg over 14 m inside a 1.7 s gap).
+  recovery_global: true
+  recovery_global_methods: [kiss_matcher, network]  # "network" only with one
+  # Healing: when recovery failed and the keyframe was re-anchored on the prior, the last keyframes (and the last
+  # accepted scan) from before the gap are kept, up to this many, and later keyframes are registered against them
+  # globally; an answer moves the chain after the gap in one step. 0 = no healing.
+  heal_references: 3  # [range: [0, 20]]
+  heal_max_attempts: 10  # new keyframes tried per gap before the old references are given up [range: >= 1]
+  heal_min_interval_s: 1.0  # stream time between two attempts (each costs ~0.5-2 s of CPU) [range: >= 0]
   # A gap in the data: a stamp step over gap_factor x the typical step of the stream (the median of the last
   # steps; so a regular 1.25 Hz log is no gap) and over min_gap_s. Over a gap the network recovers without the
   # prior. The prior is never extrapolated over more than max_prior_dt.

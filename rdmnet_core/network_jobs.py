@@ -76,6 +76,12 @@ class Recovered:
     best: Optional[Candidate] = None
     network_fit: float = 0.0
     tried: int = 0
+    # Global registration after the hypotheses failed (rdmnet_core.odometry.recovery.recover_then_global): the
+    # reference it matched (-1: none), its verified rdmnet_core.recovery.GlobalResult, its CPU seconds.
+    global_tried: bool = False
+    global_ref: int = -1
+    global_result: Any = None
+    global_cpu_s: float = 0.0
 
 
 class NetworkJobs:
@@ -190,8 +196,19 @@ def _child_candidates(points, ref_points, rotation=None):
     return _CHILD.candidates(points, ref_points, None, rotation)
 
 
-def _child_recover(points, refs, hypotheses):
-    return _CHILD.recover(points, list(refs), list(hypotheses))
+_CHILD_GLOBAL: Dict[Tuple[str, ...], Any] = {}  # the child's global registration, per methods, built at first use
+
+
+def _child_recover(points, refs, hypotheses, global_methods=(), global_refs=()):
+    if not global_methods:
+        return _CHILD.recover(points, list(refs), list(hypotheses))
+    from .odometry.recovery import GlobalRecovery, recover_then_global
+
+    key = tuple(global_methods)
+    if key not in _CHILD_GLOBAL:
+        _CHILD_GLOBAL[key] = GlobalRecovery(key, _CHILD.network)
+    return recover_then_global(_CHILD, _CHILD_GLOBAL[key], points, list(refs), list(hypotheses), None,
+                               list(global_refs))
 
 
 _CHILD_JOBS = {"candidates": _child_candidates, "recover": _child_recover}

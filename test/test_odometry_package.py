@@ -47,7 +47,8 @@ def test_engine_stats_is_plain_data_in_the_documented_shape(kitti09):
     s = eng.stats
     assert list(s) == ["processed", "registered", "degraded", "keyframes", "keyframe_resets", "skipped",
                        "degraded_reasons", "pose_sources", "edges", "recoveries", "stamp_jumps", "prior_dropped",
-                       "points_dropped", "skipped_total", "pending_jobs", "network", "deskew"]
+                       "still_scans", "points_dropped", "global_recovery", "heals", "skipped_total", "pending_jobs", "network",
+                       "deskew"]
     assert list(s["edges"]) == ["network_won", "tracking_won", "disagreements", "network_failed", "skipped_backlog",
                                 "corrections_applied", "max_backlog", "full_resolution",
                                 "full_resolution_kept_tracked", "skipped_network_down"]

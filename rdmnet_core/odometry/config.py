@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from ..config_io import Range, check_ranges
 from ..deskew import DeskewConfig
 from ..geometry import from_quaternion_xyzw, make_transform
-from .names import EDGE_MODES, PRIOR_MODES
+from .names import EDGE_MODES, PRIOR_MODES, TRACKERS
 
 
 @dataclass
@@ -63,6 +63,11 @@ class OdometryConfig:
     # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
     # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
     network_every_scan: bool = False
+    # What tracks every scan (issue #31). keyframe: GICP of the scan against the newest keyframe's cloud.
+    # local_map: rdmnet_core.tracking.LocalMapTracker, the scan against a voxel map of the recent tracked scans
+    # (sizes from the scan's median range), seeded by the motion prior; its "still" state (the sensor standing)
+    # stops keyframe promotion and recovery. Keyframes, the network's edges and the acceptance checks are the same.
+    tracker: str = "keyframe"
     # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
     # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
     # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
@@ -87,6 +92,17 @@ class OdometryConfig:
     # Against the newest keyframe, recovery also tries the keyframe pre-rotated by these yaws (deg): turns beyond
     # the network's +-45 deg training range, one network call each.
     recovery_yaw_hypotheses_deg: Tuple[float, ...] = (35.0, -35.0)
+    # When those tries fail, global registration (rdmnet_core.recovery: KISS-Matcher, then the network from yaw
+    # hypotheses round the circle, each verified by GICP and the fit) against the last accepted scan and the newest
+    # keyframe: the heading no longer matters (real seq 00: 82 deg over 14 m inside a 1.7 s gap).
+    recovery_global: bool = True
+    recovery_global_methods: Tuple[str, ...] = ("kiss_matcher", "network")  # "network" only with one
+    # Healing: when recovery failed and the keyframe was re-anchored on the prior, the last keyframes (and the last
+    # accepted scan) from before the gap are kept, up to this many, and later keyframes are registered against them
+    # globally; an answer moves the chain after the gap in one step. 0 = no healing.
+    heal_references: int = 3
+    heal_max_attempts: int = 10  # new keyframes tried per gap before the old references are given up
+    heal_min_interval_s: float = 1.0  # stream time between two attempts (each costs ~0.5-2 s of CPU)
     # A gap in the data: a stamp step over gap_factor x the typical step of the stream (the median of the last
     # steps; so a regular 1.25 Hz log is no gap) and over min_gap_s. Over a gap the network recovers without the
     # prior. The prior is never extrapolated over more than max_prior_dt.
@@ -143,6 +159,9 @@ class OdometryConfig:
         "recovery_max_correction_m": Range(gt=0),
         "recovery_max_correction_deg": Range(gt=0),
         "recovery_yaw_hypotheses_deg": Range(ge=-180, le=180),  # each; () = none
+        "heal_references": Range(ge=0, le=20),  # each a kept cloud (~30k points): memory stays bounded
+        "heal_max_attempts": Range(ge=1),
+        "heal_min_interval_s": Range(ge=0),  # 0: every new keyframe
         "gap_factor": Range(gt=1),  # <= 1 would make every step above the median a gap
         "min_gap_s": Range(ge=0),  # 0: gap_factor alone decides
         "max_prior_dt": Range(gt=0),
@@ -167,6 +186,18 @@ class OdometryConfig:
             self.deskew = DeskewConfig(**self.deskew)
         if self.edge_mode not in EDGE_MODES:
             raise ValueError(f"edge_mode {self.edge_mode!r} not in {EDGE_MODES}")
+        if self.tracker not in TRACKERS:
+            raise ValueError(f"tracker {self.tracker!r} not in {TRACKERS}")
+        if self.tracker == "local_map" and self.network_every_scan:
+            # network_every_scan: the registrar registers every scan; there is no tracking step to replace
+            raise ValueError("tracker local_map needs network_every_scan false")
+        from ..recovery import GLOBAL_METHODS  # (imports neither torch nor KISS-Matcher)
+
+        self.recovery_global_methods = tuple(self.recovery_global_methods)
+        bad = [m for m in self.recovery_global_methods if m not in GLOBAL_METHODS]
+        if bad or not self.recovery_global_methods:
+            raise ValueError(f"recovery_global_methods must be a non-empty list of {GLOBAL_METHODS}, "
+                             f"got {list(self.recovery_global_methods)}")
 
 
 def parse_extrinsic(values: Optional[Sequence[float]]) -> np.ndarray:

@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
 
 from ..deskew import DeskewStats, sweep_timing
 from ..fit import FitConfig
-from ..geometry import adjoint, inverse, rigid
+from ..geometry import adjoint, inverse, rigid, rotation_angle
 from ..network_jobs import Candidate
 from ..types import EstimateStatus, OdometryEstimate, Registration, Scan
 from . import arbitration, recovery
@@ -18,6 +19,7 @@ from .deferred import DeferredEdge
 from .estimates import ProcessResult, first_estimate, make_estimate
 from .jobs import EDGE, JobRunner, network_and_tracker
 from .keyframes import Keyframe, KeyframeChain, propagate_covariance, should_promote
+from .local_tracking import LocalMapTracking
 from .matching import Matcher
 from .motion import (GapDetector, Motion, deskew_twist, prior, prior_tolerance, smoothed_velocity, stamp_order,
                      step_twist)
@@ -51,8 +53,16 @@ class OdometryEngine:
         self._network, self._tracker, gicp = network_and_tracker(registrar, tracker)
         self._runner = None if self._network is None else JobRunner(c, self._network, gicp, self._fit_config)
         self._jobs = self._runner.local if self._runner is not None else None  # the jobs run in this process
+        # Healing (and global recovery without a network) runs on the engine's thread; live, the network is the
+        # worker's, so KISS-Matcher alone heals there.
+        heal_methods = c.recovery_global_methods if c.edge_mode == "sync" else \
+            tuple(x for x in c.recovery_global_methods if x != "network") or ("kiss_matcher",)
+        self._heal_global = recovery.GlobalRecovery(heal_methods, self._network if c.edge_mode == "sync" else None)
         # The tracker's source is coarser than its references: keyframe edges are registered again at full resolution.
-        self._coarse_tracker = bool(getattr(self._tracker, "coarse_source", False))
+        # (not with tracker local_map: its own edge, from the two tracked poses, is the one arbitrated)
+        self._coarse_tracker = bool(getattr(self._tracker, "coarse_source", False)) and c.tracker == "keyframe"
+        # tracker local_map: the scan-to-local-map step replaces the keyframe GICP of _track (local_tracking)
+        self._local_map = LocalMapTracking(c) if c.tracker == "local_map" else None
         T_bl = parse_extrinsic(c.extrinsic_base_lidar) if extrinsic_base_lidar is None \
             else np.asarray(extrinsic_base_lidar, dtype=np.float64)
         self.extrinsic_base_lidar = parse_extrinsic(T_bl.ravel())  # validates rigidity
@@ -85,6 +95,10 @@ class OdometryEngine:
         self._last_tracked_stamp = -1
         self._gaps = GapDetector(c)
         self._sweeps = SweepDeskew(c.deskew)
+        self._heal: Optional[recovery.HealState] = None
+        self._episode: Optional[Dict[str, Any]] = None  # the lost stretch under way (stats heals.episodes)
+        if self._local_map is not None:
+            self._local_map.reset()
 
     def close(self) -> None:
         """Stop the async worker (pending jobs finish, their results are dropped)."""
@@ -141,6 +155,8 @@ class OdometryEngine:
             return ProcessResult(self._initialize(scan, points))
         if self._every_scan:
             return ProcessResult(self._track_every_scan(scan, points, m))
+        if self._local_map is not None:
+            self._raw_points = scan.points  # deskewed, before the voxel filter: the local map's scale
         return ProcessResult(self._track(scan, points, m, jump))
 
     # ------------------------------------------------------------------------------------------------ input
@@ -189,6 +205,20 @@ class OdometryEngine:
             # No velocity yet: GICP from the identity converges to a wrong minimum once scans are metres apart
             # (a 9 m step scores 0.33, as a right answer may), so the network registers this one prior-free.
             reason, reg, cand = DegradedReason.NO_PRIOR, None, None
+        elif self._local_map is not None:
+            # (the deskew refinement is the keyframe GICP's: not here, the map's registration is the answer)
+            lm = self._local_map
+            cand, reg, reason = lm.track(self._raw_points, points, scan.stamp_ns, kf, T_pred, m, dt)
+            if cand is not None and cand.fit < c.min_fit:
+                reason = DegradedReason.FIT
+            if lm.still_at(scan.stamp_ns):
+                self._stats.still_scans += 1
+                if reason:  # standing still, the prior (no motion) is the pose: no recovery, no re-anchor
+                    return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note="still: no recovery")
+            if not reason:
+                est = self._accept(scan, points, m, kf, cand, dt, PoseSource.TRACKING)
+                lm.accepted(points, self._chain.newest)
+                return est
         else:
             guess = rigid(inverse(kf.pose) @ T_pred) if self._use_prior else np.eye(4)
             cand, reg, reason = self._matcher.seeded(self._tracker, "tracking", points, kf, guess, T_pred, m, dt)
@@ -222,7 +252,9 @@ class OdometryEngine:
         measured = dt_ok and not keep_velocity  # a gap or a stamp jump measures no velocity
         velocity = smoothed_velocity(m, step_twist(m, rigid(kf.pose @ cand.transform), dt, measured),
                                      c.velocity_smoothing)
-        is_kf = force_keyframe or should_promote(c, cand.transform, velocity, dt if dt_ok else 0.1)
+        # Standing still (tracker local_map) promotes nothing: a keyframe would only chain the still noise.
+        still = self._local_map is not None and self._local_map.still_at(scan.stamp_ns) and not force_keyframe
+        is_kf = force_keyframe or (not still and should_promote(c, cand.transform, velocity, dt if dt_ok else 0.1))
         coarse = self._coarse_tracker
         # Live (async / process), a new keyframe's edge work waits until its pose is out (run_deferred).
         defer = (is_kf and source == PoseSource.TRACKING and c.edge_mode != "sync"
@@ -305,7 +337,9 @@ class OdometryEngine:
         self._apply_finished_jobs()
 
     def _apply_finished_jobs(self) -> None:
-        """async / process: fold in the edges and recoveries that finished since the last scan, in order."""
+        """async / process: fold in the edges and recoveries that finished since the last scan, in order; then
+        (every mode) a healing attempt when one is due."""
+        self._heal_step()
         if self._runner is None:
             return
         for kind, result in self._runner.finished():
@@ -315,8 +349,11 @@ class OdometryEngine:
                 self._apply_recovery_late(result)
 
     def _apply_recovery_late(self, rec: recovery.RecoveryResult) -> None:
+        self._count_global(rec)
         if not recovery.applies_late(rec, self._stats.recoveries, self._last_tracked_stamp):
             return
+        self._end_episode(rec.global_method and f"global:{rec.global_method}" or PoseSource.RECOVERY,
+                          rec.scan.stamp_ns)
         pose = rigid(rec.keyframe.pose @ rec.best.transform)
         cov = propagate_covariance(rec.keyframe.covariance, rec.keyframe.pose, self._nominal_cov)
         self._push_keyframe(rec.scan, pose, cov, rec.points)
@@ -336,12 +373,17 @@ class OdometryEngine:
             est = self._without_prior(scan, points, m, kf, dt, reason, gap)
             if est is not None:
                 return est
+        if reason != DegradedReason.NO_PRIOR:  # the second scan of a stream is not lost
+            self._begin_episode(scan)
+        use_global = self.config.recovery_global and gap  # over a gap only: seconds of CPU per try
         if self._network is None:
-            return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg)
+            est = self._global_without_network(scan, points, m, dt, reason) if use_global else None
+            return est or self._degrade(scan, points, m, kf, T_pred, dt, reason, reg)
         if not sync:
             if not self._runner.recovery_pending:
                 self._stats.recoveries.attempted += 1
-                self._runner.recovery_job(scan, points, self._chain.recovery_references(), reason, T_pred)
+                self._runner.recovery_job(scan, points, self._chain.recovery_references(), reason, T_pred,
+                                          use_global=use_global)
             if recovery.seeds_left(reason, gap):
                 # Live, this scan cannot wait for the network: GICP from the seeds a gap allows answers it;
                 # the network's re-localisation is applied only if tracking has not resumed by then.
@@ -351,9 +393,15 @@ class OdometryEngine:
                                         message=f"{reason}: GICP while the network recovery runs")
             return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note="network recovery queued")
         self._stats.recoveries.attempted += 1
-        rec = self._runner.recovery_job(scan, points, self._chain.recovery_references(), reason, T_pred)
+        t0 = time.process_time()
+        rec = self._runner.recovery_job(scan, points, self._chain.recovery_references(), reason, T_pred,
+                                        use_global=use_global)
+        self._episode_cpu(time.process_time() - t0)
+        self._count_global(rec)
         if rec.best is not None:
             self._stats.recoveries.succeeded += 1
+            self._end_episode(rec.global_method and f"global:{rec.global_method}" or PoseSource.RECOVERY,
+                              scan.stamp_ns)
             return self._accept(scan, points, m, rec.keyframe, rec.best, dt, PoseSource.RECOVERY,
                                 message=f"{reason}: {rec.note}", keep_velocity=gap,
                                 force_keyframe=recovery.anchors(reason, rec.keyframe, self._chain.newest))
@@ -404,13 +452,117 @@ class OdometryEngine:
         source = PoseSource.PRIOR
         if is_kf:
             self._stats.keyframe_resets += 1
-            self._push_keyframe(scan, T_pred, cov, points)
+            refs = self._chain.recovery_references()  # before the push: the chain's last good poses
+            anchored = self._push_keyframe(scan, T_pred, cov, points)
+            self._keep_for_healing(refs, anchored)
             message += "; keyframe re-anchored on the prior (last resort)"
             source = PoseSource.REANCHOR
         est = self._estimate(scan, T_pred, cov, rel_cov, m, dt, EstimateStatus.DEGRADED, is_kf, reg, message,
                              source=source, keyframe=kf, degraded_reason=reason)
         self._motion = m.moved(scan.stamp_ns, T_pred, cov, est.pose, good=False)
         return est
+
+    # ------------------------------------------------------------------------------------------------ healing
+    def _global_without_network(self, scan: Scan, points: np.ndarray, m: Motion, dt: float,
+                                reason: str) -> Optional[OdometryEstimate]:
+        """No network: global registration (KISS-Matcher) over a gap, against the last accepted scan and the
+        newest keyframe; a verified answer is the scan's pose (a keyframe: it anchors what follows)."""
+        refs = self._chain.recovery_references()
+        idx = recovery.global_references(refs)
+        k, res, cost = self._heal_global.register(points, [refs[i].points for i in idx])
+        rec = recovery.RecoveryResult(scan, points, reason, global_tried=True, global_cpu_s=cost,
+                                      global_method=res.method if k >= 0 else "")
+        self._episode_cpu(cost)
+        self._count_global(rec)
+        if k < 0:
+            return None
+        ref = refs[idx[k]]
+        cand = Candidate(f"global:{res.method}", rigid(res.T), float(res.fit))
+        self._end_episode(f"global:{res.method}", scan.stamp_ns)
+        return self._accept(scan, points, m, ref, cand, dt, PoseSource.RECOVERY, keep_velocity=True,
+                            force_keyframe=True,
+                            message=f"{reason}: recovered globally ({res.method}) against scan {ref.scan_index} "
+                                    f"(fit {res.fit:.3f}; {cost:.2f} s CPU)")
+
+    def _count_global(self, rec: recovery.RecoveryResult) -> None:
+        g = self._stats.global_recovery
+        if not rec.global_tried:
+            return
+        g.attempted += 1
+        g.cpu_s += rec.global_cpu_s
+        if rec.global_method:
+            g.succeeded += 1
+            EngineStats.count(g.won, rec.global_method)
+        else:
+            g.failed += 1
+
+    def _keep_for_healing(self, refs: Tuple[Keyframe, ...], anchored: Keyframe) -> None:
+        """The keyframe was re-anchored on the prior: keep the references from before (first re-anchoring of the
+        stretch only: later ones already sit on the prior) and heal from ``anchored`` on."""
+        n = self.config.heal_references
+        if n <= 0:
+            self._end_episode("reanchored", anchored.stamp_ns)  # no verified pose will come: the prior's error stays
+            return
+        if self._heal is None:
+            self._heal = recovery.HealState(recovery.healing_references(refs, n), anchored.kf_id)
+            self._stats.heals.pending = 1
+        else:
+            self._heal.after_kf_id = anchored.kf_id
+
+    def _heal_step(self) -> None:
+        """One bounded healing attempt when due (recovery.heal_due): the newest keyframe registered globally
+        against the kept references, newest first; a verified answer moves the chain from the re-anchored keyframe
+        on (and the motion state) in one step, as a late network edge does."""
+        h, c, st = self._heal, self.config, self._stats.heals
+        if h is None:
+            if self._episode is not None and self._consecutive_degraded == 0 and self._motion is not None:
+                self._end_episode(PoseSource.TRACKING, self._last_tracked_stamp)  # tracking came back alone
+            return
+        kf = self._chain.newest
+        if not recovery.heal_due(c, h, kf):
+            return
+        h.tried_kf_id, h.attempts = kf.kf_id, h.attempts + 1
+        h.next_stamp_ns = kf.stamp_ns + int(c.heal_min_interval_s * 1e9)
+        st.attempted += 1
+        k, res, cost = self._heal_global.register(kf.points, [r.points for r in h.references])
+        st.cpu_s += cost
+        self._episode_cpu(cost)
+        if k >= 0:
+            ref = h.references[k]
+            delta = rigid(ref.pose @ res.T) @ inverse(kf.pose)
+            self._chain.correct_after(h.after_kf_id, delta, self._motion)
+            st.succeeded += 1
+            LOG.info("healed: keyframe %d (scan %d) registered globally (%s, fit %.3f) against scan %d from before "
+                     "the gap; chain moved %.2f m / %.2f deg", kf.kf_id, kf.scan_index, res.method, res.fit,
+                     ref.scan_index, float(np.linalg.norm(delta[:3, 3])), float(np.degrees(rotation_angle(delta))))
+            self._end_episode("heal", kf.stamp_ns)
+        elif h.attempts >= c.heal_max_attempts:
+            st.abandoned += 1
+            LOG.warning("healing given up after %d keyframes: the chain keeps the prior's error", h.attempts)
+            self._end_episode("abandoned", kf.stamp_ns)
+        else:
+            return
+        self._heal, st.pending = None, 0
+
+    def _begin_episode(self, scan: Scan) -> None:
+        if self._episode is None:
+            self._episode = {"scan": scan.index, "stamp_ns": scan.stamp_ns, "cpu_s": 0.0}
+
+    def _episode_cpu(self, seconds: float) -> None:
+        if self._episode is not None:
+            self._episode["cpu_s"] += seconds
+
+    def _end_episode(self, verified_by: str, stamp_ns: int) -> None:
+        """The lost stretch is over (a verified pose, or healing given up): reported in stats heals.episodes."""
+        ep, self._episode = self._episode, None
+        if ep is None or (self._heal is not None and verified_by in (PoseSource.RECOVERY, PoseSource.TRACKING)):
+            self._episode = ep if self._heal is not None else None  # healing still decides this stretch
+            return
+        eps = self._stats.heals.episodes
+        eps.append({"scan": ep["scan"], "verified_by": str(verified_by),
+                    "after_s": round(max(0.0, (stamp_ns - ep["stamp_ns"]) * 1e-9), 3),
+                    "cpu_s": round(ep["cpu_s"], 3)})
+        del eps[:-16]
 
     # ------------------------------------------------------------------------------------------------ bookkeeping
     def _push_keyframe(self, scan: Scan, pose: np.ndarray, cov: np.ndarray, points: np.ndarray) -> Keyframe:

@@ -59,6 +59,8 @@ class JobRunner:
         self._recovery = RecoverySettings(c.recovery_max_correction_m, c.recovery_max_correction_deg, c.min_fit)
         # The jobs in this process, with a GICP of their own: they may run on the worker thread.
         self.local = NetworkJobs(network, GicpRegistrar(refine_gicp_config), fit_config, self._recovery)
+        # Recovery's last resort, in this process (sync / async; the child process builds its own).
+        self.global_recovery = recovery.GlobalRecovery(c.recovery_global_methods, network)
         self._executor: Optional[ThreadPoolExecutor] = None  # async: started at the first job
         self.remote: Optional[ProcessNetworkJobs] = None  # process: started at the first job, or by start()
         self._generation = 0
@@ -118,15 +120,20 @@ class JobRunner:
             lambda cands: arbitration.arbitrate(self.config, previous, keyframe, tracking, cands))
 
     def recovery_job(self, scan: Scan, points: np.ndarray, keyframes: Tuple[Keyframe, ...], reason: str,
-                 T_pred: Optional[np.ndarray] = None) -> Optional[recovery.RecoveryResult]:
+                     T_pred: Optional[np.ndarray] = None,
+                     use_global: bool = False) -> Optional[recovery.RecoveryResult]:
         """Re-localise the scan without the prior (recovery.hypotheses: the network against the newest reference,
-        then the older ones); an answer counts when GICP from it agrees and the fit is plausible. Run now (sync: the
-        result) or queued (None)."""
+        then the older ones); an answer counts when GICP from it agrees and the fit is plausible. When none is and
+        ``use_global``, global registration against the newest references (recovery.global_references). Run now
+        (sync: the result) or queued (None)."""
         tried = recovery.hypotheses(keyframes, T_pred, self.config.recovery_yaw_hypotheses_deg)
         refs = [kf.points for kf in keyframes]
+        glob = recovery.global_references(keyframes) if use_global else ()
+        methods = self.config.recovery_global_methods if use_global else ()
         return self.run_or_submit(
-            RECOVERY, (self.local.recover, points, refs, tried, [kf.fit for kf in keyframes]),
-            ("recover", points, refs, tried),
+            RECOVERY, (recovery.recover_then_global, self.local, self.global_recovery if use_global else None,
+                       points, refs, tried, [kf.fit for kf in keyframes], glob),
+            ("recover", points, refs, tried, methods, glob),
             lambda found: recovery.outcome(found, tried, keyframes, scan, points, reason))
 
     def skipped(self, kind: str, why: str) -> None:

@@ -59,3 +59,4 @@ POSE_SOURCES = tuple(PoseSource)
 
 EDGE_MODES = ("sync", "async", "process")
 PRIOR_MODES = ("auto", "pretransform", "none")
+TRACKERS = ("keyframe", "local_map")  # OdometryConfig.tracker

@@ -6,12 +6,12 @@ means, and the decisions of a scan whose tracking failed (drop the prior, re-anc
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..geometry import inverse, make_transform, rotation_angle
+from ..geometry import inverse, make_transform, rigid, rotation_angle
 from ..network_jobs import Candidate, Recovered
 from ..types import Scan
 from .config import OdometryConfig
@@ -31,6 +31,89 @@ class RecoveryResult:
     best: Optional[Candidate] = None
     tried: int = 0
     note: str = ""
+    global_tried: bool = False  # global registration ran (the network's hypotheses all failed)
+    global_method: str = ""  # the method whose verified answer is ``best`` ("" when none)
+    global_cpu_s: float = 0.0
+
+
+class GlobalRecovery:
+    """Prior-free, heading-free registration of a scan against a few references (rdmnet_core.recovery): the
+    engine's last resort before the prior, and what healing registers later keyframes with. Built once per engine
+    (or per network process); KISS-Matcher and the network's hypotheses are loaded at the first call.
+    ``network``: the engine's network (ordered), or None: KISS-Matcher alone."""
+
+    def __init__(self, methods: Sequence[str], network: Any = None) -> None:
+        self.methods = tuple(m for m in methods if m != "network" or network is not None)
+        self._network = network
+        self._registration = None
+
+    def register(self, points: np.ndarray, refs: Sequence[np.ndarray]) -> Tuple[int, Any, float]:
+        """(index of the first reference whose answer passed the verification or -1, its GlobalResult or the last
+        one, CPU seconds of every try)."""
+        if self._registration is None:
+            from ..recovery import GlobalRegistration, GlobalRegistrationConfig
+
+            self._registration = GlobalRegistration(GlobalRegistrationConfig(methods=self.methods), self._network)
+        cost, last = 0.0, None
+        for k, ref in enumerate(refs):
+            last = self._registration.register(points, ref)
+            cost += last.cost_s
+            if last.valid:
+                return k, last, cost
+        return -1, last, cost
+
+
+@dataclass
+class HealState:
+    """A chain re-anchored on the prior, waiting to be healed: the references from before the gap (newest first),
+    the first keyframe of the chain to move (the newest re-anchored one: what follows it was tracked from it)."""
+
+    references: Tuple[Keyframe, ...]
+    after_kf_id: int
+    attempts: int = 0
+    tried_kf_id: int = -1  # newest keyframe tried (one attempt per keyframe)
+    next_stamp_ns: int = 0  # no attempt before (heal_min_interval_s)
+
+
+def healing_references(references: Sequence[Keyframe], n: int) -> Tuple[Keyframe, ...]:
+    """The ``n`` newest of the recovery references (keyframes, last accepted scan), newest first: kept when the
+    keyframe is first re-anchored on the prior, while they are still the chain's last good poses."""
+    return tuple(reversed(tuple(references)[-n:])) if n > 0 else ()
+
+
+def heal_due(c: OdometryConfig, h: Optional[HealState], newest: Keyframe) -> bool:
+    """The re-anchored keyframe (the closest to the gap: recovery tried an earlier scan) or one tracked after it,
+    not tried yet, ``heal_min_interval_s`` after the last try."""
+    return (h is not None and newest.kf_id >= h.after_kf_id and newest.kf_id > h.tried_kf_id
+            and newest.stamp_ns >= h.next_stamp_ns)
+
+
+def global_references(keyframes: Sequence[Keyframe]) -> Tuple[int, ...]:
+    """Indices (into the recovery references, oldest first) global registration tries, closest first: the last
+    accepted scan when there is one, then the newest keyframe. Older keyframes are further from a scan after a gap
+    and cost as much again each (~0.5-2 s of CPU)."""
+    n = len(keyframes)
+    if n == 0:
+        return ()
+    if keyframes[-1].kf_id < 0 and n >= 2:
+        return (n - 1, n - 2)
+    return (n - 1,)
+
+
+def recover_then_global(jobs: Any, glob: Optional[GlobalRecovery], points: np.ndarray, refs: Sequence[np.ndarray],
+                        tried: Sequence[Hypothesis], fits: Optional[Sequence[Any]],
+                        global_refs: Sequence[int]) -> Recovered:
+    """The recovery job: the network's hypotheses (NetworkJobs.recover); when none is accepted and ``glob`` is
+    given, global registration against ``refs[i]`` for each of ``global_refs`` in order (the answer in
+    ``found.global_*``)."""
+    found = jobs.recover(points, refs, tried, fits)
+    if found.best is not None or glob is None or not global_refs:
+        return found
+    k, res, cost = glob.register(points, [refs[i] for i in global_refs])
+    found.global_tried, found.global_cpu_s = True, cost
+    if k >= 0:
+        found.global_ref, found.global_result = global_refs[k], res
+    return found
 
 
 def hypotheses(keyframes: Sequence[Keyframe], T_pred: Optional[np.ndarray],
@@ -53,9 +136,21 @@ def hypotheses(keyframes: Sequence[Keyframe], T_pred: Optional[np.ndarray],
 def outcome(found: Recovered, tried: Sequence[Hypothesis], keyframes: Sequence[Keyframe], scan: Scan,
             points: np.ndarray, reason: str) -> RecoveryResult:
     """The engine's result of the network's search ``found`` over the hypotheses ``tried``."""
-    out = RecoveryResult(scan, points, reason, tried=found.tried)
+    out = RecoveryResult(scan, points, reason, tried=found.tried, global_tried=found.global_tried,
+                         global_cpu_s=found.global_cpu_s)
+    res = found.global_result
+    if found.best is None and res is not None:  # the network failed, global registration's verified answer
+        k = found.global_ref
+        out.keyframe, out.global_method = keyframes[k], res.method
+        out.best = Candidate(f"global:{res.method}", rigid(res.T), float(res.fit))
+        what = "keyframe" if keyframes[k].kf_id >= 0 else "last scan"
+        out.note = (f"recovered globally ({res.method}) against {what} {keyframes[k].scan_index} (fit {res.fit:.3f}, "
+                    f"above ground {res.structure_fit:.3f}; {found.tried} network pair(s) failed first; "
+                    f"{found.global_cpu_s:.2f} s CPU)")
+        return out
     if found.best is None:
-        out.note = f"recovery failed ({found.tried} pair(s) tried)"
+        out.note = f"recovery failed ({found.tried} pair(s) tried"
+        out.note += f", then global registration: {found.global_cpu_s:.2f} s CPU)" if found.global_tried else ")"
         return out
     k, rotation = tried[found.hypothesis]
     out.keyframe, out.best = keyframes[k], found.best

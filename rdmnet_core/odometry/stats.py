@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 
 @dataclass
@@ -36,6 +36,32 @@ class RecoveryStats:
     failed: int = 0
     stale: int = 0  # async / process: tracking came back before the answer did
     skipped_network_down: int = 0
+
+
+@dataclass
+class GlobalRecoveryStats:
+    """Global registration, the last resort of recovery over a gap (``stats["global_recovery"]``)."""
+
+    attempted: int = 0
+    succeeded: int = 0
+    failed: int = 0
+    won: Dict[str, int] = field(default_factory=dict)  # method (kiss_matcher | network) -> verified answers
+    cpu_s: float = 0.0  # CPU seconds of every global registration of recovery
+
+
+@dataclass
+class HealStats:
+    """Healing of a chain re-anchored on the prior (``stats["heals"]``): later keyframes registered globally
+    against the references kept from before the gap."""
+
+    pending: int = 0  # 1 while references are kept and tried
+    attempted: int = 0  # keyframes tried
+    succeeded: int = 0  # chains corrected
+    abandoned: int = 0  # references given up after heal_max_attempts keyframes
+    cpu_s: float = 0.0
+    # The last episodes (at most 16): first lost scan, what verified a pose (recovery | global:<method> | heal),
+    # stream seconds from the first lost scan to that pose, CPU seconds of recovery spent on the way.
+    episodes: List[Dict[str, Any]] = field(default_factory=list)
 
 
 @dataclass
@@ -68,9 +94,13 @@ class EngineStats:
     # Scans tracked without the prior check once it had rejected every answer for degraded_reanchor_after scans
     # (OdometryEngine._without_prior).
     prior_dropped: int = 0
+    # tracker local_map: scans the LocalMapTracker called still (standing: no keyframe promotion, no recovery)
+    still_scans: int = 0
     # Created by the first scan that passes the empty / all-non-finite checks: before that the key is absent
     # from as_dict(), as it always was.
     points_dropped: Optional[PointsDropped] = None
+    global_recovery: GlobalRecoveryStats = field(default_factory=GlobalRecoveryStats)
+    heals: HealStats = field(default_factory=HealStats)
 
     def dropped(self) -> PointsDropped:
         if self.points_dropped is None:

@@ -219,6 +219,25 @@ class LocalMapTracker:
                  "%.2f m, fine voxel %.3f m", self.scale.median_range, v, self.sizes.source_resolution,
                  self.sizes.still_translation, self.sizes.min_range, self.sizes.refine_voxel_size)
 
+    def derive_scale(self, points) -> bool:
+        """Derive the sizes from ``points`` (N, 3, sensor frame) now, unless already derived since the last reset;
+        returns whether they are derived. For a caller that registers downsampled clouds: a 0.3 m voxel filter
+        doubles the median range (real KITTI seq 00: 9.7 -> 19.5 m; norlab 20.6 -> 42 m), which would coarsen the
+        voxels and push the body crop out to 4 m, so the scale comes from the raw scan instead."""
+        if self.sizes is not None:
+            return True
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] < 3:
+            raise ValueError(f"LocalMapTracker.derive_scale: points must be (N, 3), got shape {pts.shape}")
+        r = np.linalg.norm(pts[:, :3], axis=1)
+        keep = np.isfinite(r) & (r >= self.config.min_range)  # not counted: these points are not registered
+        if self.config.max_range:
+            keep &= r <= self.config.max_range
+        if keep.sum() < self.config.min_points:
+            return False  # the first registered scan derives them instead
+        self._ensure_scale(pts[keep, :3])
+        return True
+
     def _preprocess(self, points):
         import small_gicp
 
