@@ -34,6 +34,8 @@ setup(
         "rosbags>=0.11",
         "mcap>=1.1",
         "small-gicp>=1.0",
+        # KISS-Matcher: the engine's prior-free global registration over gaps (rdmnet_core/recovery)
+        "kiss-matcher>=1.0.2",
         # numpy's OpenBLAS on one thread in the engine's processes (rdmnet_core/threads.py)
         "threadpoolctl>=3.1",
     ],
@@ -46,9 +48,7 @@ setup(
         # scikit-build-core<0.10 and a system Eigen 3. docs/benchmarks.md ("Installing MAD-ICP") adds it by hand.
         # `rdmnet batch --ray / --ray-address`: fleet replay on a local Ray or a Ray cluster.
         "fleet": ["ray>=2.9"],
-        # kiss-matcher: the rotation-invariant global registration of rdmnet_core/recovery (not yet the engine's)
-        "test": ["pytest>=7", "pyarrow>=12", "kiss-icp>=1.3", "genz-icp>=0.3", "evo>=1.30", "ray>=2.9",
-                 "kiss-matcher>=1.0.2"],
+        "test": ["pytest>=7", "pyarrow>=12", "kiss-icp>=1.3", "genz-icp>=0.3", "evo>=1.30", "ray>=2.9"],
     },
     zip_safe=True,
     maintainer="rdmnet_ros developers",
