@@ -165,7 +165,8 @@ def render_engine_v3_compare(results: Path) -> List[str]:
 
 
 # The README's headline: the default against every peer named by the issue. A peer with no row in the file gets
-# "not yet run" in its column (MAD-ICP has no adapter yet), so a missing benchmark is visible, not omitted.
+# "not yet run" in its cell (MAD-ICP, a hand build, is run on the real sequences only), so a missing benchmark is
+# visible, not omitted.
 HEADLINE_METHODS = (("rdmnet", "default"), ("icp", "engine + GICP"), ("kiss-icp", "KISS-ICP"),
                     ("genz-icp", "GenZ-ICP"), ("mad-icp", "MAD-ICP"))
 
@@ -185,7 +186,8 @@ def render_headline(results: Path) -> List[str]:
     """engine_v3_compare.json as one compact table: KITTI drift % (deg/100 m) of each method per sequence, the
     lowest in bold, and the default's CPU ms per scan."""
     data = load(results, "engine_v3_compare.json")
-    rows = result_rows(data)
+    mad = load(results, "mad_icp_compare.json")  # MAD-ICP is an opt-in peer (a hand build), run on its own
+    rows = result_rows(data) + [r for r in result_rows(mad) if r["method"] == "mad-icp"]
     by = {(r["sequence"], r["method"]): r for r in rows}
     present = {r["method"] for r in rows}
     order: List[str] = []
@@ -200,12 +202,12 @@ def render_headline(results: Path) -> List[str]:
         best = min(finite) if len(finite) > 1 else None
         line = [HEADLINE_LABELS.get(seq, seq)]
         for (method, _), c, d in zip(HEADLINE_METHODS, cells, drifts):
-            line.append("not yet run" if method not in present else drift_cell(c, d is not None and d == best))
+            line.append("not yet run" if c is None else drift_cell(c, d is not None and d == best))
         default = cells[0]
         line.append(fmt(default.get("cpu_ms_per_scan") if default and "error" not in default else None, ".0f"))
         out.append(line)
     header = ["sequence"] + [f"{t} drift % (deg/100 m)" for _, t in HEADLINE_METHODS] + ["default CPU ms/scan"]
-    return [source_line(["engine_v3_compare.json"], [data]), ""] + md_table(header, out)
+    return [source_line(["engine_v3_compare.json", "mad_icp_compare.json"], [data, mad]), ""] + md_table(header, out)
 
 
 # ------------------------------------------------------------------------------------------------- deskewing

@@ -171,17 +171,18 @@ def test_report_finds_the_checkout_it_runs_in_not_its_install(copy_root, tmp_pat
 
 def test_headline_has_every_peer_and_says_which_are_not_run():
     """The README's headline: the default, the engine with GICP, KISS-ICP and GenZ-ICP from engine_v3_compare.json
-    on all seven sequences; MAD-ICP, with no row in the file, says "not yet run" on each instead of vanishing."""
+    on all seven sequences; MAD-ICP from mad_icp_compare.json on the two real ones, and "not yet run" (not a
+    vanished column) on the simulated ones it has no row for."""
     lines = render("headline", REPO / RESULTS)
     header = next(line for line in lines if line.startswith("| sequence"))
     for title in ("default", "engine + GICP", "KISS-ICP", "GenZ-ICP", "MAD-ICP"):
         assert f"| {title} drift % (deg/100 m) |" in header
     rows = [line for line in lines if line.startswith("| ") and not line.startswith("| sequence")]
     assert len(rows) == 7
-    assert all(line.split(" | ")[5] == "not yet run" for line in rows)
+    assert all(line.split(" | ")[5] == "not yet run" for line in rows if line.startswith("| sim "))
     real = next(line for line in rows if line.startswith("| real KITTI 00, every 5th scan"))
-    # The 9 m real log: the default's 1.27 % is the bold lowest, the three peers are lost.
-    assert real.split(" | ")[1:5] == ["**1.27 (1.026)**", "57.7 (lost)", "57.4 (lost)", "68.8 (lost)"]
+    # The 9 m real log: the default's 1.27 % is the bold lowest, the four peers are lost.
+    assert real.split(" | ")[1:6] == ["**1.27 (1.026)**", "57.7 (lost)", "57.4 (lost)", "68.8 (lost)", "70.1 (lost)"]
 
 
 def test_recorded_commands_rerun_from_a_checkout(monkeypatch, tmp_path):
