@@ -27,8 +27,10 @@ histories are capped deques; everything else is a fixed number of 4x4 matrices.
 
 Modules, one concept each: ``names`` (reasons and pose sources), ``config`` (settings, extrinsic), ``preprocess``
 (the voxel filter), ``motion`` (prior, stamp gate, gating), ``matching`` (registration against a keyframe),
-``keyframes`` (the chain, late corrections, covariance propagation), ``arbitration``, ``recovery``, ``jobs`` (where
-the network runs), ``estimates``, ``stats`` and ``engine`` (:class:`OdometryEngine`, the algorithm).
+``keyframes`` (the chain, late corrections, covariance propagation), ``arbitration``, ``recovery``, ``lost`` (the
+lost-tracking policy), ``healing`` (healing a re-anchored chain, lost episodes), ``late`` (keyframe edges now,
+deferred or late; late recoveries), ``jobs`` (where the network runs), ``estimates``, ``stats`` and ``engine``
+(:class:`OdometryEngine`, the algorithm).
 """
 from ..geometry import adjoint, twist_exp, twist_log
 from .config import OdometryConfig, parse_extrinsic
