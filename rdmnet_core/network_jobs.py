@@ -5,6 +5,10 @@ Two jobs, both pure functions of point arrays (so that they can run anywhere):
 * ``candidates(points, ref_points, rotation)``: the network's prior-free answer for (scan, reference) and GICP
   refined from it, each scored by the shared measure of fit (:mod:`rdmnet_core.fit`); what arbitration of a keyframe
   edge and recovery both start from.
+* ``edge(points, ref_points, keys)``: ``candidates`` of a keyframe edge (older keyframe ``ref_points`` -> newer
+  ``points``), with the network's per-cloud work (checks, voxels, pyramid: ``Registrar.prepare``) done once per
+  keyframe: the newer keyframe's prepared cloud is kept (:class:`PreparedKeyframes`) and reused when it is the older
+  one of the next edge. The cache lives with the network (in edge_mode process, in the child): only ids cross.
 * ``recover(points, refs, hypotheses)``: recovery's search, hypothesis by hypothesis (a reference, optionally
   pre-rotated), until one is accepted: GICP from the network's answer moves it little and the fit is plausible.
 
@@ -22,6 +26,7 @@ finished no job, up to 30 s: a child that dies at every load or every job does n
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import logging
@@ -40,8 +45,8 @@ from .types import FailureReason, Registration
 
 LOG = logging.getLogger(__name__)
 
-__all__ = ["Candidate", "NETWORK_DOWN", "NetworkDown", "NetworkJobs", "ProcessNetworkJobs", "RecoverySettings",
-           "Recovered", "RestartBackoff"]
+__all__ = ["Candidate", "EdgeCandidates", "NETWORK_DOWN", "NetworkDown", "NetworkJobs", "ProcessNetworkJobs", "RecoverySettings",
+           "PreparedKeyframes", "Recovered", "RestartBackoff"]
 
 # Skip reason of a keyframe edge or recovery the network's process could not take (stable: stats, diagnostics).
 NETWORK_DOWN = "network_down"
@@ -57,6 +62,62 @@ class Candidate:
     transform: np.ndarray  # scan -> reference LiDAR frame
     fit: float
     registration: Optional[Registration] = None
+
+
+@dataclass
+class EdgeCandidates:
+    """What :meth:`NetworkJobs.edge` gives back: the candidates, and whether the older keyframe's prepared cloud
+    came from the cache (counted by the engine as ``edges.prepared_reused``)."""
+
+    candidates: Tuple[Candidate, ...]
+    prepared_reused: bool = False
+
+
+# A keyframe's cache key: (the engine's generation, counted up at every reset, which restarts kf_id; kf_id).
+KeyframeKey = Tuple[int, int]
+
+
+class PreparedKeyframes:
+    """The network's prepared keyframe clouds (``Registrar.prepare``), at most ``capacity``, keyed by
+    :data:`KeyframeKey`. An entry keeps the array it was made from and is used only for that same cloud: a keyframe
+    whose cloud was replaced (redeskewed once a velocity is known, rdmnet_core.odometry.sweep) misses, so a stale
+    pyramid can never change an answer. In edge_mode process the arrays are copies made by unpickling, hence the
+    comparison of contents (same object: no comparison). Only one thread uses it (the one running edge jobs)."""
+
+    def __init__(self, capacity: int = 2) -> None:
+        if capacity < 0:
+            raise ValueError(f"prepared keyframe cache capacity must be >= 0, got {capacity}")
+        self.capacity = capacity
+        self._entries: "collections.OrderedDict[KeyframeKey, Tuple[np.ndarray, Any]]" = collections.OrderedDict()
+        self.hits = 0
+        self.stale = 0  # entries found for a keyframe whose cloud had been replaced since
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def get(self, key: KeyframeKey, points: np.ndarray) -> Any:
+        """The prepared cloud of keyframe ``key`` made from ``points``, or None."""
+        entry = self._entries.get(key)
+        if entry is None:
+            return None
+        raw, prepared = entry
+        if raw is not points and not (raw.shape == points.shape and raw.dtype == points.dtype
+                                      and np.array_equal(raw, points)):
+            del self._entries[key]
+            self.stale += 1
+            return None
+        self.hits += 1
+        return prepared
+
+    def put(self, key: KeyframeKey, points: np.ndarray, prepared: Any) -> None:
+        if self.capacity == 0:
+            return
+        for old in [k for k in self._entries if k[0] != key[0]]:  # from before a reset: never asked for again
+            del self._entries[old]
+        self._entries[key] = (points, prepared)
+        while len(self._entries) > self.capacity:
+            # Edges go forward (keyframe k is the older cloud of edge k + 1 only): the lowest id goes first.
+            del self._entries[min(self._entries)]
 
 
 @dataclass
@@ -86,18 +147,48 @@ class Recovered:
 
 class NetworkJobs:
     """The jobs, run in the calling process. ``network``: the RDMNet ``Registrar`` (not refined: the refinement
-    here is ``refine_gicp``, a :class:`~rdmnet_core.registration.GicpRegistrar` of its own)."""
+    here is ``refine_gicp``, a :class:`~rdmnet_core.registration.GicpRegistrar` of its own). ``prepared_keyframes``:
+    how many prepared keyframe clouds :meth:`edge` keeps (0: none, every edge prepares both clouds anew; the answers
+    are the same either way); only a network with ``prepare`` (the RDMNet ``Registrar``) uses them."""
 
-    def __init__(self, network: Any, refine_gicp: Any, fit_config: FitConfig, recovery: RecoverySettings) -> None:
+    def __init__(self, network: Any, refine_gicp: Any, fit_config: FitConfig, recovery: RecoverySettings,
+                 prepared_keyframes: int = 2) -> None:
         self.network, self.refine_gicp = network, refine_gicp
         self.fit_config, self.recovery = fit_config, recovery
+        self.prepared = PreparedKeyframes(prepared_keyframes)
+
+    def edge(self, points: np.ndarray, ref_points: np.ndarray, keys: Tuple[KeyframeKey, KeyframeKey],
+             ref_fit: Optional[ReferenceFit] = None) -> EdgeCandidates:
+        """:meth:`candidates` of the keyframe edge ``ref_points`` (older, ``keys[1]``) -> ``points`` (newer,
+        ``keys[0]``), unrotated: the network's src is the older cloud, prepared already when it was the newer one of
+        the last edge; the newer cloud is prepared and kept for the next edge. A cloud ``prepare`` rejects goes to
+        the network raw (its registration then fails with the same reason)."""
+        cache, prepare = self.prepared, getattr(self.network, "prepare", None)
+        if prepare is None or cache.capacity == 0:
+            return EdgeCandidates(self.candidates(points, ref_points, ref_fit))
+        src = cache.get(keys[1], ref_points)
+        reused = src is not None
+        try:
+            ref = prepare(points)
+        except Exception:  # noqa: BLE001 - not a point cloud: register() says why (and candidates counts it)
+            ref = None
+        else:
+            cache.put(keys[0], points, ref)
+        return EdgeCandidates(self.candidates(points, ref_points, ref_fit,
+                                              network_clouds=(src if reused else ref_points,
+                                                              ref if ref is not None else points)), reused)
 
     def candidates(self, points: np.ndarray, ref_points: np.ndarray, ref_fit: Optional[ReferenceFit] = None,
-                   rotation: Optional[np.ndarray] = None) -> Tuple[Candidate, ...]:
+                   rotation: Optional[np.ndarray] = None, network_clouds: Optional[Tuple[Any, Any]] = None
+                   ) -> Tuple[Candidate, ...]:
         """The network registers the *reference onto the scan* (older onto newer: the direction of the KITTI
         training pairs) with no prior; its answer is inverted into scan -> reference. ``rotation`` (3x3, reference
         -> scan frame) pre-rotates the reference: a sharp turn then looks like the straight pairs the network was
-        trained on, while the translation (what a prior knows least over a gap) is still the network's alone."""
+        trained on, while the translation (what a prior knows least over a gap) is still the network's alone.
+        ``network_clouds``: (src, ref) given to the network in place of (``ref_points``, ``points``), prepared clouds
+        of them (:meth:`edge`; unrotated only)."""
+        if network_clouds is not None and rotation is not None:
+            raise ValueError("prepared clouds are unrotated: a rotated reference goes to the network raw")
         fit = ref_fit if ref_fit is not None else ReferenceFit(ref_points, self.fit_config)
         A = np.eye(4)
         if rotation is not None:
@@ -105,7 +196,7 @@ class NetworkJobs:
         src = ref_points if rotation is None else \
             (ref_points.astype(np.float64) @ A[:3, :3].T).astype(np.float32)
         try:
-            reg = self.network.register(src, points)
+            reg = self.network.register(*(network_clouds or (src, points)))
         except Exception as exc:  # noqa: BLE001 - a network fault costs one edge, never the stream
             LOG.exception("network registration raised")
             reg = Registration(transform=np.eye(4), success=False, failure=FailureReason.REGISTRAR_ERROR,
@@ -172,7 +263,7 @@ def lower_priority(niceness: int) -> None:
 
 
 def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings,
-                niceness: int = 0) -> None:
+                niceness: int = 0, prepared_keyframes: int = 2) -> None:
     global _CHILD
 
     import torch
@@ -189,11 +280,15 @@ def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery:
 
     limit_blas_threads(1)  # its numpy (GICP refinement, fits) is small too: no spinning OpenBLAS workers
 
-    _CHILD = NetworkJobs(network, GicpRegistrar(gicp_config), fit_config, recovery)
+    _CHILD = NetworkJobs(network, GicpRegistrar(gicp_config), fit_config, recovery, prepared_keyframes)
 
 
 def _child_candidates(points, ref_points, rotation=None):
     return _CHILD.candidates(points, ref_points, None, rotation)
+
+
+def _child_edge(points, ref_points, keys):
+    return _CHILD.edge(points, ref_points, keys)
 
 
 _CHILD_GLOBAL: Dict[Tuple[str, ...], Any] = {}  # the child's global registration, per methods, built at first use
@@ -211,7 +306,7 @@ def _child_recover(points, refs, hypotheses, global_methods=(), global_refs=()):
                                list(global_refs))
 
 
-_CHILD_JOBS = {"candidates": _child_candidates, "recover": _child_recover}
+_CHILD_JOBS = {"candidates": _child_candidates, "edge": _child_edge, "recover": _child_recover}
 
 
 def _child_ready() -> int:
@@ -247,8 +342,9 @@ class ProcessNetworkJobs:
     the pool, whose internals the callbacks may run inside)."""
 
     def __init__(self, network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings,
-                 niceness: int = 0, backoff: Optional[RestartBackoff] = None) -> None:
-        self._initargs = (network, gicp_config, fit_config, recovery, niceness)
+                 niceness: int = 0, backoff: Optional[RestartBackoff] = None, prepared_keyframes: int = 2) -> None:
+        # (a restarted child starts with an empty prepared-keyframe cache: its first edge prepares both clouds)
+        self._initargs = (network, gicp_config, fit_config, recovery, niceness, prepared_keyframes)
         self.backoff = backoff if backoff is not None else RestartBackoff()
         self._lock = threading.Lock()
         self.restarts = 0  # children started after one died
@@ -358,8 +454,9 @@ class ProcessNetworkJobs:
         return out
 
     def submit(self, job: str, *args) -> Future:
-        """Queue job ``candidates`` (points, ref_points[, rotation]) or ``recover`` (points, refs, hypotheses):
-        the :class:`NetworkJobs` method of that name, without the reference fits (the child builds them).
+        """Queue job ``candidates`` (points, ref_points[, rotation]), ``edge`` (points, ref_points, keys) or
+        ``recover`` (points, refs, hypotheses): the :class:`NetworkJobs` method of that name, without the reference
+        fits (the child builds them).
         Raises :class:`NetworkDown` while the child is dead and its replacement not spawned yet."""
         self.poll()
         with self._lock:

@@ -35,6 +35,8 @@ def main() -> int:
     ap.add_argument("--scans", type=int, default=120, help="scans of SEQUENCE to run (default 120)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the network (default 1)")
     ap.add_argument("--json", default="")
+    ap.add_argument("--no-prepared", action="store_true",
+                    help="prepare both clouds of every network edge anew (no prepared-keyframe cache; same poses)")
     a = ap.parse_args()
 
     import torch
@@ -51,20 +53,21 @@ def main() -> int:
     settings = NodeSettings()
     limit_blas_threads(settings.blas_threads)  # as the node does (its default: 1)
     odom = dataclasses.replace(settings.odometry, edge_mode="sync")  # the node's engine, every part in line
-    engine = OdometryEngine(odom, make_registrar(settings.registrar), tracker=make_tracker(settings.registrar))
+    engine = OdometryEngine(odom, make_registrar(settings.registrar), tracker=make_tracker(settings.registrar),
+                            prepared_keyframes=0 if a.no_prepared else 2)
 
     network_s: List[float] = []
     jobs = engine._jobs
-    candidates = jobs.candidates
+    edge = jobs.edge  # the whole edge job: the newer keyframe's prepare (kept for the next edge) included
 
-    def timed_candidates(*args, **kwargs):
+    def timed_edge(*args, **kwargs):
         c0 = time.process_time()
         try:
-            return candidates(*args, **kwargs)
+            return edge(*args, **kwargs)
         finally:
             network_s.append(time.process_time() - c0)
 
-    jobs.candidates = timed_candidates
+    jobs.edge = timed_edge
     scans = []
     for scan in open_source(a.sequence):
         scans.append(scan)
@@ -90,6 +93,7 @@ def main() -> int:
                                "network": kf_rate * (med["network_edge_s"] or 0.0)}
     result = {"sequence": str(a.sequence), "scans": len(scans), "scan_rate_hz": rate, "keyframes": len(keyframe),
               "keyframe_rate_hz": kf_rate, "network_edges": len(network_s), "torch_threads": a.threads,
+              "prepared_reused": engine.stats["edges"]["prepared_reused"],
               "median_cpu": med, "cpu_s_per_data_s": parts, "cores_needed": sum(parts.values()),
               "cores_needed_without_network": parts["tracking"] + parts["keyframe"]}
     print(f"{len(scans)} scans at {rate:.1f} Hz, {len(keyframe)} keyframes ({kf_rate:.2f} per s), "

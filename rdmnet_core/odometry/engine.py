@@ -41,18 +41,22 @@ class OdometryEngine:
     :class:`~rdmnet_core.registration.RefinedRegistrar` around it, which brings its refiner's GICP) is the network.
     ``tracker``: the GICP that tracks every scan (default: ``make_tracker()``, the default ``registrar.icp``).
     ``extrinsic_base_lidar``: 4x4 T_base_lidar; None takes ``config.extrinsic_base_lidar``.
+    ``prepared_keyframes``: prepared keyframe clouds the network's edge jobs keep (0: off; the same poses either
+    way, rdmnet_core.network_jobs.PreparedKeyframes).
     Not thread-safe: one engine per stream; in async mode it owns one worker thread (``close()`` stops it).
     """
 
     def __init__(self, config: Optional[OdometryConfig] = None, registrar: Any = None,
-                 extrinsic_base_lidar: Optional[np.ndarray] = None, tracker: Any = None) -> None:
+                 extrinsic_base_lidar: Optional[np.ndarray] = None, tracker: Any = None,
+                 prepared_keyframes: int = 2) -> None:
         if registrar is None:
             raise ValueError("OdometryEngine needs a registrar (see rdmnet_core.registration.make_registrar)")
         self.config = c = config or OdometryConfig()
         self.registrar = registrar
         self._fit_config = FitConfig(radius=c.fit_radius)
         self._network, self._tracker, gicp = network_and_tracker(registrar, tracker)
-        self._runner = None if self._network is None else JobRunner(c, self._network, gicp, self._fit_config)
+        self._runner = None if self._network is None else JobRunner(c, self._network, gicp, self._fit_config,
+                                                                     prepared_keyframes)
         self._jobs = self._runner.local if self._runner is not None else None  # the jobs run in this process
         self._healing = Healing(c, self._network)  # the healing store and the lost stretches (healing)
         # tracker local_map: the scan-to-local-map step replaces the keyframe GICP of _track (local_tracking)

@@ -17,8 +17,8 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 import numpy as np
 
 from ..fit import FitConfig
-from ..network_jobs import NETWORK_DOWN, NetworkDown, NetworkJobs, ProcessNetworkJobs, RecoverySettings, \
-    lower_priority
+from ..network_jobs import NETWORK_DOWN, EdgeCandidates, NetworkDown, NetworkJobs, ProcessNetworkJobs, \
+    RecoverySettings, lower_priority
 from ..types import Scan
 from . import arbitration, recovery
 from .config import OdometryConfig
@@ -51,14 +51,18 @@ class JobRunner:
     ``network``: the RDMNet registrar; ``refine_gicp_config``: the GICP refining its answers. Counts into the
     ``stats`` given to :meth:`reset` (a new set after every engine reset)."""
 
-    def __init__(self, c: OdometryConfig, network: Any, refine_gicp_config: Any, fit_config: FitConfig) -> None:
+    def __init__(self, c: OdometryConfig, network: Any, refine_gicp_config: Any, fit_config: FitConfig,
+                 prepared_keyframes: int = 2) -> None:
         from ..registration import GicpRegistrar
 
         self.config = c
         self._network, self._refine_gicp_config, self._fit_config = network, refine_gicp_config, fit_config
         self._recovery = RecoverySettings(c.recovery_max_correction_m, c.recovery_max_correction_deg, c.min_fit)
-        # The jobs in this process, with a GICP of their own: they may run on the worker thread.
-        self.local = NetworkJobs(network, GicpRegistrar(refine_gicp_config), fit_config, self._recovery)
+        # The jobs in this process, with a GICP of their own: they may run on the worker thread. Edge jobs keep
+        # ``prepared_keyframes`` prepared keyframe clouds (0: off) where the network runs (process: in the child).
+        self._prepared_keyframes = prepared_keyframes
+        self.local = NetworkJobs(network, GicpRegistrar(refine_gicp_config), fit_config, self._recovery,
+                                 prepared_keyframes)
         # Recovery's last resort, in this process (sync / async; the child process builds its own).
         self.global_recovery = recovery.GlobalRecovery(c.recovery_global_methods, network)
         self._executor: Optional[ThreadPoolExecutor] = None  # async: started at the first job
@@ -113,11 +117,18 @@ class JobRunner:
 
     def edge_job(self, previous: Keyframe, keyframe: Keyframe, tracking: Any) -> Optional[arbitration.EdgeResult]:
         """The network's candidates for the edge previous -> keyframe, arbitrated against ``tracking``'s: run now
-        (sync: the result) or queued (None)."""
+        (sync: the result) or queued (None). The keyframes go with their ids (and this reset's generation, which
+        restarts them), so that the network's side reuses ``previous``'s prepared cloud from the last edge."""
+        keys = ((self._generation, keyframe.kf_id), (self._generation, previous.kf_id))
+        stats = self._stats  # finish() runs only for jobs of this generation, so these are still the counters
+
+        def finish(out: EdgeCandidates) -> arbitration.EdgeResult:
+            stats.edges.prepared_reused += int(out.prepared_reused)
+            return arbitration.arbitrate(self.config, previous, keyframe, tracking, out.candidates)
+
         return self.run_or_submit(
-            EDGE, (self.local.candidates, keyframe.points, previous.points, previous.fit),
-            ("candidates", keyframe.points, previous.points),
-            lambda cands: arbitration.arbitrate(self.config, previous, keyframe, tracking, cands))
+            EDGE, (self.local.edge, keyframe.points, previous.points, keys, previous.fit),
+            ("edge", keyframe.points, previous.points, keys), finish)
 
     def recovery_job(self, scan: Scan, points: np.ndarray, keyframes: Tuple[Keyframe, ...], reason: str,
                      T_pred: Optional[np.ndarray] = None,
@@ -173,7 +184,8 @@ class JobRunner:
         """Start the network's child process now (edge_mode process; loading it takes seconds)."""
         if self.config.edge_mode == "process" and self.remote is None:
             self.remote = ProcessNetworkJobs(self._network, self._refine_gicp_config, self._fit_config,
-                                             self._recovery, niceness=self.config.network_niceness)
+                                             self._recovery, niceness=self.config.network_niceness,
+                                             prepared_keyframes=self._prepared_keyframes)
 
     def close(self) -> None:
         """Stop the worker (pending jobs finish, their results are dropped)."""

@@ -8,7 +8,8 @@ extrinsic, ``T_odom_base = T_bl * T_lidar0_lidar * inv(T_bl)``. Memory is bounde
 from __future__ import annotations
 
 import collections
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from typing import Deque, Optional, Tuple
 
 import numpy as np
@@ -31,6 +32,8 @@ class Keyframe:
     kf_id: int = -1  # running keyframe number (scan indices may be unknown, -1)
     # The raw scan, kept while the cloud was deskewed with no velocity known: deskewed again once one is.
     raw: Optional[Scan] = None
+    # time.monotonic() at creation: the lag of its network edge (stats edges.lag_*_s) is counted from it.
+    created_s: float = field(default_factory=time.monotonic)
 
 
 def propagate_covariance(covariance: np.ndarray, pose: np.ndarray, relative: np.ndarray) -> np.ndarray:

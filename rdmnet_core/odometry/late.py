@@ -8,7 +8,9 @@ is applied only if tracking has not resumed by then (:func:`late_recovery`).
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+import collections
+import time
+from typing import Any, Callable, Deque, Optional
 
 import numpy as np
 
@@ -37,6 +39,7 @@ class KeyframeEdges:
 
     def reset(self, chain: KeyframeChain, stats: EngineStats) -> None:
         self._chain, self._stats, self.pending = chain, stats, None
+        self._lags: Deque[float] = collections.deque(maxlen=256)  # edges.lag_median_s: the recent edges only
 
     def defers(self, source: str) -> bool:
         """Live (async / process), a tracked keyframe's edge work waits until its pose is out (run_deferred)."""
@@ -81,8 +84,14 @@ class KeyframeEdges:
         return moved
 
     def apply(self, edge: arbitration.EdgeResult, late: bool, motion: Optional[Motion]) -> bool:
-        """Count the arbitration; when the network won, move the keyframe (and, if late, everything after it)."""
-        return arbitration.apply_edge(edge, self._chain, self._stats.edges, late, motion)
+        """Count the arbitration (and the edge's lag since its keyframe was made); when the network won, move the
+        keyframe (and, if late, everything after it)."""
+        e = self._stats.edges
+        lag = time.monotonic() - edge.keyframe.created_s
+        self._lags.append(lag)
+        e.lag_median_s = round(float(np.median(self._lags)), 4)
+        e.lag_max_s = round(max(e.lag_max_s, lag), 4)
+        return arbitration.apply_edge(edge, self._chain, e, late, motion)
 
 
 def late_recovery(rec: recovery.RecoveryResult, healing: Healing, stats: EngineStats,

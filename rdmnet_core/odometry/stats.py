@@ -25,6 +25,13 @@ class EdgeStats:
     full_resolution: int = 0  # coarse tracker: the full-resolution edge replaced the tracked one
     full_resolution_kept_tracked: int = 0
     skipped_network_down: int = 0  # edge_mode process: the network's process was down
+    # Network edges whose older keyframe's prepared cloud (checks, voxels, pyramid) was reused from the last edge
+    # (rdmnet_core.network_jobs.PreparedKeyframes) instead of being prepared again.
+    prepared_reused: int = 0
+    # Seconds from a keyframe's creation to its network edge being applied (arbitrated): sync, the network's time;
+    # async / process, how late a winning edge moves the chain. Median of the last 256 edges, max of all.
+    lag_median_s: float = 0.0
+    lag_max_s: float = 0.0
 
 
 @dataclass
