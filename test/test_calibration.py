@@ -94,7 +94,8 @@ def test_calibrate_and_info_on_real_pairs(real00_stretch, shipped_model, tmp_pat
 
 def test_engine_gates_network_answers_on_the_calibrated_threshold(real00_stretch, shipped_model):
     """A 1 s gap (3 scans dropped, ~11 m from the keyframe) on real scans: the network recovers it when its
-    answer passes the threshold; with a threshold no answer can reach, no network answer is used (counted)."""
+    answer passes the threshold; with a threshold no answer can reach, no network answer is used (counted), and the
+    gap is left to the classical global registration (KISS-Matcher), never to a gated network answer."""
     from rdmnet_core.odometry import SRC_RECOVERY, OdometryConfig, OdometryEngine
     from rdmnet_core.registration import Registrar
     from rdmnet_core.registration import RefineConfig, RefinedRegistrar, Refiner
@@ -105,17 +106,22 @@ def test_engine_gates_network_answers_on_the_calibrated_threshold(real00_stretch
     base = Registrar.from_checkpoint(shipped_model, device="cpu")
     feats = dict(fit=0.5, inlier_ratio=0.3, log_inliers=5.0)
 
-    def engine(threshold):
+    def engine(threshold, **config):
         base.calibration = ConfidenceCalibration(features=["fit", "inlier_ratio", "log_inliers"],
                                                  weights=[1.0, 0.0, 0.0], bias=0.0, mean=[0.0] * 3, std=[1.0] * 3,
                                                  threshold=threshold)
         assert 0.0 < base.calibration.probability(feats) < 1.0
-        return OdometryEngine(OdometryConfig(), RefinedRegistrar(base, Refiner(RefineConfig())))
+        return OdometryEngine(OdometryConfig(**config), RefinedRegistrar(base, Refiner(RefineConfig())))
 
     passing = engine(0.0)
     ests = [passing.process(s).estimate for s in sel]
     assert ests[3].pose_source == SRC_RECOVERY, ests[4].message
-    gated = engine(1.01)
+    gated = engine(1.01, recovery_global=False)
     ests = [gated.process(s).estimate for s in sel]
     assert ests[3].pose_source != SRC_RECOVERY
     assert gated.stats["recoveries"]["succeeded"] == 0 and gated.stats["recoveries"]["failed"] >= 1
+    # With the global fallback (the default) the gated network still gives no answer: KISS-Matcher recovers the gap.
+    gated = engine(1.01)
+    ests = [gated.process(s).estimate for s in sel]
+    won = gated.stats["global_recovery"]["won"]
+    assert ests[3].pose_source == SRC_RECOVERY and won.get("kiss_matcher", 0) >= 1 and not won.get("network"), won
