@@ -54,14 +54,24 @@ def turn_indices(poses: np.ndarray, count: int, window: int, margin: int) -> Lis
     return sorted(out)
 
 
-def build_stream(scans, kind: str, starts: Sequence[int], gap_scans: int):
+STREAM_KINDS = ("gap", "jump_forward", "jump_back", "restart", "burst")
+JUMP_BACK_S = 5.0  # jump_back: later stamps move this far back (over the engine's stamp_jump_back_s of 1 s)
+
+
+def build_stream(scans, kind: str, starts: Sequence[int], gap_scans: int, keep_every: int = 4):
     """(stream of (original index, Scan), [(index before gap, index after gap)]) for ``kind`` gap / jump_forward /
-    restart with ``gap_scans`` scans removed after each of ``starts``."""
+    jump_back / restart with ``gap_scans`` scans removed after each of ``starts``; ``burst``: of those
+    ``gap_scans`` scans only every ``keep_every``-th arrives (a burst of dropped scans), the event spans the burst."""
     from ..types import Scan
 
+    if kind not in STREAM_KINDS:
+        raise ValueError(f"stream kind {kind!r} is not one of {', '.join(STREAM_KINDS)}")
+    if kind == "burst" and keep_every < 2:
+        raise ValueError(f"burst: keep_every must be >= 2 (1 drops nothing), got {keep_every}")
     removed, events = set(), []
     for s in starts:
-        removed.update(range(s + 1, s + 1 + gap_scans))
+        lost = range(s + 1, s + 1 + gap_scans)
+        removed.update(i for i in lost if kind != "burst" or (i - s) % keep_every)
         events.append((s, s + 1 + gap_scans))
     out, shift = [], 0
     first = scans[0].stamp_ns
@@ -72,6 +82,8 @@ def build_stream(scans, kind: str, starts: Sequence[int], gap_scans: int):
             if i == after:
                 if kind == "jump_forward":
                     shift += 100 * 10**9
+                elif kind == "jump_back":
+                    shift -= int(JUMP_BACK_S * 1e9)
                 elif kind == "restart":
                     shift = first - sc.stamp_ns  # stamps restart from the first one
         out.append((i, Scan(sc.stamp_ns + shift, sc.points, frame_id=sc.frame_id, index=i)))
