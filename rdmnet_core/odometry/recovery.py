@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..geometry import inverse, make_transform, rigid, rotation_angle
-from ..network_jobs import Candidate, Recovered
+from ..network_jobs.jobs import Candidate, Recovered  # the submodule: the package imports .process, which imports this
 from ..types import Scan
 from .config import OdometryConfig
 from .keyframes import Keyframe

@@ -143,7 +143,7 @@ class GlobalRegistration:
             if network is None:
                 raise ValueError("global registration method 'network' needs a network registrar "
                                  "(rdmnet_core.registration.make_registrar)")
-            from ..network_jobs import NetworkJobs, RecoverySettings
+            from ..network_jobs.jobs import NetworkJobs, RecoverySettings
 
             from ..registration import RefinedRegistrar
 

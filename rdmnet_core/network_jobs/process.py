@@ -1,33 +1,22 @@
-"""The network's share of the odometry engine's work, in the engine's process or in a process of its own.
+"""The network's jobs in a process of its own (``OdometryConfig.edge_mode: process``), supervised.
 
-Two jobs, both pure functions of point arrays (so that they can run anywhere):
-
-* ``candidates(points, ref_points, rotation)``: the network's prior-free answer for (scan, reference) and GICP
-  refined from it, each scored by the shared measure of fit (:mod:`rdmnet_core.fit`); what arbitration of a keyframe
-  edge and recovery both start from.
-* ``edge(points, ref_points, keys)``: ``candidates`` of a keyframe edge (older keyframe ``ref_points`` -> newer
-  ``points``), with the network's per-cloud work (checks, voxels, pyramid: ``Registrar.prepare``) done once per
-  keyframe: the newer keyframe's prepared cloud is kept (:class:`PreparedKeyframes`) and reused when it is the older
-  one of the next edge. The cache lives with the network (in edge_mode process, in the child): only ids cross.
-* ``recover(points, refs, hypotheses)``: recovery's search, hypothesis by hypothesis (a reference, optionally
-  pre-rotated), until one is accepted: GICP from the network's answer moves it little and the fit is plausible.
-
-Why a process of its own (``OdometryConfig.edge_mode: process``): on a CPU the network takes
-about a second per keyframe edge. On a thread of the engine's process it competes with tracking for the
-interpreter lock (small_gicp's bindings and parts of numpy hold it), so tracking, which must keep the sensor rate,
-waits for the network. In a child process the OS runs the two on different cores. The child receives the network
-itself once (pickled model and calibration, with the GICP and fit settings), then only point arrays per job.
+Why a process of its own: on a CPU the network takes about a second per keyframe edge. On a thread of the engine's
+process it competes with tracking for the interpreter lock (small_gicp's bindings and parts of numpy hold it), so
+tracking, which must keep the sensor rate, waits for the network. In a child process the OS runs the two on
+different cores. The child receives the network itself once (pickled model and calibration, with the GICP and fit
+settings), then only point arrays per job.
 
 When that child dies (killed for memory, a segfault in a native library), :class:`ProcessNetworkJobs` says so
 instead of failing every later job: its jobs in flight end with ``BrokenProcessPool`` (counted as lost), new ones
 are refused with :class:`NetworkDown` (the engine keeps tracking and counts the edge or recovery as skipped,
 ``network_down``), and a new child is started after a backoff (1 s, doubled after each death of a child that
 finished no job, up to 30 s: a child that dies at every load or every job does not hog the CPU tracking needs).
+
+The child's functions (``_child_init``, ``_child_edge``, ...) are module-level so that the spawned child finds them
+by their qualified name in this module.
 """
 from __future__ import annotations
 
-import collections
-import dataclasses
 import functools
 import logging
 import os
@@ -35,213 +24,18 @@ import threading
 import time
 from concurrent.futures import BrokenExecutor, Future, ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Optional, Tuple
 
-import numpy as np
+from ..fit import FitConfig
+from .jobs import NetworkJobs, RecoverySettings
 
-from .fit import FitConfig, ReferenceFit
-from .geometry import inverse, rigid, rotation_angle
-from .types import FailureReason, Registration
-
-LOG = logging.getLogger(__name__)
-
-__all__ = ["Candidate", "EdgeCandidates", "NETWORK_DOWN", "NetworkDown", "NetworkJobs", "ProcessNetworkJobs", "RecoverySettings",
-           "PreparedKeyframes", "Recovered", "RestartBackoff"]
+# The package's logger name, as when this was one module (log filters and the node's log lines name it).
+LOG = logging.getLogger(__package__)
 
 # Skip reason of a keyframe edge or recovery the network's process could not take (stable: stats, diagnostics).
 NETWORK_DOWN = "network_down"
 # States of the network's worker (OdometryEngine.stats["network"]["state"], /diagnostics network.state).
 STATE_STARTING, STATE_UP, STATE_DOWN, STATE_STOPPED = "starting", "up", "down", "stopped"
-
-
-@dataclass
-class Candidate:
-    """One answer for a (scan, reference) pair, scored by the shared measure of fit."""
-
-    name: str  # tracking | network | network+gicp
-    transform: np.ndarray  # scan -> reference LiDAR frame
-    fit: float
-    registration: Optional[Registration] = None
-
-
-@dataclass
-class EdgeCandidates:
-    """What :meth:`NetworkJobs.edge` gives back: the candidates, and whether the older keyframe's prepared cloud
-    came from the cache (counted by the engine as ``edges.prepared_reused``)."""
-
-    candidates: Tuple[Candidate, ...]
-    prepared_reused: bool = False
-
-
-# A keyframe's cache key: (the engine's generation, counted up at every reset, which restarts kf_id; kf_id).
-KeyframeKey = Tuple[int, int]
-
-
-class PreparedKeyframes:
-    """The network's prepared keyframe clouds (``Registrar.prepare``), at most ``capacity``, keyed by
-    :data:`KeyframeKey`. An entry keeps the array it was made from and is used only for that same cloud: a keyframe
-    whose cloud was replaced (redeskewed once a velocity is known, rdmnet_core.odometry.sweep) misses, so a stale
-    pyramid can never change an answer. In edge_mode process the arrays are copies made by unpickling, hence the
-    comparison of contents (same object: no comparison). Only one thread uses it (the one running edge jobs)."""
-
-    def __init__(self, capacity: int = 2) -> None:
-        if capacity < 0:
-            raise ValueError(f"prepared keyframe cache capacity must be >= 0, got {capacity}")
-        self.capacity = capacity
-        self._entries: "collections.OrderedDict[KeyframeKey, Tuple[np.ndarray, Any]]" = collections.OrderedDict()
-        self.hits = 0
-        self.stale = 0  # entries found for a keyframe whose cloud had been replaced since
-
-    def __len__(self) -> int:
-        return len(self._entries)
-
-    def get(self, key: KeyframeKey, points: np.ndarray) -> Any:
-        """The prepared cloud of keyframe ``key`` made from ``points``, or None."""
-        entry = self._entries.get(key)
-        if entry is None:
-            return None
-        raw, prepared = entry
-        if raw is not points and not (raw.shape == points.shape and raw.dtype == points.dtype
-                                      and np.array_equal(raw, points)):
-            del self._entries[key]
-            self.stale += 1
-            return None
-        self.hits += 1
-        return prepared
-
-    def put(self, key: KeyframeKey, points: np.ndarray, prepared: Any) -> None:
-        if self.capacity == 0:
-            return
-        for old in [k for k in self._entries if k[0] != key[0]]:  # from before a reset: never asked for again
-            del self._entries[old]
-        self._entries[key] = (points, prepared)
-        while len(self._entries) > self.capacity:
-            # Edges go forward (keyframe k is the older cloud of edge k + 1 only): the lowest id goes first.
-            del self._entries[min(self._entries)]
-
-
-@dataclass
-class RecoverySettings:
-    """When recovery accepts a network answer (OdometryConfig's recovery_max_correction_* and min_fit)."""
-
-    max_correction_m: float = 1.0
-    max_correction_deg: float = 3.0
-    min_fit: float = 0.2
-
-
-@dataclass
-class Recovered:
-    """Outcome of :meth:`NetworkJobs.recover`: the accepted hypothesis (-1: none) and its refined answer."""
-
-    hypothesis: int = -1
-    best: Optional[Candidate] = None
-    network_fit: float = 0.0
-    tried: int = 0
-    # Global registration after the hypotheses failed (rdmnet_core.odometry.recovery.recover_then_global): the
-    # reference it matched (-1: none), its verified rdmnet_core.recovery.GlobalResult, its CPU seconds.
-    global_tried: bool = False
-    global_ref: int = -1
-    global_result: Any = None
-    global_cpu_s: float = 0.0
-
-
-class NetworkJobs:
-    """The jobs, run in the calling process. ``network``: the RDMNet ``Registrar`` (not refined: the refinement
-    here is ``refine_gicp``, a :class:`~rdmnet_core.registration.GicpRegistrar` of its own). ``prepared_keyframes``:
-    how many prepared keyframe clouds :meth:`edge` keeps (0: none, every edge prepares both clouds anew; the answers
-    are the same either way); only a network with ``prepare`` (the RDMNet ``Registrar``) uses them."""
-
-    def __init__(self, network: Any, refine_gicp: Any, fit_config: FitConfig, recovery: RecoverySettings,
-                 prepared_keyframes: int = 2) -> None:
-        self.network, self.refine_gicp = network, refine_gicp
-        self.fit_config, self.recovery = fit_config, recovery
-        self.prepared = PreparedKeyframes(prepared_keyframes)
-
-    def edge(self, points: np.ndarray, ref_points: np.ndarray, keys: Tuple[KeyframeKey, KeyframeKey],
-             ref_fit: Optional[ReferenceFit] = None) -> EdgeCandidates:
-        """:meth:`candidates` of the keyframe edge ``ref_points`` (older, ``keys[1]``) -> ``points`` (newer,
-        ``keys[0]``), unrotated: the network's src is the older cloud, prepared already when it was the newer one of
-        the last edge; the newer cloud is prepared and kept for the next edge. A cloud ``prepare`` rejects goes to
-        the network raw (its registration then fails with the same reason)."""
-        cache, prepare = self.prepared, getattr(self.network, "prepare", None)
-        if prepare is None or cache.capacity == 0:
-            return EdgeCandidates(self.candidates(points, ref_points, ref_fit))
-        src = cache.get(keys[1], ref_points)
-        reused = src is not None
-        try:
-            ref = prepare(points)
-        except Exception:  # noqa: BLE001 - not a point cloud: register() says why (and candidates counts it)
-            ref = None
-        else:
-            cache.put(keys[0], points, ref)
-        return EdgeCandidates(self.candidates(points, ref_points, ref_fit,
-                                              network_clouds=(src if reused else ref_points,
-                                                              ref if ref is not None else points)), reused)
-
-    def candidates(self, points: np.ndarray, ref_points: np.ndarray, ref_fit: Optional[ReferenceFit] = None,
-                   rotation: Optional[np.ndarray] = None, network_clouds: Optional[Tuple[Any, Any]] = None
-                   ) -> Tuple[Candidate, ...]:
-        """The network registers the *reference onto the scan* (older onto newer: the direction of the KITTI
-        training pairs) with no prior; its answer is inverted into scan -> reference. ``rotation`` (3x3, reference
-        -> scan frame) pre-rotates the reference: a sharp turn then looks like the straight pairs the network was
-        trained on, while the translation (what a prior knows least over a gap) is still the network's alone.
-        ``network_clouds``: (src, ref) given to the network in place of (``ref_points``, ``points``), prepared clouds
-        of them (:meth:`edge`; unrotated only)."""
-        if network_clouds is not None and rotation is not None:
-            raise ValueError("prepared clouds are unrotated: a rotated reference goes to the network raw")
-        fit = ref_fit if ref_fit is not None else ReferenceFit(ref_points, self.fit_config)
-        A = np.eye(4)
-        if rotation is not None:
-            A[:3, :3] = rotation
-        src = ref_points if rotation is None else \
-            (ref_points.astype(np.float64) @ A[:3, :3].T).astype(np.float32)
-        try:
-            reg = self.network.register(*(network_clouds or (src, points)))
-        except Exception as exc:  # noqa: BLE001 - a network fault costs one edge, never the stream
-            LOG.exception("network registration raised")
-            reg = Registration(transform=np.eye(4), success=False, failure=FailureReason.REGISTRAR_ERROR,
-                               message=repr(exc))
-        T = np.asarray(reg.transform, dtype=np.float64)
-        if not reg.success or not np.isfinite(T).all():
-            return ()
-        # A calibrated model says when its answer is likely wrong (rdmnet_core.calibration): such an answer is
-        # never a candidate, however well GICP from it may then fit.
-        threshold = getattr(self.network, "confidence_threshold", None)
-        if threshold is not None and reg.confidence < threshold:
-            return ()
-        T_net = rigid(inverse(rigid(T) @ A))
-        # Registrations are logged scan -> reference, like the tracker's (registrations.csv, pair metrics).
-        reg = dataclasses.replace(reg, transform=T_net)
-        out = [Candidate("network", T_net, fit.score(points, T_net), reg)]
-        ref = self.refine_gicp.register(points, ref_points, initial_guess=T_net)
-        if ref.success:
-            T_ref = rigid(np.asarray(ref.transform, dtype=np.float64))
-            refined = dataclasses.replace(reg, transform=T_ref, seed_transform=T_net)
-            out.append(Candidate("network+gicp", T_ref, fit.score(points, T_ref), refined))
-        return tuple(out)
-
-    def recover(self, points: np.ndarray, refs: Sequence[np.ndarray],
-                hypotheses: Sequence[Tuple[int, Optional[np.ndarray]]],
-                fits: Optional[Sequence[Optional[ReferenceFit]]] = None) -> Recovered:
-        """Try ``hypotheses`` ((index into ``refs``, rotation or None), in order) until one is accepted."""
-        s = self.recovery
-        out = Recovered()
-        built: List[Optional[ReferenceFit]] = list(fits) if fits is not None else [None] * len(refs)
-        for h, (k, rotation) in enumerate(hypotheses):
-            out.tried += 1
-            if built[k] is None:
-                built[k] = ReferenceFit(refs[k], self.fit_config)
-            cands = self.candidates(points, refs[k], built[k], rotation)
-            if len(cands) < 2:
-                continue
-            net, refined = cands
-            corr = inverse(net.transform) @ refined.transform
-            agree = (np.linalg.norm(corr[:3, 3]) <= s.max_correction_m
-                     and np.degrees(rotation_angle(corr)) <= s.max_correction_deg)
-            if agree and refined.fit >= s.min_fit:
-                out.hypothesis, out.best, out.network_fit = h, refined, net.fit
-                return out
-        return out
 
 
 # ------------------------------------------------------------------------------------------------ child process
@@ -270,13 +64,13 @@ def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery:
 
     lower_priority(niceness)
 
-    from .registration import GicpRegistrar
+    from ..registration import GicpRegistrar
 
     # One core stays with tracking: torch would otherwise spread the network over every core, and the tracker,
     # which must keep the sensor rate, would wait for it after all (the registrar's own inference.num_threads,
     # when set, still applies per call).
     torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
-    from .threads import limit_blas_threads
+    from ..threads import limit_blas_threads
 
     limit_blas_threads(1)  # its numpy (GICP refinement, fits) is small too: no spinning OpenBLAS workers
 
@@ -297,7 +91,7 @@ _CHILD_GLOBAL: Dict[Tuple[str, ...], Any] = {}  # the child's global registratio
 def _child_recover(points, refs, hypotheses, global_methods=(), global_refs=()):
     if not global_methods:
         return _CHILD.recover(points, list(refs), list(hypotheses))
-    from .odometry.recovery import GlobalRecovery, recover_then_global
+    from ..odometry.recovery import GlobalRecovery, recover_then_global
 
     key = tuple(global_methods)
     if key not in _CHILD_GLOBAL:
