@@ -151,6 +151,7 @@ class ProcessNetworkJobs:
         # The thread starting a new child: spawning blocks until the child has started its interpreter and
         # received the pickled network (measured 4.6 s on the 2-core CPU), which tracking must not wait for.
         self._restarter: Optional[threading.Thread] = None
+        self._timer: Optional[threading.Timer] = None  # poll() at the end of a backoff
         # Start the child now (model transfer, imports: seconds), not at the first keyframe edge.
         self._pool, self._ready = self._start()
         self._ready.add_done_callback(functools.partial(self._watch, self._pool, False))
@@ -190,6 +191,11 @@ class ProcessNetworkJobs:
         self._down_since, self._restart_at = now, now + self._delay
         LOG.error("network process died (%s): network edges and recoveries skipped until it is restarted in "
                   "%.1f s", exc, self._delay)
+        # The restart is due when the backoff is over, whether or not a scan comes to poll() then (a stream that
+        # pauses must not leave the network down for good).
+        self._timer = threading.Timer(self._delay + 0.01, self.poll)
+        self._timer.daemon = True
+        self._timer.start()
         self._delay = min(2.0 * self._delay, self.backoff.max_s)
 
     def poll(self) -> str:
@@ -276,6 +282,8 @@ class ProcessNetworkJobs:
         with self._lock:
             self._closed = True
             restarter = self._restarter
+            if self._timer is not None:
+                self._timer.cancel()
         if restarter is not None:
             restarter.join(timeout=60.0)  # it shuts its new pool down itself, seeing _closed
         with self._lock:

@@ -85,6 +85,22 @@ class Verdict:
     reason: str = ""  # "" when accepted, else the first check that failed (REFUSED_*)
 
 
+SNAP_TRANSLATION_M = 0.1
+SNAP_ROTATION_RAD = np.radians(0.5)
+
+
+def snap_to_grid(T: np.ndarray) -> np.ndarray:
+    """``T`` with its translation rounded to 0.1 m and its rotation vector to 0.5 deg per axis: two answers a few
+    micrometres apart map to the same transform (unless they straddle a cell boundary, a chance of ~1e-4)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    out[:3, :3] = Rotation.from_rotvec(np.round(rotvec / SNAP_ROTATION_RAD) * SNAP_ROTATION_RAD).as_matrix()
+    out[:3, 3] = np.round(T[:3, 3] / SNAP_TRANSLATION_M) * SNAP_TRANSLATION_M
+    return out
+
+
 def above_ground(points: np.ndarray, clearance: float) -> np.ndarray:
     """The points of ``points`` (N, 3+) higher than the ground level plus ``clearance`` (module docstring)."""
     z = np.asarray(points[:, 2], dtype=np.float64)
@@ -147,4 +163,10 @@ class Verifier:
         if not reg.success:
             return Verdict(seed, seed, False, reason=REFUSED_GICP)
         refined = rigid(np.asarray(reg.transform, np.float64))
+        # Determinism: KISS-Matcher's answer varies in its last digits between runs (threaded), and GICP carries a
+        # few 1e-5 m of that into its optimum. GICP again from the answer snapped to a coarse grid (well inside its
+        # basin) makes the result a function of the grid cell alone, so a replay gives the same poses.
+        again = self.gicp.register(src, ref.points, initial_guess=snap_to_grid(refined))
+        if again.success:
+            refined = rigid(np.asarray(again.transform, np.float64))
         return judge(seed, refined, *self.score(src, ref, refined), self.config)
