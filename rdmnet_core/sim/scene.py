@@ -5,6 +5,9 @@ the generator lays kerbs and sidewalks, then blocks of buildings (long facades w
 bands: self-similar on purpose, it is what makes urban registration hard), parks with trees, fences, hedges or
 open land; street lights and trees repeat at regular spacing; cars park on the parking lane. Objects whose
 footprint would stand on the road of any part of the path (tight turns, self-crossing KITTI loops) are dropped.
+
+The road itself (:func:`build_path`, the seeded per-stretch streams) lives in :mod:`rdmnet_core.sim.road`, the
+roadside objects (buildings, parks, fences, trees, cars) in :mod:`rdmnet_core.sim.roadside`; both are re-exported.
 """
 from __future__ import annotations
 
@@ -14,8 +17,11 @@ from typing import Optional
 import numpy as np
 
 from .ground import Ground, RoadPath
-from .primitives import (BUILDING, CAR, CROWN, CURB, FENCE, HEDGE, MOVING_CAR, POLE, SIGN, TRUNK, Boxes, Cylinders,
-                         Ellipsoids, PrimitiveBuilder, concat, select)
+from .primitives import (BUILDING, CAR, CROWN, CURB, FENCE, HEDGE, MOVING_CAR, POLE, SIGN, TRUNK, Boxes,  # noqa: F401
+                         Cylinders, Ellipsoids, PrimitiveBuilder, concat, select)
+from .road import _chunk_rng, _chunks, _first_pass, _unit, _wrap, build_path  # noqa: F401  (re-exported)
+from .roadside import (_Placer, _buildings, _bush, _car, _fence_or_hedge, _park,  # noqa: F401  (re-exported)
+                       _tree)
 
 
 @dataclass
@@ -82,17 +88,6 @@ class Movers:
                      np.concatenate([refl, 0.7 * refl]), np.zeros(2 * n), np.full(2 * n, MOVING_CAR, np.int16))
 
 
-def _chunk_rng(seed: int, stream: int, *key: int) -> np.random.Generator:
-    """Generator of one stretch of road: the world depends on (seed, arc length), never on which part of the
-    trajectory a run simulates, so --scans / --start-index / --stride only move the sensor through it."""
-    return np.random.default_rng([int(seed) & 0xFFFFFFFF, stream, *[int(k) % 2**32 for k in key]])
-
-
-def _chunks(s0: float, s1: float, size: float):
-    """Indices k of the fixed arc-length chunks [k size, (k+1) size) overlapping [s0, s1)."""
-    return range(int(np.floor(s0 / size)), int(np.ceil(s1 / size)))
-
-
 def _movers(path: RoadPath, seed: int, per_km: float, chunk: float = 200.0) -> Movers:
     """Oncoming cars where the road is wide enough for a lane left of ours (lane centre ~3.5 m left)."""
     rows = []
@@ -109,113 +104,6 @@ def _movers(path: RoadPath, seed: int, per_km: float, chunk: float = 200.0) -> M
     keep = room >= 5.0
     lat = np.minimum(3.5, room - 1.3)
     return Movers(m[keep, 0], m[keep, 1], lat[keep], m[keep, 2:5], m[keep, 5])
-
-
-def build_path(positions: np.ndarray, sensor_height: float, run_in: float, seed: int, step: float = 1.0,
-               s_offset: float = 0.0, segment: float = 150.0) -> RoadPath:
-    """Resample LiDAR positions (N, 3) every ``step`` m of arc length, extended straight at both ends.
-
-    ``s_offset`` is the arc length of ``positions[0]`` along the whole trajectory: samples sit on a fixed grid
-    of absolute arc length and the road cross-section is drawn per fixed ``segment``, so every stretch of a
-    trajectory gets the same road whatever span is generated.
-    """
-    p = np.asarray(positions, dtype=np.float64)
-    seg = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=1)
-    s = s_offset + np.concatenate([[0.0], np.cumsum(seg)])
-    keep = np.concatenate([[True], seg > 1e-3])  # standing still adds no arc length
-    p, s = p[keep], s[keep]
-    if len(p) < 2:
-        p = np.vstack([p[:1], p[:1] + [1.0, 0.0, 0.0]])  # parked vehicle: any direction will do
-        s = np.array([s[0], s[0] + 1.0])
-    d0 = _unit(p[min(len(p) - 1, np.searchsorted(s, s[0] + 3.0)), :2] - p[0, :2])
-    d1 = _unit(p[-1, :2] - p[max(0, np.searchsorted(s, s[-1] - 3.0) - 1), :2])
-    sg = step * np.arange(np.floor((s[0] - run_in) / step), np.ceil((s[-1] + run_in) / step) + 1)
-    xy = np.column_stack([np.interp(sg, s, p[:, 0]), np.interp(sg, s, p[:, 1])])
-    before, after = sg < s[0], sg > s[-1]
-    xy[before] = p[0, :2] + (sg[before, None] - s[0]) * d0
-    xy[after] = p[-1, :2] + (sg[after, None] - s[-1]) * d1
-    z = np.interp(sg, s, p[:, 2]) - sensor_height
-    # Tangent smoothed over +-4 m so that GPS jitter of the GT path does not wiggle kerbs and facades.
-    tang = np.gradient(xy, axis=0)
-    k = np.ones(9) / 9.0
-    tang = np.column_stack([np.convolve(np.pad(tang[:, i], 4, mode="edge"), k, mode="valid") for i in range(2)])
-    heading = np.arctan2(tang[:, 1], tang[:, 0])
-    # Road cross-section, constant per 150 m segment (lane counts and sidewalks change at junctions).
-    seg_id = np.floor(sg / segment).astype(np.int64)
-    ids, inv = np.unique(seg_id, return_inverse=True)
-    table = np.zeros((len(ids), 8))
-    for row, k in enumerate(ids):
-        rng = _chunk_rng(seed, 1, k)
-        table[row] = [rng.uniform(3.5, 8.0), rng.uniform(2.4, 3.6), rng.random() < 0.5, rng.random() < 0.5,
-                      rng.uniform(1.5, 4.5), rng.uniform(1.5, 4.5), rng.uniform(0.10, 0.18), 0.0]
-    v = table[inv]
-    # Revisits (loops, KITTI's street grids): a stretch driven again keeps the street of the first pass, with its
-    # cross-section (sides swapped when driven the other way), and adds no second set of roadside objects.
-    first = _first_pass(xy, sg, heading)
-    revisit = first >= 0
-    src = first[revisit]
-    rows = v[src].copy()
-    flip = np.cos(heading[revisit] - heading[src]) < 0  # driven the other way: left is the first pass's right
-    rows[flip] = rows[flip][:, [1, 0, 3, 2, 5, 4, 6, 7]]
-    v[revisit] = rows
-    park_l, park_r = v[:, 2] > 0, v[:, 3] > 0
-    return RoadPath(xy, z, heading, sg, v[:, 0] + 2.3 * park_l, v[:, 1] + 2.3 * park_r, v[:, 4], v[:, 5], v[:, 6],
-                    park_l, park_r, revisit)
-
-
-def _first_pass(xy: np.ndarray, s: np.ndarray, heading: np.ndarray, radius: float = 6.0, gap: float = 60.0):
-    """Per sample, the index of a sample of an earlier pass over the same street (-1 if none): within
-    ``radius`` in the plane, at least ``gap`` metres of arc length earlier, and parallel (not a crossing)."""
-    from scipy.spatial import cKDTree
-
-    d, nn = cKDTree(xy).query(xy, k=64, distance_upper_bound=radius)
-    valid = np.isfinite(d)
-    nn = np.where(valid, nn, 0)
-    earlier = valid & (s[nn] < s[:, None] - gap) & (np.abs(np.cos(heading[nn] - heading[:, None])) > 0.9)
-    score = np.where(earlier, s[nn], np.inf)
-    k = np.argmin(score, axis=1)  # the earliest pass
-    found = np.isfinite(score[np.arange(len(s)), k])
-    return np.where(found, nn[np.arange(len(s)), k], -1)
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v)
-    return v / n if n > 1e-9 else np.array([1.0, 0.0])
-
-
-class _Placer:
-    """Places objects in the path frame (arc length s, signed lateral offset) on the ground."""
-
-    def __init__(self, path: RoadPath, ground: Ground, builder: PrimitiveBuilder):
-        self.path, self.ground, self.b = path, ground, builder
-
-    def frame(self, s: float):
-        i = int(np.clip(np.searchsorted(self.path.s, s), 0, len(self.path.s) - 1))
-        return self.path.xy[i], self.path.heading[i], i
-
-    def xy(self, s: float, lat: float):
-        p, h, _ = self.frame(s)
-        return p + lat * np.array([-np.sin(h), np.cos(h)]), h
-
-    def z(self, xy) -> float:
-        return float(self.ground.height_at(np.asarray(xy, dtype=np.float64))[0])
-
-    def box(self, s, lat, along_len, across_len, z0, height, refl, label, porosity=0.0, dyaw=0.0, ground_z=None):
-        """Box centred at (s, lat), ``along_len`` along the road, standing from z0 (above ground) to z0 + height."""
-        c, h = self.xy(s, lat)
-        gz = self.z(c) if ground_z is None else ground_z
-        self.b.box((c[0], c[1], gz + z0 + 0.5 * height), (0.5 * along_len, 0.5 * across_len, 0.5 * height),
-                   h + dyaw, refl, label, porosity)
-
-    def cylinder(self, s, lat, z0, z1, radius, refl, label):
-        c, _ = self.xy(s, lat)
-        gz = self.z(c)
-        self.b.cylinder(c[0], c[1], gz + z0, gz + z1, radius, refl, label)
-        return c, gz
 
 
 def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = SceneConfig(),
@@ -318,86 +206,6 @@ def generate_scene(positions: np.ndarray, seed: int, config: SceneConfig = Scene
     boxes, cyl, ell = builder.build()
     boxes, cyl, ell = _clear_roads(path, boxes, cyl, ell)
     return Scene(path, ground, boxes, cyl, ell, seed, _movers(path, seed, config.moving_cars_per_km))
-
-
-def _buildings(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
-    base_setback = rng.uniform(0.0, 4.0) + (rng.random() < 0.4) * rng.uniform(3.0, 10.0)  # front yards
-    s = s_start
-    while s < s_end - 6.0:
-        length = min(rng.uniform(8.0, 32.0), s_end - s)
-        mid = s + 0.5 * length
-        setback = base_setback + (rng.random() < 0.3) * rng.uniform(0.5, 4.0)
-        depth, height = rng.uniform(8.0, 16.0), rng.uniform(5.0, 22.0)
-        near = edge(mid) + setback
-        refl = rng.uniform(0.25, 0.55)
-        recess = rng.uniform(0.15, 0.35)  # window plane behind pilasters and floor bands
-        gz = pl.z(pl.xy(mid, side * near)[0])
-        pl.box(mid, side * (near + recess + 0.5 * depth), length, depth, -1.0, height + 1.0, refl, BUILDING,
-               ground_z=gz)
-        pitch = rng.uniform(2.8, 5.0)  # pilaster spacing: identical along the facade
-        for q in np.arange(s + 0.3, s + length - 0.2, pitch):
-            pl.box(q, side * (near + 0.5 * recess + 0.02), 0.5, recess + 0.04, -1.0, height + 1.0, refl, BUILDING,
-                   ground_z=gz)
-        floor_h = rng.uniform(2.8, 3.6)
-        for zf in np.arange(floor_h, height - 0.5, floor_h):
-            pl.box(mid, side * (near + 0.5 * recess + 0.02), length, recess + 0.04, zf - 0.2, 0.4, refl, BUILDING,
-                   ground_z=gz)
-        if setback > 2.0:  # front yard: shrubs
-            for _ in range(int(rng.integers(0, 4))):
-                q = s + rng.uniform(0, length)
-                _bush(pl, rng, q, side * (edge(q) + rng.uniform(0.6, setback - 0.5)))
-        s += length + (rng.random() < 0.25) * rng.uniform(2.0, 10.0)  # alleys between buildings
-
-
-def _park(pl: _Placer, rng, side, s_start, s_end, edge) -> None:
-    for _ in range(int((s_end - s_start) / 6.0)):
-        q = rng.uniform(s_start, s_end)
-        _tree(pl, rng, q, side * (edge(q) + rng.uniform(1.5, 18.0)), road_edge=edge(q) - 1.5)  # sidewalks >= 1.5 m
-    for _ in range(int((s_end - s_start) / 4.0)):
-        q = rng.uniform(s_start, s_end)
-        _bush(pl, rng, q, side * (edge(q) + rng.uniform(0.8, 20.0)))
-    if rng.random() < 0.5:
-        _fence_or_hedge(pl, rng, side, s_start, s_end, edge, hedge=True)
-
-
-def _fence_or_hedge(pl: _Placer, rng, side, s_start, s_end, edge, hedge: bool) -> None:
-    offset = rng.uniform(0.2, 1.5)
-    height = rng.uniform(0.8, 2.0)
-    thick = rng.uniform(0.8, 1.5) if hedge else rng.uniform(0.04, 0.1)
-    porosity = 0.3 if hedge else 0.4  # hedges scatter in depth; railings and mesh fences are see-through
-    for q in np.arange(s_start, s_end, 5.0):  # 5 m panels follow curves
-        pl.box(q + 2.5, side * (edge(q) + offset + 0.5 * thick), 5.05, thick, -0.2, height + 0.2,
-               0.22 if hedge else 0.4, HEDGE if hedge else FENCE, porosity=porosity)
-
-
-def _tree(pl: _Placer, rng, s, lat, road_edge: float = None) -> None:
-    """Trunk + crown. Next to the road (``road_edge``: |lateral| of the kerb) a crown never reaches within 1.5 m of
-    the driven path, and where it overhangs the carriageway its underside is at least 4.2 m up (clearance)."""
-    trunk_h = rng.uniform(1.8, 3.5)
-    rxy, rz = rng.uniform(1.2, 3.5), rng.uniform(1.5, 4.0)
-    aspect = rng.uniform(0.8, 1.2)
-    if road_edge is not None:
-        rxy = min(rxy, max(0.8, (abs(lat) - 1.5) / max(aspect, 1.0)))
-        if abs(lat) - rxy * max(aspect, 1.0) < road_edge:
-            trunk_h = max(trunk_h, 4.2 + 0.2 * rz)
-    c, gz = pl.cylinder(s, lat, -0.3, trunk_h + 0.5, rng.uniform(0.12, 0.3), 0.3, TRUNK)
-    pl.b.ellipsoid((c[0], c[1], gz + trunk_h + 0.8 * rz), (rxy, rxy * aspect, rz), rng.uniform(0.15, 0.3), CROWN,
-                   porosity=0.35)
-
-
-def _bush(pl: _Placer, rng, s, lat) -> None:
-    c, _ = pl.xy(s, lat)
-    r = rng.uniform(0.4, 1.3)
-    pl.b.ellipsoid((c[0], c[1], pl.z(c) + 0.6 * r), (r, r * rng.uniform(0.7, 1.3), 0.8 * r), rng.uniform(0.15, 0.3),
-                   CROWN, porosity=0.3)
-
-
-def _car(pl: _Placer, rng, s, lat, length) -> None:
-    width, refl = rng.uniform(1.7, 1.95), rng.uniform(0.12, 0.7)
-    dyaw = rng.normal(0, 0.03)
-    pl.box(s, lat, length, width, 0.25, rng.uniform(0.65, 0.9), refl, CAR, dyaw=dyaw)
-    pl.box(s - 0.05 * length, lat, 0.55 * length, 0.9 * width, 0.95, rng.uniform(0.45, 0.6), refl * 0.7, CAR,
-           dyaw=dyaw)
 
 
 def _footprint_samples(center_xy: np.ndarray, half_xy: np.ndarray, yaw: np.ndarray, spacing: float = 1.5):
