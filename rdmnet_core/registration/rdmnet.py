@@ -8,11 +8,9 @@ pose estimator (the network's LGR, or RANSAC over the same fine correspondences)
     result = reg.register(src_scan_xyz, ref_scan_xyz)           # raw scans, (N, 3+) arrays
     result.transform                                            # 4x4 float64, p_ref = R p_src + t
 
-Input problems split in two kinds: arrays that are not point clouds at all (wrong rank, fewer than 3 columns, not
-numeric) raise :class:`RegistrationInputError`; data that is valid but unusable (too few points after removing
-non-finite rows and voxelization, collinear clouds, too few coarse nodes) return a result with ``success=False``, an
-identity transform, a :class:`~rdmnet_core.types.FailureReason` and a message. Nothing reaches the network that it
-cannot handle. An ``initial_guess`` is applied by moving ``src`` (the network is global: it needs none, but takes it
+Input checks, voxelization and :class:`PreparedCloud` live in :mod:`.prepared` (its docstring: which inputs raise
+:class:`RegistrationInputError`, which give ``success=False``); the symmetric order, hypotheses and refinement passes
+in :mod:`.passes`. An ``initial_guess`` is applied by moving ``src`` (the network is global: it needs none, but takes it
 like every registrar, :mod:`rdmnet_core.registration.base`).
 
 Confidence, in [0, 1]: with the final transform T, a fine correspondence (p_ref, p_src) is an inlier if
@@ -26,54 +24,27 @@ the answer is right, from the fit of the whole clouds and the inliers (``Registr
 """
 from __future__ import annotations
 
-import contextlib
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional, Tuple, Union
+from typing import Any, Dict, Optional, Tuple, Union
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
 
 from ..calibration import ConfidenceCalibration, calibration_from_meta
 from ..fit import FitConfig, ReferenceFit
-from ..geometry import inverse, make_transform
 from ..model.config import RDMNetConfig, load_rdmnet_config
 from ..types import FailureReason, Registration
-from .base import moved, register_pretransformed
+from .base import register_pretransformed
+from .passes import PassesMixin, _inverted, _joined  # noqa: F401 - re-exported (moved from here)
+from .prepared import (MAX_COORDINATE, PreparationMixin, PreparedCloud, RegistrationInputError,  # noqa: F401
+                       _as_cloud, _degeneracy, _range_problem, _torch_threads)
 
 __all__ = ["Registrar", "RegistrationInputError", "PreparedCloud", "resolve_device", "compute_confidence"]
 
 log = logging.getLogger(__name__)
-
-# Beyond this the float32 voxel arithmetic loses the 0.3 m resolution (and integer cell indices overflow): no LiDAR
-# scan in a sensor frame comes near it.
-MAX_COORDINATE = 1.0e5  # m
-
-
-class RegistrationInputError(ValueError):
-    """An input array is not a point cloud (shape / dtype)."""
-
-
-@dataclass(frozen=True, eq=False)
-class PreparedCloud:
-    """One cloud made ready for the network by :meth:`Registrar.prepare`: its checked (and voxelized) input points
-    and its own neighbourhood pyramid, which depend on that cloud alone. Passed to :meth:`Registrar.register` in
-    place of an array (either side, any number of pairs), it skips that work; the answers are identical.
-
-    ``failure`` / ``reason``: why the cloud cannot be registered (the message of a registration with it is
-    ``"<src|ref> <reason>"``, the same as for the raw array); ``pyramid`` is then None. ``settings``: the
-    registrar settings it was made with (voxel sizes, radii, limits, device), checked on use."""
-
-    points: torch.Tensor  # (N, 3) float32 on the registrar's device: the network's stage-1 input
-    pyramid: Any  # rdmnet_core.ops.Pyramid of this cloud alone (lengths (1,) per stage), None on failure
-    dropped: int  # non-finite rows removed
-    voxelized: bool
-    settings: Tuple
-    failure: Optional[FailureReason] = None
-    reason: str = ""
 
 
 def resolve_device(device: Union[str, torch.device, None] = "auto") -> torch.device:
@@ -98,61 +69,7 @@ def compute_confidence(ref_corr: np.ndarray, src_corr: np.ndarray, transform: np
     return n, float(np.clip(ratio * (1.0 - np.exp(-n / count_scale)), 0.0, 1.0))
 
 
-@contextlib.contextmanager
-def _torch_threads(n: int) -> Iterator[None]:
-    """Set torch intra-op threads for one call and restore them (a global setting: never changed at import)."""
-    if n <= 0:
-        yield
-        return
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-def _as_cloud(name: str, points) -> Tuple[np.ndarray, int]:
-    """(N, 3) float32 finite xyz and the number of rows dropped as non-finite."""
-    if isinstance(points, torch.Tensor):
-        points = points.detach().cpu().numpy()
-    try:
-        arr = np.asarray(points)
-    except Exception as exc:  # noqa: BLE001 - ragged lists etc.
-        raise RegistrationInputError(f"{name}: cannot be read as an array: {exc}") from exc
-    if arr.ndim != 2 or arr.shape[1] < 3:
-        raise RegistrationInputError(f"{name}: expected an (N, 3+) array of points, got shape {arr.shape}")
-    if arr.dtype.kind not in "fiu":
-        raise RegistrationInputError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
-    xyz = np.ascontiguousarray(arr[:, :3], dtype=np.float32)
-    finite = np.isfinite(xyz).all(axis=1)
-    dropped = int(xyz.shape[0] - np.count_nonzero(finite))
-    if dropped:
-        xyz = xyz[finite]
-    return xyz, dropped
-
-
-def _range_problem(xyz: np.ndarray) -> Optional[str]:
-    """Why a cloud is not a LiDAR scan in metres (reason without the cloud's name), or None."""
-    if xyz.size and float(np.abs(xyz).max()) > MAX_COORDINATE:
-        return (f"has coordinates beyond {MAX_COORDINATE:g} m (max |x| {float(np.abs(xyz).max()):.3g}): not a "
-                f"LiDAR scan in metres")
-    return None
-
-
-def _degeneracy(points: np.ndarray) -> Optional[str]:
-    """Why a cloud cannot constrain a rigid transform, or None. Collinear (or single-point) clouds leave the rotation
-    about their axis free; planar clouds are accepted (the network decides)."""
-    if len(points) < 3:
-        return f"only {len(points)} points"
-    centred = points.astype(np.float64) - points.mean(axis=0)
-    eig = np.linalg.eigvalsh(centred.T @ centred / len(points))  # ascending
-    if eig[1] < 1e-4:  # second principal std < 1 cm
-        return f"points are (nearly) collinear (principal std {np.sqrt(np.maximum(eig[::-1], 0)).round(4).tolist()} m)"
-    return None
-
-
-class Registrar:
+class Registrar(PreparationMixin, PassesMixin):
     """RDMNet pair registration on one device. Thread-compatible, not thread-safe (one call at a time)."""
 
     # The odometry engine's role for it: the network (keyframe edges, recovery), not the per-scan tracker.
@@ -237,67 +154,6 @@ class Registrar:
         return self.with_inference(symmetric=False, yaw_hypotheses_deg=(), shift_hypotheses_m=(), refine_passes=0)
 
     # -- inference ---------------------------------------------------------------------------------------------
-    def _prepared_settings(self, voxelize: bool) -> Tuple:
-        bb = self.config.model.backbone
-        return (self.config.input_voxel_size if voxelize else None, bb.num_stages, bb.init_voxel_size,
-                bb.init_radius, tuple(bb.neighbor_limits), str(self.device))
-
-    def prepare(self, points, voxelize: bool = True) -> PreparedCloud:
-        """The per-cloud part of a registration, done once: checks (non-finite rows, range, point count,
-        degeneracy), the initial voxelization and the cloud's pyramid (grid subsampling, radius neighbours). Use
-        it for a cloud registered more than once (an odometry keyframe against every new scan): ``register(src,
-        prepared_ref)`` then only builds the other cloud's pyramid, with the same answer as ``register(src, ref)``
-        (every pyramid op works cloud by cloud; the pair pyramid is the two stacked). Raises
-        :class:`RegistrationInputError` for arrays that are not point clouds; unusable clouds come back with
-        ``failure`` set (a registration with one fails with that reason)."""
-        with _torch_threads(self.config.inference.num_threads), torch.inference_mode():
-            return self._prepare(points, voxelize)
-
-    def _prepare(self, points, voxelize: bool) -> PreparedCloud:
-        from ..ops import grid_subsample
-
-        xyz, dropped = _as_cloud("cloud", points)
-        settings = self._prepared_settings(voxelize)
-
-        def failed(failure: FailureReason, reason: str, pts: torch.Tensor) -> PreparedCloud:
-            return PreparedCloud(pts, None, dropped, voxelize, settings, failure, reason)
-
-        cloud = torch.from_numpy(xyz).to(self.device)
-        why = _range_problem(xyz)
-        if why:
-            return failed(FailureReason.OUT_OF_RANGE, why, cloud)
-        if voxelize:
-            if cloud.shape[0] == 0:
-                return failed(FailureReason.NO_POINTS, "has no finite points", cloud)
-            cloud, _ = grid_subsample(cloud, torch.tensor([cloud.shape[0]], dtype=torch.int64, device=self.device),
-                                      self.config.input_voxel_size)
-        problem = self._cloud_problem(cloud)
-        if problem:
-            return failed(*problem, cloud)
-        return PreparedCloud(cloud, self._cloud_pyramid(cloud), dropped, voxelize, settings)
-
-    def _cloud_pyramid(self, cloud: torch.Tensor):
-        """One cloud's pyramid, with the nearest-upsampling columns the decoder reads (stages 2..4) computed now so
-        that a cached pyramid holds them too."""
-        from ..ops import build_cloud_pyramid
-
-        bb = self.config.model.backbone
-        pyr = build_cloud_pyramid(cloud, bb.num_stages, bb.init_voxel_size, bb.init_radius, list(bb.neighbor_limits))
-        for stage in range(1, bb.num_stages - 1):
-            pyr.nearest_upsampling(stage)
-        return pyr
-
-    def _cloud_problem(self, cloud: torch.Tensor) -> Optional[Tuple[FailureReason, str]]:
-        """Why a voxelized cloud cannot go to the network (reason without the cloud's name), or None."""
-        inf = self.config.inference
-        if cloud.shape[0] < inf.min_points:
-            return (FailureReason.TOO_FEW_POINTS, f"has {cloud.shape[0]} points after voxelization, fewer than "
-                    f"inference.min_points={inf.min_points}")
-        why = _degeneracy(cloud.cpu().numpy())
-        if why:
-            return FailureReason.DEGENERATE, f"is degenerate: {why}"
-        return None
-
     def register(self, src, ref, initial_guess: Optional[np.ndarray] = None, voxelize: bool = True,
                  symmetric: Optional[bool] = None) -> Registration:
         """Register ``src`` onto ``ref`` (both (N, 3+) arrays in their own sensor frames; columns beyond xyz are
@@ -410,83 +266,6 @@ class Registrar:
         result.timings = dict(timer.times, total=time.perf_counter() - t_start)
         return result, outputs
 
-    def _orders(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
-                ref_pyr=None, src_pyr=None) -> Tuple[Registration, Dict[str, torch.Tensor]]:
-        """The given order, and with ``symmetric`` the swapped one too: the answer with the higher confidence.
-        ``ref_pyr`` / ``src_pyr``: the clouds' own pyramids when already built (prepared clouds); each cloud's is
-        built at most once, and both orders stack the same two."""
-        from ..ops import stack_pyramids
-        from ..ops.grid_subsample import map_clouds
-
-        with timer("pyramid"):
-            missing = [t for t, p in ((ref_t, ref_pyr), (src_t, src_pyr)) if p is None]
-            # the two clouds side by side when torch may use 2 threads, as the stacked build does
-            built = iter(map_clouds(self._cloud_pyramid, [(t,) for t in missing], sum(t.shape[0] for t in missing)))
-            ref_pyr = next(built) if ref_pyr is None else ref_pyr
-            src_pyr = next(built) if src_pyr is None else src_pyr
-            pyramid = stack_pyramids(ref_pyr, src_pyr)
-        direct, outputs = self._network_pass(ref_t, src_t, timer, list(notes), pyramid)
-        if not (symmetric and outputs):  # no outputs: the network did not run (too few coarse nodes)
-            return direct, outputs
-        with timer("pyramid"):
-            pyramid = stack_pyramids(src_pyr, ref_pyr)
-        swapped, _ = self._network_pass(src_t, ref_t, timer, list(notes), pyramid)
-        keep_swapped = swapped.success and (not direct.success or swapped.confidence > direct.confidence)
-        result = _inverted(swapped) if keep_swapped else direct
-        result.message = _joined(result.message, f"symmetric: {'swapped' if keep_swapped else 'given'} order kept "
-                                 f"(confidence given {direct.confidence:.3f}, swapped {swapped.confidence:.3f})")
-        return result, outputs
-
-    def _hypotheses(self) -> List[Tuple[str, np.ndarray]]:
-        """(label, A) of every hypothesis: the source is registered as A p (yaw turns, then forward shifts)."""
-        inf = self.config.inference
-        out = [(f"{yaw:+g} deg", make_transform(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), np.zeros(3)))
-               for yaw in inf.yaw_hypotheses_deg]
-        out += [(f"{dx:+g} m", make_transform(np.eye(3), np.array([dx, 0.0, 0.0]))) for dx in inf.shift_hypotheses_m]
-        return out
-
-    def _try_hypotheses(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
-                        best: Registration, ref_pyr=None) -> Registration:
-        """The pair again from each of :meth:`_hypotheses`, run when the answer is failed or below the calibrated
-        threshold. Yaw: the network was trained on pairs within +-45 deg of yaw (augmentation) and fails beyond (real
-        seq 00 scans 72 -> 77, 57 deg: 37 deg off). Forward shift: on a self-similar road it can collapse to near-zero
-        motion (simulated VLP-16 pair 110 -> 114: 8 m short; from a source 8 m ahead: 0.1 deg / 12 cm). The answer
-        with the highest confidence wins, expressed in the untouched source frame."""
-        tried = [f"given {best.confidence:.3f}"]
-        for label, A in self._hypotheses():
-            cand = self._orders_from(A, ref_t, src_t, timer, notes, symmetric, ref_pyr)
-            tried.append(f"{label} {cand.confidence:.3f}")
-            if cand.success and (not best.success or cand.confidence > best.confidence):
-                best = replace(cand, message=_joined(cand.message, f"hypothesis {label} kept"))
-        best.message = _joined(best.message, "hypotheses: " + ", ".join(tried))
-        return best
-
-    def _refine(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
-                first: Registration, ref_pyr=None) -> Registration:
-        """One refinement pass: the source moved by the answer T and registered again (both orders with
-        ``symmetric``); the new answer D composed as D T, its correspondences mapped back into the untouched source
-        frame. Kept if it succeeds with at least the first answer's confidence. Why: the network registers a nearly
-        aligned pair far more precisely than a 10 m one (its patches then hold the same surfaces); measured on the
-        held-out real seq 00 9 m pairs (both directions): RRE 0.46 -> 0.28 deg, RTE 10.9 -> 8.4 cm; the pair
-        76 -> 81 in the 57 deg turn from 2.4 to 0.38 deg."""
-        cand = self._orders_from(np.asarray(first.transform, np.float64), ref_t, src_t, timer, notes, symmetric,
-                                 ref_pyr)
-        if not cand.success or cand.confidence < first.confidence:
-            first.message = _joined(first.message, f"refinement pass not kept (confidence {cand.confidence:.3f})")
-            return first
-        return replace(cand, message=_joined(first.message, f"refined by a pass from the answer (confidence "
-                                                            f"{first.confidence:.3f} -> {cand.confidence:.3f})"))
-
-    def _orders_from(self, A: np.ndarray, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, symmetric: bool,
-                     ref_pyr=None) -> Registration:
-        """:meth:`_orders` with the source registered as A p (a hypothesis, or the answer of a refinement pass), the
-        answer expressed in the untouched source frame: D A, the correspondences mapped back by A^-1."""
-        R = torch.as_tensor(A[:3, :3], dtype=src_t.dtype, device=src_t.device)
-        t = torch.as_tensor(A[:3, 3], dtype=src_t.dtype, device=src_t.device)
-        cand, _ = self._orders(ref_t, src_t @ R.T + t, timer, notes, symmetric, ref_pyr)  # the moved src: new pyramid
-        return replace(cand, transform=np.asarray(cand.transform, np.float64) @ A,
-                       src_corr_points=moved(cand.src_corr_points, inverse(A)))
-
     def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, pyramid
                       ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
         """The network and the pose estimator on voxelized, checked clouds: ``src_t`` onto ``ref_t``, ``pyramid``
@@ -546,14 +325,3 @@ class Registrar:
                               timings=dict(timer.times), success=failure is None, failure=failure,
                               message="; ".join(notes), scores=quality)
         return result, outputs
-
-
-def _joined(*parts: str) -> str:
-    return "; ".join(p for p in parts if p)
-
-
-def _inverted(result: Registration) -> Registration:
-    """A registration of (ref, src) read as one of (src, ref): the inverse transform, the correspondence pairs
-    swapped; the quality features (fit, inliers) stay those the answer was judged by."""
-    return replace(result, transform=inverse(np.asarray(result.transform, np.float64)),
-                   ref_corr_points=result.src_corr_points, src_corr_points=result.ref_corr_points)
