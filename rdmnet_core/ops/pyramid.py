@@ -96,6 +96,18 @@ class Pyramid:
         return x[:n_ref], x[n_ref:]
 
 
+def _check_cloud(name: str, points: torch.Tensor) -> None:
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise PyramidError(f"{name} must be (N, 3), got {tuple(points.shape)}")
+    if points.shape[0] == 0:
+        raise PyramidError(f"{name} is empty")
+
+
+def _check_limits(num_stages: int, neighbor_limits: Sequence[int]) -> None:
+    if len(neighbor_limits) != num_stages or num_stages < 1:
+        raise PyramidError(f"need {num_stages} neighbor limits, got {list(neighbor_limits)}")
+
+
 def build_pyramid(
     ref_points: torch.Tensor,
     src_points: torch.Tensor,
@@ -108,15 +120,11 @@ def build_pyramid(
 ) -> Pyramid:
     """Pyramid of a pair (float32 (N, 3) tensors). numpy/scipy back end for CPU tensors, torch for others;
     `backend` forces one. `voxel_size` is the stage-1 voxel (the first grid subsample uses 2 * voxel_size)."""
-    for name, p in (("ref_points", ref_points), ("src_points", src_points)):
-        if p.ndim != 2 or p.shape[1] != 3:
-            raise PyramidError(f"{name} must be (N, 3), got {tuple(p.shape)}")
-        if p.shape[0] == 0:
-            raise PyramidError(f"{name} is empty")
+    _check_cloud("ref_points", ref_points)
+    _check_cloud("src_points", src_points)
     if ref_points.device != src_points.device:
         raise PyramidError("ref_points and src_points must be on the same device")
-    if len(neighbor_limits) != num_stages or num_stages < 1:
-        raise PyramidError(f"need {num_stages} neighbor limits, got {list(neighbor_limits)}")
+    _check_limits(num_stages, neighbor_limits)
     points = torch.cat([ref_points, src_points], 0).to(torch.float32).contiguous()
     lengths = torch.tensor([ref_points.shape[0], src_points.shape[0]], dtype=torch.int64, device=points.device)
     return _build_stacked(points, lengths, num_stages, voxel_size, radius, neighbor_limits, backend)
@@ -134,12 +142,8 @@ def build_cloud_pyramid(
     """The pyramid of ONE cloud (lengths (1,) per stage), same settings as `build_pyramid`. Every op of the
     pyramid works cloud by cloud, so `stack_pyramids(build_cloud_pyramid(ref), build_cloud_pyramid(src))` is
     `build_pyramid(ref, src)` bit for bit: a cloud used in several pairs (an odometry keyframe) is built once."""
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise PyramidError(f"points must be (N, 3), got {tuple(points.shape)}")
-    if points.shape[0] == 0:
-        raise PyramidError("points is empty")
-    if len(neighbor_limits) != num_stages or num_stages < 1:
-        raise PyramidError(f"need {num_stages} neighbor limits, got {list(neighbor_limits)}")
+    _check_cloud("points", points)
+    _check_limits(num_stages, neighbor_limits)
     points = points.to(torch.float32).contiguous()
     lengths = torch.tensor([points.shape[0]], dtype=torch.int64, device=points.device)
     return _build_stacked(points, lengths, num_stages, voxel_size, radius, neighbor_limits, backend)

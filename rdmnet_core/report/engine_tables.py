@@ -88,7 +88,6 @@ def render_headline(results: Path) -> List[str]:
     mad = load(results, "mad_icp_compare.json")  # MAD-ICP is an opt-in peer (a hand build), run on its own
     rows = result_rows(data) + [r for r in result_rows(mad) if r["method"] == "mad-icp"]
     by = {(r["sequence"], r["method"]): r for r in rows}
-    present = {r["method"] for r in rows}
     order: List[str] = []
     for r in rows:
         if r["sequence"] not in order:
