@@ -37,6 +37,7 @@ def main() -> int:
     ap.add_argument("--json", default="")
     ap.add_argument("--no-prepared", action="store_true",
                     help="prepare both clouds of every network edge anew (no prepared-keyframe cache; same poses)")
+    ap.add_argument("--checkpoint", default="", help="the network's model file (default: the shipped one)")
     a = ap.parse_args()
 
     import torch
@@ -51,6 +52,9 @@ def main() -> int:
 
     torch.set_num_threads(a.threads)
     settings = NodeSettings()
+    if a.checkpoint:
+        settings = dataclasses.replace(settings, registrar=dataclasses.replace(settings.registrar,
+                                                                               checkpoint=a.checkpoint))
     limit_blas_threads(settings.blas_threads)  # as the node does (its default: 1)
     odom = dataclasses.replace(settings.odometry, edge_mode="sync")  # the node's engine, every part in line
     engine = OdometryEngine(odom, make_registrar(settings.registrar), tracker=make_tracker(settings.registrar),

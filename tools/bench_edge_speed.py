@@ -9,7 +9,11 @@ medians and ratios.
 
 An edge is what the odometry engine runs: ``Registrar.ordered().register(src, ref)`` on raw scans (one network
 pass, voxelization included). ``new+prepared`` registers against ``Registrar.prepare(ref)`` made once (a
-keyframe's pyramid reused by every edge to it; the preparation itself is reported separately). The baseline is
+keyframe's pyramid reused by every edge to it; the preparation itself is reported separately). ``new edge`` is
+the engine's edge with its keyframe cache (rdmnet_core.network_jobs.PreparedKeyframes): the older keyframe was
+prepared by the last edge, so an edge prepares the newer one and registers the two prepared clouds; with a
+per-cloud encoder (``--checkpoint`` of a model with ``backbone.norm_scope: cloud``) a prepared cloud holds its
+encoding too, so each keyframe is encoded once. The baseline is
 loaded under another package name (``rdmnet_base``) from its own folder, so both versions live side by side.
 CPU seconds are the process's (``time.process_time``: one thread, so the contention of other processes on a
 shared machine inflates them less than wall time, which is also given).
@@ -60,6 +64,7 @@ def main() -> int:
     ap.add_argument("--src", type=int, default=10, help="source frame (the older keyframe, as the engine orders)")
     ap.add_argument("--ref", type=int, default=14)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--checkpoint", type=Path, help="model of the new variants (default: this checkout's shipped one)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     if args.repeats < 1:
@@ -74,13 +79,18 @@ def main() -> int:
     base = load_package(args.base.resolve(), "rdmnet_base")
     base_ckpt = importlib.import_module("rdmnet_base.checkpoints").default_checkpoint_path()
     reg_base = base.Registrar.from_checkpoint(base_ckpt, device="cpu").ordered()
-    reg_new = rdmnet_core.Registrar.from_checkpoint(default_checkpoint_path(), device="cpu").ordered()
+    new_ckpt = args.checkpoint or default_checkpoint_path()
+    reg_new = rdmnet_core.Registrar.from_checkpoint(new_ckpt, device="cpu").ordered()
     answers = {"base": reg_base.register(src, ref), "new": reg_new.register(src, ref)}  # warm-up + answers
     prepared = reg_new.prepare(ref)
+    prepared_src = reg_new.prepare(src)  # the older keyframe, prepared by the last edge
     answers["new+prepared"] = reg_new.register(src, prepared)
+    answers["new edge"] = reg_new.register(prepared_src, reg_new.prepare(ref))
 
     variants = {"base": lambda: reg_base.register(src, ref), "new": lambda: reg_new.register(src, ref),
-                "new+prepared": lambda: reg_new.register(src, prepared), "prepare(ref)": lambda: reg_new.prepare(ref)}
+                "new+prepared": lambda: reg_new.register(src, prepared),
+                "new edge": lambda: reg_new.register(prepared_src, reg_new.prepare(ref)),
+                "prepare(ref)": lambda: reg_new.prepare(ref)}
     runs: Dict[str, List[Dict[str, float]]] = {k: [] for k in variants}
     for _ in range(args.repeats):
         for name, fn in variants.items():
@@ -90,10 +100,10 @@ def main() -> int:
     diff = {k: float(np.abs(np.asarray(a.transform) - answers["base"].transform).max()) for k, a in answers.items()}
     out = {
         "pair": [str(args.data / "velodyne" / f"{i:06d}.bin") for i in (args.src, args.ref)],
-        "base": str(args.base), "threads": torch.get_num_threads(), "repeats": args.repeats,
+        "base": str(args.base), "checkpoint": str(new_ckpt), "threads": torch.get_num_threads(), "repeats": args.repeats,
         "median": med, "runs": runs,
-        "ratio_cpu": {k: med[k]["cpu_s"] / med["base"]["cpu_s"] for k in ("new", "new+prepared")},
-        "ratio_wall": {k: med[k]["wall_s"] / med["base"]["wall_s"] for k in ("new", "new+prepared")},
+        "ratio_cpu": {k: med[k]["cpu_s"] / med["base"]["cpu_s"] for k in ("new", "new+prepared", "new edge")},
+        "ratio_wall": {k: med[k]["wall_s"] / med["base"]["wall_s"] for k in ("new", "new+prepared", "new edge")},
         "transform_equal_to_base": same, "transform_max_abs_diff_to_base": diff,
         "inliers": {k: int(a.num_inliers) for k, a in answers.items()},
     }

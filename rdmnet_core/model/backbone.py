@@ -50,25 +50,32 @@ class Encoder(nn.Module):
 
         self.output_dims = [2 * d, 4 * d, 8 * d, 16 * d, 32 * d]
 
-    def forward(self, feats: torch.Tensor, pyramid) -> List[torch.Tensor]:
-        """feats (N1, input_dim); pyramid with lists points, neighbors, subsampling (rdmnet_core.ops.Pyramid)
-        -> [stage-1 .. stage-5 features], each (N_i, output_dims[i])."""
+    def forward(self, feats: torch.Tensor, pyramid, per_cloud: bool = False) -> List[torch.Tensor]:
+        """feats (N1, input_dim); pyramid with lists points, lengths, neighbors, subsampling (rdmnet_core.ops.Pyramid)
+        -> [stage-1 .. stage-5 features], each (N_i, output_dims[i]).
+
+        ``per_cloud`` (``backbone.norm_scope: cloud``): GroupNorm statistics per stacked cloud. Every other op of the
+        encoder (KPConv over a cloud's own neighbours, Linear per point) already works cloud by cloud, so a cloud's
+        features then do not depend on its partner: encoding one cloud alone gives its rows of the pair's encoding,
+        and an odometry keyframe is encoded once for its two edges."""
         pts, nb, sub = pyramid.points, pyramid.neighbors, pyramid.subsampling
+        seg = ([[int(n) for n in lengths.tolist()] for lengths in pyramid.lengths] if per_cloud
+               else [None] * len(pts))
         # The real-neighbour pairs of a table are shared by the blocks that use it (fast KPConv path only).
         exact = self.encoder1_1.KPConv.exact
         geometry = (lambda q, s, table: None) if exact else (
             lambda q, s, table: NeighborGeometry(q, s, table, self.encoder1_1.KPConv.kernel_size))
         g = geometry(pts[0], pts[0], nb[0])
-        x = self.encoder1_1(feats, pts[0], pts[0], nb[0], g)
-        x = self.encoder1_2(x, pts[0], pts[0], nb[0], g)
+        x = self.encoder1_1(feats, pts[0], pts[0], nb[0], g, segments=seg[0])
+        x = self.encoder1_2(x, pts[0], pts[0], nb[0], g, segments=seg[0])
         out = [x]
         for stage in range(1, 5):
             blocks = [getattr(self, f"encoder{stage + 1}_{j}") for j in (1, 2, 3)]
             p, p_prev = pts[stage], pts[stage - 1]
-            x = blocks[0](x, p, p_prev, sub[stage - 1])
+            x = blocks[0](x, p, p_prev, sub[stage - 1], segments=seg[stage], support_segments=seg[stage - 1])
             g = geometry(p, p, nb[stage])
-            x = blocks[1](x, p, p, nb[stage], g)
-            x = blocks[2](x, p, p, nb[stage], g)
+            x = blocks[1](x, p, p, nb[stage], g, segments=seg[stage])
+            x = blocks[2](x, p, p, nb[stage], g, segments=seg[stage])
             out.append(x)
         return out
 

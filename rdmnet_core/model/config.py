@@ -38,6 +38,10 @@ class BackboneConfig:
     # KPConv neighbour caps per stage. The official code calibrates them on its training set; these are the values
     # its calibration gives on the KITTI demo scans (golden config_reduced.json) and the ones the golden data uses.
     neighbor_limits: Tuple[int, ...] = (65, 62, 68, 70, 80)
+    # GroupNorm statistics of the encoder: "pair" (the official: over both stacked clouds) or "cloud" (per cloud, so
+    # that a cloud's encoding does not depend on its partner and an odometry keyframe is encoded once for its two
+    # edges; Registrar.prepare then encodes the cloud). The decoder, after the cross-attention, is the same in both.
+    norm_scope: str = "pair"
 
     @property
     def init_radius(self) -> float:
@@ -141,6 +145,8 @@ class ModelConfig:
         # GroupNorm runs on init_dim/2 channels in the first residual block, so every GN width is a multiple of it.
         if b.group_norm < 1 or (b.init_dim // 2) % b.group_norm:
             problems.append(f"backbone.group_norm ({b.group_norm}) must divide init_dim/2 ({b.init_dim // 2})")
+        if b.norm_scope not in ("pair", "cloud"):
+            problems.append(f"backbone.norm_scope must be 'pair' or 'cloud', got {b.norm_scope!r}")
         if r.input_dim != b.encoder_dims[-1]:
             problems.append(f"roformer.input_dim ({r.input_dim}) must equal the last encoder width {b.encoder_dims[-1]}")
         if r.hidden_dim % r.num_heads:

@@ -5,7 +5,8 @@ State-dict names follow the official code so that its checkpoints load with stri
 `norm_conv.norm.*`.
 
 Conventions (all from the official implementation, mirrored on purpose):
-* Per-point features are (N, C); stacked clouds share one GroupNorm over (1, C, N): statistics span all points.
+* Per-point features are (N, C); stacked clouds share one GroupNorm over (1, C, N): statistics span all points
+  (the official; ``segments`` gives each cloud its own statistics, ``backbone.norm_scope: cloud``).
 * Neighbour tables index the support array; index == len(supports) is padding, which sees a support point at
   +1e6 (influence 0) and a zero feature row.
 * KPConv output = sum_k W_k sum_h max(0, 1 - |x_h - q - k_k| / sigma) f_h, divided by the number of neighbours
@@ -17,7 +18,7 @@ the official-order `exact` path (bit-identical to the reference, selected with `
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -282,7 +283,18 @@ class GroupNorm(nn.Module):
         self.norm = nn.GroupNorm(num_groups, num_channels)
         self.exact = False
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, segments: Optional[Sequence[int]] = None) -> torch.Tensor:
+        """``segments``: the row counts of the stacked clouds (``backbone.norm_scope: cloud``): statistics per cloud,
+        so that a cloud's features do not depend on its partner. None: one set over all rows (the official)."""
+        if segments is not None and len(segments) > 1:
+            parts, start = [], 0
+            for n in segments:
+                parts.append(self._normalize(x[start:start + n]))
+                start += n
+            return torch.cat(parts, 0)
+        return self._normalize(x)
+
+    def _normalize(self, x: torch.Tensor) -> torch.Tensor:
         if self.exact:
             return self.norm(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
         g, n, c = self.norm.num_groups, x.shape[0], x.shape[1]
@@ -309,8 +321,8 @@ class UnaryBlock(nn.Module):
         self.norm = GroupNorm(group_norm, out_channels)
         self.negative_slope = negative_slope if has_relu else None
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.norm(self.mlp(x))
+    def forward(self, x: torch.Tensor, segments: Optional[Sequence[int]] = None) -> torch.Tensor:
+        x = self.norm(self.mlp(x), segments)
         return x if self.negative_slope is None else F.leaky_relu(x, self.negative_slope)
 
 
@@ -335,9 +347,9 @@ class ConvBlock(nn.Module):
         self.norm = GroupNorm(group_norm, out_channels)
         self.negative_slope = negative_slope
 
-    def forward(self, s_feats, q_points, s_points, neighbor_indices, geometry=None):
+    def forward(self, s_feats, q_points, s_points, neighbor_indices, geometry=None, segments=None):
         x = self.KPConv(s_feats, q_points, s_points, neighbor_indices, geometry)
-        return F.leaky_relu(self.norm(x), self.negative_slope)
+        return F.leaky_relu(self.norm(x, segments), self.negative_slope)
 
 
 def maxpool(x: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
@@ -386,11 +398,15 @@ class ResidualBlock(nn.Module):
         else:
             self.unary_shortcut = nn.Identity()
 
-    def forward(self, s_feats, q_points, s_points, neighbor_indices, geometry=None):
-        x = self.unary1(s_feats)
+    def forward(self, s_feats, q_points, s_points, neighbor_indices, geometry=None, segments=None,
+                support_segments=None):
+        """``segments`` / ``support_segments``: per-cloud row counts of the query and support points (GroupNorm
+        statistics per cloud, ``GroupNorm.forward``); the support ones default to the query ones (not strided)."""
+        support_segments = segments if support_segments is None else support_segments
+        x = self.unary1(s_feats) if isinstance(self.unary1, nn.Identity) else self.unary1(s_feats, support_segments)
         x = self.KPConv(x, q_points, s_points, neighbor_indices, geometry)
-        x = F.leaky_relu(self.norm_conv(x), self.negative_slope)
-        x = self.unary2(x)
+        x = F.leaky_relu(self.norm_conv(x, segments), self.negative_slope)
+        x = self.unary2(x, segments)
         shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats
-        shortcut = self.unary_shortcut(shortcut)
+        shortcut = shortcut if isinstance(self.unary_shortcut, nn.Identity) else self.unary_shortcut(shortcut, segments)
         return F.leaky_relu(x + shortcut, self.negative_slope)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from typing import Dict, Iterator, Optional
+from typing import Dict, Iterator, List, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -114,8 +114,25 @@ class RDMNet(nn.Module):
         limit = self.cfg.vote.nms_neighbor_limit
         return int(self.cfg.backbone.neighbor_limits[-1] if limit is None else limit)
 
-    def forward(self, pyramid, feats: Tensor, timer: Optional[StageTimer] = None) -> Dict[str, Tensor]:
+    @property
+    def per_cloud_encoder(self) -> bool:
+        """The encoder normalises each cloud on its own (``backbone.norm_scope: cloud``): see :meth:`encode`."""
+        return self.cfg.backbone.norm_scope == "cloud"
+
+    def encode(self, pyramid, feats: Optional[Tensor] = None) -> List[Tensor]:
+        """The encoder's five stage features of ONE cloud (its own pyramid, ``ops.build_cloud_pyramid``). With a
+        per-cloud encoder they are that cloud's rows of any pair's encoding, so they can be kept and passed to
+        :meth:`forward` as ``encodings``."""
+        if feats is None:
+            feats = torch.ones((pyramid.points[0].shape[0], self.cfg.backbone.input_dim), dtype=torch.float32,
+                               device=pyramid.points[0].device)
+        return self.encoder(feats, pyramid, per_cloud=self.per_cloud_encoder)
+
+    def forward(self, pyramid, feats: Tensor, timer: Optional[StageTimer] = None,
+                encodings: Optional[Sequence[Sequence[Tensor]]] = None) -> Dict[str, Tensor]:
         """pyramid: ``rdmnet_core.ops.Pyramid`` of the stacked pair; feats: (N1, input_dim) input features (ones).
+        ``encodings``: (ref, src) per-cloud encoder outputs (:meth:`encode`, a per-cloud encoder only), used in
+        place of running the encoder on the pair.
 
         Returns the golden-named outputs; ``estimated_transform`` (4, 4) maps src -> ref.
         """
@@ -127,8 +144,14 @@ class RDMNet(nn.Module):
         points_c = pyramid.points[-1]
         points_f = pyramid.points[1]
 
-        with stage("encoder"):
-            enc_feats = self.encoder(feats, pyramid)
+        if encodings is not None:
+            if not self.per_cloud_encoder:
+                raise ValueError("encodings of single clouds need a per-cloud encoder (backbone.norm_scope: cloud); "
+                                 "this model normalises over the pair")
+            enc_feats = [torch.cat([r, s], 0) for r, s in zip(*encodings)]
+        else:
+            with stage("encoder"):
+                enc_feats = self.encoder(feats, pyramid, per_cloud=self.per_cloud_encoder)
         for i, f in enumerate(enc_feats):
             out[f"enc_feats_s{i + 1}"] = f
         feats_c = enc_feats[-1]

@@ -140,7 +140,10 @@ class NetworkJobs:
         # Registrations are logged scan -> reference, like the tracker's (registrations.csv, pair metrics).
         reg = dataclasses.replace(reg, transform=T_net)
         out = [Candidate("network", T_net, fit.score(points, T_net), reg)]
-        ref = self.refine_gicp.register(points, ref_points, initial_guess=T_net)
+        # full_resolution: the scan preprocessed at the reference resolution and kept, since an edge's newer keyframe
+        # is the older one (the reference) of the next edge; the same cloud as a source (source_resolution 0)
+        ref = self.refine_gicp.register(points, ref_points, initial_guess=T_net,
+                                        full_resolution=not getattr(self.refine_gicp, "coarse_source", True))
         if ref.success:
             T_ref = rigid(np.asarray(ref.transform, dtype=np.float64))
             refined = dataclasses.replace(reg, transform=T_ref, seed_transform=T_net)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Any, Iterator, Optional, Tuple
+from typing import Any, Iterator, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -32,7 +32,8 @@ class RegistrationInputError(ValueError):
 @dataclass(frozen=True, eq=False)
 class PreparedCloud:
     """One cloud made ready for the network by :meth:`Registrar.prepare`: its checked (and voxelized) input points
-    and its own neighbourhood pyramid, which depend on that cloud alone. Passed to :meth:`Registrar.register` in
+    and its own neighbourhood pyramid, which depend on that cloud alone (and, with a per-cloud encoder, its
+    encoding). Passed to :meth:`Registrar.register` in
     place of an array (either side, any number of pairs), it skips that work; the answers are identical.
 
     ``failure`` / ``reason``: why the cloud cannot be registered (the message of a registration with it is
@@ -46,6 +47,9 @@ class PreparedCloud:
     settings: Tuple
     failure: Optional[FailureReason] = None
     reason: str = ""
+    # The encoder's stage features of this cloud alone (RDMNet.encode), made with a per-cloud encoder
+    # (backbone.norm_scope: cloud) only: every pair with this cloud then runs just the cross-cloud part.
+    encoding: Optional[List[torch.Tensor]] = None
 
 
 
@@ -109,8 +113,10 @@ class PreparationMixin:
 
     def _prepared_settings(self, voxelize: bool) -> Tuple:
         bb = self.config.model.backbone
+        # a per-cloud encoding belongs to these weights: the model is part of the settings then
+        model = id(self.model) if self.model.per_cloud_encoder else None
         return (self.config.input_voxel_size if voxelize else None, bb.num_stages, bb.init_voxel_size,
-                bb.init_radius, tuple(bb.neighbor_limits), str(self.device))
+                bb.init_radius, tuple(bb.neighbor_limits), str(self.device), model)
 
     def prepare(self, points, voxelize: bool = True) -> PreparedCloud:
         """The per-cloud part of a registration, done once: checks (non-finite rows, range, point count,
@@ -144,7 +150,11 @@ class PreparationMixin:
         problem = self._cloud_problem(cloud)
         if problem:
             return failed(*problem, cloud)
-        return PreparedCloud(cloud, self._cloud_pyramid(cloud), dropped, voxelize, settings)
+        pyramid = self._cloud_pyramid(cloud)
+        if int(pyramid.lengths[-1][0]) < self.config.inference.min_nodes:  # the pair will not reach the network
+            return PreparedCloud(cloud, pyramid, dropped, voxelize, settings)
+        encoding = self.model.encode(pyramid) if self.model.per_cloud_encoder else None
+        return PreparedCloud(cloud, pyramid, dropped, voxelize, settings, encoding=encoding)
 
     def _cloud_pyramid(self, cloud: torch.Tensor):
         """One cloud's pyramid, with the nearest-upsampling columns the decoder reads (stages 2..4) computed now so

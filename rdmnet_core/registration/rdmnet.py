@@ -252,24 +252,26 @@ class Registrar(PreparationMixin, PassesMixin):
         ref_t, src_t = clouds["ref"], clouds["src"]
         pyramids = {n: sides[n].pyramid for n in ("ref", "src") if n not in raw}
         ref_pyr, src_pyr = pyramids.get("ref"), pyramids.get("src")
+        encodings = {n: sides[n].encoding for n in ("ref", "src") if n not in raw}
+        ref_enc, src_enc = encodings.get("ref"), encodings.get("src")
 
-        result, outputs = self._orders(ref_t, src_t, timer, notes, symmetric, ref_pyr, src_pyr)
+        result, outputs = self._orders(ref_t, src_t, timer, notes, symmetric, ref_pyr, src_pyr, ref_enc, src_enc)
         threshold = self.confidence_threshold
         if outputs and (inf.yaw_hypotheses_deg or inf.shift_hypotheses_m) and (not result.success or (
                 threshold is not None and result.confidence < threshold)):
-            result = self._try_hypotheses(ref_t, src_t, timer, notes, symmetric, result, ref_pyr)
+            result = self._try_hypotheses(ref_t, src_t, timer, notes, symmetric, result, ref_pyr, ref_enc)
         for _ in range(inf.refine_passes if outputs and result.success else 0):
-            refined = self._refine(ref_t, src_t, timer, notes, symmetric, result, ref_pyr)
+            refined = self._refine(ref_t, src_t, timer, notes, symmetric, result, ref_pyr, ref_enc)
             if refined is result:  # not kept: a further pass would start from the same answer and repeat it
                 break
             result = refined
         result.timings = dict(timer.times, total=time.perf_counter() - t_start)
         return result, outputs
 
-    def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, pyramid
+    def _network_pass(self, ref_t: torch.Tensor, src_t: torch.Tensor, timer, notes, pyramid, encodings=None
                       ) -> Tuple[Registration, Dict[str, torch.Tensor]]:
         """The network and the pose estimator on voxelized, checked clouds: ``src_t`` onto ``ref_t``, ``pyramid``
-        their stacked pair pyramid."""
+        their stacked pair pyramid, ``encodings`` their (ref, src) per-cloud encodings (a per-cloud encoder)."""
         inf = self.config.inference
         bb = self.config.model.backbone
         nodes = [int(x) for x in pyramid.lengths[-1].tolist()]
@@ -280,7 +282,7 @@ class Registrar(PreparationMixin, PassesMixin):
                                 dict(timer.times))
 
         feats = torch.ones((pyramid.points[0].shape[0], bb.input_dim), dtype=torch.float32, device=self.device)
-        outputs = self.model(pyramid, feats, timer=timer)
+        outputs = self.model(pyramid, feats, timer=timer, encodings=encodings)
         for i, lengths in enumerate(pyramid.lengths):
             outputs[f"lengths_s{i + 1}"] = lengths
         ref_corr = outputs["fine_ref_corr_points"].detach().cpu().numpy()

@@ -97,7 +97,7 @@ class TrainingModule(nn.Module):
         points_c, points_f = pyr.points[-1], pyr.points[1]
         r = lc.positive_radius
 
-        enc_feats = m.encoder(batch.feats, pyr)
+        enc_feats = m.encoder(batch.feats, pyr, per_cloud=m.per_cloud_encoder)
         feats_c = enc_feats[-1]
         ref_c, src_c = m.transformer(points_c[:n_ref_c], points_c[n_ref_c:], feats_c[:n_ref_c], feats_c[n_ref_c:])
         feats_c = torch.cat([ref_c, src_c], dim=0)
