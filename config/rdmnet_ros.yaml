@@ -87,6 +87,20 @@ rdmnet_node:
       # (sizes from the scan's median range), seeded by the motion prior; its "still" state (the sensor standing)
       # stops keyframe promotion and recovery. Keyframes, the network's edges and the acceptance checks are the same.
       tracker: keyframe
+      # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
+      # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
+      # scale_reference_range, at most 1 and at least min_scale. The medians of the real KITTI seq 00 scans span
+      # 6.5-9.8 m, so 6 m leaves every street as it was; a 4 m room gets 0.67 x. 0 = off.
+      scale_reference_range: 6.0  # m [range: >= 0]
+      min_scale: 0.15  # [range: (0, 1]]
+      # tracker keyframe, still: still_window registered poses within still_range_ratio x the median range (clamped
+      # to [1, 5] cm) and still_rotation_deg of the first are a sensor standing still, until one leaves those bounds
+      # around where it stopped (rdmnet_core.tracking.StillState). While still the pose is the mean of the window's
+      # registrations, nothing is promoted, and a failed registration keeps that pose instead of starting a recovery.
+      # still_window 0 = off.
+      still_window: 5  # [range: >= 0]
+      still_range_ratio: 0.005  # [range: (0, 0.1]]
+      still_rotation_deg: 0.2  # [range: (0, 10]]
       # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
       # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
       # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).

@@ -44,9 +44,10 @@ def test_norlab_standstill_local_map_vs_default(shared_data):
     default = _engine("keyframe")
     est_d = _run(default, scans)
     trans_d, rot_d = _max_offset(est_d)
-    # the default keyframe tracker on the same scans: measured 1.63 cm, 0.056 deg; it knows no still state
+    # the default keyframe tracker on the same scans: measured 1.63 cm, 0.056 deg; since its still state (the mean
+    # of the still window's registrations, odometry/standstill.py) 1.20 cm, 0.045 deg; 9 of the 13 tracked scans still
     assert trans_d < 0.025 and rot_d < 0.2, (trans_d, rot_d)
-    assert default.stats["keyframes"] == 1 and default.stats["still_scans"] == 0
+    assert default.stats["keyframes"] == 1 and default.stats["still_scans"] >= len(scans) - 1 - 5
 
 
 def test_kitti00_local_map_drift(kitti00):

@@ -204,7 +204,11 @@ def test_stream_restarted_recovers_with_the_network(seq00, network):
 def test_gap_at_a_turn_recovered_by_the_network_not_by_gicp(seq00, network):
     """A 2.4 s gap inside the sharp turn of seq 00 (scans 40 -> 45: 9.0 m and 52 deg of yaw): the prior-seeded
     GICP loses track; the default engine recovers within 0.5 m / 1 deg (the error of the relative pose across the
-    gap, from the last scan before it, as the gap suite of tools/bench_gaps.py measures)."""
+    gap, from the last scan before it, as the gap suite of tools/bench_gaps.py measures, against its truth for real
+    scans: the recorded relative pose refined by ICP of the two raw scans; the recorded one is 1.15 deg off across
+    this gap)."""
+    from rdmnet_core.pair_metrics import icp_refined_ground_truth
+
     scans, gt = seq00
     idx = [37, 38, 39, 40, 45, 46, 47]
     turn = np.degrees(Rotation.from_matrix((inverse(gt[40]) @ gt[45])[:3, :3]).magnitude())
@@ -212,8 +216,10 @@ def test_gap_at_a_turn_recovered_by_the_network_not_by_gicp(seq00, network):
     default = OdometryEngine(OdometryConfig(), network)
     ests = run(default, [scans[i] for i in idx])
     assert ests[4].pose_source == SRC_RECOVERY and DEG_GAP in ests[4].message
-    err = errors(ests[3:], gt, idx[3:])  # relative to scan 40, the last before the gap
-    assert err[1:, 0].max() < 0.5 and err[1:, 1].max() < 1.0, err
+    err = np.array([pose_error(inverse(ests[3].pose) @ e.pose,
+                               icp_refined_ground_truth(scans[40].points, scans[i].points, inverse(gt[40]) @ gt[i]))
+                    for e, i in zip(ests[4:], idx[4:])])[:, ::-1]  # (m, deg) relative to scan 40, before the gap
+    assert err[:, 0].max() < 0.5 and err[:, 1].max() < 1.0, err
     gicp = run(OdometryEngine(OdometryConfig(), GicpRegistrar()), [scans[i] for i in idx])
     gicp_err = errors(gicp[3:], gt, idx[3:])
     assert gicp_err[-1, 0] > 2 * err[-1, 0]  # measured: GICP from the prior is metres off after the gap
@@ -242,11 +248,16 @@ def test_arbitration_takes_the_network_edge_when_tracking_is_wrong(seq00, networ
     scans, gt = seq00
     idx = list(range(0, 8))
     tracker = GicpRegistrar()
-    # Find the call that produces the first promoted keyframe, then fault exactly that call.
-    probe = OdometryEngine(OdometryConfig(), network, tracker=GicpRegistrar())
-    first_kf = next(k for k, e in enumerate(run(probe, [scans[i] for i in idx]))
-                    if e.is_keyframe and e.pose_source in (SRC_TRACKING, SRC_EDGE))
-    calls = first_kf - 1  # scan 1 is registered by the network (no velocity yet); tracking starts at scan 2
+    # Find the tracker call that produces the first promoted keyframe (the first call of that scan), then fault
+    # exactly that call.
+    counting = Faulty(GicpRegistrar(), np.eye(4), [])
+    probe = OdometryEngine(OdometryConfig(), network, tracker=counting)
+    calls_before, probed = [], []
+    for i in idx:
+        calls_before.append(counting.n)
+        probed.append(probe.process(scans[i]).estimate)
+    first_kf = next(k for k, e in enumerate(probed) if e.is_keyframe and e.pose_source in (SRC_TRACKING, SRC_EDGE))
+    calls = calls_before[first_kf] + 1
     eng = OdometryEngine(OdometryConfig(), network, tracker=Faulty(tracker, offset(0.4, 1.5), [calls]))
     ests = run(eng, [scans[i] for i in idx])
     assert ests[first_kf].pose_source == SRC_EDGE, (first_kf, ests[first_kf].message)

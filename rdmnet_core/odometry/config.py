@@ -68,6 +68,20 @@ class OdometryConfig:
     # (sizes from the scan's median range), seeded by the motion prior; its "still" state (the sensor standing)
     # stops keyframe promotion and recovery. Keyframes, the network's edges and the acceptance checks are the same.
     tracker: str = "keyframe"
+    # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
+    # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
+    # scale_reference_range, at most 1 and at least min_scale. The medians of the real KITTI seq 00 scans span
+    # 6.5-9.8 m, so 6 m leaves every street as it was; a 4 m room gets 0.67 x. 0 = off.
+    scale_reference_range: float = 6.0  # m
+    min_scale: float = 0.15
+    # tracker keyframe, still: still_window registered poses within still_range_ratio x the median range (clamped
+    # to [1, 5] cm) and still_rotation_deg of the first are a sensor standing still, until one leaves those bounds
+    # around where it stopped (rdmnet_core.tracking.StillState). While still the pose is the mean of the window's
+    # registrations, nothing is promoted, and a failed registration keeps that pose instead of starting a recovery.
+    # still_window 0 = off.
+    still_window: int = 5
+    still_range_ratio: float = 0.005
+    still_rotation_deg: float = 0.2
     # sync: keyframe edges and recoveries run inside process() (replay: deterministic, nothing dropped);
     # async: on a worker thread, applied when they finish; process: the same in a child process holding its own
     # copy of the network (the live node: tracking never waits for the network, nor for the interpreter lock).
@@ -149,6 +163,11 @@ class OdometryConfig:
         "max_angular_rate_deg": Range(gt=0),
         "degraded_reanchor_after": Range(ge=0),  # 0: re-anchor by distance only
         "degraded_keyframe_stretch": Range(gt=0),
+        "scale_reference_range": Range(ge=0),  # 0: off
+        "min_scale": Range(gt=0, le=1),  # the sizes are never scaled up
+        "still_window": Range(ge=0),  # 0: off; 1 would call every single step still (StillDetector needs 2)
+        "still_range_ratio": Range(gt=0, le=0.1),
+        "still_rotation_deg": Range(gt=0, le=10),
         "max_pending_jobs": Range(ge=1),  # 0 would skip every network edge
         "network_niceness": Range(ge=0, le=19),  # nice(2)'s range
         "fit_radius": Range(gt=0),
@@ -191,6 +210,8 @@ class OdometryConfig:
         if self.tracker == "local_map" and self.network_every_scan:
             # network_every_scan: the registrar registers every scan; there is no tracking step to replace
             raise ValueError("tracker local_map needs network_every_scan false")
+        if self.still_window == 1:  # one pose says nothing of still vs slow
+            raise ValueError("still_window must be 0 (off) or >= 2 scans")
         from ..recovery import GLOBAL_METHODS  # (imports neither torch nor KISS-Matcher)
 
         self.recovery_global_methods = tuple(self.recovery_global_methods)

@@ -26,6 +26,7 @@ from .motion import (GapDetector, Motion, deskew_twist, prior, prior_tolerance, 
                      step_twist)
 from .names import DegradedReason, PoseSource, SkipReason
 from .preprocess import preprocess
+from .standstill import KeyframeTracking
 from .stats import EngineStats
 from .sweep import SweepDeskew
 
@@ -61,6 +62,8 @@ class OdometryEngine:
         self._healing = Healing(c, self._network)  # the healing store and the lost stretches (healing)
         # tracker local_map: the scan-to-local-map step replaces the keyframe GICP of _track (local_tracking)
         self._local_map = LocalMapTracking(c) if c.tracker == "local_map" else None
+        # tracker keyframe: its sizes from the scene's range, and its still state (standstill)
+        self._keyframe = KeyframeTracking(c, self._tracker) if c.tracker == "keyframe" else None
         T_bl = parse_extrinsic(c.extrinsic_base_lidar) if extrinsic_base_lidar is None \
             else np.asarray(extrinsic_base_lidar, dtype=np.float64)
         self.extrinsic_base_lidar = parse_extrinsic(T_bl.ravel())  # validates rigidity
@@ -101,6 +104,8 @@ class OdometryEngine:
         self._healing.reset(self._stats)
         if self._local_map is not None:
             self._local_map.reset()
+        if self._keyframe is not None:
+            self._keyframe.reset()
 
     def close(self) -> None:
         """Stop the async worker (pending jobs finish, their results are dropped)."""
@@ -149,6 +154,8 @@ class OdometryEngine:
         self._sweeps.begin()
         if timing is not None:
             scan, timing = self._sweeps.deskew(raw, m, scan.stamp_ns, timing)
+        if m is None and self._keyframe is not None:
+            self._keyframe.derive(scan.points)  # the first scan sets the scale of the stream
         points, reason = self._preprocess(scan)
         if reason:
             return self._skip(scan, reason, f"{len(scan)} raw points")
@@ -178,7 +185,8 @@ class OdometryEngine:
         return ProcessResult(skipped_reason=reason)
 
     def _preprocess(self, scan: Scan) -> Tuple[Optional[np.ndarray], str]:
-        return preprocess(scan.points, self.config, self._stats)
+        c = self._keyframe.preprocess_config if self._keyframe is not None else self.config
+        return preprocess(scan.points, c, self._stats)
 
     def _initialize(self, scan: Scan, points: np.ndarray) -> OdometryEstimate:
         cov = np.eye(6) * 1e-9  # the origin by definition; kept positive definite for consumers that invert
@@ -203,7 +211,7 @@ class OdometryEngine:
                 cand = self._matcher.over_gap(points, m, kf, dt, typical)
                 reason = "" if cand is not None else gap
                 reg = cand.registration if cand is not None else None
-        elif not m.velocity_known and self._network is not None:
+        elif not m.velocity_known and self._network is not None and not self._still_start(points, m, kf, T_pred, dt):
             # No velocity yet: GICP from the identity converges to a wrong minimum once scans are metres apart
             # (a 9 m step scores 0.33, as a right answer may), so the network registers this one prior-free.
             reason, reg, cand = DegradedReason.NO_PRIOR, None, None
@@ -228,11 +236,31 @@ class OdometryEngine:
                 cand, points = self._sweeps.refine(self._matcher, self._preprocess, cand, points, kf, T_pred, m, dt)
             if cand is not None and cand.fit < c.min_fit:
                 reason = DegradedReason.FIT
+            kt = self._keyframe
+            if kt is not None and not reason:
+                cand = kt.track(scan.stamp_ns, kf, cand, points)
+                self._stats.still_scans += int(kt.still_at(scan.stamp_ns))
+            elif kt is not None and kt.still and (not c.degraded_reanchor_after
+                                                  or self._consecutive_degraded + 1 < c.degraded_reanchor_after):
+                # standing still, the pose where it stands is the prior: no recovery, no re-anchor (yet)
+                self._stats.still_scans += 1
+                return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note="still: no recovery")
         if gap and reason:  # degraded over a gap: one typical step of the prior, never a long extrapolation
             T_pred = self._prior(m, typical)
         if reason:
             return self._lost(scan, points, m, kf, T_pred, dt, reason, reg, gap=bool(gap), typical=typical)
         return self._accept(scan, points, m, kf, cand, dt, PoseSource.TRACKING, keep_velocity=bool(gap))
+
+    def _still_start(self, points: np.ndarray, m: Motion, kf: Keyframe, T_pred: np.ndarray, dt: float) -> bool:
+        """tracker keyframe, the second scan (no velocity yet): GICP from no motion says the sensor stands still
+        (standstill.KeyframeTracking.still_start), so it is tracked as any other scan; the network's prior-free
+        registration is for a sensor that moved."""
+        kt = self._keyframe
+        if kt is None or kt.state is None:
+            return False
+        guess = rigid(inverse(kf.pose) @ T_pred)
+        cand, _, reason = self._matcher.seeded(self._tracker, "tracking", points, kf, guess, T_pred, m, dt)
+        return not reason and kt.still_start(cand)
 
     def _track_every_scan(self, scan: Scan, points: np.ndarray, m: Motion) -> OdometryEstimate:
         """network_every_scan: the registrar (network, refined) registers every scan against the keyframe."""
@@ -254,8 +282,9 @@ class OdometryEngine:
         measured = dt_ok and not keep_velocity  # a gap or a stamp jump measures no velocity
         velocity = smoothed_velocity(m, step_twist(m, rigid(kf.pose @ cand.transform), dt, measured),
                                      c.velocity_smoothing)
-        # Standing still (tracker local_map) promotes nothing: a keyframe would only chain the still noise.
-        still = self._local_map is not None and self._local_map.still_at(scan.stamp_ns) and not force_keyframe
+        # Standing still (either tracker) promotes nothing: a keyframe would only chain the still noise.
+        still = not force_keyframe and any(t is not None and t.still_at(scan.stamp_ns)
+                                           for t in (self._local_map, self._keyframe))
         is_kf = force_keyframe or (not still and should_promote(c, cand.transform, velocity, dt if dt_ok else 0.1))
         defer = is_kf and self._edges.defers(source)
         if is_kf:

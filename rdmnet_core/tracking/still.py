@@ -47,4 +47,55 @@ class StillDetector:
         self._poses.clear()
 
 
-__all__ = ["StillDetector"]
+def mean_pose(poses) -> np.ndarray:
+    """The mean of nearby 4x4 poses: translations averaged, rotations by the chordal L2 mean (scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    stack = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_matrix(stack[:, :3, :3]).mean().as_matrix()
+    out[:3, 3] = stack[:, :3, 3].mean(axis=0)
+    return out
+
+
+class StillState:
+    """Standing still as a state with an anchor (the engine's keyframe tracker, issue #31).
+
+    Entered when a full window of registered poses is still (:class:`StillDetector`); the anchor is the window's
+    mean. It lasts while each new pose stays within the bounds of that anchor, so a slow creep leaves it once it
+    has moved ``translation`` from where it stopped (the window alone would call a robot at 1 cm per scan still
+    for ever). While still, :attr:`pose` is the mean of the last ``window`` registrations: each is an independent
+    registration against the same keyframe, so the mean has the noise of one over sqrt(window) and lags a true
+    motion by at most half a window before the state ends. Poses are relative to one reference (a keyframe):
+    :meth:`reset` when it changes."""
+
+    def __init__(self, window: int, translation: float, rotation_deg: float) -> None:
+        self.detector = StillDetector(window, translation, rotation_deg)
+        self.anchor = None  # np.ndarray while still
+
+    @property
+    def still(self) -> bool:
+        return self.anchor is not None
+
+    def update(self, pose: np.ndarray) -> bool:
+        """Add the newest registered pose; returns :attr:`still`."""
+        d = self.detector
+        if self.anchor is not None:
+            rel = np.linalg.inv(self.anchor) @ np.asarray(pose, dtype=np.float64)
+            if np.linalg.norm(rel[:3, 3]) > d.translation or _angle_deg(rel[:3, :3]) > d.rotation_deg:
+                self.reset()  # moved away from where it stopped: a new window starts from this pose
+        if d.update(pose) and self.anchor is None:
+            self.anchor = mean_pose(list(d._poses))
+        return self.still
+
+    @property
+    def pose(self) -> np.ndarray:
+        """The pose to use while still: the mean of the window's registrations."""
+        return mean_pose(list(self.detector._poses))
+
+    def reset(self) -> None:
+        self.detector.reset()
+        self.anchor = None
+
+
+__all__ = ["StillDetector", "StillState", "mean_pose"]

@@ -1,0 +1,106 @@
+"""Standing still for 15 s on real scans (issue #31): the still source (rdmnet_core.sources.still) and the default
+engine on it, outdoors (the norlab robot's 14 real scans) and indoors (a real Velodyne scan, median range 4 m)."""
+import numpy as np
+import pytest
+
+from rdmnet_core.config_io import ConfigError
+from rdmnet_core.evaluation import pose_error
+from rdmnet_core.odometry import OdometryConfig, OdometryEngine
+from rdmnet_core.registration import make_registrar, make_tracker
+from rdmnet_core.registration.factory import RegistrarConfig
+from rdmnet_core.sources import open_source
+from rdmnet_core.sources.still import StillConfig, StillSource, add_sensor_noise, forth_and_back, \
+    load_base_scans, write_still_sequence
+from rdmnet_core.types import EstimateStatus, Scan
+
+
+def _source(shared_data, which, **kw):
+    return StillSource.from_shared(which, StillConfig(**kw), shared=str(shared_data.parent))
+
+
+def test_still_source_noise_order_and_truth(shared_data, tmp_path):
+    src = _source(shared_data, "norlab", scans=30, seed=3)
+    assert list(forth_and_back(4, 9)) == [0, 1, 2, 3, 2, 1, 0, 1, 2]  # real neighbours only, no 3 -> 0 jump
+    assert list(src.order[12:16]) == [12, 13, 12, 11]
+    assert np.allclose(np.diff(src.stamps_ns), 100_000_000) and np.allclose(src.ground_truth.poses, np.eye(4))
+    scans = list(src)
+    base = src.base[0][:, :3].astype(np.float64)
+    s = scans[0]
+    # the first scan is base scan 0 less ~3 % of its points, each moved along its own ray by ~1.5 cm
+    assert 0.02 < 1.0 - len(s.points) / len(base) < 0.04
+    _, keep = add_sensor_noise(src.base[0], np.random.default_rng(3), 0.015, 0.03)  # the same draws
+    kept = base[keep]
+    r0, r1 = np.linalg.norm(kept, axis=1), np.linalg.norm(s.points.astype(np.float64), axis=1)
+    ok = r0 > 0
+    assert 0.013 < np.std(r1[ok] - r0[ok]) < 0.017
+    unit = kept[ok] / r0[ok, None]
+    off_ray = s.points[ok] - unit * (unit * s.points[ok]).sum(1, keepdims=True)
+    assert np.abs(off_ray).max() < 1e-3  # along the ray only (float32 rounding at up to 195 m)
+    assert not np.array_equal(scans[0].points[:100], list(src)[1].points[:100])  # fresh noise per scan
+    assert np.array_equal(list(src)[0].points, s.points)  # the same seed: the same sequence
+    # written as a KITTI folder it reads back the same, with identity ground truth
+    out = write_still_sequence(_source(shared_data, "indoor", scans=3), tmp_path / "still")
+    back = list(open_source(out))
+    again = list(_source(shared_data, "indoor", scans=3))
+    assert len(back) == 3 and np.array_equal(back[2].points, again[2].points)
+    assert np.allclose(open_source(out).ground_truth.poses, np.eye(4))
+    assert write_still_sequence(_source(shared_data, "indoor", scans=3), out) == out  # identical: kept
+    with pytest.raises(FileExistsError):
+        write_still_sequence(_source(shared_data, "indoor", scans=4), out)
+    with pytest.raises(ConfigError):
+        StillConfig(dropout=1.0)
+    with pytest.raises(ConfigError):
+        StillConfig(range_sigma=float("nan"))
+
+
+def _max_offset(estimates):
+    errs = np.array([pose_error(e.pose, np.eye(4)) for e in estimates])  # (rot deg, trans m) from the truth
+    return errs[:, 1].max(), errs[:, 0].max()
+
+
+@pytest.mark.parametrize("which", ["norlab", "indoor"])
+def test_default_engine_stands_still_for_15_s(shared_data, which):
+    """The issue's target: 150 scans at 10 Hz, every pose within 2 cm / 0.2 deg of the start, no keyframe beyond
+    the first, no recovery. Measured before the still state and the scale: norlab 2.37 cm, a network recovery
+    (the second scan); indoor 1.60 cm / 0.154 deg, the same recovery."""
+    src = _source(shared_data, which)
+    reg = RegistrarConfig()  # the default: the shipped network, GICP tracking
+    eng = OdometryEngine(OdometryConfig(), make_registrar(reg), tracker=make_tracker(reg))
+    est = [eng.process(s).estimate for s in src]
+    trans, rot = _max_offset(est)
+    # measured: norlab 1.51 cm / 0.044 deg (the recording itself jitters ~1 cm), indoor 0.38 cm / 0.033 deg
+    assert trans < 0.02 and rot < 0.2, (trans, rot)
+    s = eng.stats
+    assert s["keyframes"] == 1 and sum(e.is_keyframe for e in est) == 1
+    assert s["recoveries"]["attempted"] == 0 and s["degraded"] == 0 and s["keyframe_resets"] == 0
+    assert s["pose_sources"] == {"init": 1, "tracking": len(est) - 1}
+    assert s["still_scans"] >= len(est) - 1 - OdometryConfig().still_window
+    if which == "indoor":  # scale from the 4 m median range: 0.67 x the street's sizes
+        assert 0.6 < eng._keyframe.scale < 0.75 and eng._tracker.config.max_correspondence_distance < 0.75
+    else:  # outdoors (20.6 m): the KITTI sizes as they were
+        assert eng._keyframe.scale == 1.0 and eng._tracker.config.max_correspondence_distance == 1.0
+    eng.reset()  # the tracker's own sizes come back
+    assert eng._tracker.config.max_correspondence_distance == 1.0
+
+
+def test_indoor_pair_still_registers(shared_data):
+    """The real indoor pair (0.49 m apart) through the engine with GICP: the scaled tracker lands within 3 cm /
+    0.5 deg of small_gicp's fine estimate (measured 1.7 cm / 0.34 deg; KITTI sizes: 4.3 cm / 0.71 deg)."""
+    folder = shared_data / "velodyne_indoor_pair"
+    T = np.loadtxt(folder / "T_target_source_small_gicp.txt")  # an estimate, not ground truth
+    base = load_base_scans(folder)
+    eng = OdometryEngine(OdometryConfig(), make_registrar(RegistrarConfig(kind="icp")))
+    est = [eng.process(Scan(stamp_ns=i * 100_000_000, points=b[:, :3], index=i, motion_compensated=True)).estimate
+           for i, b in enumerate(base)]
+    rot, trans = pose_error(est[1].pose, T)
+    assert trans < 0.03 and rot < 0.5, (trans, rot)
+    assert est[1].status == EstimateStatus.OK and eng.stats["registered"] == 1 and eng._keyframe.scale < 0.75
+
+
+def test_still_settings_are_checked():
+    with pytest.raises(ValueError, match="still_window"):
+        OdometryConfig(still_window=1)
+    with pytest.raises(ConfigError):
+        OdometryConfig(min_scale=0.0)
+    with pytest.raises(ConfigError):
+        OdometryConfig(scale_reference_range=-1.0)
