@@ -84,3 +84,30 @@ def test_simulated_gaps_are_placed_at_the_sharpest_turn(bench_gaps):
     assert 39 <= before <= 49 and bench_gaps._turn_deg(gt, before, before + 11) == pytest.approx(49.5, abs=0.1)
     with pytest.raises(ValueError, match="hold no"):
         bench_gaps._place(bench_gaps.GapCase("sim", "gap", 60, pre=10, post=35), gt)
+
+
+def test_real_first_pose_is_scored_against_the_icp_refined_truth_too(bench_gaps, kitti00):
+    """Real seq 00 scans 36 -> 43 (the 3.1 s gap in the first turn): the recorded GPS/INS relative pose is off by
+    ~1.4 deg from ICP of the raw scans, over the 1 deg target by itself. A pose equal to the ICP-refined truth is a
+    recovery against that truth and a miss against the recorded one; both figures are in the row."""
+    from rdmnet_core.evaluation import pose_error
+    from rdmnet_core.geometry import inverse
+    from rdmnet_core.sources.kitti import KittiSource
+
+    src = KittiSource(kitti00(36, 8))  # scans 36..43, indices relative to 36
+    scans, gt = list(src), src.ground_truth.poses
+    truth = bench_gaps.icp_truth(scans, gt, 0, 7)
+    corr_deg, corr_m = pose_error(truth, inverse(gt[0]) @ gt[7])
+    assert 1.0 < corr_deg < 2.0 and corr_m < 0.3, (corr_deg, corr_m)  # measured 1.40 deg / 0.17 m
+    run = {"published": {0: gt[0], 7: gt[0] @ truth}, "chain": {0: gt[0], 7: gt[0] @ truth},
+           "stats": {"heals": {"episodes": [], "cpu_s": 0.0}, "global_recovery": {"cpu_s": 0.0}, "recoveries": {},
+                     "keyframe_resets": 0, "stamp_jumps": 0}, "first": {7: ("OK", "recovery", "")}, "cpu_s": 0.0}
+    case = bench_gaps.GapCase(bench_gaps.REAL00, "gap", 6, 0)
+    row = bench_gaps._score(case, "rdmnet", run, gt, 0, 7, 7, truth)
+    assert row["first_truth"] == "icp-refined" and row["recovered_first_icp"] and not row["recovered_first"], row
+    assert row["first_rre_icp_deg"] < 1e-6 and row["first_rre_deg"] == pytest.approx(corr_deg, abs=1e-6)
+    assert row["gt_icp_correction_deg"] == pytest.approx(corr_deg)
+    assert np.allclose(np.reshape(row["first_rel_pose"], (4, 4)), truth, atol=1e-5)
+    # a simulated drive's truth is exact: the recorded-truth verdict is its target verdict
+    sim = bench_gaps._score(case, "rdmnet", run, gt, 0, 7, 7)
+    assert sim["first_truth"] == "simulated" and sim["recovered_first_icp"] == sim["recovered_first"] is False

@@ -120,6 +120,10 @@ def test_bad_input_is_an_error_or_a_counted_skip(turn):
     assert not res.valid and res.reason == TOO_FEW_POINTS and res.dropped_points == 7 and not res.attempts
     with pytest.raises(ValueError, match="needs a network registrar"):
         GlobalRegistration(GlobalRegistrationConfig(methods=("network",)))
+    # recovery tries a subset of the methods early: one not configured is an error, never silently nothing
+    for methods in (("network",), ()):
+        with pytest.raises(ValueError, match="non-empty subset"):
+            GlobalRegistration(KISS_ONLY).register(ref, ref, methods=methods)
 
 
 def test_config_ranges_and_names():

@@ -48,6 +48,8 @@ def test_gap_in_the_turn_recovered_globally_at_the_first_scan(seq00, shipped_mod
     eng, ests = _run(OdometryConfig(), net, scans, idx)
     first = ests[idx.index(AFTER)]
     assert first.pose_source == SRC_RECOVERY and "globally (kiss_matcher)" in first.message, first.message
+    # KISS-Matcher goes right after the network's first pair (before: after all 4 of them)
+    assert "; 1 network pair(s) failed first" in first.message, first.message
     rte, rre = _error(ests, idx, gt, AFTER)
     assert rte < 0.5 and rre < 1.0, (rte, rre)  # measured 0.35 m / 0.75 deg
     g = eng.stats["global_recovery"]

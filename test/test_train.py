@@ -98,6 +98,39 @@ def test_training_loss_falls_and_resume_is_exact(sim_sequence, tmp_path):
         torch.set_num_threads(threads)
 
 
+def test_a_per_cloud_encoder_trains(sim_sequence, tmp_path):
+    """backbone.norm_scope cloud (issue #32: a keyframe encoded once): the loss falls on the pair as with the
+    official statistics, and the trained encoder's features of one cloud are the same alone and in the pair."""
+    model = copy.deepcopy(TINY_MODEL)
+    model["backbone"]["norm_scope"] = "cloud"
+    cfg = tiny_train_config(sim_sequence)
+    cfg.data.cache_dir = str(tmp_path / "cache")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        trainer = Trainer(config_from_dict({"model": model}), cfg, tmp_path / "run", progress=False)
+        trainer.datasets["train"].records = trainer.datasets["train"].records[:1]
+        trainer.steps_per_epoch = 1
+        trainer.fit(max_steps=6)
+    finally:
+        torch.set_num_threads(threads)
+    losses = [h["loss"] for h in trainer.history]
+    assert np.isfinite(losses).all() and np.mean(losses[-2:]) < 0.9 * np.mean(losses[:2]), losses
+    from rdmnet_core.ops import build_cloud_pyramid, stack_pyramids
+
+    item = trainer.datasets["train"][0]
+    b = trainer.model.cfg.backbone
+    ref, src = (build_cloud_pyramid(torch.from_numpy(np.ascontiguousarray(item[k], np.float32)), b.num_stages,
+                                    b.init_voxel_size, b.init_radius, list(b.neighbor_limits))
+                for k in ("ref_points", "src_points"))
+    pair = stack_pyramids(ref, src)
+    with torch.no_grad():
+        trainer.model.eval()
+        alone = trainer.model.encode(ref)[-1]
+        together = trainer.model.encoder(torch.ones((pair.points[0].shape[0], 1)), pair, per_cloud=True)[-1]
+    assert torch.allclose(together[:alone.shape[0]], alone, atol=1e-6)
+
+
 def _loss_and_resume(mc, cfg, sim_sequence, tmp_path):
     full = Trainer(mc, cfg, tmp_path / "full", progress=False)
     full.datasets["train"].records = full.datasets["train"].records[:1]  # overfit one pair

@@ -157,12 +157,39 @@ def _run_engine(method: str, stream, cache: dict) -> Dict[str, Any]:
             "stats": stats, "cpu_s": cpu}
 
 
+def icp_truth(scans: list, gt: np.ndarray, a: int, b: int) -> np.ndarray:
+    """Scan b -> scan a as the model benchmarks score real pairs (``--gt-icp``): the recorded (GPS/INS) relative
+    pose refined by point-to-point ICP of the two raw scans (rdmnet_core.pair_metrics.icp_refined_ground_truth).
+    Why: on the real seq 00 turn pairs of the suite the recorded poses are 0.13-1.40 deg off it, as much as the
+    1 deg target."""
+    from rdmnet_core.geometry import inverse
+    from rdmnet_core.pair_metrics import icp_refined_ground_truth
+
+    return icp_refined_ground_truth(scans[a].points, scans[b].points, inverse(gt[a]) @ gt[b])
+
+
 def _score(case: GapCase, method: str, run: Dict[str, Any], gt: np.ndarray, before: int, after: int,
-           stream_end: int) -> Dict[str, Any]:
-    """One row: recovered at the first scan after the gap, the chain across the gap after healing, time and CPU."""
+           stream_end: int, truth_icp: Optional[np.ndarray] = None) -> Dict[str, Any]:
+    """One row: recovered at the first scan after the gap, the chain across the gap after healing, time and CPU.
+    ``truth_icp``: the ICP-refined truth of (before, after) (real scans, :func:`icp_truth`): the first pose is
+    scored against it too (``*_icp``; the recorded-truth figures stay beside it)."""
+    from rdmnet_core.evaluation import pose_error
+    from rdmnet_core.geometry import inverse
+
     rte, rre = _rel_error(run["published"], gt, before, after)
     row: Dict[str, Any] = {"first_rte_m": rte, "first_rre_deg": rre,
                            "recovered_first": bool(rte <= RECOVERED_M and rre <= RECOVERED_DEG)}
+    pub = run["published"]
+    rel = inverse(pub[before]) @ pub[after] if before in pub and after in pub else None
+    # the first pose relative to the last before the gap, kept so that a row can be scored again without a rerun
+    row["first_rel_pose"] = None if rel is None else [round(float(x), 6) for x in rel.reshape(-1)]
+    if truth_icp is not None:
+        ci, ct = pose_error(truth_icp, inverse(gt[before]) @ gt[after])
+        irre, irte = pose_error(rel, truth_icp) if rel is not None else (float("nan"),) * 2
+        row.update(first_truth="icp-refined", gt_icp_correction_m=ct, gt_icp_correction_deg=ci, first_rte_icp_m=irte,
+                   first_rre_icp_deg=irre, recovered_first_icp=bool(irte <= RECOVERED_M and irre <= RECOVERED_DEG))
+    else:  # a simulated drive: its truth is exact (the simulator's poses), nothing to refine
+        row.update(first_truth="simulated", recovered_first_icp=row["recovered_first"])
     if "chain" in run:
         chain = run["chain"]
         kb = max((k for k in chain if k <= before), default=None)
@@ -239,6 +266,7 @@ def hard_rows(work: Path, shared: Path, methods: Sequence[str], cases: Sequence[
                     arrived_in_gap=sum(1 for i, _ in stream if before < i < after),
                     gap_s=round((stamps[after] - stamps[before]) * 1e-9, 3), turn_deg=_turn_deg(gt, before, after),
                     drive=[lo, hi], drive_scans=len(stream))
+        truth = icp_truth(scans, gt, before, after) if case.source in (REAL00, REAL09) else None
         for method in methods:
             # A finished (case, method) row is kept under WORK/rows: a run cut short resumes where it stopped
             # (the result counts the rows it reused).
@@ -258,7 +286,7 @@ def hard_rows(work: Path, shared: Path, methods: Sequence[str], cases: Sequence[
                 run = {"published": poses, "cpu_s": cpu}
             else:
                 run = _run_engine(method, stream, cache)
-            row = dict(base, method=method, **_score(case, method, run, gt, before, after, hi),
+            row = dict(base, method=method, **_score(case, method, run, gt, before, after, hi, truth),
                        wall_s=time.perf_counter() - t0)
             rows.append(row)
             key.parent.mkdir(parents=True, exist_ok=True)
@@ -285,9 +313,19 @@ def hard_summary(rows: List[Dict[str, Any]], methods: Sequence[str]) -> Dict[str
             hm = np.array([r["healed_rte_m"] for r in mine], float)
             hd = np.array([r["healed_rre_deg"] for r in mine], float)
             times = [r.get("verified_after_s") for r in mine]
+            # the target's figure: real rows against the ICP-refined truth of the pair, simulated ones against
+            # the simulator's exact poses (a simulated row from before the ICP-refined scoring: the same verdict;
+            # None: a real one, rerun it)
+            icp = [r.get("recovered_first_icp", None if r["source"] in (REAL00, REAL09) else r["recovered_first"])
+                   for r in mine]
             per[part] = {
                 "gaps": len(mine), "recovered_first": sum(r["recovered_first"] for r in mine),
                 "recovered_first_pct": 100.0 * sum(r["recovered_first"] for r in mine) / len(mine),
+                "recovered_first_icp": None if None in icp else sum(icp),
+                "recovered_first_icp_pct": None if None in icp else 100.0 * sum(icp) / len(mine),
+                "worst_first_icp_deg": max((r["first_rre_icp_deg"] for r in mine
+                                            if r.get("first_rre_icp_deg") is not None
+                                            and np.isfinite(r["first_rre_icp_deg"])), default=None),
                 "healed_ok": sum(r["healed_ok"] for r in mine),
                 # a gap without a pose (NaN) is counted, and the worst is then None: it is never hidden by max()
                 "without_pose": int(np.isnan(hm).sum()),
@@ -356,8 +394,13 @@ def hard_main(a: argparse.Namespace) -> int:
     print(json.dumps(summary, indent=1))
     if a.json:
         doc = {"command": portable_command(sys.argv), "summary": summary, "targets": {
-                   "recovered_first": f"within {RECOVERED_M} m / {RECOVERED_DEG} deg of GT, >= 95 % of gaps",
-                   "healed": f"worst <= {HEALED_M} m / {HEALED_DEG} deg"},
+                   "recovered_first": f"within {RECOVERED_M} m / {RECOVERED_DEG} deg of the recorded GT (real: "
+                                      "KITTI's GPS/INS poses), >= 95 % of gaps",
+                   "recovered_first_icp": f"within {RECOVERED_M} m / {RECOVERED_DEG} deg, >= 95 % of gaps: real "
+                                          "rows against the recorded relative pose refined by ICP of the two raw "
+                                          "scans (as the model benchmarks' --gt-icp), simulated rows against the "
+                                          "simulator's exact poses",
+                   "healed": f"worst <= {HEALED_M} m / {HEALED_DEG} deg (recorded GT, the keyframe chain)"},
                "simulated": [{"name": s.name, "description": s.description,
                               "simulate": ["rdmnet", "simulate", "--motion-distortion"] + s.simulate}
                              for s in HARD_SIMS], "wall_s": time.perf_counter() - t0,
@@ -385,8 +428,8 @@ def hard_markdown(doc: Dict[str, Any]) -> str:
     rows = doc["rows"]
     head = ("| drive | stream | gap s | turn deg | "
             + " | ".join(f"{names.get(m, m)} first ; healed" for m in methods)
-            + " | default: verified by, after s, recovery CPU s |")
-    out = [head, "|" + "---|" * (5 + len(methods))]
+            + " | default first, ICP-refined truth (real) | default: verified by, after s, recovery CPU s |")
+    out = [head, "|" + "---|" * (6 + len(methods))]
     cases = []
     for r in rows:
         key = (r["source"], r["kind"], r["before"], r["gap_scans"])
@@ -401,12 +444,15 @@ def hard_markdown(doc: Dict[str, Any]) -> str:
             cells.append("-" if r is None else _pair(r["first_rte_m"], r["first_rre_deg"], r["recovered_first"]) +
                          " ; " + _pair(r["healed_rte_m"], r["healed_rre_deg"], r["healed_ok"]))
         d = mine.get("rdmnet", {})
+        icp = ("-" if d.get("first_rte_icp_m") is None else
+               _pair(d["first_rte_icp_m"], d["first_rre_icp_deg"], d["recovered_first_icp"]))
         ver = (f"{d.get('verified_by')}, {d.get('verified_after_s')}, {d.get('recovery_cpu_s', 0):.1f}"
                if d else "-")
         out.append(f"| {r0['source']} {r0['before']}->{r0['after']} | {r0['kind']} | {r0['gap_s']:.2f} | "
-                   f"{r0['turn_deg']:.0f} | " + " | ".join(cells) + f" | {ver} |")
-    out += ["", "| method | part | gaps | recovered at the first scan | worst after healing m / deg | worst s to a "
-            "verified pose | most recovery CPU s (one gap) | CPU s (all drives) |", "|---|---|---|---|---|---|---|---|"]
+                   f"{r0['turn_deg']:.0f} | " + " | ".join(cells) + f" | {icp} | {ver} |")
+    out += ["", "| method | part | gaps | recovered at the first scan (recorded truth) | the same, target truth (real: "
+            "ICP-refined) | worst after healing m / deg | worst s to a verified pose | most recovery CPU s (one gap) "
+            "| CPU s (all drives) |", "|---|---|---|---|---|---|---|---|---|"]
     for m in methods:
         for part, v in doc["summary"][m].items():
             worst = ("no pose" if v["worst_healed_m"] is None else
@@ -414,8 +460,10 @@ def hard_markdown(doc: Dict[str, Any]) -> str:
             if v["without_pose"]:
                 worst += f" ({v['without_pose']} without a pose)"
             cpu = v["max_recovery_cpu_s"]
+            icp = ("-" if v.get("recovered_first_icp") is None else
+                   f"{v['recovered_first_icp']} ({v['recovered_first_icp_pct']:.0f} %)")
             out.append(f"| {names.get(m, m)} | {part} | {v['gaps']} | {v['recovered_first']} "
-                       f"({v['recovered_first_pct']:.0f} %) | {worst} | "
+                       f"({v['recovered_first_pct']:.0f} %) | {icp} | {worst} | "
                        f"{'-' if v['worst_verified_after_s'] is None else v['worst_verified_after_s']} | "
                        f"{'-' if cpu is None else f'{cpu:.1f}'} | {v['cpu_s']:.0f} |")
     return "\n".join(out) + "\n"

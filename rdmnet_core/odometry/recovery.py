@@ -36,27 +36,45 @@ class RecoveryResult:
     global_cpu_s: float = 0.0
 
 
+# Network recovery pairs tried before KISS-Matcher (issue #30). The network's first pair (the newest reference,
+# unrotated) answers 12 of the 21 hard-suite gaps that needed a recovery; when it fails, each further pair
+# (prior-rotated, +-35 deg, older keyframes) costs a network pass and 2-7 of them ran before an answer, while
+# KISS-Matcher (~0.5 s a pair, rotation-invariant, verified like any global answer) was right on 12 of 12 real
+# seq 00 turn pairs (tools/bench_global_registration.py) and on 7 of those 9 gaps. So it goes second; the network's
+# other pairs and its full circle of yaw hypotheses stay behind it, for the scans it refuses (docs/benchmarks.md,
+# hard gap suite: the most recovery CPU of one real gap 2.5 -> 1.3 s, 37.8 -> 28.3 s over the suite).
+GLOBAL_EARLY_AFTER_PAIRS = 1
+CHEAP_GLOBAL_METHODS = ("kiss_matcher",)  # the global methods tried early (the network's circle is 6+ passes)
+
+
 class GlobalRecovery:
     """Prior-free, heading-free registration of a scan against a few references (rdmnet_core.recovery): the
     engine's last resort before the prior, and what healing registers later keyframes with. Built once per engine
     (or per network process); KISS-Matcher and the network's hypotheses are loaded at the first call.
-    ``network``: the engine's network (ordered), or None: KISS-Matcher alone."""
+    ``network``: the engine's network (ordered), or None: KISS-Matcher alone. ``early_after``: network recovery
+    pairs tried before the cheap global methods (recover_then_global; negative: those only after every pair)."""
 
-    def __init__(self, methods: Sequence[str], network: Any = None) -> None:
+    def __init__(self, methods: Sequence[str], network: Any = None,
+                 early_after: int = GLOBAL_EARLY_AFTER_PAIRS) -> None:
         self.methods = tuple(m for m in methods if m != "network" or network is not None)
         self._network = network
         self._registration = None
+        self.early_after = early_after
 
-    def register(self, points: np.ndarray, refs: Sequence[np.ndarray]) -> Tuple[int, Any, float]:
+    def register(self, points: np.ndarray, refs: Sequence[np.ndarray],
+                 methods: Optional[Sequence[str]] = None) -> Tuple[int, Any, float]:
         """(index of the first reference whose answer passed the verification or -1, its GlobalResult or the last
-        one, CPU seconds of every try)."""
+        one, CPU seconds of every try). ``methods``: only these of :attr:`methods` (None: all)."""
         if self._registration is None:
             from ..recovery import GlobalRegistration, GlobalRegistrationConfig
 
             self._registration = GlobalRegistration(GlobalRegistrationConfig(methods=self.methods), self._network)
+        mine = None if methods is None else tuple(m for m in self.methods if m in methods)
+        if mine is not None and not mine:
+            return -1, None, 0.0
         cost, last = 0.0, None
         for k, ref in enumerate(refs):
-            last = self._registration.register(points, ref)
+            last = self._registration.register(points, ref, mine)
             cost += last.cost_s
             if last.valid:
                 return k, last, cost
@@ -105,14 +123,33 @@ def recover_then_global(jobs: Any, glob: Optional[GlobalRecovery], points: np.nd
                         global_refs: Sequence[int]) -> Recovered:
     """The recovery job: the network's hypotheses (NetworkJobs.recover); when none is accepted and ``glob`` is
     given, global registration against ``refs[i]`` for each of ``global_refs`` in order (the answer in
-    ``found.global_*``)."""
-    found = jobs.recover(points, refs, tried, fits)
-    if found.best is not None or glob is None or not global_refs:
+    ``found.global_*``). The cheap global methods go early, after ``glob.early_after`` network pairs
+    (GLOBAL_EARLY_AFTER_PAIRS), the rest of the pairs and the other global methods only when they fail too."""
+    if glob is None or not global_refs:
+        return jobs.recover(points, refs, tried, fits)
+    n = len(tried) if glob.early_after < 0 else min(glob.early_after, len(tried))
+    cheap = tuple(m for m in glob.methods if m in CHEAP_GLOBAL_METHODS) if n < len(tried) else ()
+    if not cheap:  # nothing cheap to try early: every pair first, then global registration as before
+        n = len(tried)
+    found = jobs.recover(points, refs, tried[:n], fits)
+    if found.best is not None:
         return found
-    k, res, cost = glob.register(points, [refs[i] for i in global_refs])
-    found.global_tried, found.global_cpu_s = True, cost
-    if k >= 0:
-        found.global_ref, found.global_result = global_refs[k], res
+    stages: List[Optional[Tuple[str, ...]]] = [cheap, tuple(m for m in glob.methods if m not in cheap)] \
+        if cheap else [None]
+    for i, methods in enumerate(stages):
+        if methods == ():
+            continue
+        k, res, cost = glob.register(points, [refs[j] for j in global_refs], methods)
+        found.global_tried, found.global_cpu_s = True, found.global_cpu_s + cost
+        if k >= 0:
+            found.global_ref, found.global_result = global_refs[k], res
+            return found
+        if i == 0 and cheap:  # the cheap methods failed: the network's remaining pairs before its full circle
+            rest = jobs.recover(points, refs, tried[n:], fits)
+            found.tried += rest.tried
+            if rest.best is not None:
+                found.hypothesis, found.best, found.network_fit = n + rest.hypothesis, rest.best, rest.network_fit
+                return found
     return found
 
 

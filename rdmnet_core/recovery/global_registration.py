@@ -169,9 +169,15 @@ class GlobalRegistration:
         return np.asarray(small_gicp.voxelgrid_sampling(points, self.config.voxel_size, num_threads=1).points()
                           )[:, :3].copy()
 
-    def register(self, src: Any, ref: Any) -> GlobalResult:
-        """``src`` onto ``ref`` (each (N, 3+), their own sensor frames), no initial guess."""
+    def register(self, src: Any, ref: Any, methods: Optional[Tuple[str, ...]] = None) -> GlobalResult:
+        """``src`` onto ``ref`` (each (N, 3+), their own sensor frames), no initial guess. ``methods``: a subset of
+        the configured ones, tried in the configured order (None: all); recovery tries the cheap one early."""
         c = self.config
+        if methods is None:
+            methods = c.methods
+        elif not methods or set(methods) - set(c.methods):
+            raise ValueError(f"global registration methods {list(methods)} must be a non-empty subset of the "
+                             f"configured {list(c.methods)}")
         t0 = time.process_time()
         (s, ds), (r, dr) = _cloud("src", src), _cloud("ref", ref)
         if ds or dr:
@@ -185,7 +191,7 @@ class GlobalRegistration:
             out.cost_s = time.process_time() - t0
             return out
         vref = self.verifier.reference(r)
-        for method in c.methods:
+        for method in (m for m in c.methods if m in methods):
             tm = time.process_time()
             attempts = self._kiss(s, vref) if method == "kiss_matcher" else self._network(s, vref)
             out.method_cost_s[method] = time.process_time() - tm
