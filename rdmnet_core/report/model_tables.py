@@ -84,10 +84,16 @@ def render_pairs_same_set(results: Path) -> List[str]:
          "RTE cm (successful)", "median RTE all pairs m", "IR / FMR", "median wall s/pair"], out)
 
 
-def render_model_targets(results: Path) -> List[str]:
+def render_model_targets_per_cloud(results: Path) -> List[str]:
+    """The same table for the per-cloud encoder (issue #32): the previous shipped file, its weights with per-cloud
+    statistics, and that recalibrated (shipped)."""
+    return render_model_targets(results, "model_targets_per_cloud.json")
+
+
+def render_model_targets(results: Path, file: str = "model_targets.json") -> List[str]:
     """tools/bench_model.py: each model alone (no refinement, no initial guess) on the same pair sets, both
     directions; the targets' figures (RR, and RRE / RTE over the successful pairs) for both, forward and reverse."""
-    data = load(results, "model_targets.json")
+    data = load(results, file)
 
     def cell(m: Dict[str, Any]) -> str:
         return (f"{100 * m['rr']:.1f} % / {fmt(m.get('rre_deg'), '.2f')} / "
@@ -101,6 +107,6 @@ def render_model_targets(results: Path) -> List[str]:
             rows.append([s.get("label") or s["name"], name, str(d["forward"]["pairs"]), cell(m), cell(d["forward"]),
                          cell(d["reverse"]), fmt(None if bias is None else 100 * bias, "+.1f"),
                          "ICP-refined" if m.get("gt") == "ICP-refined" else "recorded"])
-    return [source_line(["model_targets.json"], [data]), ""] + md_table(
+    return [source_line([file], [data]), ""] + md_table(
         ["pairs (no initial guess)", "model", "pairs per direction", "both directions: RR / RRE deg / RTE cm",
          "forward", "reverse", "translation bias cm", "ground truth"], rows)

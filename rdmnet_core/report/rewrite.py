@@ -12,8 +12,8 @@ from .engine_tables import render_engine_v2_compare, render_engine_v2_gaps, rend
     render_hard_suite, render_headline
 
 
-from .model_tables import render_calibration, render_model_targets, render_network_latency, \
-    render_pairs_same_set, render_training_validation
+from .model_tables import render_calibration, render_model_targets, render_model_targets_per_cloud, \
+    render_network_latency, render_pairs_same_set, render_training_validation
 
 
 from .runtime_tables import render_cpu_budget, render_fleet_on_paper, render_fleet_throughput, \
@@ -36,6 +36,7 @@ RENDERERS: Dict[str, Callable[[Path], List[str]]] = {
     "hard_suite": render_hard_suite,
     "pairs_same_set": render_pairs_same_set,
     "model_targets": render_model_targets,
+    "model_targets_per_cloud": render_model_targets_per_cloud,
     "scaling_points": render_scaling_points,
     "scaling_superpoints": render_scaling_superpoints,
     "fleet_throughput": render_fleet_throughput,
