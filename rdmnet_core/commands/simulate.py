@@ -23,6 +23,7 @@ LOG = logging.getLogger("rdmnet.simulate")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..sim.indoor import INDOOR_SCENES, PATROL, SCENES, STREET
     from ..sim.sensors import SENSORS
     from ..sim.trajectory import GENERATED, KITTI_SEQUENCES
 
@@ -35,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"{', '.join(KITTI_SEQUENCES[:2])} .. {KITTI_SEQUENCES[-1]}, {', '.join(GENERATED)} "
                              "or a KITTI pose file (default kitti-00; kitti-09 for --compare-real on the KITTI 09 "
                              "frames)")
+    parser.add_argument("--scene", choices=SCENES, default=STREET,
+                        help="street (default: roads and roadside along --trajectory) or a closed indoor scene "
+                             f"({', '.join(INDOOR_SCENES)}) driven along its own path, --trajectory {PATROL}")
     parser.add_argument("--trajectory-dir", type=Path, default=None,
                         help="folder of the KITTI GT pose files (default: data/kitti_odometry_gt_poses in the shared "
                              "data folder, see --shared)")
@@ -67,7 +71,7 @@ def request_from_args(args, num_scans: int) -> SimulationRequest:
                              start_index=args.start_index, stride=args.stride, speed=args.speed,
                              motion_distortion=bool(args.motion_distortion), moving_cars_per_km=float(args.moving_cars),
                              frame_id=args.frame_id, trajectory_dir=args.trajectory_dir, shared=args.shared,
-                             max_grade=args.max_grade if args.max_grade > 0 else None)
+                             max_grade=args.max_grade if args.max_grade > 0 else None, scene=args.scene)
 
 
 def build(args, num_scans: int):
@@ -126,13 +130,15 @@ def main(args) -> int:
     from ..sources.base import SourceError
 
     if args.compare_real is None:
-        args.trajectory = args.trajectory or "kitti-00"
+        args.trajectory = args.trajectory or ("kitti-00" if args.scene == "street" else "patrol")
         args.start_index = args.start_index or 0
         args.scans = args.scans if args.scans is not None else (10 if args.benchmark else 100)
     try:
         if args.benchmark:
             return run_benchmark(args)
         if args.compare_real is not None:
+            if args.scene != "street":
+                raise ValueError("--compare-real simulates the real KITTI drive's street; drop --scene")
             return run_compare(args)
         if args.output is None:
             LOG.error("--output is required (or use --benchmark / --compare-real)")

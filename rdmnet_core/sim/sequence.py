@@ -29,6 +29,7 @@ class SimulationRequest:
     max_grade: Optional[float] = MAX_GRADE  # recorded paths made drivable (Trajectory.drivable); None: as recorded
     trajectory_dir: Optional[Union[str, Path]] = None  # KITTI GT pose files; default: the shared data folder's
     shared: Optional[Union[str, Path]] = None  # the shared data folder (default $RDMNET_SHARED)
+    scene: str = "street"  # or an indoor scene (rdmnet_core.sim.indoor.INDOOR_SCENES) with its "patrol" path
 
 
 def scene_span(traj, indices, reach: float, margin: float = 30.0):
@@ -63,6 +64,8 @@ def build_simulator(req: SimulationRequest):
         raise ValueError("--scans and --stride must be >= 1, --start-index >= 0")
     sensor = get_sensor(req.sensor)
     need = req.start_index + (req.scans - 1) * req.stride + 1
+    if req.scene != "street":
+        return _build_indoor(req, sensor, need)
     traj = make_trajectory(req.trajectory, need, seed=req.seed, gt_dir=req.trajectory_dir, speed=req.speed,
                            shared=req.shared, max_grade=req.max_grade)
     indices = traj.subset(req.start_index, req.scans, req.stride)
@@ -73,6 +76,23 @@ def build_simulator(req: SimulationRequest):
     sim = Simulator(traj, sensor, seed=req.seed, scene_config=config, motion_distortion=req.motion_distortion,
                     frame_id=req.frame_id, scene_span=span)
     return sim, indices
+
+
+def _build_indoor(req: SimulationRequest, sensor, need: int):
+    """An indoor scene with its own patrol path: a street trajectory or traffic does not fit in a room."""
+    from .indoor import PATROL, SCENES, build_indoor
+    from .simulator import Simulator
+
+    if req.scene not in SCENES:
+        raise ValueError(f"unknown scene {req.scene!r}; use one of {', '.join(SCENES)}")
+    if req.trajectory != PATROL:
+        raise ValueError(f"scene {req.scene!r} has its own trajectory {PATROL!r}, not {req.trajectory!r}")
+    if req.moving_cars_per_km > 0:
+        raise ValueError("--moving-cars drive on streets; the indoor scenes are static")
+    scene, traj, _ = build_indoor(req.scene, need, req.seed, speed=req.speed)
+    sim = Simulator(traj, sensor, seed=req.seed, scene=scene, motion_distortion=req.motion_distortion,
+                    frame_id=req.frame_id)
+    return sim, traj.subset(req.start_index, req.scans, req.stride)
 
 
 def write_sequence(req: SimulationRequest, output: Union[str, Path], bag: bool = True, overwrite: bool = False,
@@ -87,6 +107,8 @@ def write_sequence(req: SimulationRequest, output: Union[str, Path], bag: bool =
             "stride": req.stride, "motion_distortion": bool(req.motion_distortion), "frame_id": req.frame_id,
             "moving_cars_per_km": float(req.moving_cars_per_km), "max_grade": req.max_grade,
             "scene_primitives": sim.scene.num_primitives}
+    if req.scene != "street":  # street outputs keep their simulation.yaml byte for byte
+        meta = {"scene": req.scene, **meta}
     writer = SequenceWriter(output, bag=bag, overwrite=overwrite, metadata=meta)
     runs = sim.run(indices)
     if progress:
