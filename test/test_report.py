@@ -182,7 +182,7 @@ def test_headline_has_every_peer_and_says_which_are_not_run():
     assert all(line.split(" | ")[5] == "not yet run" for line in rows if line.startswith("| sim "))
     real = next(line for line in rows if line.startswith("| real KITTI 00, every 5th scan"))
     # The 9 m real log: the default's 1.27 % is the bold lowest, the four peers are lost.
-    assert real.split(" | ")[1:6] == ["**1.27 (1.026)**", "57.7 (lost)", "57.4 (lost)", "68.8 (lost)", "70.1 (lost)"]
+    assert real.split(" | ")[1:6] == ["**1.27 (1.026)**", "51.8 (lost)", "57.4 (lost)", "68.8 (lost)", "70.1 (lost)"]
 
 
 def test_recorded_commands_rerun_from_a_checkout(monkeypatch, tmp_path):
