@@ -101,3 +101,48 @@ def test_global_answer_without_overlap_is_refused(seq00):
     k, res, _ = GlobalRecovery(("kiss_matcher",)).register(voxel_downsample(scans[AFTER - FIRST].points, 0.3),
                                                            [voxel_downsample(scans[BEFORE - FIRST].points, 0.3)])
     assert k == 0 and res.valid, res
+
+
+def test_network_answer_without_overlap_is_refused_above_the_ground(seq00, shipped_model):
+    """Default engine, shipped network, global recovery off (so that the network's pairs alone decide): a stream of
+    scans 55, 56 and then 93, 51 m on (no overlap with either). Before the structure check, the network's answer
+    for 93 against keyframe 55 (GICP moved it 0.2 m, fit 0.31 >= min_fit 0.2) was the recovered pose, 51 m / 72 deg
+    off, and anchored everything after it; its fit was the two ground planes': above the ground it fits < 0.2, and
+    it is refused like the global verification refuses such answers."""
+    from rdmnet_core.registration import RefineConfig, RefinedRegistrar, Refiner, Registrar
+
+    scans, gt = seq00
+    idx = [55, 56, 93]
+    assert np.linalg.norm((inverse(gt[56 - FIRST]) @ gt[93 - FIRST])[:3, 3]) > 45  # no overlap with 55 or 56
+    net = RefinedRegistrar(Registrar.from_checkpoint(shipped_model, device="cpu"), Refiner(RefineConfig()))
+    eng = OdometryEngine(OdometryConfig(**NO_GLOBAL), net)
+    last = [eng.process(scans[i - FIRST]).estimate for i in idx][-1]
+    assert last.pose_source != SRC_RECOVERY, last.message
+    assert "recovery failed" in last.message and "1 refused above the ground" in last.message, last.message
+    assert eng.stats["recoveries"]["failed"] == 1, eng.stats["recoveries"]
+
+
+def test_network_recovery_across_a_gap_still_accepted(seq00, shipped_model):
+    """The same engine over the suite's 0.9 s gap in the second turn (scans 73-75 lost): scan 76 is recovered by
+    the network's first pair against scan 72, its fit above the ground far over the bound."""
+    import re
+
+    from rdmnet_core.pair_metrics import icp_refined_ground_truth
+    from rdmnet_core.registration import RefineConfig, RefinedRegistrar, Refiner, Registrar
+
+    scans, gt = seq00
+    idx = [70, 71, 72, 76]
+    net = RefinedRegistrar(Registrar.from_checkpoint(shipped_model, device="cpu"), Refiner(RefineConfig()))
+    eng = OdometryEngine(OdometryConfig(**NO_GLOBAL), net)
+    ests = [eng.process(scans[i - FIRST]).estimate for i in idx]
+    first = ests[-1]
+    # (scan indices of the stream are relative to FIRST)
+    assert first.pose_source == SRC_RECOVERY and f"against last scan {72 - FIRST} " in first.message, first.message
+    above = float(re.search(r"above ground (\d\.\d+)", first.message).group(1))
+    assert above >= 0.4, first.message  # measured 0.535 (the wrong answer of the test above: < 0.2)
+    # against the recorded relative pose refined by ICP of the two raw scans, as the hard gap suite scores it
+    # (tools/bench_gaps.py icp_truth: the recorded GPS/INS poses are off by up to 1.4 deg on these turn pairs)
+    truth = icp_refined_ground_truth(scans[72 - FIRST].points, scans[76 - FIRST].points,
+                                     inverse(gt[72 - FIRST]) @ gt[76 - FIRST])
+    rre, rte = pose_error(inverse(ests[2].pose) @ first.pose, truth)
+    assert rte < 0.5 and rre < 1.0, (rte, rre)  # measured 0.02 m / 0.16 deg (recorded truth: 0.42 m / 0.34 deg)

@@ -8,17 +8,19 @@ Both jobs are pure functions of point arrays (so that they can run anywhere, :mo
 * ``edge(points, ref_points, keys)``: ``candidates`` of a keyframe edge (older keyframe ``ref_points`` -> newer
   ``points``), with the network's per-cloud work done once per keyframe (:class:`~.prepared.PreparedKeyframes`).
 * ``recover(points, refs, hypotheses)``: recovery's search, hypothesis by hypothesis (a reference, optionally
-  pre-rotated), until one is accepted: GICP from the network's answer moves it little and the fit is plausible.
+  pre-rotated), until one is accepted: GICP from the network's answer moves it little, the fit is plausible and so
+  is the fit above the ground (the global verification's check 3, :mod:`rdmnet_core.recovery.verification`).
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
 from dataclasses import dataclass
-from typing import Any, List, Optional, Sequence, Tuple
+from typing import Any, ClassVar, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..config_io import Range, check_ranges
 from ..fit import FitConfig, ReferenceFit
 from ..geometry import inverse, rigid, rotation_angle
 from ..types import FailureReason, Registration
@@ -49,11 +51,24 @@ class EdgeCandidates:
 
 @dataclass
 class RecoverySettings:
-    """When recovery accepts a network answer (OdometryConfig's recovery_max_correction_* and min_fit)."""
+    """When recovery accepts a network answer (OdometryConfig's recovery_max_correction_* and min_fit; the
+    structure check's values are the global verification's, VerificationConfig)."""
 
     max_correction_m: float = 1.0
     max_correction_deg: float = 3.0
     min_fit: float = 0.2
+    # Any two road scans fit through their ground planes, and the older references of the hypotheses may not
+    # overlap the scan at all: the shipped network's answer for real KITTI 00 scan 93 against scan 55 (51 m back;
+    # calibrated confidence 0.30 >= 0.26) was moved 0.42 m / 1.9 deg by GICP and fits 0.31, but 0.16 above the
+    # ground; the right ones of the hard gap suite fit 0.52-0.88 there (docs/benchmarks.md). 0: no check.
+    min_structure_fit: float = 0.2
+    ground_clearance_m: float = 0.3
+
+    RANGES: ClassVar[Dict[str, Range]] = {"min_structure_fit": Range(ge=0, le=1),  # a fraction of points
+                                          "ground_clearance_m": Range(ge=0, le=5)}  # as VerificationConfig's
+
+    def __post_init__(self) -> None:
+        check_ranges(self, "recovery")
 
 
 @dataclass
@@ -63,7 +78,9 @@ class Recovered:
     hypothesis: int = -1
     best: Optional[Candidate] = None
     network_fit: float = 0.0
+    structure_fit: Optional[float] = None  # the accepted answer's fit above the ground (None: not checked)
     tried: int = 0
+    structure_refused: int = 0  # answers that passed the correction and fit bounds but not the structure fit
     # Global registration after the hypotheses failed (rdmnet_core.odometry.recovery.recover_then_global): the
     # reference it matched (-1: none), its verified rdmnet_core.recovery.GlobalResult, its CPU seconds.
     global_tried: bool = False
@@ -154,9 +171,12 @@ class NetworkJobs:
                 hypotheses: Sequence[Tuple[int, Optional[np.ndarray]]],
                 fits: Optional[Sequence[Optional[ReferenceFit]]] = None) -> Recovered:
         """Try ``hypotheses`` ((index into ``refs``, rotation or None), in order) until one is accepted."""
+        from ..recovery.verification import structure_reference, structure_score  # its package imports this one
+
         s = self.recovery
         out = Recovered()
         built: List[Optional[ReferenceFit]] = list(fits) if fits is not None else [None] * len(refs)
+        structures: dict = {}  # reference index -> its above-ground fit (None: nothing above the ground)
         for h, (k, rotation) in enumerate(hypotheses):
             out.tried += 1
             if built[k] is None:
@@ -168,7 +188,18 @@ class NetworkJobs:
             corr = inverse(net.transform) @ refined.transform
             agree = (np.linalg.norm(corr[:3, 3]) <= s.max_correction_m
                      and np.degrees(rotation_angle(corr)) <= s.max_correction_deg)
-            if agree and refined.fit >= s.min_fit:
-                out.hypothesis, out.best, out.network_fit = h, refined, net.fit
-                return out
+            if not (agree and refined.fit >= s.min_fit):
+                continue
+            sfit = None
+            if s.min_structure_fit > 0:
+                if k not in structures:
+                    structures[k] = structure_reference(refs[k], self.fit_config, s.ground_clearance_m)
+                sfit = structure_score(points, structures[k], refined.transform, s.ground_clearance_m)
+                if sfit < s.min_structure_fit:
+                    out.structure_refused += 1
+                    LOG.info("recovery: hypothesis %d (reference %d) refused: fit %.3f but %.3f above the ground "
+                             "(< %.2f): ground planes alone", h, k, refined.fit, sfit, s.min_structure_fit)
+                    continue
+            out.hypothesis, out.best, out.network_fit, out.structure_fit = h, refined, net.fit, sfit
+            return out
         return out

@@ -147,8 +147,10 @@ def recover_then_global(jobs: Any, glob: Optional[GlobalRecovery], points: np.nd
         if i == 0 and cheap:  # the cheap methods failed: the network's remaining pairs before its full circle
             rest = jobs.recover(points, refs, tried[n:], fits)
             found.tried += rest.tried
+            found.structure_refused += rest.structure_refused
             if rest.best is not None:
                 found.hypothesis, found.best, found.network_fit = n + rest.hypothesis, rest.best, rest.network_fit
+                found.structure_fit = rest.structure_fit
                 return found
     return found
 
@@ -185,16 +187,19 @@ def outcome(found: Recovered, tried: Sequence[Hypothesis], keyframes: Sequence[K
                     f"above ground {res.structure_fit:.3f}; {found.tried} network pair(s) failed first; "
                     f"{found.global_cpu_s:.2f} s CPU)")
         return out
+    # answers that fitted only through the ground planes (NetworkJobs.recover), said where they were refused
+    refused = f", {found.structure_refused} refused above the ground" if found.structure_refused else ""
     if found.best is None:
-        out.note = f"recovery failed ({found.tried} pair(s) tried"
+        out.note = f"recovery failed ({found.tried} pair(s) tried{refused}"
         out.note += f", then global registration: {found.global_cpu_s:.2f} s CPU)" if found.global_tried else ")"
         return out
     k, rotation = tried[found.hypothesis]
     out.keyframe, out.best = keyframes[k], found.best
     what = "keyframe" if keyframes[k].kf_id >= 0 else "last scan"
     out.note = (f"recovered against {what} {keyframes[k].scan_index} (fit {found.best.fit:.3f}, network "
-                f"{found.network_fit:.3f}{', prior-rotated' if rotation is not None else ''}; "
-                f"{found.tried} pair(s) tried)")
+                f"{found.network_fit:.3f}"
+                f"{'' if found.structure_fit is None else f', above ground {found.structure_fit:.3f}'}"
+                f"{', prior-rotated' if rotation is not None else ''}; {found.tried} pair(s) tried{refused})")
     return out
 
 

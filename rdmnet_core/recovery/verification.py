@@ -33,7 +33,8 @@ from ..fit import FitConfig, ReferenceFit
 from ..geometry import inverse, rigid, rotation_angle
 from ..registration import GicpConfig, GicpRegistrar
 
-__all__ = ["VerificationConfig", "Verdict", "Verifier", "above_ground", "judge"]
+__all__ = ["VerificationConfig", "Verdict", "Verifier", "above_ground", "judge", "structure_reference",
+           "structure_score"]
 
 # Refusal reasons (stable strings: benchmark tables, the engine's recovery notes).
 REFUSED_GICP = "gicp_failed"
@@ -129,14 +130,26 @@ def judge(seed: np.ndarray, refined: np.ndarray, fit: float, structure_fit: floa
                    dt, dr, reason)
 
 
+def structure_reference(ref: np.ndarray, fit: FitConfig, clearance: float) -> Optional[ReferenceFit]:
+    """The measure of fit on the points of ``ref`` above the ground (check 3 of the module docstring), built once
+    per reference; None when fewer than two points are left (nothing above the ground scores 0)."""
+    structure = above_ground(ref, clearance)
+    return ReferenceFit(structure, fit) if len(structure) >= 2 else None
+
+
+def structure_score(src: np.ndarray, ref: Optional[ReferenceFit], transform: np.ndarray, clearance: float) -> float:
+    """The structure fit of ``transform`` (src -> ref): ``ref`` from :func:`structure_reference`. Shared by this
+    verification and the network recovery's acceptance (rdmnet_core.network_jobs.NetworkJobs.recover)."""
+    return ref.score(above_ground(src, clearance), transform) if ref is not None else 0.0
+
+
 class VerifiedReference:
     """A reference cloud with what every verification against it needs, built once: its two fits."""
 
     def __init__(self, ref: np.ndarray, config: VerificationConfig) -> None:
         self.points = ref
         self.fit = ReferenceFit(ref, config.fit)
-        structure = above_ground(ref, config.ground_clearance_m)
-        self.structure_fit = ReferenceFit(structure, config.fit) if len(structure) >= 2 else None
+        self.structure_fit = structure_reference(ref, config.fit, config.ground_clearance_m)
 
 
 class Verifier:
@@ -151,9 +164,7 @@ class Verifier:
 
     def score(self, src: np.ndarray, ref: VerifiedReference, transform: np.ndarray) -> tuple:
         """(fit, structure fit) of ``transform`` (src -> ref)."""
-        c = self.config
-        structure = above_ground(src, c.ground_clearance_m)
-        sfit = ref.structure_fit.score(structure, transform) if ref.structure_fit is not None else 0.0
+        sfit = structure_score(src, ref.structure_fit, transform, self.config.ground_clearance_m)
         return ref.fit.score(src, transform), sfit
 
     def verify(self, src: np.ndarray, ref: VerifiedReference, seed: np.ndarray) -> Verdict:
