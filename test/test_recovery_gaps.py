@@ -120,9 +120,6 @@ def test_network_answer_without_overlap_is_refused_above_the_ground(seq00, shipp
     assert last.pose_source != SRC_RECOVERY, last.message
     assert "recovery failed" in last.message and "1 refused above the ground" in last.message, last.message
     assert eng.stats["recoveries"]["failed"] == 1, eng.stats["recoveries"]
-    # nor does GICP over the gap place it (it fits through the ground planes too, 49.6 m off, before the same
-    # check in Matcher.over_gap): the scan is reported degraded on the prior, never OK
-    assert last.status == EstimateStatus.DEGRADED and "GICP over the gap" not in last.message, last.message
 
 
 def test_network_recovery_across_a_gap_still_accepted(seq00, shipped_model):

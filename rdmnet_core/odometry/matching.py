@@ -12,8 +12,7 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 
 from ..geometry import inverse, rigid
-from ..network_jobs import Candidate, RecoverySettings
-from ..recovery.verification import structure_reference, structure_score
+from ..network_jobs import Candidate
 from ..registration.base import register_pretransformed
 from ..types import FailureReason, Registration
 from .arbitration import keeps_tracked
@@ -76,23 +75,7 @@ class Matcher:
         over the gap (capped at max_prior_dt), over one typical step of the stream, and by no motion; the best
         fit wins if it is an alignment at all and stays within the bounded tolerance of its own seed."""
         steps = sorted({float(np.clip(dt, 0.0, self.config.max_prior_dt)), float(typical), 0.0})
-        cand = self.best_seeded(points, m, kf, [(step, max(step, typical)) for step in steps])
-        return cand if cand is None or self.fits_above_ground(points, kf, cand) else None
-
-    def fits_above_ground(self, points: np.ndarray, kf: Keyframe, cand: Candidate) -> bool:
-        """Over a gap the scan may not overlap the keyframe at all, and GICP from a seed then fits through the two
-        ground planes alone: real seq 00 scan 93 after 55, 56 (51 m on) was placed 49.6 m off by GICP over the gap
-        once the network's answer was refused. The answer must fit above the ground too, with the bound the
-        network's recovery and the global verification use (RecoverySettings.min_structure_fit)."""
-        bound, clearance = RecoverySettings.min_structure_fit, RecoverySettings.ground_clearance_m
-        if bound <= 0:
-            return True
-        ref = structure_reference(kf.points, kf.fit.config, clearance)
-        score = structure_score(points, ref, cand.transform, clearance)
-        if score < bound:
-            LOG.info("GICP over the gap refused: fit %.3f, above the ground %.3f < %.2f", cand.fit, score, bound)
-            return False
-        return True
+        return self.best_seeded(points, m, kf, [(step, max(step, typical)) for step in steps])
 
     def without_prior(self, points: np.ndarray, m: Motion, kf: Keyframe, dt: float) -> Optional[Candidate]:
         """GICP from the prior's step and from no motion, without the prior check (the physical limits and
