@@ -66,10 +66,18 @@ odometry:
   tracker: keyframe
   # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
   # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
-  # scale_reference_range, at most 1 and at least min_scale. The medians of the real KITTI seq 00 scans span
-  # 6.5-9.8 m, so 6 m leaves every street as it was; a 4 m room gets 0.67 x. 0 = off.
+  # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. The medians of the
+  # real KITTI seq 00 scans span 6.5-9.8 m, so 6 m leaves every street as it was (a reference of 10 m, 0.97 x on
+  # seq 00's first scan, already moved its drift 0.84 -> 0.86 %, every-5th 1.27 -> 1.30 %, sim kitti-06 10 Hz
+  # 0.08 -> 0.10 %; 15 m: 1.08 / 1.35 / 0.10 %). Indoors the sizes want to shrink faster than the range (measured,
+  # issue #31, 150-scan simulated scenes, 10 m-segment drift): the 4 m room (VLP-16 / OS1-64) 0.88 / 0.92 % at
+  # 0.68 x, 0.34 / 0.21 % at 0.46 x (this rule), 0.36-0.84 / 0.08-0.23 % anywhere in 0.2-0.5 x; hence the square, 0.46 x
+  # there. The floor: the 1.6 m corridor's VLP-16 drifts 2.2 % at 0.15 x and 1.9 % at 0.2 x (the correspondence
+  # distance, 1 m x scale, near the 0.14 m it moves per scan), 0.40 / 0.21 % at 0.25 x (0.66 / 0.19 % at 0.27 x).
+  # The garage (median 7.2 m, like a street) is not scaled. 0 = off.
   scale_reference_range: 6.0  # m [range: >= 0]
-  min_scale: 0.15  # [range: (0, 1]]
+  scale_exponent: 2.0  # [range: [1, 4]]
+  min_scale: 0.25  # [range: (0, 1]]
   # tracker keyframe, still: still_window registered poses within still_range_ratio x the median range (clamped
   # to [1, 5] cm) and still_rotation_deg of the first are a sensor standing still, until one leaves those bounds
   # around where it stopped (rdmnet_core.tracking.StillState). While still the pose is the mean of the window's

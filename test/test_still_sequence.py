@@ -11,6 +11,7 @@ from rdmnet_core.registration.factory import RegistrarConfig
 from rdmnet_core.sources import open_source
 from rdmnet_core.sources.still import StillConfig, StillSource, add_sensor_noise, forth_and_back, \
     load_base_scans, write_still_sequence
+from rdmnet_core.tracking import tracker_scale
 from rdmnet_core.types import EstimateStatus, Scan
 
 
@@ -68,15 +69,16 @@ def test_default_engine_stands_still_for_15_s(shared_data, which):
     eng = OdometryEngine(OdometryConfig(), make_registrar(reg), tracker=make_tracker(reg))
     est = [eng.process(s).estimate for s in src]
     trans, rot = _max_offset(est)
-    # measured: norlab 1.51 cm / 0.044 deg (the recording itself jitters ~1 cm), indoor 0.38 cm / 0.033 deg
+    # measured: norlab 1.51 cm / 0.044 deg (the recording itself jitters ~1 cm), indoor 0.22 cm / 0.014 deg
+    # (0.38 cm / 0.033 deg at the linear rule's 0.67 x)
     assert trans < 0.02 and rot < 0.2, (trans, rot)
     s = eng.stats
     assert s["keyframes"] == 1 and sum(e.is_keyframe for e in est) == 1
     assert s["recoveries"]["attempted"] == 0 and s["degraded"] == 0 and s["keyframe_resets"] == 0
     assert s["pose_sources"] == {"init": 1, "tracking": len(est) - 1}
     assert s["still_scans"] >= len(est) - 1 - OdometryConfig().still_window
-    if which == "indoor":  # scale from the 4 m median range: 0.67 x the street's sizes
-        assert 0.6 < eng._keyframe.scale < 0.75 and eng._tracker.config.max_correspondence_distance < 0.75
+    if which == "indoor":  # scale from the 4 m median range: (4 / 6) ** 2, 0.45 x the street's sizes
+        assert 0.4 < eng._keyframe.scale < 0.5 and eng._tracker.config.max_correspondence_distance < 0.5
     else:  # outdoors (20.6 m): the KITTI sizes as they were
         assert eng._keyframe.scale == 1.0 and eng._tracker.config.max_correspondence_distance == 1.0
     eng.reset()  # the tracker's own sizes come back
@@ -85,7 +87,8 @@ def test_default_engine_stands_still_for_15_s(shared_data, which):
 
 def test_indoor_pair_still_registers(shared_data):
     """The real indoor pair (0.49 m apart) through the engine with GICP: the scaled tracker lands within 3 cm /
-    0.5 deg of small_gicp's fine estimate (measured 1.7 cm / 0.34 deg; KITTI sizes: 4.3 cm / 0.71 deg)."""
+    0.5 deg of small_gicp's fine estimate (measured 1.7 cm / 0.26 deg at 0.45 x, 1.7 cm / 0.34 deg at 0.67 x;
+    KITTI sizes: 4.3 cm / 0.71 deg)."""
     folder = shared_data / "velodyne_indoor_pair"
     T = np.loadtxt(folder / "T_target_source_small_gicp.txt")  # an estimate, not ground truth
     base = load_base_scans(folder)
@@ -104,3 +107,18 @@ def test_still_settings_are_checked():
         OdometryConfig(min_scale=0.0)
     with pytest.raises(ConfigError):
         OdometryConfig(scale_reference_range=-1.0)
+    with pytest.raises(ConfigError):
+        OdometryConfig(scale_exponent=0.5)  # a small scene would shrink less than its range
+
+
+def test_tracker_scale_square_below_the_street_with_a_floor():
+    """The default rule (issue #31 indoor sweep): 1 from the 6 m reference up (every real KITTI scan), the square
+    of median / reference below it (a 4.08 m room: 0.46 x), never below 0.25 (the 1.6 m corridor)."""
+    c = OdometryConfig()
+    scale = lambda m: tracker_scale(m, c.scale_reference_range, c.min_scale, c.scale_exponent)  # noqa: E731
+    assert scale(6.5) == 1.0 and scale(9.8) == 1.0 and scale(6.0) == 1.0
+    assert scale(4.08) == pytest.approx((4.08 / 6.0) ** 2) and 0.45 < scale(4.08) < 0.47
+    assert scale(1.62) == 0.25 and scale(0.01) == 0.25
+    assert tracker_scale(3.0, 6.0, 0.1) == pytest.approx(0.5)  # exponent 1: the linear rule
+    with pytest.raises(ValueError, match="exponent"):
+        tracker_scale(3.0, 6.0, 0.1, float("nan"))

@@ -76,7 +76,7 @@ class KeyframeTracking:
         if keep.sum() < c.min_points:
             return  # the engine skips this scan as too small; the next first scan derives them
         self.median_range = median = float(np.median(r[keep]))
-        self.scale = s = tracker_scale(median, c.scale_reference_range, c.min_scale)
+        self.scale = s = tracker_scale(median, c.scale_reference_range, c.min_scale, c.scale_exponent)
         if s < 1.0:
             self.preprocess_config = dataclasses.replace(c, voxel_size=c.voxel_size * s)
             if self._base_icp is not None:

@@ -61,17 +61,20 @@ def derive_sizes(scale: ScanScale, *, voxel_size, voxel_range_ratio: float, min_
     return DerivedSizes(voxel, source, still, near, voxel * float(refine_voxel_ratio))
 
 
-def tracker_scale(median_range: float, reference_range: float, min_scale: float) -> float:
+def tracker_scale(median_range: float, reference_range: float, min_scale: float, exponent: float = 1.0) -> float:
     """Factor on the keyframe tracker's metric sizes (voxels, source resolution, correspondence distance), all tuned
-    on KITTI streets: 1 for a scene whose median range is at least ``reference_range``, else proportional to it,
-    never below ``min_scale``. Proportional because in a smaller scene every structure is closer and finer: a 0.3 m
-    voxel of a 4 m room averages across walls, doors and furniture that a street's voxel never holds together.
-    ``reference_range`` 0: off (1)."""
+    on KITTI streets: 1 for a scene whose median range is at least ``reference_range``, else (median range /
+    ``reference_range``) ** ``exponent``, never below ``min_scale``. Smaller in a smaller scene because every
+    structure is closer and finer: a 0.3 m voxel of a 4 m room averages across walls, doors and furniture that a
+    street's voxel never holds together. ``exponent`` > 1 shrinks the sizes faster than the range, for a reference
+    that must stay at the nearest street's median (see OdometryConfig.scale_exponent). ``reference_range`` 0: off (1)."""
     if not reference_range > 0:
         return 1.0
     if not np.isfinite(median_range) or median_range <= 0:
         raise ValueError(f"tracker_scale: median range must be finite and > 0, got {median_range!r}")
-    return float(np.clip(median_range / reference_range, min_scale, 1.0))
+    if not (np.isfinite(exponent) and exponent > 0):
+        raise ValueError(f"tracker_scale: exponent must be finite and > 0, got {exponent!r}")
+    return float(np.clip(min(median_range / reference_range, 1.0) ** exponent, min_scale, 1.0))
 
 
 __all__ = ["ScanScale", "DerivedSizes", "derive_sizes", "tracker_scale"]
