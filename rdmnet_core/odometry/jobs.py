@@ -78,6 +78,7 @@ class JobRunner:
         self._stats = stats
         self._pending: List[Tuple[int, str, Any, Callable]] = []  # (generation, kind, future, finish)
         self.recovery_pending = False
+        self._draining = False  # the backlog was full: edges wait until it is empty (run_or_submit)
 
     @property
     def pending(self) -> int:
@@ -92,9 +93,17 @@ class JobRunner:
         if mode == "sync":
             return finish(local[0](*local[1:]))
         e = self._stats.edges
-        if len(self._pending) >= c.max_pending_jobs:
+        if not self._pending:
+            self._draining = False
+        # Once the backlog is full, further edges are skipped until it has drained, not just until one slot frees:
+        # the edges the network then does are consecutive, so each one's older keyframe is the newer one of the edge
+        # before, prepared (and encoded) already (network_jobs.PreparedKeyframes). Refilling one slot at a time
+        # accepts every third or fourth edge of a highway drive, none of them consecutive: every edge then prepares
+        # both keyframes (measured: 2 of 20 edges reused a prepared keyframe).
+        if len(self._pending) >= c.max_pending_jobs or (kind == EDGE and self._draining):
             if kind == EDGE:
                 e.skipped_backlog += 1
+                self._draining = True
                 LOG.warning("keyframe worker backlog full (%d jobs): edge kept from tracking", len(self._pending))
             return None
         if mode == "process":
