@@ -19,28 +19,49 @@ or underflow. Same iterates in exact arithmetic; in float32 the valid log scores
 ~1e-6 (test_heads_golden checks both against the official output). ~7x faster on CPU. `method="log"` is the
 official log-domain computation, kept for reference checks: with `crop=False` as well it is bit-identical to the
 official output (what `rdmnet_core.model.kpconv.set_exact_arithmetic` selects).
+
+Early stop (`tolerance`, exp path only, issue #32): most patches converge long before `num_iterations` (on the
+KITTI 09 pair 10/14 with the shipped model, 50 iterations: the 64-point bucket's patches need 11-50, mean 25, the
+small buckets 11). At the end of every absorb block each patch's relative row marginal error is known for free
+(`_block`); a patch whose error is <= `tolerance` keeps its scalings and leaves the active batch, so the slow
+few do not keep the whole batch iterating; `num_iterations` stays the cap. Default 1e-7: there the early-stopped
+log scores differ from the full-count ones by <= 1.8e-7 in float64 (a float32 ulp at |score| ~ 1) and by one
+float32 ulp in the float32 output (1.9e-6 at |score| in [16, 32)), far below the golden tolerances (1e-4), with the
+same fine correspondences; Sinkhorn CPU 45 -> 26 ms per edge. 0 or None: always num_iterations, bit-identical to
+the loop before the early stop. Disabled under autograd (see `exp_sinkhorn_normalization`).
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["LearnableLogOptimalTransport"]
+__all__ = ["LearnableLogOptimalTransport", "DEFAULT_TOLERANCE"]
+
+DEFAULT_TOLERANCE = 1e-7  # relative row marginal error of a converged patch (module docstring)
 
 
 class LearnableLogOptimalTransport(nn.Module):
+    """`num_iterations`: the Sinkhorn iterations (the cap when `tolerance` > 0); `tolerance`: relative row marginal
+    error at which a patch stops early (exp path without autograd; 0 or None: never); see the module docstring."""
+
     def __init__(self, num_iterations: int, inf: float = 1e12, crop: bool = True, method: str = "exp",
-                 absorb_every: int = 10):
+                 absorb_every: int = 10, tolerance: Optional[float] = DEFAULT_TOLERANCE):
         super().__init__()
         if method not in ("exp", "log"):
             raise ValueError(f"method must be 'exp' or 'log', got {method!r}")
         if absorb_every < 1:
             raise ValueError(f"absorb_every must be >= 1, got {absorb_every}")
+        if tolerance is not None and not tolerance >= 0:
+            raise ValueError(f"tolerance must be >= 0 or None, got {tolerance}")
         self.crop = bool(crop)
         self.method = method
         self.absorb_every = int(absorb_every)
+        self.tolerance = float(tolerance or 0.0)
+        # Diagnostics of the last forward: per-patch iteration counts of each exp-domain solve (one tensor per size
+        # bucket, patches in bucket order); empty when only the log domain ran.
+        self.iterations_run: List[Tensor] = []
         if num_iterations < 1:
             raise ValueError(f"num_iterations must be >= 1, got {num_iterations}")
         self.num_iterations = int(num_iterations)
@@ -65,6 +86,20 @@ class LearnableLogOptimalTransport(nn.Module):
         u = log_mu - torch.logsumexp(scores, dim=2)  # iteration 1 in the log domain (v = 0)
         v = log_nu - torch.logsumexp(scores + u.unsqueeze(2), dim=1)
         mu, nu = torch.exp(log_mu).unsqueeze(2), torch.exp(log_nu).unsqueeze(2)  # (B, M, 1), (B, N, 1)
+        # Early stop only without autograd: a training loss differentiates the unrolled fixed-count iteration
+        # (cfg.sinkhorn_iterations); a data-dependent depth and per-patch re-indexing would change that graph.
+        # Not on meta tensors either (shape-only runs: no values to test convergence on).
+        grad = torch.is_grad_enabled() and scores.requires_grad
+        if self.tolerance > 0 and not grad and scores.device.type != "meta":
+            u, v, iterations = self._scale_until_converged(scores, u, v, mu, nu)
+        else:
+            u, v = self._scale(scores, u, v, mu, nu)
+            iterations = torch.full(scores.shape[:1], self.num_iterations, dtype=torch.long, device=scores.device)
+        self.iterations_run.append(iterations)
+        return (scores + u.unsqueeze(2) + v.unsqueeze(1)).masked_fill(masks, -self.inf).to(dtype)
+
+    def _scale(self, scores: Tensor, u: Tensor, v: Tensor, mu: Tensor, nu: Tensor) -> Tuple[Tensor, Tensor]:
+        """Iterations 2..num_iterations on every patch (the loop as before the early stop: tolerance 0 is it)."""
         remaining = self.num_iterations - 1
         tiny = scores.new_full((1, 1, 1), torch.finfo(scores.dtype).tiny)
         while remaining > 0:
@@ -79,7 +114,49 @@ class LearnableLogOptimalTransport(nn.Module):
             u = u + torch.log(a[..., 0].clamp_min(tiny[0, 0, 0]))
             v = v + torch.log(b[..., 0].clamp_min(tiny[0, 0, 0]))
             remaining -= steps
-        return (scores + u.unsqueeze(2) + v.unsqueeze(1)).masked_fill(masks, -self.inf).to(dtype)
+        return u, v
+
+    def _scale_until_converged(self, scores: Tensor, u: Tensor, v: Tensor, mu: Tensor,
+                               nu: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """`_scale`, but a patch leaves the batch once its row marginal error is <= `tolerance` (checked at the end
+        of every absorb block), so that a few slow patches do not keep the whole batch iterating. Returns u, v and
+        the iterations each patch ran (num_iterations at most). No autograd (in-place writes)."""
+        u, v = u.clone(), v.clone()
+        iterations = torch.ones(scores.shape[:1], dtype=torch.long, device=scores.device)  # iteration 1: log domain
+        active = torch.arange(scores.shape[0], device=scores.device)
+        s, ua, va, mua, nua = scores, u, v, mu, nu
+        remaining = self.num_iterations - 1
+        while remaining > 0 and active.numel() > 0:
+            steps = min(self.absorb_every, remaining)
+            ua, va, error = self._block(s, ua, va, mua, nua, steps)
+            iterations[active] += steps
+            remaining -= steps
+            done = error <= self.tolerance
+            if remaining > 0 and bool(done.any()):
+                u[active[done]], v[active[done]] = ua[done], va[done]
+                keep = ~done
+                active, s, ua, va, mua, nua = active[keep], s[keep], ua[keep], va[keep], mua[keep], nua[keep]
+        u[active], v[active] = ua, va
+        return u, v, iterations
+
+    @staticmethod
+    def _block(scores: Tensor, u: Tensor, v: Tensor, mu: Tensor, nu: Tensor,
+               steps: int) -> Tuple[Tensor, Tensor, Tensor]:
+        """`steps` iterations on one absorbed kernel; returns the new u, v and each patch's relative row marginal
+        error before the last step, max |a_prev / a - 1| over its valid rows (row sums of diag(a_prev) K diag(b_prev)
+        are a_prev * K b_prev = a_prev * mu / a: free, no extra mat-vec; the last plan is closer still)."""
+        tiny = scores.new_full((1, 1, 1), torch.finfo(scores.dtype).tiny)
+        kernel = torch.exp(scores + u.unsqueeze(2) + v.unsqueeze(1))  # padded entries: exp(-1e12) = 0
+        kernel_t = kernel.transpose(1, 2)
+        a, b = torch.ones_like(mu), torch.ones_like(nu)  # a = 1: block start = the absorbed plan
+        for _ in range(steps):
+            a_prev = a
+            a = mu / torch.baddbmm(tiny, kernel, b)
+            b = nu / torch.baddbmm(tiny, kernel_t, a)
+        error = torch.where(mu > 0, (a_prev / a - 1.0).abs(), torch.zeros_like(a)).amax(dim=(1, 2))
+        u = u + torch.log(a[..., 0].clamp_min(tiny[0, 0, 0]))
+        v = v + torch.log(b[..., 0].clamp_min(tiny[0, 0, 0]))
+        return u, v, error
 
     def forward(self, scores: Tensor, row_masks: Optional[Tensor] = None, col_masks: Optional[Tensor] = None) -> Tensor:
         """scores (B, M, N), row_masks (B, M) / col_masks (B, N) bool (True = valid) -> log scores (B, M+1, N+1)."""
@@ -87,6 +164,7 @@ class LearnableLogOptimalTransport(nn.Module):
             raise ValueError(f"scores must be (B, M, N), got {tuple(scores.shape)}")
         b, m, n = scores.shape
         device = scores.device
+        self.iterations_run = []
         if row_masks is None:
             row_masks = torch.ones((b, m), dtype=torch.bool, device=device)
         if col_masks is None:
