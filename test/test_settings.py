@@ -267,7 +267,10 @@ def _loader_of(path: Path):
 def test_every_shipped_config_file_loads(path):
     loaded = _loader_of(path)(path)
     if isinstance(loaded, st.EngineSettings):
-        assert (loaded.odometry, loaded.registrar) == (OdometryConfig(), RegistrarConfig())
+        # The overrides change what they say and nothing else (the rest stays the default).
+        expected = dataclasses.replace(OdometryConfig(), tracker="local_map") \
+            if path.name == "tracker_local_map.yaml" else OdometryConfig()
+        assert (loaded.odometry, loaded.registrar) == (expected, RegistrarConfig())
     if isinstance(loaded, st.NodeSettings):
         assert loaded == st.NodeSettings()
     # The YAML views say what the loader accepts, next to each number.
