@@ -9,6 +9,7 @@ import torch
 from golden_utils import PAIRS, load_golden, load_reduced_config, load_reduced_state_dict, requires_golden_kernels, \
     stacked_head_rows, sub_state_dict
 from rdmnet_core.model import kpconv as kp
+from rdmnet_core.model import kpconv_neighbors as kpn
 from rdmnet_core.model.backbone import Decoder, Encoder
 from rdmnet_core.ops import build_pyramid
 
@@ -167,7 +168,7 @@ def test_kpconv_matches_dense_formula_and_is_chunk_invariant(monkeypatch):
     expected = _dense_kpconv(conv, s_feats, q_points, s_points, nbr)
     with torch.no_grad():
         got = conv(s_feats, q_points, s_points, nbr)
-        monkeypatch.setattr(kp, "_CHUNK_ELEMENTS", 64)  # many tiny chunks
+        monkeypatch.setattr(kpn, "_CHUNK_ELEMENTS", 64)  # many tiny chunks
         got_chunked = conv(s_feats, q_points, s_points, nbr)
         kp.set_exact_arithmetic(conv, True)
         got_exact = conv(s_feats, q_points, s_points, nbr)

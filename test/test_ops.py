@@ -265,6 +265,7 @@ def test_kpconv_fast_path_torch_index_branch_equals_numpy_branch(monkeypatch):
     change a row's sum either) and the same gradients. Run here by disabling the numpy branch, on a sentinel-padded
     radius-search table of two stacked flat clouds."""
     import rdmnet_core.model.kpconv as kp
+    import rdmnet_core.model.kpconv_neighbors as kpn
 
     rng = np.random.default_rng(10)
     pts = rng.uniform(-15, 15, (3000, 3)).astype(np.float32) * np.float32([1, 1, 0.1])
@@ -282,8 +283,8 @@ def test_kpconv_fast_path_torch_index_branch_equals_numpy_branch(monkeypatch):
         return out.detach(), f.grad, conv.weights.grad.clone()
 
     fast_numpy = run()
-    monkeypatch.setattr(kp, "_on_numpy", lambda x: False)
-    monkeypatch.setattr(kp, "_CHUNK_ELEMENTS", 1 << 12)  # many chunks on the torch branch too
+    monkeypatch.setattr(kpn, "_on_numpy", lambda x: False)
+    monkeypatch.setattr(kpn, "_CHUNK_ELEMENTS", 1 << 12)  # many chunks on the torch branch too
     fast_torch = run()
     assert torch.equal(fast_numpy[0], fast_torch[0])
     for a, b in zip(fast_numpy[1:], fast_torch[1:]):

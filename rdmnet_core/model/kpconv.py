@@ -25,12 +25,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = [
-    "kernel_point_disposition", "KPConv", "NeighborGeometry", "set_exact_arithmetic", "GroupNorm", "UnaryBlock", "LastUnaryBlock", "ConvBlock",
-    "ResidualBlock", "maxpool", "nearest_upsample",
-]
+from .kpconv_neighbors import NeighborGeometry, _flat_nonzero, _floor_div, _less_than
 
-_CHUNK_ELEMENTS = 1 << 18  # (real neighbour pairs x K) distance entries per chunk (1 MB: stays in L2)
+__all__ = ["kernel_point_disposition", "KPConv", "NeighborGeometry", "set_exact_arithmetic", "GroupNorm", "UnaryBlock",
+           "LastUnaryBlock", "ConvBlock", "ResidualBlock", "maxpool", "nearest_upsample"]
+
+_FAR = 1e30  # squared distance to the padding columns of the distance GEMM (never within sigma)
 _PAD_DISTANCE = 1e6
 
 
@@ -70,94 +70,14 @@ def _init_kernel_points(kernel_size: int, radius: float) -> torch.Tensor:
     return (pts * radius).to(torch.float32)
 
 
-def _on_numpy(x: torch.Tensor) -> bool:
-    """Whether the index helpers below may go through numpy (CPU tensors; other devices stay in torch)."""
-    return x.device.type == "cpu"
-
-
-def _flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
-    """Flat (row-major) positions of the True entries. numpy's on CPU: ~3x faster than torch.nonzero there."""
-    if _on_numpy(mask):
-        return torch.from_numpy(np.flatnonzero(mask.numpy()))
-    return torch.nonzero(mask.reshape(-1)).squeeze(1)
-
-
-def _less_than(x: torch.Tensor, threshold: float) -> torch.Tensor:
-    """x < threshold as a bool tensor (no autograd). numpy's on CPU: ~3x faster than torch's comparison there."""
-    x = x.detach()
-    if _on_numpy(x):
-        a = x.numpy()
-        # As torch does: a Python scalar takes the array's dtype (float32 distances compare in float32).
-        return torch.from_numpy(a < (a.dtype.type(threshold) if a.dtype.kind == "f" else threshold))
-    return x < threshold
-
-
-def _floor_div(x: torch.Tensor, d: int) -> torch.Tensor:
-    """x // d for non-negative int64 x (numpy's division by a scalar on CPU, several times faster there)."""
-    if _on_numpy(x):
-        return torch.from_numpy(x.numpy() // d)
-    return torch.div(x, d, rounding_mode="floor")
-
-
-class NeighborGeometry:
-    """The real (non-padding) neighbour pairs of one neighbour table: what every fast-path KPConv on that table
-    needs before its own kernel points and features enter. The encoder builds it once per table and shares it
-    between the 2-3 blocks that use it. Pairs are in row-major table order (grouped by query row).
-
-    Attributes: `x_aug` (5, E) float32, columns [x, |x|^2, 1] with x = support - query (coordinate-major, so the
-    distance GEMM reads it as a transposed operand without a copy); `sup` (E,) support index; `sup_k` (E,)
-    sup * K - (chunk-local pair index) * K (see the end of __init__);
-    `row_start` (M,) index of each row's first pair; `num_rows`; `kernel_size`; `chunks`: (first row, end row,
-    first pair, end pair) ranges of whole rows with about `_CHUNK_ELEMENTS / kernel_size` pairs each (bounded
-    working memory for the (pairs, K) distance blocks)."""
-
-    def __init__(self, q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
-                 kernel_size: int = 15):
-        n_s = s_points.shape[0]
-        m_total, h = neighbor_indices.shape
-        flat = _flat_nonzero(_less_than(neighbor_indices, n_s))  # real neighbours, row-major
-        row = _floor_div(flat, max(h, 1))
-        self.sup = neighbor_indices.reshape(-1).index_select(0, flat)
-        self.kernel_size = kernel_size
-        self.num_rows = m_total
-        e_total = flat.shape[0]
-        x_aug = q_points.new_empty((5, e_total))
-        s_cols, q_cols = s_points.detach().T.contiguous(), q_points.detach().T.contiguous()
-        for c in range(3):  # coordinate by coordinate: 1-D gathers into contiguous rows
-            torch.index_select(s_cols[c], 0, self.sup, out=x_aug[c])
-            x_aug[c].sub_(q_cols[c].index_select(0, row))
-        torch.mul(x_aug[0], x_aug[0], out=x_aug[3])
-        x_aug[3].addcmul_(x_aug[1], x_aug[1]).addcmul_(x_aug[2], x_aug[2])
-        x_aug[4].fill_(1.0)
-        self.x_aug = x_aug
-        counts = torch.bincount(row, minlength=m_total)
-        row_end = torch.cumsum(counts, 0)
-        self.row_start = row_end - counts
-        # Row ranges of ~step pairs each (rows never split: every row's sum stays in one chunk).
-        row_end_np = row_end.cpu().numpy()
-        step = max(1, _CHUNK_ELEMENTS // max(1, kernel_size))
-        cuts = np.unique(np.searchsorted(row_end_np, np.arange(step, e_total, step), side="left") + 1)
-        bounds = [0] + [int(c) for c in cuts if 0 < c < m_total] + [m_total]
-        self.chunks = []
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            e0 = int(row_end_np[a - 1]) if a > 0 else 0
-            self.chunks.append((a, b, e0, int(row_end_np[b - 1]) if b > 0 else 0))
-        # Row of pair e's support in the (N * K, Cout) per-kernel-point table, minus the chunk-local flat position
-        # e_local * K of its distance row: adding a non-zero's flat position (e_local * K + k) gives sup * K + k.
-        local = torch.arange(e_total, device=flat.device)
-        for a, b, e0, e1 in self.chunks:
-            local[e0:e1] -= e0
-        self.sup_k = self.sup * kernel_size - local * kernel_size
-
-
 class KPConv(nn.Module):
     """Rigid KPConv. Two arithmetic paths give the same function (within float32 rounding):
 
     * fast (default, ``exact = False``): only real (non-padding) neighbours and only non-zero influences are
       touched. On raw KITTI most of a stage-1 neighbour row is padding (70 %) and each neighbour sees 1-2 of the
       15 kernel points (3 % of the (M, H, K) influences are > 0), so the dense formula wastes ~30x the work.
-      Squared distances come from one (E, 5) x (5, K) GEMM, |x - k|^2 = |x|^2 - 2 x.k + |k|^2 (exact where it
-      matters: the centre kernel point is 0 and the query's own neighbour entry is 0, so that pair is exactly 0;
+      Squared distances come from one (E, 5) x (5, 16) GEMM (K padded), |x - k|^2 = |x|^2 - 2 x.k + |k|^2 (exact
+      where it matters: the centre kernel point is 0 and the query's own neighbour entry is 0, so that pair is 0;
       elsewhere the rounding is ~1e-7 |x|^2, far below the feature tolerance); the non-zero influences are found
       with numpy on CPU (comparison and flatnonzero ~3x faster than torch's there) and the sqrt is taken on them
       only. Features are projected first, g = f W_k for every support and kernel point ((N, Cin) x (Cin, K*Cout),
@@ -202,8 +122,11 @@ class KPConv(nn.Module):
         if geometry is None or geometry.kernel_size != k:
             geometry = NeighborGeometry(q_points, s_points, neighbor_indices, k)
         kp = self.kernel_points
-        # Columns of the (5, K) factor of the squared distance: [x, |x|^2, 1] . [-2 k, 1, |k|^2].
-        k_aug = torch.cat([-2.0 * kp, kp.new_ones(k, 1), (kp * kp).sum(1, keepdim=True)], 1).T
+        # Columns of the (5, stride) factor of the squared distance: [x, |x|^2, 1] . [-2 k, 1, |k|^2], then
+        # padding columns [0, 0, _FAR] (a distance no influence reaches).
+        k_aug = kp.new_zeros((5, geometry.stride))
+        k_aug[4, k:] = _FAR
+        k_aug[:, :k] = torch.cat([-2.0 * kp, kp.new_ones(k, 1), (kp * kp).sum(1, keepdim=True)], 1).T
         sigma2 = self.sigma * self.sigma
         # Per-support, per-kernel-point outputs: g[n * K + k] = f_n W_k, so that a query's output is ONE weighted
         # sum of rows, sum over its non-zero (neighbour h, kernel point k) pairs of influence * g[h * K + k].
@@ -213,12 +136,12 @@ class KPConv(nn.Module):
             if e1 == e0:
                 outs.append(s_feats.new_zeros((r1 - r0, c_out)))
                 continue
-            sq = geometry.x_aug[:, e0:e1].T @ k_aug  # (e, K), pair-major: non-zeros come out grouped by row
-            flat = _flat_nonzero(_less_than(sq, sigma2))  # ascending pair * K + kernel point
-            rows_g = geometry.sup_k[e0:e1].index_select(0, _floor_div(flat, k)).add_(flat)  # sup * K + k
+            sq = geometry.x_aug[:, e0:e1].T @ k_aug  # (e, stride), pair-major: non-zeros come out grouped by row
+            flat = _flat_nonzero(_less_than(sq, sigma2))  # ascending pair * stride + kernel point
+            rows_g = geometry.sup_k[e0:e1].index_select(0, _floor_div(flat, geometry.stride)).add_(flat)  # sup*K + k
             influence = sq.reshape(-1).index_select(0, flat).clamp_(min=0.0).sqrt_().mul_(-1.0 / self.sigma).add_(1.0)
             # Each query row's first non-zero: its first pair's first flat position.
-            offsets = torch.searchsorted(flat, (geometry.row_start[r0:r1] - e0) * k)
+            offsets = torch.searchsorted(flat, (geometry.row_start[r0:r1] - e0) * geometry.stride)
             outs.append(F.embedding_bag(rows_g, g, offsets, mode="sum", per_sample_weights=influence))
         out = torch.cat(outs, 0) if len(outs) != 1 else outs[0]
         if out.shape[0] == 0:

@@ -83,12 +83,30 @@ def grid_subsample_cloud_numpy(p: np.ndarray, voxel_size: float) -> np.ndarray:
     cell -= cell.min(axis=1, keepdims=True)  # non-negative (rounding can give -1), order unchanged
     ext = cell.max(axis=1) + 1
     key = (cell[0] * ext[1] + cell[1]) * ext[2] + cell[2]  # ascending key == lexicographic (ix, iy, iz)
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-    sums = np.zeros((counts.shape[0], 3), np.float32)
+    inverse, counts = _cell_ranks(key)
+    sums = np.zeros((3, counts.shape[0]), np.float32)
     # np.add.at is unbuffered and walks the points in input order: the exact float32 sequential sum of the C++ code.
-    np.add.at(sums, inverse, p)
+    # One coordinate at a time: the 1-D case takes numpy's fast path (~8x the (N, 3) one), same order, same bits.
+    for c in range(3):
+        np.add.at(sums[c], inverse, pt[c])
     scale = (1.0 / counts.astype(np.float64)).astype(np.float32)
-    return sums * scale[:, None]
+    out = np.empty((counts.shape[0], 3), np.float32)
+    np.multiply(sums.T, scale[:, None], out=out)
+    return out
+
+
+def _cell_ranks(key: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """np.unique(key, return_inverse=True, return_counts=True) without the unique values: each point's rank
+    among the sorted distinct keys and each key's count (~2x faster than np.unique, which does more)."""
+    perm = np.argsort(key)  # any sort: the ranks depend on the key values only
+    sorted_key = key[perm]
+    first = np.empty(key.shape[0], bool)
+    first[:1] = True
+    np.not_equal(sorted_key[1:], sorted_key[:-1], out=first[1:])
+    inverse = np.empty(key.shape[0], np.int64)
+    inverse[perm] = np.cumsum(first) - 1
+    counts = np.diff(np.flatnonzero(first), append=key.shape[0])
+    return inverse, counts
 
 
 def grid_subsample_cloud_torch(p: torch.Tensor, voxel_size: float) -> torch.Tensor:

@@ -26,10 +26,11 @@ Back ends (identical output):
 """
 from __future__ import annotations
 
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from .grid_subsample import map_clouds, select_backend
@@ -39,7 +40,7 @@ __all__ = ["radius_search", "RadiusSearchResult", "radius_search_cloud_numpy", "
 _KEY_INVALID = np.iinfo(np.int64).max
 _MARGIN = 8  # extra KD-tree candidates beyond the limit, absorbs float64-vs-float32 order swaps
 _REL_GUARD = 1e-5  # relative guard band (float32 d2 error is ~3 ulp = 4e-7)
-_SAMPLE_QUERIES = 256  # queries sampled to estimate the neighbour pairs of a search ("auto" method)
+_SAMPLE_QUERIES = 64  # queries sampled to estimate a search's neighbour pairs ("auto"; 256: same within 3 %)
 _PAIRS_BUDGET = 2.0  # "pairs" while the expected pairs <= this x n_q x (limit + margin) (the k-NN candidates)
 
 
@@ -62,30 +63,15 @@ def _radius2_f32(radius: float) -> np.float32:
     return r32 * r32
 
 
-def _d2_f32_np(q: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Exact canonical squared distance between broadcast float32 arrays (..., 3)."""
-    d = q - s
-    return (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2]
-
-
-def _gathered_d2_np(q: np.ndarray, s_cols: Sequence[np.ndarray], idx: np.ndarray) -> np.ndarray:
-    """Canonical d2 between q[i] and support idx[i, j] -> (n_q, k) float32. Coordinate by coordinate, in place,
-    because this is the hot loop of the CPU pyramid."""
-    d2 = None
-    for c in range(3):
-        d = s_cols[c][idx]  # (n_q, k)
-        np.subtract(q[:, c:c + 1], d, out=d)
-        d *= d
-        if d2 is None:
-            d2 = d
-        else:
-            d2 += d  # ((dx*dx + dy*dy) + dz*dz): same association as the C++ code
-    return d2
-
-
 def _guard_bound(r2: np.float32) -> float:
     """KD-tree (float64) search radius that contains every pair with float32 d2 < r2."""
     return float(np.sqrt(np.float64(r2))) * (1.0 + _REL_GUARD) + 1e-9
+
+
+def _kd_tree(points: np.ndarray) -> cKDTree:
+    """float64 KD-tree of (n, 3) points. Sliding-midpoint splits build in 2/3 of the time of median splits, same
+    query speed; the tree only proposes candidates (tests and order are exact float32): no result depends on it."""
+    return cKDTree(points.astype(np.float64), balanced_tree=False)
 
 
 def _expected_pairs(q: np.ndarray, s_tree: cKDTree, bound: float) -> float:
@@ -120,7 +106,7 @@ def radius_search_cloud_numpy(
         return RadiusSearchResult(out, np.zeros(n_q, np.int64))
     r2 = _radius2_f32(radius)
     bound = _guard_bound(r2)
-    tree = tree if tree is not None else cKDTree(s.astype(np.float64))
+    tree = tree if tree is not None else _kd_tree(s)
     # Keys (row, d2, index) need row bits + index bits + 31 (non-negative float32 d2) <= 63.
     key_bits_ok = _bits(n_q) + _bits(n_s) <= 32
     if method == "auto":
@@ -144,51 +130,60 @@ def _cloud_pairs(q, s, r2, bound, width, offset, sentinel, out, tree, q_tree, se
     if self_search:
         # Each unordered pair {a, b} (a < b) once: d2(a, b) == d2(b, a) bit for bit (q - s is an exact negation
         # of s - q, the squares are equal), so one d2 serves both directed entries; the diagonal is d2 = 0.
-        pairs = tree.query_pairs(bound, output_type="ndarray")
-        a, b = np.ascontiguousarray(pairs.T)
-        d2 = _pair_d2(q_cols, q_cols, a, b)
-        keep = d2 < r2
-        a, b, d2 = a[keep], b[keep], d2[keep]
-        diag = np.arange(n_q)
-        rows = np.concatenate([a, b, diag])
-        cols = np.concatenate([b, a, diag])
-        d2 = np.concatenate([d2, d2, np.zeros(n_q, np.float32)])
+        a, b = np.ascontiguousarray(tree.query_pairs(bound, output_type="ndarray").T)
+        diag = np.arange(n_q, dtype=np.int64)
+        parts = [(a, b, True), (b, a, True), (diag, diag, False)]
     else:
-        if q_tree is None:
-            q_tree = cKDTree(q.astype(np.float64))
-        found = q_tree.sparse_distance_matrix(tree, bound, output_type="ndarray")
-        rows, cols = np.ascontiguousarray(found["i"]), np.ascontiguousarray(found["j"])
-        d2 = _pair_d2(q_cols, s_cols, rows, cols)
-        keep = d2 < r2
-        rows, cols, d2 = rows[keep], cols[keep], d2[keep]
-    # One sort orders every row by (d2, index): key = row | d2 bits (31, order-preserving for d2 >= 0) | index.
+        q_tree = q_tree if q_tree is not None else _kd_tree(q)
+        hits = q_tree.sparse_distance_matrix(tree, bound, output_type="ndarray")
+        a, b = np.ascontiguousarray(hits["i"]), np.ascontiguousarray(hits["j"])
+        parts = [(a, b, True)]
+    d2 = _pair_d2(q_cols, s_cols, a, b)
+    # ONE sort of 64-bit keys row | d2 bits (31, order-preserving for d2 >= 0) | support index orders every row.
+    # The guard band's pairs (d2 >= r2, found by the KD-tree, no neighbours) stay in: they sort after every
+    # neighbour of their row; `found` counts them, `counts` does not.
     col_bits = _bits(n_s)
-    keys = rows.astype(np.int64)
-    keys <<= 31
-    keys |= d2.view(np.int32)
-    keys <<= col_bits
-    keys |= cols
+    mid = np.left_shift(d2.view(np.int32), col_bits, dtype=np.int64)
+    outside = np.flatnonzero(d2 >= r2)
+    keys = np.empty(sum(rows.shape[0] for rows, _, _ in parts), np.int64)
+    found, counts, start = np.zeros(n_q, np.int64), np.zeros(n_q, np.int64), 0
+    for rows, cols, has_d2 in parts:
+        part = keys[start:start + rows.shape[0]]
+        start += rows.shape[0]
+        np.left_shift(rows, 31 + col_bits, out=part)
+        if has_d2:
+            part |= mid
+            if outside.size:
+                counts -= np.bincount(rows[outside], minlength=n_q)
+        part |= cols
+        found += np.bincount(rows, minlength=n_q)
     keys.sort()
-    rows = keys >> (31 + col_bits)
-    counts = np.bincount(rows, minlength=n_q)
-    # Sorted entry e of row r has rank e - start(r); it lands at flat position r * width + rank of the head.
-    shift = np.arange(n_q, dtype=np.int64) * width - (np.cumsum(counts) - counts)
-    pos = shift[rows]
-    pos += np.arange(keys.shape[0])
-    sel = pos < (rows + 1) * width  # rank < width
-    head = np.full((n_q, width), sentinel, np.int64)
-    head.reshape(-1)[pos[sel]] = (keys[sel] & ((1 << col_bits) - 1)) + offset
-    out[:, :width] = head
-    return RadiusSearchResult(out, counts.astype(np.int64))
+    counts += found
+    # Row r's keys start at the sum of the earlier rows' `found`; its first min(counts, width) are the head.
+    # Sorted support indices plus one sentinel slot at the end that every missing rank points to.
+    sorted_cols = np.empty(keys.shape[0] + 1, np.int64)
+    np.bitwise_and(keys, (1 << col_bits) - 1, out=sorted_cols[:-1])
+    sorted_cols[:-1] += offset
+    sorted_cols[-1] = sentinel
+    rank = np.arange(width, dtype=np.int64)
+    pos = (np.cumsum(found) - found)[:, None] + rank
+    np.putmask(pos, rank >= counts[:, None], keys.shape[0])
+    head = out[:, :width]
+    if head.flags.c_contiguous:
+        np.take(sorted_cols, pos, out=head)
+    else:
+        head[:] = sorted_cols.take(pos)
+    return RadiusSearchResult(out, counts)
 
 
-def _pair_d2(q_cols: np.ndarray, s_cols: np.ndarray, qi: np.ndarray, si: np.ndarray) -> np.ndarray:
-    """Canonical float32 d2 between query qi[e] and support si[e] -> (E,), coordinate by coordinate; q_cols /
-    s_cols are the (3, n) coordinate columns."""
+def _pair_d2(q_cols, s_cols, qi: np.ndarray, si: np.ndarray) -> np.ndarray:
+    """Canonical float32 d2 between query qi and support si (index arrays of broadcastable shapes, si's the
+    result's), coordinate by coordinate and in place (the hot loop of the CPU pyramid); q_cols / s_cols: the
+    (3, n) coordinate columns (or 3 sequences)."""
     d2 = None
     for c in range(3):
-        d = q_cols[c].take(qi)
-        d -= s_cols[c].take(si)
+        d = s_cols[c].take(si)
+        np.subtract(q_cols[c].take(qi), d, out=d)
         d *= d
         if d2 is None:
             d2 = d
@@ -212,7 +207,7 @@ def _cloud_knn(q, s, r2, bound, limit, width, offset, sentinel, out, tree) -> Ra
     saturated = idx[:, -1] < n_s  # KD-tree rows are distance sorted, misses (index n_s) last
     # Missing candidates (index n_s) hit an infinitely far dummy support: d2 = inf, never valid, sorted last.
     s_cols = [np.append(s[:, c], np.float32(np.inf)) for c in range(3)]
-    d2 = _gathered_d2_np(q, s_cols, idx)
+    d2 = _pair_d2(np.ascontiguousarray(q.T), s_cols, np.arange(n_q)[:, None], idx)
     idx += offset
     keys = d2.view(np.int32).astype(np.int64)
     keys <<= 32
@@ -244,7 +239,7 @@ def _exact_rows_numpy(tree, q, s, q64_rows, rows, r2, bound, width, offset):
     sizes = np.array([len(x) for x in lists], np.int64)
     cand = np.concatenate([np.asarray(x, np.int64) for x in lists]) if sizes.sum() else np.zeros(0, np.int64)
     row_of = np.repeat(np.arange(len(rows)), sizes)
-    d2 = _d2_f32_np(q[rows][row_of], s[cand])
+    d2 = _pair_d2(np.ascontiguousarray(q.T), np.ascontiguousarray(s.T), rows[row_of], cand)
     key = (d2.view(np.int32).astype(np.int64) << 32) | (cand + offset)
     order = np.lexsort((key, row_of))
     key, row_of = key[order], row_of[order]
@@ -354,16 +349,10 @@ def radius_search(
                                   radius, neighbor_limit, ss, sentinel)
         for (qs, qn), (ss, sn) in zip(q_split, s_split)
     ]
-    max_count = max((int(r.counts.max()) for r in results if r.counts.numel()), default=0)
-    width = min(neighbor_limit, max_count)
-    cols = []
-    for r in results:
-        idx = r.indices[:, :width]
-        if idx.shape[1] < width:  # a cloud with fewer supports than the width
-            fill = torch.full((idx.shape[0], width - idx.shape[1]), sentinel, dtype=torch.int64, device=idx.device)
-            idx = torch.cat([idx, fill], 1)
-        cols.append(idx)
-    return torch.cat(cols, 0)
+    width = min(neighbor_limit, max((int(r.counts.max()) for r in results if r.counts.numel()), default=0))
+    # A cloud with fewer supports than the width is padded with the sentinel.
+    return torch.cat([F.pad(r.indices[:, :width], (0, width - min(width, r.indices.shape[1])), value=sentinel)
+                      for r in results], 0)
 
 
 def _radius_search_numpy(q_points, s_points, q_split, s_split, radius, limit, sentinel,
@@ -380,7 +369,7 @@ def _radius_search_numpy(q_points, s_points, q_split, s_split, radius, limit, se
     def tree_of(arr: np.ndarray, start: int, n: int) -> cKDTree:
         key = (arr.__array_interface__["data"][0], arr.shape, start, n)
         if key not in cache:
-            cache[key] = cKDTree(arr[start:start + n].astype(np.float64))
+            cache[key] = _kd_tree(arr[start:start + n])
         return cache[key]
 
     alloc = min(limit, max((n for _, n in s_split), default=0))
