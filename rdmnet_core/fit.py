@@ -33,10 +33,13 @@ class FitConfig:
 class ReferenceFit:
     """A reference (keyframe) cloud with its k-d tree, built once; ``score`` is thread-safe (read-only queries)."""
 
-    def __init__(self, ref_points: np.ndarray, config: FitConfig) -> None:
+    def __init__(self, ref_points: np.ndarray, config: FitConfig, one_shot: bool = False) -> None:
+        """``one_shot``: the fit of a single score (the registrar's confidence). Its tree splits at the sliding
+        midpoint instead of the median: the same answers (the queries are exact), built in 2/3 of the time and
+        queried ~10 % slower (real KITTI 09 scan, 13900 points: build + spacing + one score 4.4 -> 3.9 ms)."""
         self.config = config
         ref = np.asarray(ref_points[:, :3], dtype=np.float64)
-        self._tree = cKDTree(ref)
+        self._tree = cKDTree(ref, balanced_tree=not one_shot)
         # Sparse clouds (a 16-beam sensor, a thinned scan) have no neighbour within one voxel even when perfectly
         # aligned: the radius is at least 1.5x the reference's median point spacing (0.22 m on 0.3 m voxels of
         # an HDL-64E scan, so 0.32 m there; 0.7 m on the 3000-point synthetic ring scans, so 1.07 m).

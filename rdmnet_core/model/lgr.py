@@ -26,6 +26,7 @@ Everything is batched torch on the input device (the 3x3 SVDs included).
 """
 from __future__ import annotations
 
+import math
 from typing import Optional, Tuple
 
 import torch
@@ -53,16 +54,16 @@ def weighted_procrustes(src_points: Tensor, ref_points: Tensor, weights: Optiona
     b = src_points.shape[0]
     if weights is None:
         weights = torch.ones_like(src_points[:, :, 0])
-    weights = torch.where(weights < weight_thresh, torch.zeros_like(weights), weights)
+    weights = weights.masked_fill(weights < weight_thresh, 0.0)
     weights = (weights / (weights.sum(dim=1, keepdim=True) + eps)).unsqueeze(2)
     src_c = (src_points * weights).sum(dim=1, keepdim=True)
     ref_c = (ref_points * weights).sum(dim=1, keepdim=True)
     h = (src_points - src_c).transpose(1, 2) @ (weights * (ref_points - ref_c))
     u, _, vh = torch.linalg.svd(h)
     v, ut = vh.transpose(1, 2), u.transpose(1, 2)
-    fix = torch.eye(3, dtype=h.dtype, device=h.device).repeat(b, 1, 1)
-    fix[:, -1, -1] = torch.sign(torch.det(v @ ut))
-    r = v @ fix @ ut
+    # v diag(1, 1, sign det(v u^T)) as a column scaling: the same bits as the product with the diagonal matrix
+    sign = torch.sign(torch.det(v @ ut))
+    r = torch.cat([v[:, :, :2], v[:, :, 2:] * sign[:, None, None]], dim=2) @ ut
     t = ref_c.transpose(1, 2) - r @ src_c.transpose(1, 2)
     transform = torch.eye(4, dtype=h.dtype, device=h.device).repeat(b, 1, 1)
     transform[:, :3, :3] = r
@@ -80,12 +81,69 @@ class WeightedProcrustes(nn.Module):
         return weighted_procrustes(src_points, ref_points, weights, self.weight_thresh, self.eps)
 
 
+def _hypothesis_residuals(ref: Tensor, src: Tensor, transforms: Tensor) -> Tensor:
+    """|ref_i - T_p src_i| (P, N) for every transform T_p (P, 4, 4): the rotations of all P as one (N, 3) x (3, 3P)
+    product instead of P batched (N, 3) x (3, 3) ones (x3 faster at P = 100, N = 1400; the products may round
+    differently in the last bit)."""
+    p, n = transforms.shape[0], src.shape[0]
+    rotations_t = transforms[:, :3, :3].transpose(1, 2).permute(1, 0, 2).reshape(3, 3 * p)  # [R_0^T ... R_P^T]
+    moved = (src @ rotations_t).view(n, p, 3).transpose(0, 1) + transforms[:, None, :3, 3]
+    return torch.linalg.norm(ref[None] - moved, dim=2)
+
+
+def _se3_exp(xi: Tensor) -> Tensor:
+    """exp of the twist [[omega]x, v; 0, 0] (xi = (omega, v), 6 finite values; same dtype and device) in closed
+    form: R = I + a K + b K^2, t = (I + b K + c K^2) v with K = [omega]x, K^2 = omega omega^T - theta^2 I,
+    a = sin(theta)/theta, b = (1 - cos(theta))/theta^2, c = (theta - sin(theta))/theta^3 (their series below
+    0.01 rad, where the quotients lose digits). The same matrix as torch.linalg.matrix_exp to rounding (closer to
+    the exact one: matrix_exp is off by up to 8e-11 near 0.02 rad), without its scaling-and-squaring (80 us a call
+    on the CPU)."""
+    if xi.requires_grad:  # autograd: the differentiable matrix exponential of the twist
+        twist = torch.zeros(4, 4, dtype=xi.dtype, device=xi.device)
+        twist[:3, :3] = _skew(xi[None, :3])[0]
+        twist[:3, 3] = xi[3:]
+        return torch.linalg.matrix_exp(twist)
+    w0, w1, w2, v0, v1, v2 = xi.tolist()
+    omega, v = (w0, w1, w2), (v0, v1, v2)
+    theta2 = w0 * w0 + w1 * w1 + w2 * w2
+    if theta2 < 1e-4:
+        a = 1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0 * (1.0 - theta2 / 42.0))
+        b = 0.5 * (1.0 - theta2 / 12.0 * (1.0 - theta2 / 30.0 * (1.0 - theta2 / 56.0)))
+        c = (1.0 - theta2 / 20.0 * (1.0 - theta2 / 42.0 * (1.0 - theta2 / 72.0))) / 6.0
+    else:
+        theta = math.sqrt(theta2)
+        a = math.sin(theta) / theta
+        b = 2.0 * math.sin(0.5 * theta) ** 2 / theta2
+        c = (theta - math.sin(theta)) / (theta2 * theta)
+    k = ((0.0, -w2, w1), (w2, 0.0, -w0), (-w1, w0, 0.0))
+    k2 = [[omega[i] * omega[j] - (theta2 if i == j else 0.0) for j in range(3)] for i in range(3)]
+    eye = [[1.0 if i == j else 0.0 for j in range(3)] for i in range(3)]
+    rot = [[eye[i][j] + a * k[i][j] + b * k2[i][j] for j in range(3)] for i in range(3)]
+    jac = [[eye[i][j] + b * k[i][j] + c * k2[i][j] for j in range(3)] for i in range(3)]
+    t = [sum(jac[i][j] * v[j] for j in range(3)) for i in range(3)]
+    rows = [rot[i] + [t[i]] for i in range(3)] + [[0.0, 0.0, 0.0, 1.0]]
+    return torch.tensor(rows, dtype=xi.dtype, device=xi.device)
+
+
 def _skew(v: Tensor) -> Tensor:
     """(N, 3) -> (N, 3, 3) cross-product matrices [v]x."""
     zero = torch.zeros_like(v[:, 0])
     return torch.stack([torch.stack([zero, -v[:, 2], v[:, 1]], 1),
                         torch.stack([v[:, 2], zero, -v[:, 0]], 1),
                         torch.stack([-v[:, 1], v[:, 0], zero], 1)], 1)
+
+
+def _normal_equations(p: Tensor, info: Tensor, info_e: Tensor, w: Tensor) -> Tuple[Tensor, Tensor]:
+    """sum_i w_i J_i^T W_i J_i (6, 6) and sum_i w_i J_i^T W_i e_i (6,) for J_i = d(exp(xi) p_i)/d(omega, v) at
+    xi = 0 = [-[p_i]x, I], W_i = info_i, info_e = W_i e_i, by cross products instead of (N, 6, 3) matrix products:
+    J^T W = [[p]x W; W] (as [p]x^T = -[p]x), and a row g of it times -[p]x is (p x g)^T."""
+    pw = p[:, :, None].expand(-1, -1, 3)
+    jt_info = torch.cat([torch.linalg.cross(pw, info, dim=1), info], dim=1) * w[:, None, None]  # (N, 6, 3)
+    rotational = torch.linalg.cross(p[:, None, :].expand(-1, 6, 3), jt_info, dim=2).sum(0)
+    hessian = torch.cat([rotational, jt_info.sum(0)], dim=1)
+    wg = info_e * w[:, None]
+    grad = torch.cat([torch.linalg.cross(p, wg, dim=1).sum(0), wg.sum(0)])
+    return hessian, grad
 
 
 class LocalGlobalRegistration(nn.Module):
@@ -130,6 +188,10 @@ class LocalGlobalRegistration(nn.Module):
         else:
             real = score_mat
         k = min(self.k, real.shape[1], real.shape[2])
+        if self.confidence_threshold >= 0 and k > 0:
+            return self._sparse_correspondence_matrix(real, k, row_dustbin if self.use_dustbin else None,
+                                                      col_dustbin if self.use_dustbin else None,
+                                                      ref_knn_masks, src_knn_masks)
         ref_scores, ref_idx = real.topk(k=k, dim=2)
         ref_sel = torch.zeros_like(real).scatter_(2, ref_idx, ref_scores)
         src_scores, src_idx = real.topk(k=k, dim=1)
@@ -142,32 +204,80 @@ class LocalGlobalRegistration(nn.Module):
         corr = (ref_corr & src_corr) if self.mutual else (ref_corr | src_corr)
         return corr & ref_knn_masks.unsqueeze(2) & src_knn_masks.unsqueeze(1)
 
+    def _sparse_correspondence_matrix(self, real: Tensor, k: int, row_dustbin: Optional[Tensor],
+                                      col_dustbin: Optional[Tensor], ref_knn_masks: Tensor, src_knn_masks: Tensor
+                                      ) -> Tensor:
+        """The rule above with the tests run on the (B, K, k) top-k picks only, then scattered as booleans: with
+        confidence_threshold >= 0 an entry that is no pick (0 in the dense form) passes no test, so the same matrix
+        without the dense score copies and comparisons."""
+        if k == 1:  # the maximum: top-1 of torch.topk, ties to the first index as torch.max (tested)
+            ref_scores, ref_idx = real.max(dim=2, keepdim=True)
+            src_scores, src_idx = real.max(dim=1, keepdim=True)
+        else:
+            ref_scores, ref_idx = real.topk(k=k, dim=2)
+            src_scores, src_idx = real.topk(k=k, dim=1)
+        b = real.shape[0]
+        # a pick passes the score tests and joins two valid points (the masks on the picks, not on the matrix)
+        ref_ok = (ref_scores > self.confidence_threshold) & ref_knn_masks[:, :, None] & \
+            src_knn_masks.gather(1, ref_idx.reshape(b, -1)).view_as(ref_idx)
+        src_ok = (src_scores > self.confidence_threshold) & src_knn_masks[:, None, :] & \
+            ref_knn_masks.gather(1, src_idx.reshape(b, -1)).view_as(src_idx)
+        if row_dustbin is not None:
+            ref_ok &= ref_scores > row_dustbin
+            src_ok &= src_scores > col_dustbin
+        corr = torch.zeros(real.shape, dtype=torch.bool, device=real.device).scatter_(2, ref_idx, ref_ok)
+        src_corr = torch.zeros_like(corr).scatter_(1, src_idx, src_ok)
+        return corr.logical_and_(src_corr) if self.mutual else corr.logical_or_(src_corr)
+
     def forward(self, ref_knn_points: Tensor, src_knn_points: Tensor, ref_knn_masks: Tensor, src_knn_masks: Tensor,
-                score_mat: Tensor, global_scores: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+                score_mat: Tensor, global_scores: Optional[Tensor] = None, ref_patch_ids: Optional[Tensor] = None,
+                src_patch_ids: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         """-> (ref_corr_points (C, 3), src_corr_points (C, 3), corr_scores (C,), estimated_transform (4, 4) src->ref).
-        Correspondence order: row-major over (patch, ref row, src col)."""
+        Correspondence order: row-major over (patch, ref row, src col). ``ref_patch_ids`` / ``src_patch_ids`` (B,)
+        (optional, the patches' coarse nodes): pairs with the same id hold the same patch of that side, so its
+        points' plane covariances are computed once (a node is in several coarse pairs)."""
         score_mat = torch.exp(score_mat)
         corr_mat = self.compute_correspondence_matrix(score_mat, ref_knn_masks, src_knn_masks)
         if self.use_dustbin:
             score_mat = score_mat[:, :-1, :-1]
-        if self.use_global_score and global_scores is not None:
-            score_mat = score_mat * global_scores.view(-1, 1, 1)
-        score_mat = score_mat * corr_mat.to(score_mat.dtype)
         b_idx, r_idx, s_idx = torch.nonzero(corr_mat, as_tuple=True)
         ref_corr = ref_knn_points[b_idx, r_idx]
         src_corr = src_knn_points[b_idx, s_idx]
+        # the scores of the picks only (the official product with the 0/1 matrix leaves them as they are)
         scores = score_mat[b_idx, r_idx, s_idx]
+        if self.use_global_score and global_scores is not None:
+            scores = scores * global_scores[b_idx]
         transform = self.local_to_global(ref_corr, src_corr, scores, b_idx)
         if self.plane_steps > 0 and ref_corr.shape[0] > 0:
-            ref_cov = self.plane_covariances(ref_knn_points, ref_knn_masks, b_idx, r_idx)
-            src_cov = self.plane_covariances(src_knn_points, src_knn_masks, b_idx, s_idx)
-            transform = self.plane_to_plane(ref_corr, src_corr, scores, transform, ref_cov, src_cov)
+            # both sides in one batch (one eigh, one top-k): each covariance is its own patch's alone
+            n, b = ref_corr.shape[0], ref_knn_points.shape[0]
+            keys = None  # patch identities of the joint batch: even ids the ref side's, odd the src side's
+            if ref_patch_ids is not None and src_patch_ids is not None:
+                keys = torch.cat([2 * ref_patch_ids, 2 * src_patch_ids + 1])
+            cov = self.plane_covariances(torch.cat([ref_knn_points, src_knn_points]),
+                                         torch.cat([ref_knn_masks, src_knn_masks]),
+                                         torch.cat([b_idx, b_idx + b]), torch.cat([r_idx, s_idx]), keys)
+            transform = self.plane_to_plane(ref_corr, src_corr, scores, transform, cov[:n], cov[n:])
         return ref_corr, src_corr, scores, transform
 
-    def plane_covariances(self, knn_points: Tensor, knn_masks: Tensor, patch_idx: Tensor, point_idx: Tensor) -> Tensor:
+    def plane_covariances(self, knn_points: Tensor, knn_masks: Tensor, patch_idx: Tensor, point_idx: Tensor,
+                          patch_keys: Optional[Tensor] = None) -> Tensor:
         """(C, 3, 3) plane-like covariance of each correspondence point from its `plane_neighbours` nearest valid
         points in its own patch: eigenvalues set to (plane_epsilon, 1, 1) along the PCA axes; the identity (a
-        point-to-point term) where fewer than 3 neighbours exist."""
+        point-to-point term) where fewer than 3 neighbours exist. ``patch_keys`` (B,): patches with equal keys are
+        equal (default: all distinct)."""
+        # A patch point picked more than once (from its row and from columns, by several columns, or in another
+        # pair of the same node) is solved once, at its first occurrence.
+        keys = point_idx + knn_points.shape[1] * (patch_idx if patch_keys is None else patch_keys[patch_idx])
+        unique, inverse = torch.unique(keys, return_inverse=True)
+        if unique.shape[0] == keys.shape[0]:
+            return self._plane_covariances(knn_points, knn_masks, patch_idx, point_idx)
+        first = torch.full_like(unique, keys.shape[0]).scatter_reduce_(
+            0, inverse, torch.arange(keys.shape[0], device=keys.device), "amin")
+        return self._plane_covariances(knn_points, knn_masks, patch_idx[first], point_idx[first])[inverse]
+
+    def _plane_covariances(self, knn_points: Tensor, knn_masks: Tensor, patch_idx: Tensor, point_idx: Tensor
+                           ) -> Tensor:
         patches = knn_points[patch_idx]  # (C, K, 3)
         centre = knn_points[patch_idx, point_idx]  # (C, 3)
         dist = torch.linalg.norm(patches - centre[:, None], dim=2)
@@ -180,7 +290,7 @@ class LocalGlobalRegistration(nn.Module):
         dev = (nbrs - mean[:, None]) * valid
         _, axes = torch.linalg.eigh(dev.transpose(1, 2) @ dev / count[..., None])  # ascending: axes[..., 0] = normal
         shape = torch.tensor([self.plane_epsilon, 1.0, 1.0], dtype=axes.dtype, device=axes.device)
-        cov = axes @ torch.diag_embed(shape.expand(axes.shape[0], 3)) @ axes.transpose(1, 2)
+        cov = (axes * shape) @ axes.transpose(1, 2)  # axes diag(shape) axes^T (the column scaling: the same bits)
         eye = torch.eye(3, dtype=cov.dtype, device=cov.device).expand_as(cov)
         return torch.where((count >= 3)[..., None], cov, eye)
 
@@ -196,7 +306,7 @@ class LocalGlobalRegistration(nn.Module):
         dtype = transform.dtype
         src, ref, w = src_corr.double(), ref_corr.double(), scores.double()
         current = transform.double()
-        eye3 = torch.eye(3, dtype=src.dtype, device=src.device)
+        eye6 = torch.eye(6, dtype=src.dtype, device=src.device)
         for _ in range(self.plane_steps):
             rotation = current[:3, :3]
             moved = src @ rotation.T + current[:3, 3]
@@ -206,22 +316,16 @@ class LocalGlobalRegistration(nn.Module):
                 break
             info = torch.linalg.inv(ref_cov[inlier] + rotation @ src_cov[inlier] @ rotation.T)
             p, e, wi = moved[inlier], err[inlier], w[inlier]
+            info_e = (info @ e[..., None])[..., 0]  # (N, 3)
             if self.plane_kernel is not None:
                 scale2 = self.plane_kernel ** 2 / (2.0 * self.plane_epsilon)
-                mahalanobis2 = (e[:, None, :] @ info @ e[..., None])[:, 0, 0]
+                mahalanobis2 = (e * info_e).sum(1)
                 wi = wi / (1.0 + mahalanobis2 / scale2) ** 2
-            # d(exp(xi) p)/d(omega, v) at xi = 0 is [-[p]x, I].
-            jac = torch.cat([-_skew(p), eye3.expand(p.shape[0], 3, 3)], dim=2)  # (N, 3, 6)
-            jt_info = jac.transpose(1, 2) @ info
-            hessian = (wi[:, None, None] * (jt_info @ jac)).sum(0)
-            grad = (wi[:, None] * (jt_info @ e[..., None])[..., 0]).sum(0)
-            xi = -torch.linalg.solve(hessian + 1e-9 * torch.eye(6, dtype=hessian.dtype, device=hessian.device), grad)
+            hessian, grad = _normal_equations(p, info, info_e, wi)
+            xi = -torch.linalg.solve(hessian + 1e-9 * eye6, grad)
             if not bool(torch.isfinite(xi).all()):
                 break
-            twist = torch.zeros(4, 4, dtype=xi.dtype, device=xi.device)
-            twist[:3, :3] = _skew(xi[None, :3])[0]
-            twist[:3, 3] = xi[3:]
-            current = torch.linalg.matrix_exp(twist) @ current
+            current = _se3_exp(xi) @ current
         return current.to(dtype)
 
     def _inlier_scores(self, ref_corr: Tensor, src_corr: Tensor, scores: Tensor, transform: Tensor,
@@ -254,7 +358,7 @@ class LocalGlobalRegistration(nn.Module):
             b_ref = torch.where(vz, ref_corr[src_rows], torch.zeros((), dtype=dtype, device=device))
             b_src = torch.where(vz, src_corr[src_rows], torch.zeros((), dtype=dtype, device=device))
             hyps = self.procrustes(b_src, b_ref, w)  # (P, 4, 4)
-            residuals = torch.linalg.norm(v_ref[None] - apply_transform(v_src[None], hyps), dim=2)  # (P, Nv)
+            residuals = _hypothesis_residuals(v_ref, v_src, hyps)  # (P, Nv)
             inliers = residuals < self.selection_radius
             best = inliers.sum(dim=1).argmax()
             cur_scores = v_scores * inliers[best].to(dtype)

@@ -19,13 +19,19 @@ def pairwise_sq_distance(x: Tensor, y: Tensor, normalized: bool = False) -> Tens
     """Squared distances as the official helper: x^2 - 2xy + y^2 (or 2 - 2xy for unit vectors), clamped at 1e-12
     (RDMNet's clamp keeps sqrt differentiable). x (..., N, C), y (..., M, C) -> (..., N, M)."""
     xy = torch.matmul(x, y.transpose(-1, -2))
+    if xy.requires_grad:  # autograd: the official expression
+        sq = 2.0 - 2.0 * xy if normalized else (torch.sum(x ** 2, dim=-1).unsqueeze(-1) - 2 * xy
+                                                + torch.sum(y ** 2, dim=-1).unsqueeze(-2))
+        return sq.clamp(min=1e-12)
+    # In place on the product: the same roundings as the official expression (-2 xy is exact, and a + b rounds as
+    # b + a), without its (N, M) temporaries, each a fresh allocation that page-faults (160 x 5500 on one thread:
+    # 2.6 ms against 0.3 ms).
+    xy.mul_(-2.0)
     if normalized:
-        sq = 2.0 - 2.0 * xy
+        xy.add_(2.0)
     else:
-        x2 = torch.sum(x ** 2, dim=-1).unsqueeze(-1)
-        y2 = torch.sum(y ** 2, dim=-1).unsqueeze(-2)
-        sq = x2 - 2 * xy + y2
-    return sq.clamp(min=1e-12)
+        xy.add_(torch.sum(x ** 2, dim=-1).unsqueeze(-1)).add_(torch.sum(y ** 2, dim=-1).unsqueeze(-2))
+    return xy.clamp_(min=1e-12)
 
 
 def point_to_node_partition(points: Tensor, nodes: Tensor, point_limit: int, chunk_elements: int = 1 << 22
@@ -48,27 +54,75 @@ def point_to_node_partition(points: Tensor, nodes: Tensor, point_limit: int, chu
     if m == 0 or n == 0:
         return (torch.zeros(n, dtype=torch.long, device=device), torch.zeros(m, dtype=torch.bool, device=device),
                 knn, torch.zeros((m, point_limit), dtype=torch.bool, device=device))
-    block = max(1, int(chunk_elements) // m)
-    own_sq = torch.empty(n, dtype=points.dtype, device=device)
+    k = min(point_limit, n)
+    if m * n <= int(chunk_elements):
+        # One block holds the whole matrix (a keyframe pair: 160 x 5500), the official blocks are that block: one
+        # distance matrix for both passes, and the masked rows are built from the minima (an entry keeps its
+        # distance iff it is its column's minimum) instead of comparing every entry.
+        own_sq, point_to_node = pairwise_sq_distance(nodes, points).min(dim=0)
+        node_masks = torch.zeros(m, dtype=torch.bool, device=device)
+        node_masks[point_to_node] = True
+        _sorted_patches(point_to_node, own_sq, knn, k)
+        return point_to_node, node_masks, knn, knn < n
+    else:
+        point_to_node, node_masks = _blocked_patches(points, nodes, knn, k, int(chunk_elements))
+    knn_masks = point_to_node[knn.clamp_max(n - 1)] == torch.arange(m, device=device)[:, None]
+    knn_masks[:, k:] = False
+    knn = knn.masked_fill(~knn_masks, n)
+    return point_to_node, node_masks, knn, knn_masks
+
+
+def _sorted_patches(point_to_node: Tensor, own_sq: Tensor, knn: Tensor, k: int) -> None:
+    """knn[:, :k] of every node (own points in ascending distance, then the sentinel) without the (M, N) top-k
+    where it gives the same answer. The masked top-k row of a node holds its own distances and 1e12 elsewhere, so
+    its k smallest are its own points sorted by distance (one sort of the N minima) as long as no two of its first
+    k + 1 distances are equal; a node with such a tie (1-2 of 160 on a real KITTI cloud) gets the official top-k on
+    its row, whose order among equal values only that top-k reproduces."""
+    m, n = knn.shape[0], own_sq.shape[0]
+    by_distance = torch.argsort(own_sq, stable=True)
+    order = by_distance[torch.argsort(point_to_node[by_distance], stable=True)]  # by node, then by distance
+    node, dist = point_to_node[order], own_sq[order]
+    counts = torch.bincount(point_to_node, minlength=m)
+    rank = torch.arange(n, device=order.device) - (torch.cumsum(counts, 0) - counts)[node]
+    tie = (node[1:] == node[:-1]) & (dist[1:] == dist[:-1]) & (rank[1:] <= k)
+    official = torch.zeros(m, dtype=torch.bool, device=knn.device)
+    official[node[1:][tie]] = True
+    official[point_to_node[own_sq >= 1e12]] = True  # a distance the mask value does not exceed
+    keep = (rank < k) & ~official[node]
+    knn[node[keep], rank[keep]] = order[keep]
+    rows = torch.nonzero(official).view(-1)
+    if rows.numel():
+        row_of = torch.full((m,), -1, dtype=torch.long, device=knn.device)
+        row_of[rows] = torch.arange(rows.numel(), device=knn.device)
+        own = torch.nonzero(official[point_to_node]).view(-1)
+        masked = torch.full((rows.numel(), n), 1e12, dtype=own_sq.dtype, device=own_sq.device)
+        masked[row_of[point_to_node[own]], own] = own_sq[own]
+        top = masked.topk(k=k, dim=1, largest=False)[1]
+        knn[rows, :k] = top.masked_fill(point_to_node[top] != rows[:, None], n)
+
+
+def _blocked_patches(points: Tensor, nodes: Tensor, knn: Tensor, k: int, chunk_elements: int
+                     ) -> Tuple[Tensor, Tensor]:
+    """point_to_node_partition on blocks of at most `chunk_elements` distances; fills knn[:, :k] (top-k indices of
+    each node's row, non-own points masked) and returns (point_to_node, node_masks)."""
+    n, m = points.shape[0], nodes.shape[0]
+    device = points.device
+    block = max(1, chunk_elements // m)
     point_to_node = torch.empty(n, dtype=torch.long, device=device)
     for s in range(0, n, block):
-        own_sq[s:s + block], point_to_node[s:s + block] = pairwise_sq_distance(nodes, points[s:s + block]).min(dim=0)
+        point_to_node[s:s + block] = pairwise_sq_distance(nodes, points[s:s + block]).min(dim=0)[1]
     node_masks = torch.zeros(m, dtype=torch.bool, device=device)
     node_masks[point_to_node] = True
     # Patches: the official top-k over each node's row with non-own points masked, on row blocks. Not a sort of the
     # own points: exact float32 distance ties occur (golden pairs A-C have them) and top-k orders them depending on
     # the whole row, which only the same top-k on the same row reproduces.
-    k = min(point_limit, n)
-    rows = max(1, int(chunk_elements) // n)
+    rows = max(1, chunk_elements // n)
     for s in range(0, m, rows):
         node_ids = torch.arange(s, min(s + rows, m), device=device)
         sq = pairwise_sq_distance(nodes[s:s + rows], points)
-        sq = sq.masked_fill(point_to_node[None, :] != node_ids[:, None], 1e12)
+        sq = sq.masked_fill_(point_to_node[None, :] != node_ids[:, None], 1e12)
         knn[s:s + rows, :k] = sq.topk(k=k, dim=1, largest=False)[1]
-    knn_masks = point_to_node[knn.clamp_max(n - 1)] == torch.arange(m, device=device)[:, None]
-    knn_masks[:, k:] = False
-    knn = knn.masked_fill(~knn_masks, n)
-    return point_to_node, node_masks, knn, knn_masks
+    return point_to_node, node_masks
 
 
 def gather_patches(values: Tensor, knn_indices: Tensor) -> Tensor:

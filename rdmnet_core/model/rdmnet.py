@@ -73,7 +73,10 @@ def fine_patch_scores(ref_feats_f: Tensor, src_feats_f: Tensor, ref_knn_indices:
     src_padded = torch.cat([src_feats_f, src_feats_f.new_zeros((1, src_feats_f.shape[1]))], dim=0)
     ref_patch = ref_padded[ref_knn_indices]  # (P, K, C)
     src_patch = src_padded[src_knn_indices]  # (P, K, C)
-    return torch.matmul(ref_patch, src_patch.transpose(1, 2)) / ref_feats_f.shape[1] ** 0.5
+    scores = torch.matmul(ref_patch, src_patch.transpose(1, 2))
+    scale = ref_feats_f.shape[1] ** 0.5
+    # in place (the same bits) where autograd keeps nothing: no second (P, K, K) buffer to allocate and fault in
+    return scores / scale if scores.requires_grad else scores.div_(scale)
 
 
 def _pad_gather(points: Tensor, indices: Tensor) -> Tensor:
@@ -244,7 +247,7 @@ class RDMNet(nn.Module):
         with stage("lgr"):
             ref_fine, src_fine, fine_scores, transform = self.fine_matching(
                 ref_corr_knn_points, src_corr_knn_points, ref_corr_knn_masks, src_corr_knn_masks,
-                log_scores, corr_scores)
+                log_scores, corr_scores, ref_patch_ids=ref_corr, src_patch_ids=src_corr)
         out["fine_ref_corr_points"], out["fine_src_corr_points"] = ref_fine, src_fine
         out["fine_corr_scores"] = fine_scores
         out["estimated_transform"] = transform

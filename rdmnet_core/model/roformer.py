@@ -17,7 +17,7 @@ angles, and computes attention as explicit einsum scores, softmax, einsum (rotar
 from __future__ import annotations
 
 import math
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -45,10 +45,20 @@ def rotate_pairs(x: Tensor, theta: Tensor) -> Tensor:
     """Rotate consecutive channel pairs (a, b) of x by theta: (a cos - b sin, b cos + a sin).
 
     x: (..., C) with C even; theta: broadcastable to (..., C) and equal within each pair."""
+    return _rotate_by(x, torch.cos(theta), torch.sin(theta))
+
+
+def _rotate_by(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """rotate_pairs with cos(theta), sin(theta) given (the same operations)."""
     a = x[..., 0::2]
     b = x[..., 1::2]
     rotated_half = torch.stack((-b, a), dim=-1).flatten(-2)  # (-b0, a0, -b1, a1, ...)
-    return x * torch.cos(theta) + rotated_half * torch.sin(theta)
+    return x * cos + rotated_half * sin
+
+
+# (cos, sin) of one cloud's rotation angles (RotaryMultiHeadAttention.rotation): what every rotary layer of a
+# RoFormer stack computes from the same embedding, so the stack computes it once per cloud and passes it on.
+Rotation = Tuple[Tensor, Tensor]
 
 
 class _SinusoidalDivTerm(nn.Module):
@@ -134,12 +144,21 @@ class RotaryMultiHeadAttention(MultiHeadAttention):
         per_head = pos_emb.unflatten(-1, (self.num_heads, self.head_dim // 2)).transpose(-3, -2)
         return torch.sigmoid(per_head.repeat_interleave(2, dim=-1)) * 3.14159265359 * 2
 
-    def forward(self, input_states: Tensor, memory_states: Tensor,
-                input_pos: Optional[Tensor] = None, memory_pos: Optional[Tensor] = None) -> Tensor:
+    def rotation(self, pos_emb: Tensor) -> Rotation:
+        """(cos, sin) of :meth:`angles` (the same values, whichever layer of equal width and heads computes them)."""
+        theta = self.angles(pos_emb)
+        return torch.cos(theta), torch.sin(theta)
+
+    def forward(self, input_states: Tensor, memory_states: Tensor, input_pos: Union[Tensor, Rotation, None] = None,
+                memory_pos: Union[Tensor, Rotation, None] = None) -> Tensor:
+        """``input_pos`` / ``memory_pos``: position embeddings, or their :meth:`rotation` computed before."""
         if input_pos is None or memory_pos is None:
             raise ValueError("rotary self-attention needs position embeddings for queries and keys")
-        q = rotate_pairs(self._split(self.proj_q(input_states)), self.angles(input_pos))
-        k = rotate_pairs(self._split(self.proj_k(memory_states)), self.angles(memory_pos))
+        q_rot = input_pos if isinstance(input_pos, tuple) else self.rotation(input_pos)
+        k_rot = q_rot if memory_pos is input_pos else (
+            memory_pos if isinstance(memory_pos, tuple) else self.rotation(memory_pos))
+        q = _rotate_by(self._split(self.proj_q(input_states)), *q_rot)
+        k = _rotate_by(self._split(self.proj_k(memory_states)), *k_rot)
         v = self._split(self.proj_v(memory_states))
         return self._attend(q, k, v)
 
@@ -197,6 +216,9 @@ class RoFormerStack(nn.Module):
         self.layers = nn.ModuleList([TransformerLayer(d_model, num_heads, rotary=(b == "self")) for b in blocks])
 
     def forward(self, ref_feats: Tensor, src_feats: Tensor, ref_pos: Tensor, src_pos: Tensor) -> Tuple[Tensor, Tensor]:
+        rotary = [layer.attention.attention for block, layer in zip(self.blocks, self.layers) if block == "self"]
+        if rotary:  # every self layer rotates by the same angles (same embedding, width and heads): once per cloud
+            ref_pos, src_pos = rotary[0].rotation(ref_pos), rotary[0].rotation(src_pos)
         for block, layer in zip(self.blocks, self.layers):
             if block == "self":
                 ref_feats = layer(ref_feats, ref_feats, ref_pos, ref_pos)

@@ -66,30 +66,39 @@ def radius_neighbors_dense(points: Tensor, lengths: Tensor, radius: float, neigh
         raise ValueError(f"lengths {lengths.tolist()} do not sum to {n_total} points")
     p = points.to(torch.float32)
     r2 = torch.tensor(np.float32(radius) * np.float32(radius), dtype=torch.float32, device=p.device)
-    rows = []
-    width = 0
+    clouds = []
     for start, end in _cloud_slices(lengths):
-        q = p[start:end]
-        d = q[:, None, :] - q[None, :, :]
-        d2 = (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2]
+        # per axis on contiguous (n, n) differences: the same operations as on the (n, n, 3) difference tensor,
+        # whose strided channel slices are several times slower
+        x, y, z = p[start:end].T.contiguous()
+        dx, dy, dz = x[:, None] - x[None, :], y[:, None] - y[None, :], z[:, None] - z[None, :]
+        d2 = (dx * dx + dy * dy) + dz * dz
         valid = d2 < r2
-        key = torch.where(valid, d2, torch.full_like(d2, float("inf")))
-        # Stable sort of index-ordered columns = sort by (d2, index).
-        order = torch.sort(key, dim=1, stable=True).indices
-        count = valid.sum(1)
-        width = max(width, int(count.max()) if count.numel() else 0)
-        idx = order + start
-        col = torch.arange(order.shape[1], device=p.device)
-        idx = torch.where(col[None, :] < count[:, None], idx, torch.full_like(idx, n_total))
-        rows.append(idx)
-    width = min(width, int(neighbor_limit))
+        clouds.append((start, d2.masked_fill(~valid, float("inf")), valid.sum(1)))
+    width = min(max([int(c.max()) for _, _, c in clouds if c.numel()], default=0), int(neighbor_limit))
     out = torch.full((n_total, width), n_total, dtype=torch.long, device=p.device)
-    r0 = 0
-    for idx in rows:
-        w = min(width, idx.shape[1])
-        out[r0:r0 + idx.shape[0], :w] = idx[:, :w]
-        r0 += idx.shape[0]
+    for start, key, count in clouds:
+        order = _nearest_first(key, width)
+        col = torch.arange(order.shape[1], device=p.device)
+        out[start:start + key.shape[0], :order.shape[1]] = torch.where(
+            col[None, :] < count[:, None], order + start, torch.full_like(order, n_total))
     return out
+
+
+def _nearest_first(key: Tensor, width: int) -> Tensor:
+    """The first `width` columns of each row in (key, column index) order (a stable sort of the row), by a top-k
+    of width + 1 (an edge's NMS rows: at most 5 of ~250 nodes within the radius): the same columns wherever no two finite keys among those width + 1 are
+    equal; rows with such a tie get the stable sort."""
+    w = min(width, key.shape[1])
+    if w == 0 or key.shape[0] == 0:
+        return torch.zeros((key.shape[0], w), dtype=torch.long, device=key.device)
+    vals, order = key.topk(min(w + 1, key.shape[1]), dim=1, largest=False)
+    tied = ((vals[:, 1:] == vals[:, :-1]) & torch.isfinite(vals[:, 1:])).any(1)
+    order = order[:, :w]
+    rows = torch.nonzero(tied).view(-1)
+    if rows.numel():
+        order[rows] = torch.sort(key[rows], dim=1, stable=True).indices[:, :w]
+    return order
 
 
 def greedy_nms(neighbors: Tensor) -> Tensor:

@@ -308,7 +308,7 @@ class Registrar(PreparationMixin, PassesMixin):
         if np.all(np.isfinite(transform)):
             with timer("confidence"):  # the features of rdmnet_core.calibration, on the network's own input clouds
                 ref_np, src_np = ref_t.cpu().numpy(), src_t.cpu().numpy()
-                quality = {"fit": ReferenceFit(ref_np, self._fit_config).score(src_np, transform),
+                quality = {"fit": ReferenceFit(ref_np, self._fit_config, one_shot=True).score(src_np, transform),
                            "inlier_ratio": num_inliers / max(1, len(ref_corr)),
                            "log_inliers": float(np.log1p(num_inliers))}
             if self.calibration is not None:
