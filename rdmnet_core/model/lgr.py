@@ -26,11 +26,13 @@ Everything is batched torch on the input device (the 3x3 SVDs included).
 """
 from __future__ import annotations
 
-import math
 from typing import Optional, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
+
+from ..geometry import twist_exp
 
 __all__ = ["weighted_procrustes", "WeightedProcrustes", "apply_transform", "LocalGlobalRegistration"]
 
@@ -92,37 +94,18 @@ def _hypothesis_residuals(ref: Tensor, src: Tensor, transforms: Tensor) -> Tenso
 
 
 def _se3_exp(xi: Tensor) -> Tensor:
-    """exp of the twist [[omega]x, v; 0, 0] (xi = (omega, v), 6 finite values; same dtype and device) in closed
-    form: R = I + a K + b K^2, t = (I + b K + c K^2) v with K = [omega]x, K^2 = omega omega^T - theta^2 I,
-    a = sin(theta)/theta, b = (1 - cos(theta))/theta^2, c = (theta - sin(theta))/theta^3 (their series below
-    0.01 rad, where the quotients lose digits). The same matrix as torch.linalg.matrix_exp to rounding (closer to
-    the exact one: matrix_exp is off by up to 8e-11 near 0.02 rad), without its scaling-and-squaring (80 us a call
-    on the CPU)."""
-    if xi.requires_grad:  # autograd: the differentiable matrix exponential of the twist
+    """exp of the twist [[omega]x, v; 0, 0] (xi = (omega, v), 6 finite values; same dtype and device): the closed
+    form of :func:`rdmnet_core.geometry.twist_exp` (float64 on the host), the same matrix as
+    torch.linalg.matrix_exp to rounding without its scaling-and-squaring (80 us a call on the CPU); under autograd
+    the differentiable matrix exponential itself."""
+    if xi.requires_grad:
         twist = torch.zeros(4, 4, dtype=xi.dtype, device=xi.device)
         twist[:3, :3] = _skew(xi[None, :3])[0]
         twist[:3, 3] = xi[3:]
         return torch.linalg.matrix_exp(twist)
-    w0, w1, w2, v0, v1, v2 = xi.tolist()
-    omega, v = (w0, w1, w2), (v0, v1, v2)
-    theta2 = w0 * w0 + w1 * w1 + w2 * w2
-    if theta2 < 1e-4:
-        a = 1.0 - theta2 / 6.0 * (1.0 - theta2 / 20.0 * (1.0 - theta2 / 42.0))
-        b = 0.5 * (1.0 - theta2 / 12.0 * (1.0 - theta2 / 30.0 * (1.0 - theta2 / 56.0)))
-        c = (1.0 - theta2 / 20.0 * (1.0 - theta2 / 42.0 * (1.0 - theta2 / 72.0))) / 6.0
-    else:
-        theta = math.sqrt(theta2)
-        a = math.sin(theta) / theta
-        b = 2.0 * math.sin(0.5 * theta) ** 2 / theta2
-        c = (theta - math.sin(theta)) / (theta2 * theta)
-    k = ((0.0, -w2, w1), (w2, 0.0, -w0), (-w1, w0, 0.0))
-    k2 = [[omega[i] * omega[j] - (theta2 if i == j else 0.0) for j in range(3)] for i in range(3)]
-    eye = [[1.0 if i == j else 0.0 for j in range(3)] for i in range(3)]
-    rot = [[eye[i][j] + a * k[i][j] + b * k2[i][j] for j in range(3)] for i in range(3)]
-    jac = [[eye[i][j] + b * k[i][j] + c * k2[i][j] for j in range(3)] for i in range(3)]
-    t = [sum(jac[i][j] * v[j] for j in range(3)) for i in range(3)]
-    rows = [rot[i] + [t[i]] for i in range(3)] + [[0.0, 0.0, 0.0, 1.0]]
-    return torch.tensor(rows, dtype=xi.dtype, device=xi.device)
+    omega_v = xi.detach().cpu().double().numpy()
+    T = twist_exp(np.concatenate([omega_v[3:], omega_v[:3]]))  # twist_exp takes (v, omega)
+    return torch.from_numpy(T).to(dtype=xi.dtype, device=xi.device)
 
 
 def _skew(v: Tensor) -> Tensor:
