@@ -101,18 +101,9 @@ class LearnableLogOptimalTransport(nn.Module):
     def _scale(self, scores: Tensor, u: Tensor, v: Tensor, mu: Tensor, nu: Tensor) -> Tuple[Tensor, Tensor]:
         """Iterations 2..num_iterations on every patch (the loop as before the early stop: tolerance 0 is it)."""
         remaining = self.num_iterations - 1
-        tiny = scores.new_full((1, 1, 1), torch.finfo(scores.dtype).tiny)
         while remaining > 0:
             steps = min(self.absorb_every, remaining)
-            kernel = torch.exp(scores + u.unsqueeze(2) + v.unsqueeze(1))  # padded entries: exp(-1e12) = 0
-            kernel_t = kernel.transpose(1, 2)
-            b = torch.ones_like(nu)
-            for _ in range(steps):  # tiny + K b in one baddbmm: padded rows have mu = 0 and K b = 0 -> a = 0
-                a = mu / torch.baddbmm(tiny, kernel, b)
-                b = nu / torch.baddbmm(tiny, kernel_t, a)
-            # clamp: padded rows/columns have a = 0; log(0) = -inf would give NaN gradients when training
-            u = u + torch.log(a[..., 0].clamp_min(tiny[0, 0, 0]))
-            v = v + torch.log(b[..., 0].clamp_min(tiny[0, 0, 0]))
+            u, v, _ = self._block(scores, u, v, mu, nu, steps, measure=False)
             remaining -= steps
         return u, v
 
@@ -140,20 +131,24 @@ class LearnableLogOptimalTransport(nn.Module):
         return u, v, iterations
 
     @staticmethod
-    def _block(scores: Tensor, u: Tensor, v: Tensor, mu: Tensor, nu: Tensor,
-               steps: int) -> Tuple[Tensor, Tensor, Tensor]:
-        """`steps` iterations on one absorbed kernel; returns the new u, v and each patch's relative row marginal
-        error before the last step, max |a_prev / a - 1| over its valid rows (row sums of diag(a_prev) K diag(b_prev)
-        are a_prev * K b_prev = a_prev * mu / a: free, no extra mat-vec; the last plan is closer still)."""
+    def _block(scores: Tensor, u: Tensor, v: Tensor, mu: Tensor, nu: Tensor, steps: int,
+               measure: bool = True) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+        """`steps` iterations on one absorbed kernel; returns the new u, v and (``measure``; else None) each patch's
+        relative row marginal error before the last step, max |a_prev / a - 1| over its valid rows (row sums of
+        diag(a_prev) K diag(b_prev) are a_prev * K b_prev = a_prev * mu / a: free, no extra mat-vec; the last plan is
+        closer still). Padded rows/columns have a = 0: log(0) = -inf would give NaN gradients when training, hence
+        the clamp."""
         tiny = scores.new_full((1, 1, 1), torch.finfo(scores.dtype).tiny)
         kernel = torch.exp(scores + u.unsqueeze(2) + v.unsqueeze(1))  # padded entries: exp(-1e12) = 0
         kernel_t = kernel.transpose(1, 2)
         a, b = torch.ones_like(mu), torch.ones_like(nu)  # a = 1: block start = the absorbed plan
-        for _ in range(steps):
+        for _ in range(steps):  # tiny + K b in one baddbmm: padded rows have mu = 0 and K b = 0 -> a = 0
             a_prev = a
             a = mu / torch.baddbmm(tiny, kernel, b)
             b = nu / torch.baddbmm(tiny, kernel_t, a)
-        error = torch.where(mu > 0, (a_prev / a - 1.0).abs(), torch.zeros_like(a)).amax(dim=(1, 2))
+        error = None
+        if measure:
+            error = torch.where(mu > 0, (a_prev / a - 1.0).abs(), torch.zeros_like(a)).amax(dim=(1, 2))
         u = u + torch.log(a[..., 0].clamp_min(tiny[0, 0, 0]))
         v = v + torch.log(b[..., 0].clamp_min(tiny[0, 0, 0]))
         return u, v, error
