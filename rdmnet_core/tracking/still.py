@@ -7,7 +7,7 @@ from slow needs a window, not one step: k steps of 1 cm each in one direction is
 from __future__ import annotations
 
 from collections import deque
-from typing import Deque
+from typing import Deque, List
 
 import numpy as np
 
@@ -31,17 +31,22 @@ class StillDetector:
         self._poses.append(np.array(pose, dtype=np.float64))
         return self.still
 
+    def within(self, reference: np.ndarray, pose: np.ndarray) -> bool:
+        """``pose`` lies within ``translation`` m and ``rotation_deg`` of ``reference`` (4x4 each)."""
+        rel = np.linalg.inv(reference) @ np.asarray(pose, dtype=np.float64)
+        return not (np.linalg.norm(rel[:3, 3]) > self.translation or _angle_deg(rel[:3, :3]) > self.rotation_deg)
+
+    @property
+    def poses(self) -> List[np.ndarray]:
+        """The window's poses, oldest first."""
+        return list(self._poses)
+
     @property
     def still(self) -> bool:
         if len(self._poses) < self._poses.maxlen:
             return False
         first = self._poses[0]
-        inv_first = np.linalg.inv(first)
-        for pose in list(self._poses)[1:]:
-            rel = inv_first @ pose
-            if np.linalg.norm(rel[:3, 3]) > self.translation or _angle_deg(rel[:3, :3]) > self.rotation_deg:
-                return False
-        return True
+        return all(self.within(first, pose) for pose in self.poses[1:])
 
     def reset(self) -> None:
         self._poses.clear()
@@ -80,18 +85,16 @@ class StillState:
     def update(self, pose: np.ndarray) -> bool:
         """Add the newest registered pose; returns :attr:`still`."""
         d = self.detector
-        if self.anchor is not None:
-            rel = np.linalg.inv(self.anchor) @ np.asarray(pose, dtype=np.float64)
-            if np.linalg.norm(rel[:3, 3]) > d.translation or _angle_deg(rel[:3, :3]) > d.rotation_deg:
-                self.reset()  # moved away from where it stopped: a new window starts from this pose
+        if self.anchor is not None and not d.within(self.anchor, pose):
+            self.reset()  # moved away from where it stopped: a new window starts from this pose
         if d.update(pose) and self.anchor is None:
-            self.anchor = mean_pose(list(d._poses))
+            self.anchor = mean_pose(d.poses)
         return self.still
 
     @property
     def pose(self) -> np.ndarray:
         """The pose to use while still: the mean of the window's registrations."""
-        return mean_pose(list(self.detector._poses))
+        return mean_pose(self.detector.poses)
 
     def reset(self) -> None:
         self.detector.reset()
