@@ -82,11 +82,12 @@ rdmnet_node:
       # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
       # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
       network_every_scan: false
-      # What tracks every scan (issue #31). keyframe: GICP of the scan against the newest keyframe's cloud.
-      # local_map: rdmnet_core.tracking.LocalMapTracker, the scan against a voxel map of the recent tracked scans
-      # (sizes from the scan's median range), seeded by the motion prior; its "still" state (the sensor standing)
-      # stops keyframe promotion and recovery. Keyframes, the network's edges and the acceptance checks are the same.
-      tracker: keyframe
+      # What tracks every scan (issue #31). local_map: rdmnet_core.tracking.LocalMapTracker, the scan against a voxel
+      # map of the recent tracked scans (sizes from the scan's median range), seeded by the motion prior; its "still"
+      # state (the sensor standing) stops keyframe promotion and recovery. keyframe: GICP of the scan against the
+      # newest keyframe's cloud (the default before issue #31: docs/engine.md "Which tracker" has both measured).
+      # Keyframes, the network's edges and the acceptance checks are the same. Unused with network_every_scan.
+      tracker: local_map
       # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
       # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
       # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. The medians of the

@@ -94,6 +94,5 @@ def test_reanchor_starts_a_new_map(kitti09, kitti00):
 def test_tracker_setting_is_checked():
     with pytest.raises(ValueError, match="tracker"):
         OdometryConfig(tracker="kiss")
-    with pytest.raises(ValueError, match="network_every_scan"):
-        OdometryConfig(tracker="local_map", network_every_scan=True)
-    assert OdometryConfig().tracker == "keyframe"  # the default is unchanged (issue #31's measurements)
+    assert OdometryConfig().tracker == "local_map"  # the default (issue #31, docs/engine.md "Which tracker")
+    OdometryConfig(network_every_scan=True)  # the registrar registers every scan: no tracker, nothing to refuse

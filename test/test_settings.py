@@ -268,8 +268,8 @@ def test_every_shipped_config_file_loads(path):
     loaded = _loader_of(path)(path)
     if isinstance(loaded, st.EngineSettings):
         # The overrides change what they say and nothing else (the rest stays the default).
-        expected = dataclasses.replace(OdometryConfig(), tracker="local_map") \
-            if path.name == "tracker_local_map.yaml" else OdometryConfig()
+        expected = dataclasses.replace(OdometryConfig(), tracker="keyframe") \
+            if path.name == "tracker_keyframe.yaml" else OdometryConfig()
         assert (loaded.odometry, loaded.registrar) == (expected, RegistrarConfig())
     if isinstance(loaded, st.NodeSettings):
         assert loaded == st.NodeSettings()

@@ -59,24 +59,29 @@ def _max_offset(estimates):
     return errs[:, 1].max(), errs[:, 0].max()
 
 
+@pytest.mark.parametrize("tracker", ["local_map", "keyframe"])
 @pytest.mark.parametrize("which", ["norlab", "indoor"])
-def test_default_engine_stands_still_for_15_s(shared_data, which):
+def test_engine_stands_still_for_15_s(shared_data, which, tracker):
     """The issue's target: 150 scans at 10 Hz, every pose within 2 cm / 0.2 deg of the start, no keyframe beyond
-    the first, no recovery. Measured before the still state and the scale: norlab 2.37 cm, a network recovery
-    (the second scan); indoor 1.60 cm / 0.154 deg, the same recovery."""
+    the first, no recovery; with the default tracker (local_map) and the keyframe one. Measured before the still
+    state and the scale (keyframe tracker): norlab 2.37 cm, a network recovery (the second scan); indoor
+    1.60 cm / 0.154 deg, the same recovery. Both trackers take the second scan for a still start, not a recovery."""
     src = _source(shared_data, which)
     reg = RegistrarConfig()  # the default: the shipped network, GICP tracking
-    eng = OdometryEngine(OdometryConfig(), make_registrar(reg), tracker=make_tracker(reg))
+    eng = OdometryEngine(OdometryConfig(tracker=tracker), make_registrar(reg), tracker=make_tracker(reg))
     est = [eng.process(s).estimate for s in src]
     trans, rot = _max_offset(est)
-    # measured: norlab 1.51 cm / 0.044 deg (the recording itself jitters ~1 cm), indoor 0.22 cm / 0.014 deg
-    # (0.38 cm / 0.033 deg at the linear rule's 0.67 x)
+    # measured: keyframe norlab 1.51 cm / 0.044 deg (the recording itself jitters ~1 cm), indoor 0.22 cm /
+    # 0.014 deg (0.38 cm / 0.033 deg at the linear rule's 0.67 x); local_map norlab 1.59 cm / 0.049 deg, indoor
+    # 0.17 cm / 0.008 deg
     assert trans < 0.02 and rot < 0.2, (trans, rot)
     s = eng.stats
     assert s["keyframes"] == 1 and sum(e.is_keyframe for e in est) == 1
     assert s["recoveries"]["attempted"] == 0 and s["degraded"] == 0 and s["keyframe_resets"] == 0
     assert s["pose_sources"] == {"init": 1, "tracking": len(est) - 1}
     assert s["still_scans"] >= len(est) - 1 - OdometryConfig().still_window
+    if tracker == "local_map":
+        return
     if which == "indoor":  # scale from the 4 m median range: (4 / 6) ** 2, 0.45 x the street's sizes
         assert 0.4 < eng._keyframe.scale < 0.5 and eng._tracker.config.max_correspondence_distance < 0.5
     else:  # outdoors (20.6 m): the KITTI sizes as they were

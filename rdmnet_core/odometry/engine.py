@@ -252,9 +252,11 @@ class OdometryEngine:
         return self._accept(scan, points, m, kf, cand, dt, PoseSource.TRACKING, keep_velocity=bool(gap))
 
     def _still_start(self, points: np.ndarray, m: Motion, kf: Keyframe, T_pred: np.ndarray, dt: float) -> bool:
-        """tracker keyframe, the second scan (no velocity yet): GICP from no motion says the sensor stands still
-        (standstill.KeyframeTracking.still_start), so it is tracked as any other scan; the network's prior-free
-        registration is for a sensor that moved."""
+        """The second scan (no velocity yet): the tracker from no motion says the sensor stands still
+        (standstill.KeyframeTracking.still_start, local_tracking.LocalMapTracking.still_start), so it is tracked as
+        any other scan; the network's prior-free registration is for a sensor that moved."""
+        if self._local_map is not None:
+            return self._local_map.still_start(self._raw_points, points, kf, T_pred)
         kt = self._keyframe
         if kt is None or kt.state is None:
             return False

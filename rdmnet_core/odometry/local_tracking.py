@@ -22,13 +22,14 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from ..geometry import inverse, rigid
+from ..geometry import inverse, rigid, rotation_angle
 from ..network_jobs import Candidate
 from ..tracking import LocalMapTracker, LocalMapTrackerConfig
 from ..types import FailureReason, Registration
 from .config import OdometryConfig
 from .keyframes import Keyframe
 from .motion import Motion, reject_reason
+from .standstill import STILL_START_MIN_FIT
 
 LOG = logging.getLogger(__package__)  # the engine's one logger
 
@@ -66,6 +67,23 @@ class LocalMapTracking:
         if res.source_points:
             self.tracker.update(kf.points, kf.pose)
         self._kf_id, self._kf_map_pose = kf.kf_id, kf.pose.copy()
+
+    def still_start(self, raw: np.ndarray, points: np.ndarray, kf: Keyframe, T_pred: np.ndarray) -> bool:
+        """The second scan (no velocity yet), aligned to the map from no motion (``T_pred``), is that of a sensor
+        standing still: within the tracker's still bounds of ``kf`` with a still scene's fit (the keyframe tracker's
+        rule, standstill.STILL_START_MIN_FIT). Then it is tracked as any other scan; the network's prior-free
+        registration is for a sensor that moved. Changes nothing but the seed of the map."""
+        if kf.kf_id != self._kf_id:
+            self._seed(kf, raw)
+        T_chain_map = rigid(kf.pose @ inverse(self._kf_map_pose))
+        pose = self.tracker.probe(points, rigid(inverse(T_chain_map) @ T_pred))
+        if pose is None or not np.isfinite(pose).all():
+            return False
+        T = rigid(inverse(self._kf_map_pose) @ pose)
+        bound = self.tracker.sizes.still_translation
+        return bool(np.linalg.norm(T[:3, 3]) <= bound
+                    and np.degrees(rotation_angle(T)) <= self.tracker.config.still_rotation_deg
+                    and kf.fit.score(points, T) >= STILL_START_MIN_FIT)
 
     def track(self, raw: np.ndarray, points: np.ndarray, stamp_ns: int, kf: Keyframe, T_pred: np.ndarray,
               m: Motion, dt: float) -> Tuple[Optional[Candidate], Registration, str]:

@@ -292,6 +292,22 @@ class LocalMapTracker:
         return bool(self.still_detector is not None and self.still_detector.still)
 
     # -- API ---------------------------------------------------------------------------------------------------
+    def probe(self, points, initial_guess: np.ndarray) -> Optional[np.ndarray]:
+        """The map pose of ``points`` by one coarse alignment from ``initial_guess``, changing nothing (no pose,
+        threshold or still history); None for a scan :meth:`register` would skip, or an empty map. For a caller
+        that must decide before registering (the engine's still start)."""
+        import small_gicp
+
+        cloud = self._preprocess(points)
+        if cloud is None or self.map is None or self.map.empty:
+            return None
+        mcd = (self.config.max_correspondence_distance if self.config.max_correspondence_distance is not None
+               else self.threshold.max_correspondence_distance)
+        res = small_gicp.align(self.map.voxels, cloud, self._check_pose(initial_guess, "initial_guess"),
+                               max_correspondence_distance=mcd, num_threads=self.config.num_threads,
+                               max_iterations=self.config.max_iterations)
+        return np.array(res.T_target_source, dtype=np.float64)
+
     def register(self, points, initial_guess: Optional[np.ndarray] = None) -> TrackResult:
         """Align ``points`` (N, 3, sensor frame) to the local map starting at ``initial_guess`` (map <- sensor;
         None: :meth:`predicted_pose`). A scan with too few valid points is skipped: not converged, pose = guess."""
