@@ -88,6 +88,35 @@ rdmnet_node:
       # newest keyframe's cloud (the default before issue #31: docs/engine.md "Which tracker" has both measured).
       # Keyframes, the network's edges and the acceptance checks are the same. Unused with network_every_scan.
       tracker: local_map
+      # tracker local_map: its settings (rdmnet_core.tracking.LocalMapTrackerConfig; a size of 0 is derived from the
+      # first scan's median range).
+      local_map:
+        voxel_size: 0.0  # [range: [0, 20]]
+        voxel_range_ratio: 0.32  # [range: (0, 2]]
+        min_voxel_size: 0.05  # [range: > 0]
+        max_voxel_size: 4.0  # [range: > 0]
+        source_resolution: 0.0  # [range: >= 0]
+        source_voxel_ratio: 0.16666666666666666  # [range: (0, 1]]
+        num_neighbors: 20  # [range: >= 3]
+        min_range: 0.3  # [range: >= 0]
+        max_range: 0.0  # [range: >= 0]
+        max_correspondence_distance: 0.0  # [range: >= 0]
+        adaptive_window: 20  # [range: >= 1]
+        adaptive_multiplier: 3.0  # [range: > 0]
+        max_correspondence_voxels: 2.0  # [range: >= 1]
+        max_iterations: 30  # [range: >= 1]
+        num_threads: 1  # one: deterministic reductions, and the 2-core target machine is shared [range: >= 1]
+        map_horizon: 50  # [range: >= 1]
+        still_window: 5  # [range: >= 2]
+        still_translation: 0.0  # [range: >= 0]
+        still_range_ratio: 0.005  # [range: (0, 0.1]]
+        still_rotation_deg: 0.2  # [range: (0, 10]]
+        update_map_while_still: false
+        min_points: 100  # [range: >= 3]
+        min_range_ratio: 0.1  # [range: [0, 0.5]]
+        refine_voxel_ratio: 0.2  # [range: [0, 1]]
+        refine_source_ratio: 0.5  # [range: (0, 1]]
+        refine_always: true
       # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
       # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
       # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. The medians of the

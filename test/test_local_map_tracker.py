@@ -68,14 +68,16 @@ def test_kitti00_drift_against_ground_truth(kitti00):
     gt = source.ground_truth
     poses = np.array([r.pose for r in results])
     m = trajectory_metrics(gt.stamps_ns, poses, gt.stamps_ns, gt.poses)
-    # measured 0.79 % / 1.22 deg per 100 m, end 1.28 m (KISS-ICP on the same scans: 0.87 % / 1.07, end 1.9 m)
-    assert m["kitti_drift"]["trans_percent"] < 1.0
+    # measured 1.11 % / 1.14 deg per 100 m (refining every scan; only while slow: 0.79 % / 1.22, but a 10 m RPE of
+    # 2.80 % against 2.14 %: the recorded poses' own error dominates this 174 m stretch); KISS-ICP on the same scans
+    # 0.87 % / 1.07, end 1.9 m. The bound: 1.35 x KISS-ICP's
+    assert m["kitti_drift"]["trans_percent"] < 1.2
     assert m["kitti_drift"]["rot_deg_per_100m"] < 2.0
     assert m["end_pose_error"]["trans_m"] < 2.5
     assert not any(r.still for r in results)  # a car at ~8 m/s is never still
     assert 2.5 < tracker.sizes.voxel_size < 3.5  # derived from the street's 9.7 m median range
-    # 1.8 m steps are never slow: no refinement (it raised the drift to 1.0-1.1 %), no fine map kept
-    assert tracker.stats.refined == 0 and tracker.fine_map is None
+    # every scan refined on the fine map (0.2 x the 3.1 m voxels)
+    assert tracker.stats.refined >= len(results) - 2 and tracker.fine_map.voxel_size == 0.2 * tracker.sizes.voxel_size
     assert tracker.stats.dropped_points == 0  # the derived 0.97 m min range drops nothing of a street
     assert sum(r.converged for r in results) >= len(results) - 2
 

@@ -90,19 +90,22 @@ def test_engine_stands_still_for_15_s(shared_data, which, tracker):
     assert eng._tracker.config.max_correspondence_distance == 1.0
 
 
-def test_indoor_pair_still_registers(shared_data):
-    """The real indoor pair (0.49 m apart) through the engine with GICP: the scaled tracker lands within 3 cm /
-    0.5 deg of small_gicp's fine estimate (measured 1.7 cm / 0.26 deg at 0.45 x, 1.7 cm / 0.34 deg at 0.67 x;
-    KITTI sizes: 4.3 cm / 0.71 deg)."""
+@pytest.mark.parametrize("tracker", ["local_map", "keyframe"])
+def test_indoor_pair_registers(shared_data, tracker):
+    """The real indoor pair (0.49 m apart) through the engine with GICP: each tracker lands within 3 cm / 0.5 deg
+    of small_gicp's fine estimate (keyframe, scaled: measured 1.7 cm / 0.26 deg at 0.45 x, 1.7 cm / 0.34 deg at
+    0.67 x; KITTI sizes: 4.3 cm / 0.71 deg; local_map: 0.7 cm / 0.29 deg)."""
     folder = shared_data / "velodyne_indoor_pair"
     T = np.loadtxt(folder / "T_target_source_small_gicp.txt")  # an estimate, not ground truth
     base = load_base_scans(folder)
-    eng = OdometryEngine(OdometryConfig(), make_registrar(RegistrarConfig(kind="icp")))
+    eng = OdometryEngine(OdometryConfig(tracker=tracker), make_registrar(RegistrarConfig(kind="icp")))
     est = [eng.process(Scan(stamp_ns=i * 100_000_000, points=b[:, :3], index=i, motion_compensated=True)).estimate
            for i, b in enumerate(base)]
     rot, trans = pose_error(est[1].pose, T)
     assert trans < 0.03 and rot < 0.5, (trans, rot)
-    assert est[1].status == EstimateStatus.OK and eng.stats["registered"] == 1 and eng._keyframe.scale < 0.75
+    assert est[1].status == EstimateStatus.OK and eng.stats["registered"] == 1
+    if tracker == "keyframe":
+        assert eng._keyframe.scale < 0.75
 
 
 def test_still_settings_are_checked():

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 from ..config_io import Range, check_ranges
 from ..deskew import DeskewConfig
 from ..geometry import from_quaternion_xyzw, make_transform
+from ..tracking.tracker import LocalMapTrackerConfig
 from .names import EDGE_MODES, PRIOR_MODES, TRACKERS
 
 
@@ -69,6 +70,9 @@ class OdometryConfig:
     # newest keyframe's cloud (the default before issue #31: docs/engine.md "Which tracker" has both measured).
     # Keyframes, the network's edges and the acceptance checks are the same. Unused with network_every_scan.
     tracker: str = "local_map"
+    # tracker local_map: its settings (rdmnet_core.tracking.LocalMapTrackerConfig; a size of 0 is derived from the
+    # first scan's median range).
+    local_map: LocalMapTrackerConfig = field(default_factory=LocalMapTrackerConfig)
     # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
     # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
     # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. The medians of the
@@ -213,6 +217,8 @@ class OdometryConfig:
             self.deskew = DeskewConfig(enabled=self.deskew)
         elif isinstance(self.deskew, dict):  # dataclasses.asdict() round trips
             self.deskew = DeskewConfig(**self.deskew)
+        if isinstance(self.local_map, dict):
+            self.local_map = LocalMapTrackerConfig(**self.local_map)
         if self.edge_mode not in EDGE_MODES:
             raise ValueError(f"edge_mode {self.edge_mode!r} not in {EDGE_MODES}")
         if self.tracker not in TRACKERS:

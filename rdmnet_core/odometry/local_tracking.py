@@ -39,7 +39,7 @@ class LocalMapTracking:
 
     def __init__(self, c: OdometryConfig, config: Optional[LocalMapTrackerConfig] = None) -> None:
         self.config = c
-        self.tracker = LocalMapTracker(config)
+        self.tracker = LocalMapTracker(config or c.local_map)
         self.reset()
 
     def reset(self) -> None:

@@ -15,9 +15,10 @@ Still: :class:`~rdmnet_core.tracking.still.StillDetector` over the tracked poses
 insert (``update_map_while_still``), so the map stays what it was when the sensor stopped and each still scan is an
 independent registration to the same map: its errors do not add up.
 
-Slow motion: the coarse voxels that give a moving car its basin bias a still robot by centimetres (their Gaussians
-mix several surfaces), so while the coarse step is under one fine voxel (``refine_voxel_ratio``) the pose is refined
-on a finer map of the slow scans; it is dropped at the first faster step and seeded again when the sensor slows.
+Refinement: the coarse voxels that give a moving car its basin bias the pose by centimetres (their Gaussians mix
+several surfaces), so every coarse result is refined on a finer map of the same scans (``refine_voxel_ratio``),
+within one fine voxel of correspondence distance. ``refine_always`` false refines only while the coarse step is
+under one fine voxel (standing, creeping); the fine map is then dropped at the first faster step.
 """
 from __future__ import annotations
 
@@ -38,47 +39,49 @@ LOG = logging.getLogger(__name__)
 
 @dataclass
 class LocalMapTrackerConfig:
-    """Options of :class:`LocalMapTracker` (None: derived from the scan's scale, module docstring).
+    """Options of :class:`LocalMapTracker` (0 for a size: derived from the scan's scale, module docstring; 0 and
+    not None, so that every one is a ROS parameter too). The engine's ``odometry.local_map`` group.
 
-    voxel_size:          m, map voxels; None = voxel_range_ratio x median range, clamped to [min_voxel_size,
+    voxel_size:          m, map voxels; 0 = voxel_range_ratio x median range, clamped to [min_voxel_size,
                          max_voxel_size]. Measured on 100 real KITTI seq 00 scans 1.8 m apart (median range 9.7 m):
                          1.5 m voxels lose the first turn (4.9 % drift), 2.5-3 m track it (0.76-0.90 %).
     voxel_range_ratio:   0.32: 3.1 m on KITTI, 1.2 m in the 3.8 m-median indoor pair (KITTI drift: 2.9 m 0.91 %,
                          3.0 m 0.76 %, 3.1 m 0.79 %, 3.5 m 0.86 %: sensitive on this short stretch).
-    source_resolution:   m, voxel grid of the registered scan; None = voxel_size x source_voxel_ratio (1/6: 0.5 m
+    source_resolution:   m, voxel grid of the registered scan; 0 = voxel_size x source_voxel_ratio (1/6: 0.5 m
                          on KITTI; 0.3 m there was worse, 1.1 % drift, and twice the CPU).
     num_neighbors:       points per covariance of the source (20: 0.76 % vs 0.83 % drift with 10 on KITTI).
     min_range/max_range: m, points kept (max_range 0: no limit); drops the zero returns of invalid beams and, set by
                          the caller, a robot's own body.
-    max_correspondence_distance: m; None = adaptive (module docstring).
+    max_correspondence_distance: m; 0 = adaptive (module docstring).
     adaptive_window / adaptive_multiplier: model deviations kept, and the sigma multiple of the distance.
     max_correspondence_voxels: ceiling of the adaptive distance in voxels.
     map_horizon:         insertions after which an unobserved voxel is dropped (50 scans; 20 measured the same).
     still_window:        scans of the still detector (5: half a second at 10 Hz).
-    still_translation:   m; None = still_range_ratio x median range, clamped to [0.01, 0.05].
+    still_translation:   m; 0 = still_range_ratio x median range, clamped to [0.01, 0.05].
     still_rotation_deg:  deg over the window.
     update_map_while_still: insert still scans anyway (off: they add nothing and would only fuse noise).
     min_points:          valid points below which a scan is skipped (counted, logged), not registered.
     min_range_ratio:     points nearer than this x the first scan's median range are dropped too (0.1: 2.1 m on
                          the norlab robot, whose body reaches ~2 m; 1 m on KITTI, 0.4 m in a 4 m room).
-    refine_voxel_ratio:  fine map voxel / voxel_size (0: off). While the coarse step is under one fine voxel
-                         (standing, creeping), the coarse result is refined against a fine map seeded when the
-                         motion became slow: the coarse 4 m voxels' Gaussians hold the still norlab robot 2.6-3.6 cm
-                         off; refined with 0.2 (0.8 m) 1.4 cm, 0.25 1.7 cm, off 3.6 cm. Faster, the fine map is
-                         dropped: refining at KITTI's 1.8 m steps raised its drift from 0.79 to 1.0-1.1 % (0.2-0.33).
+    refine_voxel_ratio:  fine map voxel / voxel_size (0: off; module docstring): the coarse 4 m voxels' Gaussians
+                         hold the still norlab robot 2.6-3.6 cm off; refined with 0.2 (0.8 m) 1.4 cm, 0.25 1.7 cm.
     refine_source_ratio: fine source resolution / fine voxel (0.5; 1.0 measured 2.1 cm on norlab).
+    refine_always:       refine every scan (true), or only while the coarse step is under one fine voxel. Measured
+                         in the engine (issue #31, KITTI drift %): simulated HDL-64E KITTI 06 at 10 Hz 0.052 against
+                         0.12 slow-only, at 1.25 Hz 0.043 against 0.099, VLP-16 at 10 Hz 0.19 against 0.25; the real
+                         seq 00 scans 1.28 against 1.26 (their recorded poses are 0.1-0.4 deg off per 10 m edge).
     """
 
-    voxel_size: Optional[float] = None
+    voxel_size: float = 0.0
     voxel_range_ratio: float = 0.32
     min_voxel_size: float = 0.05
     max_voxel_size: float = 4.0
-    source_resolution: Optional[float] = None
+    source_resolution: float = 0.0
     source_voxel_ratio: float = 1.0 / 6.0
     num_neighbors: int = 20
     min_range: float = 0.3
     max_range: float = 0.0
-    max_correspondence_distance: Optional[float] = None
+    max_correspondence_distance: float = 0.0
     adaptive_window: int = 20
     adaptive_multiplier: float = 3.0
     max_correspondence_voxels: float = 2.0
@@ -86,7 +89,7 @@ class LocalMapTrackerConfig:
     num_threads: int = 1  # one: deterministic reductions, and the 2-core target machine is shared
     map_horizon: int = 50
     still_window: int = 5
-    still_translation: Optional[float] = None
+    still_translation: float = 0.0
     still_range_ratio: float = 0.005
     still_rotation_deg: float = 0.2
     update_map_while_still: bool = False
@@ -94,19 +97,20 @@ class LocalMapTrackerConfig:
     min_range_ratio: float = 0.1
     refine_voxel_ratio: float = 0.2
     refine_source_ratio: float = 0.5
+    refine_always: bool = True
 
-    # Allowed values (rdmnet_core.config_io; every one also finite; None passes: "derive it").
+    # Allowed values (rdmnet_core.config_io; every one also finite; 0 for a size: "derive it").
     RANGES: ClassVar[Dict[str, Range]] = {
-        "voxel_size": Range(gt=0, le=20),  # beyond 20 m a voxel holds a whole street: no geometry left
+        "voxel_size": Range(ge=0, le=20),  # beyond 20 m a voxel holds a whole street: no geometry left
         "voxel_range_ratio": Range(gt=0, le=2),
         "min_voxel_size": Range(gt=0),
         "max_voxel_size": Range(gt=0),
-        "source_resolution": Range(gt=0),
+        "source_resolution": Range(ge=0),
         "source_voxel_ratio": Range(gt=0, le=1),  # a source coarser than the map has too few points to pair
         "num_neighbors": Range(ge=3),  # a covariance (a plane) needs 3 points
         "min_range": Range(ge=0),
         "max_range": Range(ge=0),  # 0: no limit
-        "max_correspondence_distance": Range(gt=0),
+        "max_correspondence_distance": Range(ge=0),
         "adaptive_window": Range(ge=1),
         "adaptive_multiplier": Range(gt=0),
         "max_correspondence_voxels": Range(ge=1),  # below one voxel: module docstring
@@ -114,7 +118,7 @@ class LocalMapTrackerConfig:
         "num_threads": Range(ge=1),
         "map_horizon": Range(ge=1),
         "still_window": Range(ge=2),  # one step says nothing of still vs slow
-        "still_translation": Range(gt=0),
+        "still_translation": Range(ge=0),
         "still_range_ratio": Range(gt=0, le=0.1),
         "still_rotation_deg": Range(gt=0, le=10),
         "min_points": Range(ge=3),
@@ -124,11 +128,11 @@ class LocalMapTrackerConfig:
     }
 
     def __post_init__(self) -> None:
-        check_ranges(self, "tracking")
+        check_ranges(self, "local_map")
         if not self.min_voxel_size <= self.max_voxel_size:
-            raise ValueError("tracking: need min_voxel_size <= max_voxel_size")
+            raise ValueError("local_map: need min_voxel_size <= max_voxel_size")
         if self.max_range and not self.max_range > self.min_range:
-            raise ValueError("tracking: need max_range 0 (no limit) or > min_range")
+            raise ValueError("local_map: need max_range 0 (no limit) or > min_range")
 
 
 @dataclass
@@ -146,7 +150,7 @@ class TrackResult:
     iterations: int = 0
     max_correspondence_distance: float = float("nan")
     still: bool = False
-    refined: bool = False  # the slow-motion fine map refined the pose
+    refined: bool = False  # the fine map refined the pose
     reason: str = ""
 
     @property
@@ -161,7 +165,7 @@ class TrackerStats:
     dropped_points: int = 0  # non-finite or outside [min_range, max_range]
     inserted: int = 0
     still_updates_skipped: int = 0
-    refined: int = 0  # registrations refined on the fine map (slow motion)
+    refined: int = 0  # registrations refined on the fine map
     last_reason: str = ""
 
 
@@ -184,8 +188,8 @@ class LocalMapTracker:
         self.still_detector: Optional[StillDetector] = None
         self._poses: list = []  # the last two tracked poses (constant-velocity guess)
         self._cached = None  # [points array, preprocessed cloud, valid points, fine cloud or None] of the last scan
-        self.fine_map: Optional[LocalMap] = None  # exists only while the motion is slow (refine_voxel_ratio)
-        self._slow = False  # the last registered scan's coarse step was under one fine voxel
+        self.fine_map: Optional[LocalMap] = None  # the fine map (refine_voxel_ratio; refine_always false: while slow)
+        self._refining = False  # the last registered scan is refined (and inserted into the fine map)
 
     # -- helpers -----------------------------------------------------------------------------------------------
     def _valid(self, points) -> np.ndarray:
@@ -205,10 +209,10 @@ class LocalMapTracker:
             return
         c = self.config
         self.scale = ScanScale.of(np.linalg.norm(pts, axis=1))
-        self.sizes = derive_sizes(self.scale, voxel_size=c.voxel_size, voxel_range_ratio=c.voxel_range_ratio,
+        self.sizes = derive_sizes(self.scale, voxel_size=c.voxel_size or None, voxel_range_ratio=c.voxel_range_ratio,
                                   min_voxel_size=c.min_voxel_size, max_voxel_size=c.max_voxel_size,
-                                  source_resolution=c.source_resolution, source_voxel_ratio=c.source_voxel_ratio,
-                                  still_translation=c.still_translation, still_range_ratio=c.still_range_ratio,
+                                  source_resolution=c.source_resolution or None, source_voxel_ratio=c.source_voxel_ratio,
+                                  still_translation=c.still_translation or None, still_range_ratio=c.still_range_ratio,
                                   min_range=c.min_range, min_range_ratio=c.min_range_ratio,
                                   refine_voxel_ratio=c.refine_voxel_ratio)
         v = self.sizes.voxel_size
@@ -301,8 +305,7 @@ class LocalMapTracker:
         cloud = self._preprocess(points)
         if cloud is None or self.map is None or self.map.empty:
             return None
-        mcd = (self.config.max_correspondence_distance if self.config.max_correspondence_distance is not None
-               else self.threshold.max_correspondence_distance)
+        mcd = (self.config.max_correspondence_distance or self.threshold.max_correspondence_distance)
         res = small_gicp.align(self.map.voxels, cloud, self._check_pose(initial_guess, "initial_guess"),
                                max_correspondence_distance=mcd, num_threads=self.config.num_threads,
                                max_iterations=self.config.max_iterations)
@@ -321,25 +324,25 @@ class LocalMapTracker:
             LOG.warning("tracking: scan skipped: %s", self.stats.last_reason)
             return TrackResult(guess, False, still=self.still, reason=self.stats.last_reason)
         if self.map.empty:
-            self._slow = bool(self.sizes.refine_voxel_size)  # seed the fine map; the first fast step drops it
+            self._refining = bool(self.sizes.refine_voxel_size)  # seed the fine map
             self._accept(guess)
             return TrackResult(guess, True, source_points=int(cloud.size()), still=self.still,
                                reason="first scan: nothing to register to")
-        mcd = (self.config.max_correspondence_distance if self.config.max_correspondence_distance is not None
-               else self.threshold.max_correspondence_distance)
+        mcd = (self.config.max_correspondence_distance or self.threshold.max_correspondence_distance)
         res = small_gicp.align(self.map.voxels, cloud, guess, max_correspondence_distance=mcd,
                                num_threads=self.config.num_threads, max_iterations=self.config.max_iterations)
         pose = np.array(res.T_target_source, dtype=np.float64)
         self.stats.registered += 1
         result = TrackResult(pose, bool(res.converged), int(res.num_inliers), int(cloud.size()), float(res.error),
                              int(res.iterations), float(mcd))
-        # Slow: the coarse step from the last tracked pose moves the scene by less than one fine voxel (measured,
-        # not predicted: the second scan's prediction is "no motion" whatever the vehicle does).
-        self._slow = bool(self.sizes.refine_voxel_size and model_deviation(
+        # Refined: always, or while slow (the coarse step from the last tracked pose moves the scene by less than
+        # one fine voxel; measured, not predicted: the second scan's prediction is "no motion" whatever the vehicle
+        # does).
+        self._refining = bool(self.sizes.refine_voxel_size) and (self.config.refine_always or model_deviation(
             np.linalg.inv(self._poses[-1]) @ pose, self.scale.median_range) < self.sizes.refine_voxel_size)
-        if self._slow and self.fine_map is not None and not self.fine_map.empty:
-            # Refinement from the coarse pose; one fine voxel of correspondence distance is its basin, which the
-            # coarse result is well within at this speed.
+        if self._refining and self.fine_map is not None and not self.fine_map.empty:
+            # Refinement from the coarse pose; one fine voxel of correspondence distance is its basin (0.6 m on
+            # KITTI, well beyond the coarse result's centimetres to decimetres).
             fine = small_gicp.align(self.fine_map.voxels, self._fine_cloud(), pose,
                                     max_correspondence_distance=self.fine_map.voxel_size,
                                     num_threads=self.config.num_threads, max_iterations=self.config.max_iterations)
@@ -367,14 +370,14 @@ class LocalMapTracker:
         cloud = self._preprocess(points)
         if cloud is None:
             return False
-        if not self._slow:
-            self.fine_map = None  # stale as soon as the sensor moves faster; seeded again when it slows down
+        if not self._refining:
+            self.fine_map = None  # (refine_always false) stale once the sensor moves faster; seeded when it slows
         if self.still and not self.config.update_map_while_still and not self.map.empty:
             self.stats.still_updates_skipped += 1
             return False
         self.map.insert(cloud, T)
         self.stats.inserted += 1
-        if self._slow:
+        if self._refining:
             if self.fine_map is None:
                 self.fine_map = LocalMap(self.sizes.refine_voxel_size, self.config.map_horizon)
             self.fine_map.insert(self._fine_cloud(), T)
