@@ -50,6 +50,23 @@ class Faulty:
         return reg
 
 
+def fault_local_map(engine, offset, calls):
+    """The engine's real LocalMapTracker with its answers on chosen register() calls moved by ``offset``, as Faulty
+    does for a registrar; returns the call counter (a list of one int)."""
+    tracker = engine._local_map.tracker
+    inner, n = tracker.register, [0]
+
+    def register(points, initial_guess=None):
+        n[0] += 1
+        res = inner(points, initial_guess)
+        if n[0] in calls and res.source_points:
+            res.pose = res.pose @ offset
+        return res
+
+    tracker.register = register
+    return n
+
+
 def offset(dx=0.0, yaw_deg=0.0):
     return make_transform(Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix(), [dx, 0.0, 0.0])
 
@@ -105,7 +122,14 @@ def test_wrong_tracking_answer_is_rejected_at_any_dt(seq00, dt):
     sel = [Scan(int(1e9 + k * dt * 1e9), scans[i].points, index=k) for k, i in enumerate(range(0, 5))]
     # (no deskewing: these re-stamped scans would be deskewed from the azimuth, and its refinement calls the
     # registrar a second time per scan, which would move the injected fault to another scan)
-    eng = OdometryEngine(OdometryConfig(min_gap_s=10.0, deskew=False), Faulty(GicpRegistrar(), offset(3.0, 15.0), [3]))
+    eng = OdometryEngine(OdometryConfig(tracker="keyframe", min_gap_s=10.0, deskew=False),
+                         Faulty(GicpRegistrar(), offset(3.0, 15.0), [3]))
+    ests = run(eng, sel)
+    assert ests[3].status == EstimateStatus.DEGRADED and ests[3].degraded_reason == DEG_PRIOR
+    assert ests[4].status == EstimateStatus.OK
+    # The same fault in the default tracker (the local map's answer for that scan moved alike)
+    eng = OdometryEngine(OdometryConfig(min_gap_s=10.0, deskew=False), GicpRegistrar())
+    fault_local_map(eng, offset(3.0, 15.0), [4])  # (call 1 seeds the map with the first keyframe)
     ests = run(eng, sel)
     assert ests[3].status == EstimateStatus.DEGRADED and ests[3].degraded_reason == DEG_PRIOR
     assert ests[4].status == EstimateStatus.OK
@@ -126,8 +150,9 @@ def test_coarse_tracking_chains_full_resolution_keyframe_edges(seq00):
     0.47 m (the bounds: 1 cm on the mean, 5 cm on the worst)."""
     scans, gt = seq00
     sel = scans[:40]
-    full_tracking = run(OdometryEngine(OdometryConfig(), GicpRegistrar()), sel)
-    eng = OdometryEngine(OdometryConfig(), GicpRegistrar(GicpConfig(source_resolution=1.0)))
+    kf = OdometryConfig(tracker="keyframe")  # (the local map's own edge is the one arbitrated: no full resolution)
+    full_tracking = run(OdometryEngine(kf, GicpRegistrar()), sel)
+    eng = OdometryEngine(kf, GicpRegistrar(GicpConfig(source_resolution=1.0)))
     coarse_tracking = run(eng, sel)
     assert all(e.status == EstimateStatus.OK for e in coarse_tracking[1:])
     edges = eng.stats["edges"]
@@ -251,20 +276,42 @@ def test_arbitration_takes_the_network_edge_when_tracking_is_wrong(seq00, networ
     # Find the tracker call that produces the first promoted keyframe (the first call of that scan), then fault
     # exactly that call.
     counting = Faulty(GicpRegistrar(), np.eye(4), [])
-    probe = OdometryEngine(OdometryConfig(), network, tracker=counting)
+    kf = OdometryConfig(tracker="keyframe")
+    probe = OdometryEngine(kf, network, tracker=counting)
     calls_before, probed = [], []
     for i in idx:
         calls_before.append(counting.n)
         probed.append(probe.process(scans[i]).estimate)
     first_kf = next(k for k, e in enumerate(probed) if e.is_keyframe and e.pose_source in (SRC_TRACKING, SRC_EDGE))
     calls = calls_before[first_kf] + 1
-    eng = OdometryEngine(OdometryConfig(), network, tracker=Faulty(tracker, offset(0.4, 1.5), [calls]))
+    eng = OdometryEngine(kf, network, tracker=Faulty(tracker, offset(0.4, 1.5), [calls]))
     ests = run(eng, [scans[i] for i in idx])
     assert ests[first_kf].pose_source == SRC_EDGE, (first_kf, ests[first_kf].message)
     assert eng.stats["edges"]["network_won"] >= 1
     err = errors(ests, gt, idx)
     assert err[first_kf, 0] < 0.3 and err[first_kf, 1] < 0.5, err
     assert all(e.pose_source in (SRC_TRACKING, SRC_EDGE, SRC_RECOVERY, "init") for e in ests)
+
+
+def test_arbitration_takes_the_network_edge_when_the_local_map_is_wrong(seq00, network):
+    """The default tracker (local map): its answer for the first keyframe scan (scan 5; the second scan is the
+    network's recovery, no velocity yet) 0.4 m / 1.5 deg off: the network's edge fits better and wins."""
+    scans, gt = seq00
+    idx = list(range(0, 8))
+    clean = OdometryEngine(OdometryConfig(), network)
+    n = fault_local_map(clean, np.eye(4), [])
+    calls_before, probed = [], []
+    for i in idx:
+        calls_before.append(n[0])
+        probed.append(clean.process(scans[i]).estimate)
+    first_kf = next(k for k, e in enumerate(probed) if e.is_keyframe and e.pose_source in (SRC_TRACKING, SRC_EDGE))
+    eng = OdometryEngine(OdometryConfig(), network)
+    fault_local_map(eng, offset(0.4, 1.5), [calls_before[first_kf] + 1])
+    ests = run(eng, [scans[i] for i in idx])
+    assert ests[first_kf].pose_source == SRC_EDGE, (first_kf, ests[first_kf].message)
+    assert eng.stats["edges"]["network_won"] >= 1
+    err, clean_err = errors(ests, gt, idx), errors(probed, gt, idx)
+    assert err[first_kf, 0] < clean_err[first_kf, 0] + 0.1 and err[first_kf, 1] < 0.5, (err, clean_err)
 
 
 def test_network_every_scan_keeps_the_v1_path(seq00, network):

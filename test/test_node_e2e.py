@@ -49,6 +49,10 @@ MAX_TRANSLATION_ERROR_M = 0.05
 MAX_ROTATION_ERROR_DEG = 0.3
 # Live node vs `rdmnet replay` on the same bag: the same engine on the same decoded points.
 REPLAY_TOLERANCE = 1e-6
+# KITTI scans are distributed motion-compensated; in a bag they carry no per-point time, so the node would deskew
+# them again from the azimuth (with the default local-map tracker that costs ~10 cm at the third scan). A user
+# with compensated clouds switches deskewing off, as here.
+COMPENSATED = "odometry.deskew.enabled:=false"
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
@@ -195,7 +199,7 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     domain = unique_domain_id()
     env = ros_env(domain)
     # On sim time, driven by the player's /clock, as with any recorded data.
-    node = start_node(env, tmp_path / "node.log", "use_sim_time:=true")
+    node = start_node(env, tmp_path / "node.log", "use_sim_time:=true", COMPENSATED)
     obs = Observer(domain)
     try:
         obs.wait_for_node(node)
@@ -261,12 +265,10 @@ def test_live_node_follows_ground_truth_and_equals_replay(tmp_path, kitti_bag):
     # On sim time the last scan's age is measured against /clock, which stands at that scan while lockstepping.
     assert 0.0 <= float(diag["stamp_age_ms"]) < 100.0
 
-    # The same bag through the offline pipeline (`rdmnet replay`): identical poses.
-    # (with the node's one engine setting that differs from replay's: no deskew refinement, which the node
-    # leaves off to keep the sensor rate; a diagnostic says so)
-    assert diag["deskew refine"] == "off"
+    # The same bag through the offline pipeline (`rdmnet replay`): identical poses (deskewing off, as in the node).
+    assert diag["deskew refine"] == "off"  # (the node's default, to keep the sensor rate; a diagnostic says so)
     out, live = tmp_path / "replay", tmp_path / "live_settings.yaml"
-    live.write_text("odometry:\n  deskew:\n    refine: false\n")
+    live.write_text("odometry:\n  deskew: false\n")
     replay = subprocess.run(
         [sys.executable, "-m", "rdmnet_core.cli", "replay", str(bag), "--output", str(out), "--registrar", "icp",
          "--config", str(live), "--no-progress"], env=env, cwd=str(REPO), capture_output=True, text=True, timeout=60)
@@ -288,7 +290,7 @@ def test_node_with_shipped_defaults_runs_the_network(tmp_path, kitti_bag, kitti0
     bag, stamps, gt = kitti_bag
     domain = unique_domain_id()
     env = ros_env(domain)
-    node = start_node(env, tmp_path / "node.log", "use_sim_time:=true", registrar=None)
+    node = start_node(env, tmp_path / "node.log", "use_sim_time:=true", COMPENSATED, registrar=None)
     obs = Observer(domain)
     try:
         obs.wait_for_node(node)

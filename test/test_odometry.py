@@ -124,6 +124,10 @@ def test_covariance_grows_along_the_chain_and_is_symmetric(kitti):
 
 
 # ----------------------------------------------------------------------------------------------- failures
+# The faults below are injected into the registrar, which tracks only with the keyframe tracker (KF); the default
+# local-map tracker gets the same faults in test_engine_v2.py (fault_local_map).
+KF = "keyframe"
+
 class FaultyRegistrar:
     """The real GICP registrar with faults injected on chosen calls (failure injection, not a mock)."""
 
@@ -156,7 +160,7 @@ class FaultyRegistrar:
                                          ("raise", DEG_ERROR)])
 def test_degraded_keeps_prior_then_recovers(kitti, kind, reason):
     scans, gt = kitti
-    engine = OdometryEngine(OdometryConfig(min_confidence=0.2), FaultyRegistrar({3: kind}))  # call 3 = scan 3
+    engine = OdometryEngine(OdometryConfig(min_confidence=0.2, tracker=KF), FaultyRegistrar({3: kind}))  # call 3 = scan 3
     ests = [r.estimate for r in run_all(engine, scans)]
     assert [e.status for e in ests] == [EstimateStatus.INITIALIZING, EstimateStatus.OK, EstimateStatus.OK,
                                         EstimateStatus.DEGRADED, EstimateStatus.OK]
@@ -181,7 +185,7 @@ def test_degraded_keeps_prior_then_recovers(kitti, kind, reason):
 def test_implausible_speed_before_the_prior_is_known(kitti):
     """The first registration has no velocity prior yet; a 2 m jump in 0.1 s (> max_speed 15 m/s) is caught."""
     scans, _ = kitti
-    engine = OdometryEngine(OdometryConfig(max_speed=15.0), FaultyRegistrar({1: "jump"}))
+    engine = OdometryEngine(OdometryConfig(max_speed=15.0, tracker=KF), FaultyRegistrar({1: "jump"}))
     ests = [r.estimate for r in run_all(engine, scans[:3])]
     assert ests[1].status == EstimateStatus.DEGRADED and DEG_SPEED in ests[1].message
     np.testing.assert_allclose(ests[1].pose, np.eye(4), atol=1e-12)  # prior: standing still
@@ -194,7 +198,7 @@ def test_long_degradation_reanchors_keyframe_and_recovers():
     n = 90
     scene = RingScene()
     gt = ring_ground_truth(n, scene=scene)
-    engine = OdometryEngine(OdometryConfig(), FaultyRegistrar({k: "fail" for k in range(20, 60)}))
+    engine = OdometryEngine(OdometryConfig(tracker=KF), FaultyRegistrar({k: "fail" for k in range(20, 60)}))
     ests = [engine.process(s).estimate for s in synthetic_scans(n, scene=scene)]
     status = [e.status for e in ests]
     assert status[20:60] == [EstimateStatus.DEGRADED] * 40
@@ -335,7 +339,7 @@ def test_refinement_recovers_a_perturbed_seed(kitti):
             err = make_transform(Rotation.from_euler("z", 1.0, degrees=True).as_matrix(), [0.3, 0.1, 0.0])
             return dataclasses.replace(reg, transform=reg.transform @ err)
 
-    engine = OdometryEngine(OdometryConfig(), RefinedRegistrar(Perturbed(), Refiner(RefineConfig(enabled=True))))
+    engine = OdometryEngine(OdometryConfig(tracker=KF), RefinedRegistrar(Perturbed(), Refiner(RefineConfig(enabled=True))))
     ests = [r.estimate for r in run_all(engine, scans)]
     for e, g in zip(ests[1:], gt[1:]):
         seed_pose = e.registration.seed_transform  # keyframe is scan 0 (identity)
