@@ -65,7 +65,9 @@ class LocalMapTrackerConfig:
                          the norlab robot, whose body reaches ~2 m; 1 m on KITTI, 0.4 m in a 4 m room).
     refine_voxel_ratio:  fine map voxel / voxel_size (0: off; module docstring): the coarse 4 m voxels' Gaussians
                          hold the still norlab robot 2.6-3.6 cm off; refined with 0.2 (0.8 m) 1.4 cm, 0.25 1.7 cm.
-    refine_source_ratio: fine source resolution / fine voxel (0.5; 1.0 measured 2.1 cm on norlab).
+    refine_source_ratio: fine source resolution / fine voxel (1.0: the refinement costs ~15 ms a KITTI scan on one
+                         thread, 0.5 ~30 ms; simulated KITTI 06 at 10 Hz 0.056 against 0.052 % drift, VLP-16 0.16
+                         against 0.19 %, the still norlab robot 1.69 against 1.59 cm in the engine).
     refine_always:       refine every scan (true), or only while the coarse step is under one fine voxel. Measured
                          in the engine (issue #31, KITTI drift %): simulated HDL-64E KITTI 06 at 10 Hz 0.052 against
                          0.12 slow-only, at 1.25 Hz 0.043 against 0.099, VLP-16 at 10 Hz 0.19 against 0.25; the real
@@ -96,7 +98,7 @@ class LocalMapTrackerConfig:
     min_points: int = 100
     min_range_ratio: float = 0.1
     refine_voxel_ratio: float = 0.2
-    refine_source_ratio: float = 0.5
+    refine_source_ratio: float = 1.0
     refine_always: bool = True
 
     # Allowed values (rdmnet_core.config_io; every one also finite; 0 for a size: "derive it").
