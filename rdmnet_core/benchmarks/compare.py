@@ -71,6 +71,7 @@ class CompareRequest:
     config: Optional[str] = None  # engine YAML of rdmnet / icp (None: config/odometry.yaml)
     device: str = "auto"  # torch device of the rdmnet method
     threads: int = 0  # threads per method; 0: each method's own default
+    progress: bool = True  # the progress bar over the runs (--no-progress)
 
 
 def _run_subprocess(spec: Dict[str, Any]) -> Dict[str, Any]:
@@ -174,7 +175,7 @@ def run_compare(request: CompareRequest) -> List[Dict[str, Any]]:
         sequences.append(("kitti09-frames10-14 (real)", str(real)))
     rows: List[Dict[str, Any]] = []
     jobs = [(s, m) for s in sequences for m in request.methods]
-    for (name, path), method in tqdm(jobs, desc="compare", unit="run"):
+    for (name, path), method in tqdm(jobs, desc="compare", unit="run", disable=not request.progress):
         poses = work / "runs" / f"{name.split()[0]}__{method}.tum"
         poses.parent.mkdir(parents=True, exist_ok=True)
         spec = {"method": method, "source": path, "poses": str(poses), "checkpoint": request.checkpoint,

@@ -61,6 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0,
                    help="threads per method (torch, GICP, KISS-ICP); 0 = each method's own default")
     p.add_argument("--json", type=Path, help="write every row (with all metrics) to this JSON file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--markdown", type=Path, help="also write the table as Markdown to this file")
     g = p.add_argument_group("scaling (--scaling): latency / memory of one registration")
     g.add_argument("--scaling", action="store_true", help="run the scaling sweeps instead of the odometry table")
@@ -83,7 +84,7 @@ def compare_request(args) -> CompareRequest:
                           sequences=[parse_sequence(t) for t in args.sequence], real=not args.no_real,
                           shared=args.shared, work_dir=args.work_dir, gt_topic=args.gt_topic,
                           max_scans=args.max_scans, checkpoint=args.checkpoint, config=args.config,
-                          device=args.device, threads=args.threads)
+                          device=args.device, threads=args.threads, progress=not args.no_progress)
 
 
 def _write(args, result: Any, rows: List[Dict[str, Any]], prov: Dict[str, Any], what: str) -> None:
