@@ -96,7 +96,7 @@ rdmnet_node:
         min_voxel_size: 0.05  # [range: > 0]
         max_voxel_size: 4.0  # [range: > 0]
         source_resolution: 0.0  # [range: >= 0]
-        source_voxel_ratio: 0.16666666666666666  # [range: (0, 1]]
+        source_voxel_ratio: 0.1  # [range: (0, 1]]
         num_neighbors: 20  # [range: >= 3]
         min_range: 0.3  # [range: >= 0]
         max_range: 0.0  # [range: >= 0]
@@ -115,7 +115,7 @@ rdmnet_node:
         min_points: 100  # [range: >= 3]
         min_range_ratio: 0.1  # [range: [0, 0.5]]
         refine_voxel_ratio: 0.2  # [range: [0, 1]]
-        refine_source_ratio: 1.0  # [range: (0, 1]]
+        refine_source_ratio: 0.5  # [range: (0, 1]]
         refine_always: true
       # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
       # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over

@@ -47,8 +47,10 @@ class LocalMapTrackerConfig:
                          1.5 m voxels lose the first turn (4.9 % drift), 2.5-3 m track it (0.76-0.90 %).
     voxel_range_ratio:   0.32: 3.1 m on KITTI, 1.2 m in the 3.8 m-median indoor pair (KITTI drift: 2.9 m 0.91 %,
                          3.0 m 0.76 %, 3.1 m 0.79 %, 3.5 m 0.86 %: sensitive on this short stretch).
-    source_resolution:   m, voxel grid of the registered scan; 0 = voxel_size x source_voxel_ratio (1/6: 0.5 m
-                         on KITTI; 0.3 m there was worse, 1.1 % drift, and twice the CPU).
+    source_resolution:   m, voxel grid of the registered scan; 0 = voxel_size x source_voxel_ratio (0.1: 0.31 m
+                         on KITTI, the refinement's own resolution, so one cloud per scan serves both steps; 1/6,
+                         0.5 m, and a separate fine cloud: the same drift on the simulated KITTI 06 and garage
+                         drives at 51 against 41 ms a real KITTI scan on one thread).
     num_neighbors:       points per covariance of the source (20: 0.76 % vs 0.83 % drift with 10 on KITTI).
     min_range/max_range: m, points kept (max_range 0: no limit); drops the zero returns of invalid beams and, set by
                          the caller, a robot's own body.
@@ -65,9 +67,8 @@ class LocalMapTrackerConfig:
                          the norlab robot, whose body reaches ~2 m; 1 m on KITTI, 0.4 m in a 4 m room).
     refine_voxel_ratio:  fine map voxel / voxel_size (0: off; module docstring): the coarse 4 m voxels' Gaussians
                          hold the still norlab robot 2.6-3.6 cm off; refined with 0.2 (0.8 m) 1.4 cm, 0.25 1.7 cm.
-    refine_source_ratio: fine source resolution / fine voxel (1.0: the refinement costs ~15 ms a KITTI scan on one
-                         thread, 0.5 ~30 ms; simulated KITTI 06 at 10 Hz 0.056 against 0.052 % drift, VLP-16 0.16
-                         against 0.19 %, the still norlab robot 1.69 against 1.59 cm in the engine).
+    refine_source_ratio: fine source resolution / fine voxel (0.5; 1.0 halves the refinement's cost but raises the
+                         simulated VLP-16 garage's 10 m RPE from 0.20 to 0.56 %).
     refine_always:       refine every scan (true), or only while the coarse step is under one fine voxel. Measured
                          in the engine (issue #31, KITTI drift %): simulated HDL-64E KITTI 06 at 10 Hz 0.052 against
                          0.12 slow-only, at 1.25 Hz 0.043 against 0.099, VLP-16 at 10 Hz 0.19 against 0.25; the real
@@ -79,7 +80,7 @@ class LocalMapTrackerConfig:
     min_voxel_size: float = 0.05
     max_voxel_size: float = 4.0
     source_resolution: float = 0.0
-    source_voxel_ratio: float = 1.0 / 6.0
+    source_voxel_ratio: float = 0.1
     num_neighbors: int = 20
     min_range: float = 0.3
     max_range: float = 0.0
@@ -98,7 +99,7 @@ class LocalMapTrackerConfig:
     min_points: int = 100
     min_range_ratio: float = 0.1
     refine_voxel_ratio: float = 0.2
-    refine_source_ratio: float = 1.0
+    refine_source_ratio: float = 0.5
     refine_always: bool = True
 
     # Allowed values (rdmnet_core.config_io; every one also finite; 0 for a size: "derive it").
@@ -272,9 +273,13 @@ class LocalMapTracker:
         import small_gicp
 
         if self._cached[3] is None:
-            self._cached[3], _ = small_gicp.preprocess_points(
-                self._cached[2], self.sizes.refine_voxel_size * self.config.refine_source_ratio,
-                num_neighbors=self.config.num_neighbors, num_threads=self.config.num_threads)
+            resolution = self.sizes.refine_voxel_size * self.config.refine_source_ratio
+            if abs(resolution - self.sizes.source_resolution) <= 1e-9 * resolution:
+                self._cached[3] = self._cached[1]  # the coarse step's cloud is already at this resolution
+            else:
+                self._cached[3], _ = small_gicp.preprocess_points(
+                    self._cached[2], resolution, num_neighbors=self.config.num_neighbors,
+                    num_threads=self.config.num_threads)
         return self._cached[3]
 
     @staticmethod
