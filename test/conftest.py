@@ -84,6 +84,18 @@ def kitti00(shared_data, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def elevation_tool() -> ModuleType:
+    """tools/kitti_elevation_correction.py as a module (the tools are scripts, not part of the package)."""
+    import importlib.util
+
+    path = REPO / "tools" / "kitti_elevation_correction.py"
+    spec = importlib.util.spec_from_file_location("kitti_elevation_correction", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="session")
 def shipped_model() -> Path:
     """The shipped default model (package data of every release); in CI its absence is a failure, not a skip."""
     import rdmnet_core.model.backbone  # noqa: F401  (a broken install fails here, never skips)

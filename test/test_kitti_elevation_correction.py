@@ -1,20 +1,7 @@
 """tools/kitti_elevation_correction.py: KITTI's HDL-64E elevation correction (a benchmark input, issue #31) on the
 real seq 09 scans: every point's elevation rises by the given angle, its azimuth and range stay, the source is
 only read and an existing copy is refused."""
-import importlib.util
-from pathlib import Path
-
 import numpy as np
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("kitti_elevation_correction",
-                                                  REPO / "tools" / "kitti_elevation_correction.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _angles(p):
@@ -22,8 +9,8 @@ def _angles(p):
     return np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1])), np.arctan2(p[:, 1], p[:, 0]), np.linalg.norm(p, axis=1)
 
 
-def test_correction_raises_each_elevation_and_keeps_range_and_azimuth(kitti09, tmp_path):
-    tool = _tool()
+def test_correction_raises_each_elevation_and_keeps_range_and_azimuth(kitti09, tmp_path, elevation_tool):
+    tool = elevation_tool
     dst = tmp_path / "corrected"
     before = {b.name: b.read_bytes() for b in (kitti09 / "velodyne").glob("*.bin")}
     assert tool.main([str(kitti09), str(dst), "--degrees", "0.22"]) == 0
