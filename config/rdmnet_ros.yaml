@@ -117,6 +117,12 @@ rdmnet_node:
         refine_voxel_ratio: 0.2  # [range: [0, 1]]
         refine_source_ratio: 0.5  # [range: (0, 1]]
         refine_always: true
+      # A new keyframe's tracked edge is registered again by GICP of the scan against the previous keyframe at full
+      # resolution, from the tracked answer; it replaces the tracked edge unless it fits worse (matching.py). Measured
+      # with local_map (KITTI drift %): the real seq 00 scans 0.85 against 1.11 (elevation-corrected 0.54 against
+      # 0.71), simulated KITTI 06 at 10 Hz 0.077 against 0.052, VLP-16 0.38 against 0.20; the tracker keyframe
+      # needs it (its source is coarse). Live it runs after the pose is published.
+      full_resolution_edges: true
       # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
       # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
       # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. The medians of the

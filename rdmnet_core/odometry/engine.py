@@ -73,9 +73,9 @@ class OdometryEngine:
         # (the prior as initial_guess is the tracker's, or the registrar's in network_every_scan mode)
         self._matcher = Matcher(c, self._tracker, use_initial_guess=c.prior_mode == "auto")
         self._lost_policy = LostTracking(c, self._matcher, self._runner, self._healing)
-        # The tracker's source is coarser than its references: keyframe edges are registered again at full resolution.
-        # (not with tracker local_map: its own edge, from the two tracked poses, is the one arbitrated)
-        coarse = bool(getattr(self._tracker, "coarse_source", False)) and c.tracker == "keyframe"
+        # The tracker's source is coarser than its references (keyframe), or its edge is the chain of scan-to-map poses
+        # (local_map): keyframe edges are registered again pairwise at full resolution (full_resolution_edges).
+        coarse = bool(getattr(self._tracker, "coarse_source", False)) and c.full_resolution_edges
         self._edges = KeyframeEdges(c, self._runner, self._matcher, self._tracker, coarse)
         var_t, var_r = c.sigma_translation**2, np.radians(c.sigma_rotation_deg) ** 2
         self._nominal_cov = np.diag([var_t] * 3 + [var_r] * 3)
