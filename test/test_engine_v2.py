@@ -295,17 +295,20 @@ def test_arbitration_takes_the_network_edge_when_tracking_is_wrong(seq00, networ
 
 def test_arbitration_takes_the_network_edge_when_the_local_map_is_wrong(seq00, network):
     """The default tracker (local map): its answer for the first keyframe scan (scan 5; the second scan is the
-    network's recovery, no velocity yet) 0.4 m / 1.5 deg off: the network's edge fits better and wins."""
+    network's recovery, no velocity yet) 0.4 m / 1.5 deg off: the network's edge fits better and wins. (With the
+    full-resolution edge, the default, GICP from the wrong answer already mends it before the arbitration: off
+    here, so that the arbitration itself is what is tested.)"""
     scans, gt = seq00
     idx = list(range(0, 8))
-    clean = OdometryEngine(OdometryConfig(), network)
+    cfg = OdometryConfig(full_resolution_edges=False)
+    clean = OdometryEngine(cfg, network)
     n = fault_local_map(clean, np.eye(4), [])
     calls_before, probed = [], []
     for i in idx:
         calls_before.append(n[0])
         probed.append(clean.process(scans[i]).estimate)
     first_kf = next(k for k, e in enumerate(probed) if e.is_keyframe and e.pose_source in (SRC_TRACKING, SRC_EDGE))
-    eng = OdometryEngine(OdometryConfig(), network)
+    eng = OdometryEngine(cfg, network)
     fault_local_map(eng, offset(0.4, 1.5), [calls_before[first_kf] + 1])
     ests = run(eng, [scans[i] for i in idx])
     assert ests[first_kf].pose_source == SRC_EDGE, (first_kf, ests[first_kf].message)

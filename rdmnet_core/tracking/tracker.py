@@ -353,7 +353,9 @@ class LocalMapTracker:
             fine = small_gicp.align(self.fine_map.voxels, self._fine_cloud(), pose,
                                     max_correspondence_distance=self.fine_map.voxel_size,
                                     num_threads=self.config.num_threads, max_iterations=self.config.max_iterations)
-            if fine.converged and fine.num_inliers >= self.config.min_points:
+            # (not converged: small_gicp ran out of iterations, and its pose is still its best estimate, as the
+            # coarse step's below; one fine voxel of correspondence distance keeps it in the basin)
+            if fine.num_inliers >= self.config.min_points:
                 result.pose = pose = np.array(fine.T_target_source, dtype=np.float64)
                 result.refined = True
                 self.stats.refined += 1
