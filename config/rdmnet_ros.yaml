@@ -98,6 +98,7 @@ rdmnet_node:
         source_resolution: 0.0  # [range: >= 0]
         source_voxel_ratio: 0.1  # [range: (0, 1]]
         num_neighbors: 20  # [range: >= 3]
+        max_source_points: 12000  # [range: >= 0]
         min_range: 0.3  # [range: >= 0]
         max_range: 0.0  # [range: >= 0]
         max_correspondence_distance: 0.0  # [range: >= 0]

@@ -22,6 +22,7 @@ under one fine voxel (standing, creeping); the fine map is then dropped at the f
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from typing import ClassVar, Dict, Optional
@@ -52,6 +53,9 @@ class LocalMapTrackerConfig:
                          0.5 m, and a separate fine cloud: the same drift on the simulated KITTI 06 and garage
                          drives at 51 against 41 ms a real KITTI scan on one thread).
     num_neighbors:       points per covariance of the source (20: 0.76 % vs 0.83 % drift with 10 on KITTI).
+    max_source_points:   a derived source resolution is raised (once, on the first scan) until that scan keeps at
+                         most this many points (0: no bound): the covariances, alignments and insertions cost per
+                         point, and a dense 64-beam street scan at 0.3 m keeps 15-22k; a sparse one is not touched.
     min_range/max_range: m, points kept (max_range 0: no limit); drops the zero returns of invalid beams and, set by
                          the caller, a robot's own body.
     max_correspondence_distance: m; 0 = adaptive (module docstring).
@@ -82,6 +86,7 @@ class LocalMapTrackerConfig:
     source_resolution: float = 0.0
     source_voxel_ratio: float = 0.1
     num_neighbors: int = 20
+    max_source_points: int = 12000
     min_range: float = 0.3
     max_range: float = 0.0
     max_correspondence_distance: float = 0.0
@@ -111,6 +116,7 @@ class LocalMapTrackerConfig:
         "source_resolution": Range(ge=0),
         "source_voxel_ratio": Range(gt=0, le=1),  # a source coarser than the map has too few points to pair
         "num_neighbors": Range(ge=3),  # a covariance (a plane) needs 3 points
+        "max_source_points": Range(ge=0),
         "min_range": Range(ge=0),
         "max_range": Range(ge=0),  # 0: no limit
         "max_correspondence_distance": Range(ge=0),
@@ -218,6 +224,8 @@ class LocalMapTracker:
                                   still_translation=c.still_translation or None, still_range_ratio=c.still_range_ratio,
                                   min_range=c.min_range, min_range_ratio=c.min_range_ratio,
                                   refine_voxel_ratio=c.refine_voxel_ratio)
+        if c.max_source_points and not c.source_resolution:
+            self.sizes = dataclasses.replace(self.sizes, source_resolution=self._budgeted(pts))
         v = self.sizes.voxel_size
         self.map = LocalMap(v, c.map_horizon)
         self.threshold = AdaptiveThreshold(c.adaptive_window, c.adaptive_multiplier, v, v * c.max_correspondence_voxels)
@@ -225,6 +233,19 @@ class LocalMapTracker:
         LOG.info("tracking scale: median range %.2f m -> voxel %.3f m, source %.3f m, still %.3f m, min range "
                  "%.2f m, fine voxel %.3f m", self.scale.median_range, v, self.sizes.source_resolution,
                  self.sizes.still_translation, self.sizes.min_range, self.sizes.refine_voxel_size)
+
+    def _budgeted(self, pts: np.ndarray) -> float:
+        """The derived source resolution, raised until the voxel grid of ``pts`` has at most max_source_points
+        points (a surface's count falls with the square of the resolution; a few grids of the first scan)."""
+        import small_gicp
+
+        resolution, budget = self.sizes.source_resolution, self.config.max_source_points
+        for _ in range(8):
+            n = small_gicp.voxelgrid_sampling(pts, resolution).size()
+            if n <= budget:
+                break
+            resolution *= 1.02 * float(np.sqrt(n / budget))
+        return float(resolution)
 
     def derive_scale(self, points) -> bool:
         """Derive the sizes from ``points`` (N, 3, sensor frame) now, unless already derived since the last reset;
@@ -274,8 +295,9 @@ class LocalMapTracker:
 
         if self._cached[3] is None:
             resolution = self.sizes.refine_voxel_size * self.config.refine_source_ratio
-            if abs(resolution - self.sizes.source_resolution) <= 1e-9 * resolution:
-                self._cached[3] = self._cached[1]  # the coarse step's cloud is already at this resolution
+            if self.sizes.source_resolution >= resolution * (1.0 - 1e-9):
+                # the coarse step's cloud is at this resolution already (or coarser, for the point budget)
+                self._cached[3] = self._cached[1]
             else:
                 self._cached[3], _ = small_gicp.preprocess_points(
                     self._cached[2], resolution, num_neighbors=self.config.num_neighbors,
