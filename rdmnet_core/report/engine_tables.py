@@ -46,6 +46,8 @@ ENGINE_V2_LABELS = {
     "k01_2.5hz": "KITTI 01 highway, 2.5 Hz (~9-11 m between scans), 60 scans",
     "real00": "real00, ~1.8 m spacing, 100 scans",
     "real00_every5": "real00 every 5th, ~9 m spacing, 20 scans",
+    "real00_vc": "real00, elevation +0.22 deg (tools/kitti_elevation_correction.py)",
+    "real00_every5_vc": "real00 every 5th, elevation +0.22 deg",
 }
 
 
@@ -78,6 +80,8 @@ HEADLINE_LABELS = {  # self-contained names: the headline table stands alone on 
     "k06_1.25hz_os1": "sim OS1-64, KITTI 06 path, 1.25 Hz",
     "real00": "real KITTI 00, 100 scans (~1.8 m steps)",
     "real00_every5": "real KITTI 00, every 5th scan (~9 m steps)",
+    "real00_vc": "the same 100 scans, KITTI's elevation error corrected (+0.22 deg)",
+    "real00_every5_vc": "the same every 5th scan, elevation corrected",
 }
 
 
