@@ -79,7 +79,8 @@ rdmnet_node:
         refine: false
         rotation_rate: auto
         last_step_max_interval: 0.2  # [range: > 0]
-      # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
+      # Engine v2 (see the module docstring): a tracker tracks every scan; the network registers keyframe pairs and
+      # recovers.
       # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
       network_every_scan: false
       # What tracks every scan (issue #31). local_map: rdmnet_core.tracking.LocalMapTracker, the scan against a voxel
@@ -91,36 +92,36 @@ rdmnet_node:
       # tracker local_map: its settings (rdmnet_core.tracking.LocalMapTrackerConfig; a size of 0 is derived from the
       # first scan's median range).
       local_map:
-        voxel_size: 0.0  # [range: [0, 20]]
-        voxel_range_ratio: 0.32  # [range: (0, 2]]
-        min_voxel_size: 0.05  # [range: > 0]
-        max_voxel_size: 4.0  # [range: > 0]
-        source_resolution: 0.0  # [range: >= 0]
-        source_voxel_ratio: 0.1  # [range: (0, 1]]
-        num_neighbors: 20  # [range: >= 3]
-        max_source_points: 12000  # [range: >= 0]
-        min_range: 0.3  # [range: >= 0]
-        max_range: 0.0  # [range: >= 0]
-        max_correspondence_distance: 0.0  # [range: >= 0]
-        adaptive_window: 20  # [range: >= 1]
-        adaptive_multiplier: 3.0  # [range: > 0]
-        max_correspondence_voxels: 2.0  # [range: >= 1]
+        voxel_size: 0.0  # m, map voxels; 0 = voxel_range_ratio x the first scan's median range [range: [0, 20]]
+        voxel_range_ratio: 0.32  # 3.1 m on KITTI streets, 1.3 m in a 4 m room [range: (0, 2]]
+        min_voxel_size: 0.05  # m, clamp of the derived voxel [range: > 0]
+        max_voxel_size: 4.0  # m [range: > 0]
+        source_resolution: 0.0  # m, voxel grid of each registered scan; 0 = voxel x source_voxel_ratio [range: >= 0]
+        source_voxel_ratio: 0.1  # the refinement's resolution (refine 0.2 x 0.5): one cloud for both steps [range: (0, 1]]
+        num_neighbors: 20  # points per covariance [range: >= 3]
+        max_source_points: 12000  # the derived source resolution grows until the first scan keeps this many [range: >= 0]
+        min_range: 0.3  # m, nearer points dropped (and min_range_ratio x median range) [range: >= 0]
+        max_range: 0.0  # m, farther points dropped; 0 = no limit [range: >= 0]
+        max_correspondence_distance: 0.0  # m; 0 = adaptive, from the recent corrections [range: >= 0]
+        adaptive_window: 20  # corrections kept for the adaptive distance [range: >= 1]
+        adaptive_multiplier: 3.0  # sigmas of the adaptive distance [range: > 0]
+        max_correspondence_voxels: 2.0  # ceiling of the adaptive distance, in voxels [range: >= 1]
         max_iterations: 30  # [range: >= 1]
         num_threads: 1  # one: deterministic reductions, and the 2-core target machine is shared [range: >= 1]
-        map_horizon: 50  # [range: >= 1]
-        still_window: 5  # [range: >= 2]
-        still_translation: 0.0  # [range: >= 0]
+        map_horizon: 50  # insertions after which an unobserved voxel is dropped [range: >= 1]
+        still_window: 5  # scans of the still detector (0.5 s at 10 Hz) [range: >= 2]
+        still_translation: 0.0  # m over the window; 0 = still_range_ratio x median range, clamped to [1, 5] cm [range: >= 0]
         still_range_ratio: 0.005  # [range: (0, 0.1]]
-        still_rotation_deg: 0.2  # [range: (0, 10]]
-        update_map_while_still: false
-        min_points: 100  # [range: >= 3]
-        min_range_ratio: 0.1  # [range: [0, 0.5]]
-        refine_voxel_ratio: 0.2  # [range: [0, 1]]
-        refine_source_ratio: 0.5  # [range: (0, 1]]
-        refine_always: true
+        still_rotation_deg: 0.2  # deg over the window [range: (0, 10]]
+        update_map_while_still: false  # insert still scans anyway
+        min_points: 100  # valid points below which a scan is skipped (counted, logged) [range: >= 3]
+        min_range_ratio: 0.1  # x median range: a robot's own body within ~2 m [range: [0, 0.5]]
+        refine_voxel_ratio: 0.2  # fine map voxel / voxel; 0 = no refinement [range: [0, 1]]
+        refine_source_ratio: 0.5  # fine source resolution / fine voxel [range: (0, 1]]
+        refine_always: true  # refine every scan (false: only while the sensor is slow)
       # A new keyframe's tracked edge is registered again by GICP of the scan against the previous keyframe at full
       # resolution, from the tracked answer; it replaces the tracked edge unless it fits worse (matching.py). Measured
-      # with local_map (KITTI drift %): the real seq 00 scans 0.85 against 1.11 (elevation-corrected 0.54 against
+      # with local_map (KITTI drift %): the real seq 00 scans 0.85 against 1.11 (elevation-corrected 0.52 against
       # 0.71), simulated KITTI 06 at 10 Hz 0.077 against 0.052, VLP-16 0.38 against 0.20; the tracker keyframe
       # needs it (its source is coarse). Live it runs after the pose is published.
       full_resolution_edges: true

@@ -61,7 +61,8 @@ class OdometryConfig:
     # (``deskew.reference``: the message stamp by default, so every output keeps the input stamp; start / middle /
     # end move it into the sweep). ``deskew: false`` in YAML switches it off.
     deskew: Union[DeskewConfig, bool] = field(default_factory=DeskewConfig)
-    # Engine v2 (see the module docstring): GICP tracks every scan; the network registers keyframe pairs and recovers.
+    # Engine v2 (see the module docstring): a tracker tracks every scan; the network registers keyframe pairs and
+    # recovers.
     # network_every_scan: the registrar registers every scan instead (the v1 engine; for GPUs that keep up).
     network_every_scan: bool = False
     # What tracks every scan (issue #31). local_map: rdmnet_core.tracking.LocalMapTracker, the scan against a voxel
@@ -75,7 +76,7 @@ class OdometryConfig:
     local_map: LocalMapTrackerConfig = field(default_factory=LocalMapTrackerConfig)
     # A new keyframe's tracked edge is registered again by GICP of the scan against the previous keyframe at full
     # resolution, from the tracked answer; it replaces the tracked edge unless it fits worse (matching.py). Measured
-    # with local_map (KITTI drift %): the real seq 00 scans 0.85 against 1.11 (elevation-corrected 0.54 against
+    # with local_map (KITTI drift %): the real seq 00 scans 0.85 against 1.11 (elevation-corrected 0.52 against
     # 0.71), simulated KITTI 06 at 10 Hz 0.077 against 0.052, VLP-16 0.38 against 0.20; the tracker keyframe
     # needs it (its source is coarse). Live it runs after the pose is published.
     full_resolution_edges: bool = True

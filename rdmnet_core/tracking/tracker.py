@@ -79,33 +79,33 @@ class LocalMapTrackerConfig:
                          seq 00 scans 1.28 against 1.26 (their recorded poses are 0.1-0.4 deg off per 10 m edge).
     """
 
-    voxel_size: float = 0.0
-    voxel_range_ratio: float = 0.32
-    min_voxel_size: float = 0.05
-    max_voxel_size: float = 4.0
-    source_resolution: float = 0.0
-    source_voxel_ratio: float = 0.1
-    num_neighbors: int = 20
-    max_source_points: int = 12000
-    min_range: float = 0.3
-    max_range: float = 0.0
-    max_correspondence_distance: float = 0.0
-    adaptive_window: int = 20
-    adaptive_multiplier: float = 3.0
-    max_correspondence_voxels: float = 2.0
+    voxel_size: float = 0.0  # m, map voxels; 0 = voxel_range_ratio x the first scan's median range
+    voxel_range_ratio: float = 0.32  # 3.1 m on KITTI streets, 1.3 m in a 4 m room
+    min_voxel_size: float = 0.05  # m, clamp of the derived voxel
+    max_voxel_size: float = 4.0  # m
+    source_resolution: float = 0.0  # m, voxel grid of each registered scan; 0 = voxel x source_voxel_ratio
+    source_voxel_ratio: float = 0.1  # the refinement's resolution (refine 0.2 x 0.5): one cloud for both steps
+    num_neighbors: int = 20  # points per covariance
+    max_source_points: int = 12000  # the derived source resolution grows until the first scan keeps this many
+    min_range: float = 0.3  # m, nearer points dropped (and min_range_ratio x median range)
+    max_range: float = 0.0  # m, farther points dropped; 0 = no limit
+    max_correspondence_distance: float = 0.0  # m; 0 = adaptive, from the recent corrections
+    adaptive_window: int = 20  # corrections kept for the adaptive distance
+    adaptive_multiplier: float = 3.0  # sigmas of the adaptive distance
+    max_correspondence_voxels: float = 2.0  # ceiling of the adaptive distance, in voxels
     max_iterations: int = 30
     num_threads: int = 1  # one: deterministic reductions, and the 2-core target machine is shared
-    map_horizon: int = 50
-    still_window: int = 5
-    still_translation: float = 0.0
+    map_horizon: int = 50  # insertions after which an unobserved voxel is dropped
+    still_window: int = 5  # scans of the still detector (0.5 s at 10 Hz)
+    still_translation: float = 0.0  # m over the window; 0 = still_range_ratio x median range, clamped to [1, 5] cm
     still_range_ratio: float = 0.005
-    still_rotation_deg: float = 0.2
-    update_map_while_still: bool = False
-    min_points: int = 100
-    min_range_ratio: float = 0.1
-    refine_voxel_ratio: float = 0.2
-    refine_source_ratio: float = 0.5
-    refine_always: bool = True
+    still_rotation_deg: float = 0.2  # deg over the window
+    update_map_while_still: bool = False  # insert still scans anyway
+    min_points: int = 100  # valid points below which a scan is skipped (counted, logged)
+    min_range_ratio: float = 0.1  # x median range: a robot's own body within ~2 m
+    refine_voxel_ratio: float = 0.2  # fine map voxel / voxel; 0 = no refinement
+    refine_source_ratio: float = 0.5  # fine source resolution / fine voxel
+    refine_always: bool = True  # refine every scan (false: only while the sensor is slow)
 
     # Allowed values (rdmnet_core.config_io; every one also finite; 0 for a size: "derive it").
     RANGES: ClassVar[Dict[str, Range]] = {
@@ -220,7 +220,8 @@ class LocalMapTracker:
         self.scale = ScanScale.of(np.linalg.norm(pts, axis=1))
         self.sizes = derive_sizes(self.scale, voxel_size=c.voxel_size or None, voxel_range_ratio=c.voxel_range_ratio,
                                   min_voxel_size=c.min_voxel_size, max_voxel_size=c.max_voxel_size,
-                                  source_resolution=c.source_resolution or None, source_voxel_ratio=c.source_voxel_ratio,
+                                  source_resolution=c.source_resolution or None,
+                                  source_voxel_ratio=c.source_voxel_ratio,
                                   still_translation=c.still_translation or None, still_range_ratio=c.still_range_ratio,
                                   min_range=c.min_range, min_range_ratio=c.min_range_ratio,
                                   refine_voxel_ratio=c.refine_voxel_ratio)
