@@ -70,7 +70,7 @@ odometry:
   # first scan's median range).
   local_map:
     voxel_size: 0.0  # m, map voxels; 0 = voxel_range_ratio x the first scan's median range [range: [0, 20]]
-    voxel_range_ratio: 0.32  # 3.1 m on KITTI streets, 1.3 m in a 4 m room [range: (0, 2]]
+    voxel_range_ratio: 0.32  # 3.1 m on KITTI streets, 1.2 m in the 3.8 m-median indoor pair [range: (0, 2]]
     min_voxel_size: 0.05  # m, clamp of the derived voxel [range: > 0]
     max_voxel_size: 4.0  # m [range: > 0]
     source_resolution: 0.0  # m, voxel grid of each registered scan; 0 = voxel x source_voxel_ratio [range: >= 0]

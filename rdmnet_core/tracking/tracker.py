@@ -80,7 +80,7 @@ class LocalMapTrackerConfig:
     """
 
     voxel_size: float = 0.0  # m, map voxels; 0 = voxel_range_ratio x the first scan's median range
-    voxel_range_ratio: float = 0.32  # 3.1 m on KITTI streets, 1.3 m in a 4 m room
+    voxel_range_ratio: float = 0.32  # 3.1 m on KITTI streets, 1.2 m in the 3.8 m-median indoor pair
     min_voxel_size: float = 0.05  # m, clamp of the derived voxel
     max_voxel_size: float = 4.0  # m
     source_resolution: float = 0.0  # m, voxel grid of each registered scan; 0 = voxel x source_voxel_ratio
