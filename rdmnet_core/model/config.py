@@ -206,11 +206,6 @@ class InferenceConfig:
     # Then this many more passes from the answer: the source moved by it, registered again (the same orders), the
     # result composed. The network is most precise on nearly aligned pairs. Each pass costs the first's time.
     refine_passes: int = 0
-    # The LGR's plane-to-plane final solve (fine_matching.plane_steps) on this registrar's passes. The odometry
-    # engine turns it off for its own network (odometry/jobs.py): it refines every answer by GICP anyway, and on a
-    # sparse sensor (VLP-16 rings give line-like neighbourhoods) the plane solve pulled its recoveries off (issue #31
-    # hard suite, 1.25 Hz VLP-16: 2.01 % drift with it, 0.60 % without; the same on the 64-beam drives).
-    plane_solve: bool = True
 
     def validate(self) -> None:
         if self.refine_passes < 0:

@@ -214,8 +214,7 @@ class LocalGlobalRegistration(nn.Module):
 
     def forward(self, ref_knn_points: Tensor, src_knn_points: Tensor, ref_knn_masks: Tensor, src_knn_masks: Tensor,
                 score_mat: Tensor, global_scores: Optional[Tensor] = None, ref_patch_ids: Optional[Tensor] = None,
-                src_patch_ids: Optional[Tensor] = None, plane_solve: bool = True
-                ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+                src_patch_ids: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         """-> (ref_corr_points (C, 3), src_corr_points (C, 3), corr_scores (C,), estimated_transform (4, 4) src->ref).
         Correspondence order: row-major over (patch, ref row, src col). ``ref_patch_ids`` / ``src_patch_ids`` (B,)
         (optional, the patches' coarse nodes): pairs with the same id hold the same patch of that side, so its
@@ -232,7 +231,7 @@ class LocalGlobalRegistration(nn.Module):
         if self.use_global_score and global_scores is not None:
             scores = scores * global_scores[b_idx]
         transform = self.local_to_global(ref_corr, src_corr, scores, b_idx)
-        if plane_solve and self.plane_steps > 0 and ref_corr.shape[0] > 0:  # (plane_solve: the caller's say)
+        if self.plane_steps > 0 and ref_corr.shape[0] > 0:
             # both sides in one batch (one eigh, one top-k): each covariance is its own patch's alone
             n, b = ref_corr.shape[0], ref_knn_points.shape[0]
             keys = None  # patch identities of the joint batch: even ids the ref side's, odd the src side's

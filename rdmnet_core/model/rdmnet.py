@@ -132,7 +132,7 @@ class RDMNet(nn.Module):
         return self.encoder(feats, pyramid, per_cloud=self.per_cloud_encoder)
 
     def forward(self, pyramid, feats: Tensor, timer: Optional[StageTimer] = None,
-                encodings: Optional[Sequence[Sequence[Tensor]]] = None, plane_solve: bool = True) -> Dict[str, Tensor]:
+                encodings: Optional[Sequence[Sequence[Tensor]]] = None) -> Dict[str, Tensor]:
         """pyramid: ``rdmnet_core.ops.Pyramid`` of the stacked pair; feats: (N1, input_dim) input features (ones).
         ``encodings``: (ref, src) per-cloud encoder outputs (:meth:`encode`, a per-cloud encoder only), used in
         place of running the encoder on the pair.
@@ -247,8 +247,7 @@ class RDMNet(nn.Module):
         with stage("lgr"):
             ref_fine, src_fine, fine_scores, transform = self.fine_matching(
                 ref_corr_knn_points, src_corr_knn_points, ref_corr_knn_masks, src_corr_knn_masks,
-                log_scores, corr_scores, ref_patch_ids=ref_corr, src_patch_ids=src_corr,
-                plane_solve=plane_solve)
+                log_scores, corr_scores, ref_patch_ids=ref_corr, src_patch_ids=src_corr)
         out["fine_ref_corr_points"], out["fine_src_corr_points"] = ref_fine, src_fine
         out["fine_corr_scores"] = fine_scores
         out["estimated_transform"] = transform

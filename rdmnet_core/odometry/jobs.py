@@ -40,11 +40,8 @@ def network_and_tracker(registrar: Any, tracker: Any = None) -> Tuple[Any, Any, 
     if not getattr(registrar, "is_learned", False):
         return None, registrar, None
     base = registrar.base if isinstance(registrar, RefinedRegistrar) else registrar
-    # The engine orders every network pair itself (older keyframe onto the newer scan): one pass each; and it refines
-    # every answer by GICP, so without the LGR's plane solve (model.config.InferenceConfig.plane_solve).
+    # The engine orders every network pair itself (older keyframe onto the newer scan): one pass each.
     network = base.ordered() if hasattr(base, "ordered") else base
-    if hasattr(network, "with_inference"):
-        network = network.with_inference(plane_solve=False)
     gicp = registrar.refiner.config.gicp if isinstance(registrar, RefinedRegistrar) else RefineConfig().gicp
     return network, tracker if tracker is not None else make_tracker(), gicp
 

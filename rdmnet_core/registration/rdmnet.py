@@ -282,7 +282,7 @@ class Registrar(PreparationMixin, PassesMixin):
                                 dict(timer.times))
 
         feats = torch.ones((pyramid.points[0].shape[0], bb.input_dim), dtype=torch.float32, device=self.device)
-        outputs = self.model(pyramid, feats, timer=timer, encodings=encodings, plane_solve=inf.plane_solve)
+        outputs = self.model(pyramid, feats, timer=timer, encodings=encodings)
         for i, lengths in enumerate(pyramid.lengths):
             outputs[f"lengths_s{i + 1}"] = lengths
         ref_corr = outputs["fine_ref_corr_points"].detach().cpu().numpy()
