@@ -22,14 +22,14 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from ..geometry import inverse, rigid, rotation_angle
+from ..geometry import inverse, rigid
 from ..network_jobs import Candidate
 from ..tracking import LocalMapTracker, LocalMapTrackerConfig
 from ..types import FailureReason, Registration
 from .config import OdometryConfig
 from .keyframes import Keyframe
 from .motion import Motion, reject_reason
-from .standstill import STILL_START_MIN_FIT
+from .standstill import is_still_start
 
 LOG = logging.getLogger(__package__)  # the engine's one logger
 
@@ -70,30 +70,29 @@ class LocalMapTracking:
 
     def still_start(self, raw: np.ndarray, points: np.ndarray, kf: Keyframe, T_pred: np.ndarray) -> bool:
         """The second scan (no velocity yet), aligned to the map from no motion (``T_pred``), is that of a sensor
-        standing still: within the tracker's still bounds of ``kf`` with a still scene's fit (the keyframe tracker's
-        rule, standstill.STILL_START_MIN_FIT). Then it is tracked as any other scan; the network's prior-free
+        standing still: within the tracker's still bounds of ``kf`` with a still scene's fit (standstill.is_still_start,
+        the keyframe tracker's rule too). Then it is tracked as any other scan; the network's prior-free
         registration is for a sensor that moved. Changes nothing but the seed of the map."""
-        if kf.kf_id != self._kf_id:
-            self._seed(kf, raw)
-        T_chain_map = rigid(kf.pose @ inverse(self._kf_map_pose))
-        pose = self.tracker.probe(points, rigid(inverse(T_chain_map) @ T_pred))
+        pose = self.tracker.probe(points, self._map_guess(kf, raw, T_pred))
         if pose is None or not np.isfinite(pose).all():
             return False
         T = rigid(inverse(self._kf_map_pose) @ pose)
-        bound = self.tracker.sizes.still_translation
-        return bool(np.linalg.norm(T[:3, 3]) <= bound
-                    and np.degrees(rotation_angle(T)) <= self.tracker.config.still_rotation_deg
-                    and kf.fit.score(points, T) >= STILL_START_MIN_FIT)
+        return is_still_start(self.tracker.still_detector, T, kf.fit.score(points, T))
+
+    def _map_guess(self, kf: Keyframe, raw: np.ndarray, T_pred: np.ndarray) -> np.ndarray:
+        """The prior ``T_pred`` (chain frame) in the map's frame, the map seeded from ``kf`` first if it is not one
+        the map produced (module docstring)."""
+        if kf.kf_id != self._kf_id:
+            self._seed(kf, raw)
+        T_chain_map = rigid(kf.pose @ inverse(self._kf_map_pose))
+        return rigid(inverse(T_chain_map) @ T_pred)
 
     def track(self, raw: np.ndarray, points: np.ndarray, stamp_ns: int, kf: Keyframe, T_pred: np.ndarray,
               m: Motion, dt: float) -> Tuple[Optional[Candidate], Registration, str]:
         """Register ``points`` (the preprocessed scan; ``raw``: the deskewed scan before the voxel filter, for the
         scale) against the map from the prior ``T_pred`` (chain frame): (the candidate relative to ``kf``, or None;
         the registration; the rejection reason, "" when accepted), as ``Matcher.seeded``."""
-        if kf.kf_id != self._kf_id:
-            self._seed(kf, raw)
-        T_chain_map = rigid(kf.pose @ inverse(self._kf_map_pose))
-        res = self.tracker.register(points, initial_guess=rigid(inverse(T_chain_map) @ T_pred))
+        res = self.tracker.register(points, initial_guess=self._map_guess(kf, raw, T_pred))
         self._still_stamp = stamp_ns if res.still else None
         self._map_pose = None
         if res.source_points == 0 or not np.isfinite(res.pose).all():  # skipped by the tracker (counted there)

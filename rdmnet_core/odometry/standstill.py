@@ -22,10 +22,9 @@ from typing import Any, Optional
 
 import numpy as np
 
-from ..geometry import rotation_angle
 from ..network_jobs import Candidate
 from ..registration.gicp import GicpConfig
-from ..tracking import StillState, tracker_scale
+from ..tracking import StillDetector, StillState, tracker_scale
 from .config import OdometryConfig
 from .keyframes import Keyframe
 
@@ -117,13 +116,17 @@ class KeyframeTracking:
         return Candidate(cand.name, T, kf.fit.score(points, T), cand.registration)
 
     def still_start(self, cand: Optional[Candidate]) -> bool:
-        """``cand`` (the second scan by GICP from no motion) is that of a sensor standing still: within the still
-        bounds of the first scan, with a still scene's fit."""
-        if self.state is None or cand is None or cand.fit < STILL_START_MIN_FIT:
-            return False
-        d = self.state.detector
-        T = cand.transform
-        return bool(np.linalg.norm(T[:3, 3]) <= d.translation and np.degrees(rotation_angle(T)) <= d.rotation_deg)
+        """``cand`` (the second scan by GICP from no motion) is that of a sensor standing still
+        (:func:`is_still_start`)."""
+        return self.state is not None and cand is not None and is_still_start(self.state.detector, cand.transform,
+                                                                                cand.fit)
 
 
-__all__ = ["KeyframeTracking", "STILL_START_MIN_FIT"]
+def is_still_start(detector: StillDetector, T: np.ndarray, fit: float) -> bool:
+    """The second scan of a stream, at ``T`` relative to the first (registered from no motion, scoring ``fit``), is
+    that of a sensor standing still: within ``detector``'s still bounds of the first, with a still scene's fit
+    (STILL_START_MIN_FIT). The rule of both trackers."""
+    return bool(fit >= STILL_START_MIN_FIT and detector.within(np.eye(4), T))
+
+
+__all__ = ["KeyframeTracking", "STILL_START_MIN_FIT", "is_still_start"]

@@ -22,9 +22,8 @@ under one fine voxel (standing, creeping); the fine map is then dropped at the f
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from typing import ClassVar, Dict, Optional
 
 import numpy as np
@@ -226,7 +225,7 @@ class LocalMapTracker:
                                   min_range=c.min_range, min_range_ratio=c.min_range_ratio,
                                   refine_voxel_ratio=c.refine_voxel_ratio)
         if c.max_source_points and not c.source_resolution:
-            self.sizes = dataclasses.replace(self.sizes, source_resolution=self._budgeted(pts))
+            self.sizes = replace(self.sizes, source_resolution=self._budgeted(pts))
         v = self.sizes.voxel_size
         self.map = LocalMap(v, c.map_horizon)
         self.threshold = AdaptiveThreshold(c.adaptive_window, c.adaptive_multiplier, v, v * c.max_correspondence_voxels)
@@ -330,16 +329,21 @@ class LocalMapTracker:
         """The map pose of ``points`` by one coarse alignment from ``initial_guess``, changing nothing (no pose,
         threshold or still history); None for a scan :meth:`register` would skip, or an empty map. For a caller
         that must decide before registering (the engine's still start)."""
-        import small_gicp
-
         cloud = self._preprocess(points)
         if cloud is None or self.map is None or self.map.empty:
             return None
-        mcd = (self.config.max_correspondence_distance or self.threshold.max_correspondence_distance)
-        res = small_gicp.align(self.map.voxels, cloud, self._check_pose(initial_guess, "initial_guess"),
-                               max_correspondence_distance=mcd, num_threads=self.config.num_threads,
-                               max_iterations=self.config.max_iterations)
+        res, _ = self._coarse_align(cloud, self._check_pose(initial_guess, "initial_guess"))
         return np.array(res.T_target_source, dtype=np.float64)
+
+    def _coarse_align(self, cloud, guess: np.ndarray):
+        """small_gicp's alignment of ``cloud`` to the map from ``guess``: (its result, the correspondence distance:
+        the configured one, else the adaptive one)."""
+        import small_gicp
+
+        mcd = self.config.max_correspondence_distance or self.threshold.max_correspondence_distance
+        res = small_gicp.align(self.map.voxels, cloud, guess, max_correspondence_distance=mcd,
+                               num_threads=self.config.num_threads, max_iterations=self.config.max_iterations)
+        return res, mcd
 
     def register(self, points, initial_guess: Optional[np.ndarray] = None) -> TrackResult:
         """Align ``points`` (N, 3, sensor frame) to the local map starting at ``initial_guess`` (map <- sensor;
@@ -358,9 +362,7 @@ class LocalMapTracker:
             self._accept(guess)
             return TrackResult(guess, True, source_points=int(cloud.size()), still=self.still,
                                reason="first scan: nothing to register to")
-        mcd = (self.config.max_correspondence_distance or self.threshold.max_correspondence_distance)
-        res = small_gicp.align(self.map.voxels, cloud, guess, max_correspondence_distance=mcd,
-                               num_threads=self.config.num_threads, max_iterations=self.config.max_iterations)
+        res, mcd = self._coarse_align(cloud, guess)
         pose = np.array(res.T_target_source, dtype=np.float64)
         self.stats.registered += 1
         result = TrackResult(pose, bool(res.converged), int(res.num_inliers), int(cloud.size()), float(res.error),
