@@ -72,8 +72,8 @@ def test_engine_stands_still_for_15_s(shared_data, which, tracker):
     est = [eng.process(s).estimate for s in src]
     trans, rot = _max_offset(est)
     # measured: keyframe norlab 1.51 cm / 0.044 deg (the recording itself jitters ~1 cm), indoor 0.22 cm /
-    # 0.014 deg (0.38 cm / 0.033 deg at the linear rule's 0.67 x); local_map norlab 1.69 cm / 0.049 deg, indoor
-    # 0.19 cm / 0.007 deg
+    # 0.014 deg (0.38 cm / 0.033 deg at the linear rule's 0.67 x); local_map norlab 1.98 cm / 0.049 deg (1.58 cm
+    # without its source point budget), indoor 0.18 cm / 0.009 deg
     assert trans < 0.02 and rot < 0.2, (trans, rot)
     s = eng.stats
     assert s["keyframes"] == 1 and sum(e.is_keyframe for e in est) == 1
