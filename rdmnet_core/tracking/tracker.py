@@ -198,6 +198,7 @@ class LocalMapTracker:
         self._cached = None  # [points array, preprocessed cloud, valid points, fine cloud or None] of the last scan
         self.fine_map: Optional[LocalMap] = None  # the fine map (refine_voxel_ratio; refine_always false: while slow)
         self._refining = False  # the last registered scan is refined (and inserted into the fine map)
+        self._slow = True  # the last scan moved less than the still bound (the first scan: no motion known)
 
     # -- helpers -----------------------------------------------------------------------------------------------
     def _valid(self, points) -> np.ndarray:
@@ -290,12 +291,15 @@ class LocalMapTracker:
         return cloud
 
     def _fine_cloud(self):
-        """The cached scan at the fine source resolution (computed once, only when the fine map needs it)."""
+        """The cached scan at the fine source resolution (computed once, only when the fine map needs it). The
+        point budget (max_source_points) coarsens it too, except for a scan that moved less than the still bound
+        (``_slow``: standing or creeping), where the refinement's resolution is the noise floor of the pose (the
+        still norlab robot: 1.98 cm worst with the budget, 1.59 cm without) and few iterations are needed."""
         import small_gicp
 
         if self._cached[3] is None:
             resolution = self.sizes.refine_voxel_size * self.config.refine_source_ratio
-            if self.sizes.source_resolution >= resolution * (1.0 - 1e-9):
+            if self.sizes.source_resolution >= resolution * (1.0 - 1e-9) and not self._slow:
                 # the coarse step's cloud is at this resolution already (or coarser, for the point budget)
                 self._cached[3] = self._cached[1]
             else:
@@ -359,6 +363,7 @@ class LocalMapTracker:
             return TrackResult(guess, False, still=self.still, reason=self.stats.last_reason)
         if self.map.empty:
             self._refining = bool(self.sizes.refine_voxel_size)  # seed the fine map
+            self._slow = True
             self._accept(guess)
             return TrackResult(guess, True, source_points=int(cloud.size()), still=self.still,
                                reason="first scan: nothing to register to")
@@ -370,8 +375,10 @@ class LocalMapTracker:
         # Refined: always, or while slow (the coarse step from the last tracked pose moves the scene by less than
         # one fine voxel; measured, not predicted: the second scan's prediction is "no motion" whatever the vehicle
         # does).
-        self._refining = bool(self.sizes.refine_voxel_size) and (self.config.refine_always or model_deviation(
-            np.linalg.inv(self._poses[-1]) @ pose, self.scale.median_range) < self.sizes.refine_voxel_size)
+        step = model_deviation(np.linalg.inv(self._poses[-1]) @ pose, self.scale.median_range)
+        self._slow = step < self.sizes.still_translation
+        self._refining = bool(self.sizes.refine_voxel_size) and (
+            self.config.refine_always or step < self.sizes.refine_voxel_size)
         if self._refining and self.fine_map is not None and not self.fine_map.empty:
             # Refinement from the coarse pose; one fine voxel of correspondence distance is its basin (0.6 m on
             # KITTI, well beyond the coarse result's centimetres to decimetres).
