@@ -25,8 +25,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..ops.jit import jit_enabled
-from .kpconv_kernel import MAX_KERNEL_POINTS, kpconv_correlation
 from .kpconv_neighbors import NeighborGeometry, _flat_nonzero, _floor_div, _less_than
 
 __all__ = ["kernel_point_disposition", "KPConv", "NeighborGeometry", "set_exact_arithmetic", "GroupNorm", "UnaryBlock",
@@ -133,14 +131,6 @@ class KPConv(nn.Module):
         # Per-support, per-kernel-point outputs: g[n * K + k] = f_n W_k, so that a query's output is ONE weighted
         # sum of rows, sum over its non-zero (neighbour h, kernel point k) pairs of influence * g[h * K + k].
         g = (s_feats @ self.weights.permute(1, 0, 2).reshape(self.in_channels, k * c_out)).view(-1, c_out)
-        grad = torch.is_grad_enabled() and (s_feats.requires_grad or self.weights.requires_grad)
-        if s_feats.device.type == "cpu" and not grad and k <= MAX_KERNEL_POINTS and jit_enabled():
-            out = kpconv_correlation(geometry, self.kernel_points, self.sigma, s_feats, self.weights)
-            if geometry.sup.shape[0] == 0:
-                return out
-            positive = (s_feats.detach().sum(-1) > 0).to(s_feats.dtype).unsqueeze(1)
-            count = F.embedding_bag(geometry.sup, positive, geometry.row_start, mode="sum").clamp_(min=1.0)
-            return out / count
         outs = []
         for r0, r1, e0, e1 in geometry.chunks:
             if e1 == e0:

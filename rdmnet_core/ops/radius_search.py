@@ -34,8 +34,6 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from .grid_subsample import map_clouds, select_backend
-from .jit import jit_enabled
-from .radius_kernel import radius_search_cloud_compiled
 
 __all__ = ["radius_search", "RadiusSearchResult", "radius_search_cloud_numpy", "radius_search_cloud_torch"]
 
@@ -96,8 +94,8 @@ def radius_search_cloud_numpy(
     q is s (the same points in the same order), which lets the "pairs" method visit every pair once.
     `method`: "auto" (pairs unless the expected neighbour pairs exceed `_PAIRS_BUDGET` x the k-NN work), "pairs"
     or "knn" (see the module docstring; identical results)."""
-    if method not in ("auto", "pairs", "knn", "compiled"):
-        raise ValueError(f"method must be 'auto', 'pairs', 'knn' or 'compiled', got {method!r}")
+    if method not in ("auto", "pairs", "knn"):
+        raise ValueError(f"method must be 'auto', 'pairs' or 'knn', got {method!r}")
     n_q, n_s = q.shape[0], s.shape[0]
     width = min(limit, n_s)
     if out is None:
@@ -108,9 +106,6 @@ def radius_search_cloud_numpy(
         return RadiusSearchResult(out, np.zeros(n_q, np.int64))
     r2 = _radius2_f32(radius)
     bound = _guard_bound(r2)
-    if method == "compiled" or (method == "auto" and jit_enabled()):
-        counts = radius_search_cloud_compiled(q, s, r2, bound, width, offset, sentinel, out)
-        return RadiusSearchResult(out, counts)
     tree = tree if tree is not None else _kd_tree(s)
     # Keys (row, d2, index) need row bits + index bits + 31 (non-negative float32 d2) <= 63.
     key_bits_ok = _bits(n_q) + _bits(n_s) <= 32
@@ -380,12 +375,10 @@ def _radius_search_numpy(q_points, s_points, q_split, s_split, radius, limit, se
     alloc = min(limit, max((n for _, n in s_split), default=0))
     out = np.empty((q_np.shape[0], alloc), np.int64)  # filled in place cloud by cloud (no concatenation copy)
 
-    trees = not jit_enabled()  # the compiled kernel builds its own grid
-
     def one_cloud(qs: int, qn: int, ss: int, sn: int) -> int:
-        tree = tree_of(s_np, ss, sn) if trees and qn and sn else None
+        tree = tree_of(s_np, ss, sn) if qn and sn else None
         q_tree = None
-        if trees and qn and sn and (self_search or tree_cache is not None):
+        if qn and sn and (self_search or tree_cache is not None):
             q_tree = tree if self_search else tree_of(q_np, qs, qn)
         res = radius_search_cloud_numpy(q_np[qs:qs + qn], s_np[ss:ss + sn], radius, limit, ss, sentinel,
                                         out=out[qs:qs + qn], tree=tree, q_tree=q_tree, self_search=self_search)
