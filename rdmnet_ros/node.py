@@ -106,7 +106,6 @@ class RdmnetNode(ScanWorkerMixin, OutputsMixin, Node):
         self._path_dirty = False
         # rdmnet/keyframes as Pose messages, built once per keyframe (re-converting 10^4 poses per scan is not free).
         self._keyframe_msgs: Deque = collections.deque(maxlen=max(1, odom_cfg.keyframe_history))
-        self._corrections_seen = 0
         self._engine_snapshot: Tuple[Dict[str, Any], Dict[str, str]] = ({}, {})
         self._seen_cloud = False
         self._skip_log: Dict[str, Tuple[float, int]] = {}  # reason -> (last logged, suppressed since)

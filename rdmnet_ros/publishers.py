@@ -74,18 +74,24 @@ class OutputsMixin:
         with self._path_lock:
             self._path.append(pose)
             self._path_dirty = True
-        corrections = self.engine.stats["edges"].get("corrections_applied", 0)
-        if corrections != self._corrections_seen:
-            # A network edge that won arbitration after the fact moved its keyframe (and the ones after it): the
-            # chain is rebuilt from the engine's (odom itself steps once by that correction). Rare: otherwise the
-            # new keyframe's pose is appended, so a long drive costs nothing extra per keyframe.
-            self._corrections_seen = corrections
-            self._keyframe_msgs.clear()
-            self._keyframe_msgs.extend(conversions.pose_stamped_msg(est.stamp_ns, p, cfg.odom_frame).pose
-                                       for p in self.engine.keyframe_poses())
-            self._publish_keyframes(pose.header.stamp)
-        elif est.is_keyframe:  # this scan became a keyframe: its pose is the newest keyframe pose
+        if est.is_keyframe:  # this scan became a keyframe: its pose is the newest keyframe pose
             self._keyframe_msgs.append(pose.pose)
+        moved = self.engine.take_moved_keyframes()
+        if moved:
+            # A late edge (the network's, or the full-resolution one that came with its job) or a healed gap moved
+            # the newest keyframes (odom itself steps once by that correction): that tail is rewritten from the
+            # engine's, the whole chain only when more moved than is kept here.
+            n = min(moved, len(self._keyframe_msgs))
+            if n == len(self._keyframe_msgs):
+                self._keyframe_msgs.clear()
+                poses = self.engine.keyframe_poses()
+            else:
+                poses = self.engine.keyframe_poses(last=n)
+                for _ in range(n):
+                    self._keyframe_msgs.pop()
+            self._keyframe_msgs.extend(conversions.pose_stamped_msg(est.stamp_ns, p, cfg.odom_frame).pose
+                                       for p in poses)
+        if est.is_keyframe or moved:
             self._publish_keyframes(pose.header.stamp)
         if self.tf_broadcaster is not None:
             self.tf_broadcaster.sendTransform(transform_msg(est, cfg.odom_frame, cfg.base_frame, cfg.invert_tf))

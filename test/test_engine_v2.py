@@ -12,6 +12,7 @@ import pytest
 from rdmnet_core.evaluation import pose_error
 from rdmnet_core.fit import FitConfig, ReferenceFit
 from rdmnet_core.geometry import inverse, make_transform
+from rdmnet_core.network_jobs import NETWORK_DOWN
 from rdmnet_core.odometry import (DEG_GAP, DEG_PRIOR, DEG_STAMP_JUMP, SRC_EDGE, SRC_RECOVERY, SRC_TRACKING,
                                   OdometryConfig, OdometryEngine, voxel_downsample)
 from rdmnet_core.registration import GicpConfig, GicpRegistrar, RefineConfig, Refiner, RefinedRegistrar
@@ -192,6 +193,47 @@ def test_live_modes_defer_the_keyframe_edge_until_the_pose_is_out(seq00):
             assert moved == live.stats["edges"]["full_resolution"]
         rre, rte = pose_error(live.keyframe_poses()[-1], sync.keyframe_poses()[-1])
         assert rte < 0.02 and rre < 0.05, (rte, rre)
+
+
+def _live(engine, scans):
+    """Scans as the node runs them (process, then the deferred keyframe work), each edge done before the next scan
+    as at sensor rate (not at this loop's); returns (keyframes moved in run_deferred, stats, keyframe poses)."""
+    moved = 0
+    try:
+        engine.start_workers()
+        for sc in scans:
+            engine.process(sc)
+            moved += engine.run_deferred()
+            if engine.stats["pending_jobs"]:
+                engine.drain(timeout=300)
+        engine.drain(timeout=300)
+        return moved, engine.stats, engine.keyframe_poses()
+    finally:
+        engine.close()
+
+
+@pytest.mark.parametrize("mode", ["async", "process"])
+def test_live_full_resolution_edge_goes_with_the_network_job(seq00, network, mode):
+    """Live with the network (the node's modes), a new keyframe's full-resolution edge is not registered on the
+    tracking thread: the edge job takes it (its worker thread, or the network's process with the tracker's GICP
+    config) and both answers come back together, applied late. Same keyframe poses as the full-resolution edge
+    run in run_deferred (the path before, and the one still taken when the job cannot be queued): 40 real seq 00
+    scans, 7 edges: measured bit for bit equal in both modes."""
+    sel = seq00[0][:40]
+    moved, st, poses = _live(OdometryEngine(OdometryConfig(edge_mode=mode), network), sel)
+    inline_engine = OdometryEngine(OdometryConfig(edge_mode=mode), network)
+    inline_engine._runner._edge_gicp_config = None  # (as when no job can take it: run_deferred registers it)
+    moved_inline, st_inline, poses_inline = _live(inline_engine, sel)
+    e, ei = st["edges"], st_inline["edges"]
+    assert e["skipped_backlog"] == 0 and e[f"skipped_{NETWORK_DOWN}"] == 0
+    assert moved == 0 and moved_inline == ei["full_resolution"] >= 5  # the keyframes moved in run_deferred
+    assert e["full_resolution"] + e["full_resolution_kept_tracked"] == e["tracking_won"] + e["network_won"], e
+    assert (e["full_resolution"], e["full_resolution_kept_tracked"]) == \
+        (ei["full_resolution"], ei["full_resolution_kept_tracked"])
+    assert e["corrections_applied"] == ei["corrections_applied"] + e["full_resolution"]
+    assert st["keyframes"] == st_inline["keyframes"] and poses.shape == poses_inline.shape
+    worst = max(pose_error(a, b) for a, b in zip(poses, poses_inline))
+    assert worst[0] < 0.01 and worst[1] < 0.001, worst  # deg, m
 
 
 # ----------------------------------------------------------------------------------------------- stamps

@@ -620,3 +620,50 @@ def test_reset_answers_during_a_long_registration_and_destroy_waits_for_the_scan
                 executor.shutdown(timeout_sec=2.0)
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_keyframes_follow_late_corrections(kitti00, shipped_model):
+    """In-process node, the shipped network in ``edge_mode: async`` (a worker thread: no child process to wait
+    for): each keyframe edge, full resolution and network, comes back after the keyframe's pose went out and moves
+    it late. rdmnet/keyframes then rewrites the moved tail, so the last array published equals the engine's
+    corrected keyframe chain (20 real seq 00 scans, ~35 m, 3-4 keyframes), without rebuilding it per keyframe."""
+    from rclpy.parameter import Parameter
+
+    from rdmnet_core.sources.kitti import KittiSource
+    from rdmnet_ros.node import RdmnetNode
+
+    scans = list(KittiSource(kitti00(0, 20)))
+    frames = [voxel_downsample(s.points, 0.3) for s in scans]
+    domain = unique_domain_id()
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    node = obs = executor = None
+    try:
+        node = RdmnetNode(context=context, parameter_overrides=[
+            Parameter("odometry.edge_mode", value="async"), Parameter("odometry.deskew.enabled", value=False)])
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        threading.Thread(target=executor.spin, daemon=True).start()
+        obs = Observer(domain)
+        obs.wait_for(lambda: obs.node.count_subscribers("/points") > 0
+                     and obs.node.count_publishers("/rdmnet/keyframes") > 0, 30, what="the node")
+        time.sleep(0.5)  # discovery in the other direction
+        for k, (scan, pts) in enumerate(zip(scans, frames)):
+            obs.cloud_pub.publish(_cloud(scan.stamp_ns, pts))
+            obs.wait_for(lambda: len(obs.odometry) > k, 60, what=f"the odometry of scan {k}")
+            time.sleep(0.3)  # about the sensor's pace: edges finish (and are folded in) while the stream goes on
+        with node._engine_lock:
+            chain, edges = node.engine.keyframe_poses(), node.engine.stats["edges"]
+        assert edges["corrections_applied"] >= 2 and edges["full_resolution"] >= 2, edges
+        obs.wait_for(lambda: obs.keyframes and len(obs.keyframes[-1].poses) == len(chain), 10,
+                     what="the keyframes")
+        published = np.stack([msg_to_pose(p) for p in obs.keyframes[-1].poses])
+        np.testing.assert_allclose(published, chain, atol=1e-9)
+    finally:
+        if obs is not None:
+            obs.close()
+        if node is not None:
+            if executor is not None:
+                executor.shutdown(timeout_sec=2.0)
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)

@@ -8,10 +8,10 @@
 
 Every name is re-exported here, so ``rdmnet_core.network_jobs.X`` keeps working.
 """
-from .jobs import Candidate, EdgeCandidates, NetworkJobs, Recovered, RecoverySettings
+from .jobs import Candidate, EdgeCandidates, NetworkJobs, Recovered, RecoverySettings, full_resolution_candidate
 from .prepared import KeyframeKey, PreparedKeyframes
 from .process import NETWORK_DOWN, STATE_DOWN, STATE_STARTING, STATE_STOPPED, STATE_UP, NetworkDown, \
     ProcessNetworkJobs, RestartBackoff, lower_priority
 
 __all__ = ["Candidate", "EdgeCandidates", "NETWORK_DOWN", "NetworkDown", "NetworkJobs", "ProcessNetworkJobs", "RecoverySettings",
-           "PreparedKeyframes", "Recovered", "RestartBackoff"]
+           "PreparedKeyframes", "Recovered", "RestartBackoff", "full_resolution_candidate"]

@@ -42,11 +42,13 @@ class Candidate:
 
 @dataclass
 class EdgeCandidates:
-    """What :meth:`NetworkJobs.edge` gives back: the candidates, and whether the older keyframe's prepared cloud
-    came from the cache (counted by the engine as ``edges.prepared_reused``)."""
+    """What :meth:`NetworkJobs.edge` gives back: the candidates, whether the older keyframe's prepared cloud came
+    from the cache (counted by the engine as ``edges.prepared_reused``), and the full-resolution edge when one was
+    asked for (None: not asked, or its GICP failed)."""
 
     candidates: Tuple[Candidate, ...]
     prepared_reused: bool = False
+    full_resolution: Optional[Candidate] = None
 
 
 @dataclass
@@ -89,6 +91,22 @@ class Recovered:
     global_cpu_s: float = 0.0
 
 
+def full_resolution_candidate(gicp: Any, points: np.ndarray, ref_points: np.ndarray, fit: ReferenceFit,
+                              guess: np.ndarray) -> Optional[Candidate]:
+    """A keyframe edge registered again with the source at full resolution (``gicp.register(...,
+    full_resolution=True)``) from ``guess`` (the tracked answer), scored by ``fit`` (the reference's); None when the
+    GICP fails or raises (the tracked edge stands)."""
+    try:
+        reg = gicp.register(points, ref_points, initial_guess=guess, full_resolution=True)
+    except Exception:  # noqa: BLE001 - the tracked edge stands
+        LOG.exception("full-resolution keyframe edge raised")
+        return None
+    if reg is None or not reg.success:
+        return None
+    T = rigid(np.asarray(reg.transform, dtype=np.float64))
+    return Candidate("tracking", T, fit.score(points, T), reg)
+
+
 class NetworkJobs:
     """The jobs, run in the calling process. ``network``: the RDMNet ``Registrar`` (not refined: the refinement
     here is ``refine_gicp``, a :class:`~rdmnet_core.registration.GicpRegistrar` of its own). ``prepared_keyframes``:
@@ -96,17 +114,40 @@ class NetworkJobs:
     are the same either way); only a network with ``prepare`` (the RDMNet ``Registrar``) uses them."""
 
     def __init__(self, network: Any, refine_gicp: Any, fit_config: FitConfig, recovery: RecoverySettings,
-                 prepared_keyframes: int = 2) -> None:
+                 prepared_keyframes: int = 2, edge_gicp: Any = None) -> None:
         self.network, self.refine_gicp = network, refine_gicp
         self.fit_config, self.recovery = fit_config, recovery
         self.prepared = PreparedKeyframes(prepared_keyframes)
+        # The engine's keyframe GICP (its tracker's registrar config) for full-resolution edges (:meth:`edge`)
+        self.edge_gicp = edge_gicp
 
     def edge(self, points: np.ndarray, ref_points: np.ndarray, keys: Tuple[KeyframeKey, KeyframeKey],
-             ref_fit: Optional[ReferenceFit] = None) -> EdgeCandidates:
+             ref_fit: Optional[ReferenceFit] = None,
+             full_resolution_guess: Optional[np.ndarray] = None) -> EdgeCandidates:
         """:meth:`candidates` of the keyframe edge ``ref_points`` (older, ``keys[1]``) -> ``points`` (newer,
         ``keys[0]``), unrotated: the network's src is the older cloud, prepared already when it was the newer one of
         the last edge; the newer cloud is prepared and kept for the next edge. A cloud ``prepare`` rejects goes to
-        the network raw (its registration then fails with the same reason)."""
+        the network raw (its registration then fails with the same reason).
+
+        ``full_resolution_guess`` (scan -> reference, the tracked edge): also the edge's full-resolution GICP from it
+        (``edge_gicp``, the engine's keyframe GICP), which the live engine leaves to this job instead of running it
+        on its tracking thread (odometry.late); returned scored, for the engine to arbitrate."""
+        fit = ref_fit if ref_fit is not None else ReferenceFit(ref_points, self.fit_config)
+        full = None if full_resolution_guess is None else self.full_resolution_edge(points, ref_points, fit,
+                                                                                    full_resolution_guess)
+        out = self._edge(points, ref_points, keys, fit)
+        out.full_resolution = full
+        return out
+
+    def full_resolution_edge(self, points: np.ndarray, ref_points: np.ndarray, fit: ReferenceFit,
+                             guess: np.ndarray) -> Optional[Candidate]:
+        """:func:`full_resolution_candidate` with ``edge_gicp`` (None without one)."""
+        if self.edge_gicp is None:
+            return None
+        return full_resolution_candidate(self.edge_gicp, points, ref_points, fit, guess)
+
+    def _edge(self, points: np.ndarray, ref_points: np.ndarray, keys: Tuple[KeyframeKey, KeyframeKey],
+              ref_fit: ReferenceFit) -> EdgeCandidates:
         cache, prepare = self.prepared, getattr(self.network, "prepare", None)
         if prepare is None or cache.capacity == 0:
             return EdgeCandidates(self.candidates(points, ref_points, ref_fit))

@@ -57,7 +57,7 @@ def lower_priority(niceness: int) -> None:
 
 
 def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings,
-                niceness: int = 0, prepared_keyframes: int = 2) -> None:
+                niceness: int = 0, prepared_keyframes: int = 2, edge_gicp_config: Any = None) -> None:
     global _CHILD
 
     import torch
@@ -74,15 +74,16 @@ def _child_init(network: Any, gicp_config: Any, fit_config: FitConfig, recovery:
 
     limit_blas_threads(1)  # its numpy (GICP refinement, fits) is small too: no spinning OpenBLAS workers
 
-    _CHILD = NetworkJobs(network, GicpRegistrar(gicp_config), fit_config, recovery, prepared_keyframes)
+    _CHILD = NetworkJobs(network, GicpRegistrar(gicp_config), fit_config, recovery, prepared_keyframes,
+                         None if edge_gicp_config is None else GicpRegistrar(edge_gicp_config))
 
 
 def _child_candidates(points, ref_points, rotation=None):
     return _CHILD.candidates(points, ref_points, None, rotation)
 
 
-def _child_edge(points, ref_points, keys):
-    return _CHILD.edge(points, ref_points, keys)
+def _child_edge(points, ref_points, keys, full_resolution_guess=None):
+    return _CHILD.edge(points, ref_points, keys, None, full_resolution_guess)
 
 
 _CHILD_GLOBAL: Dict[Tuple[str, ...], Any] = {}  # the child's global registration, per methods, built at first use
@@ -136,9 +137,10 @@ class ProcessNetworkJobs:
     the pool, whose internals the callbacks may run inside)."""
 
     def __init__(self, network: Any, gicp_config: Any, fit_config: FitConfig, recovery: RecoverySettings,
-                 niceness: int = 0, backoff: Optional[RestartBackoff] = None, prepared_keyframes: int = 2) -> None:
+                 niceness: int = 0, backoff: Optional[RestartBackoff] = None, prepared_keyframes: int = 2,
+                 edge_gicp_config: Any = None) -> None:
         # (a restarted child starts with an empty prepared-keyframe cache: its first edge prepares both clouds)
-        self._initargs = (network, gicp_config, fit_config, recovery, niceness, prepared_keyframes)
+        self._initargs = (network, gicp_config, fit_config, recovery, niceness, prepared_keyframes, edge_gicp_config)
         self.backoff = backoff if backoff is not None else RestartBackoff()
         self._lock = threading.Lock()
         self.restarts = 0  # children started after one died
@@ -254,7 +256,8 @@ class ProcessNetworkJobs:
         return out
 
     def submit(self, job: str, *args) -> Future:
-        """Queue job ``candidates`` (points, ref_points[, rotation]), ``edge`` (points, ref_points, keys) or
+        """Queue job ``candidates`` (points, ref_points[, rotation]), ``edge`` (points, ref_points, keys[,
+        full_resolution_guess]) or
         ``recover`` (points, refs, hypotheses): the :class:`NetworkJobs` method of that name, without the reference
         fits (the child builds them).
         Raises :class:`NetworkDown` while the child is dead and its replacement not spawned yet."""

@@ -30,6 +30,7 @@ class EdgeResult:
     candidates: Tuple[Candidate, ...]
     disagreement: bool
     note: str = ""
+    full_resolution: bool = False  # ``tracking`` is the full-resolution answer of the job: it moves the keyframe
 
 
 def agrees(c: OdometryConfig, A: np.ndarray, B: np.ndarray) -> bool:
@@ -81,15 +82,26 @@ def count_edge(e: EdgeStats, edge: EdgeResult) -> bool:
 
 
 def apply_edge(edge: EdgeResult, chain: KeyframeChain, e: EdgeStats, late: bool, motion: Optional[Motion]) -> bool:
-    """Count the arbitration; when the network won, move the keyframe and every later one; a ``late`` edge (async /
+    """Count the arbitration; when the network won, or the edge's full-resolution answer came with the job
+    (``edge.full_resolution``), move the keyframe and every later one onto the winner; a ``late`` edge (async /
     process: scans were tracked since) also moves the motion state ``motion``. True: the keyframe moved."""
-    if not count_edge(e, edge):
+    if not count_edge(e, edge) and not edge.full_resolution:
         return False
     delta = rigid(edge.previous.pose @ edge.best.transform) @ inverse(edge.keyframe.pose)
     chain.correct_after(edge.keyframe.kf_id, delta, motion if late else None)
     if late:
         e.corrections_applied += 1
     return True
+
+
+def judge_full_resolution(tracked: Candidate, full: Optional[Candidate], e: EdgeStats) -> Candidate:
+    """The keyframe edge to arbitrate against the network's: the full-resolution one (``full``, None: it failed)
+    unless it fits worse than the tracked one (:func:`keeps_tracked`); counted either way."""
+    if full is None or keeps_tracked(tracked.fit, full.fit):
+        e.full_resolution_kept_tracked += 1
+        return tracked
+    e.full_resolution += 1
+    return full
 
 
 def keeps_tracked(tracked_fit: float, full_resolution_fit: float) -> bool:

@@ -56,8 +56,13 @@ class OdometryEngine:
         self.registrar = registrar
         self._fit_config = FitConfig(radius=c.fit_radius)
         self._network, self._tracker, gicp = network_and_tracker(registrar, tracker)
-        self._runner = None if self._network is None else JobRunner(c, self._network, gicp, self._fit_config,
-                                                                     prepared_keyframes)
+        # The tracker's source is coarser than its references (keyframe), or its edge is the chain of scan-to-map poses
+        # (local_map): keyframe edges are registered again pairwise at full resolution (full_resolution_edges); live,
+        # by the network's edge jobs (with the tracker's GICP config), not on the tracking thread.
+        coarse = bool(getattr(self._tracker, "coarse_source", False)) and c.full_resolution_edges
+        self._runner = None if self._network is None else JobRunner(
+            c, self._network, gicp, self._fit_config, prepared_keyframes,
+            edge_gicp_config=getattr(self._tracker, "config", None) if coarse else None)
         self._jobs = self._runner.local if self._runner is not None else None  # the jobs run in this process
         self._healing = Healing(c, self._network)  # the healing store and the lost stretches (healing)
         # tracker local_map: the scan-to-local-map step replaces the keyframe GICP of _track (local_tracking)
@@ -73,9 +78,6 @@ class OdometryEngine:
         # (the prior as initial_guess is the tracker's, or the registrar's in network_every_scan mode)
         self._matcher = Matcher(c, self._tracker, use_initial_guess=c.prior_mode == "auto")
         self._lost_policy = LostTracking(c, self._matcher, self._runner, self._healing)
-        # The tracker's source is coarser than its references (keyframe), or its edge is the chain of scan-to-map poses
-        # (local_map): keyframe edges are registered again pairwise at full resolution (full_resolution_edges).
-        coarse = bool(getattr(self._tracker, "coarse_source", False)) and c.full_resolution_edges
         self._edges = KeyframeEdges(c, self._runner, self._matcher, self._tracker, coarse)
         var_t, var_r = c.sigma_translation**2, np.radians(c.sigma_rotation_deg) ** 2
         self._nominal_cov = np.diag([var_t] * 3 + [var_r] * 3)
@@ -122,9 +124,15 @@ class OdometryEngine:
                                    network=runner.network_stats() if runner is not None else None,
                                    deskew=self._sweeps.stats.as_dict())
 
-    def keyframe_poses(self) -> np.ndarray:
-        """(K, 4, 4) base-frame poses of the keyframes (the last ``keyframe_history``), corrected by late edges."""
-        return self._chain.keyframe_pose_stack()
+    def keyframe_poses(self, last: Optional[int] = None) -> np.ndarray:
+        """(K, 4, 4) base-frame poses of the keyframes (the last ``keyframe_history``; ``last``: only the newest
+        that many), corrected by late edges."""
+        return self._chain.keyframe_pose_stack(last)
+
+    def take_moved_keyframes(self) -> int:
+        """How many of the newest keyframe poses late corrections (edges, healing) moved since the last call: a
+        sink that mirrors keyframe_poses() rewrites that tail only (the node's ``rdmnet/keyframes``)."""
+        return self._chain.take_moved_tail()
 
     def newest_keyframe_pose(self) -> Optional[np.ndarray]:
         """Base-frame pose of the newest keyframe (without stacking the whole history as keyframe_poses does)."""

@@ -52,7 +52,7 @@ class JobRunner:
     ``stats`` given to :meth:`reset` (a new set after every engine reset)."""
 
     def __init__(self, c: OdometryConfig, network: Any, refine_gicp_config: Any, fit_config: FitConfig,
-                 prepared_keyframes: int = 2) -> None:
+                 prepared_keyframes: int = 2, edge_gicp_config: Any = None) -> None:
         from ..registration import GicpRegistrar
 
         self.config = c
@@ -60,9 +60,14 @@ class JobRunner:
         self._recovery = RecoverySettings(c.recovery_max_correction_m, c.recovery_max_correction_deg, c.min_fit)
         # The jobs in this process, with a GICP of their own: they may run on the worker thread. Edge jobs keep
         # ``prepared_keyframes`` prepared keyframe clouds (0: off) where the network runs (process: in the child).
+        # ``edge_gicp_config``: the engine's keyframe GICP, for the full-resolution edges left to the edge jobs
+        # (edge_job(..., full_resolution=True); None: none can be).
         self._prepared_keyframes = prepared_keyframes
+        self._edge_gicp_config = edge_gicp_config
         self.local = NetworkJobs(network, GicpRegistrar(refine_gicp_config), fit_config, self._recovery,
-                                 prepared_keyframes)
+                                 prepared_keyframes,
+                                 None if edge_gicp_config is None else GicpRegistrar(edge_gicp_config))
+        self.queued = False  # whether the last run_or_submit queued its job (False: run now, or skipped)
         # Recovery's last resort, in this process (sync / async; the child process builds its own).
         self.global_recovery = recovery.GlobalRecovery(c.recovery_global_methods, network)
         self._executor: Optional[ThreadPoolExecutor] = None  # async: started at the first job
@@ -81,6 +86,11 @@ class JobRunner:
         self._draining = False  # the backlog was full: edges wait until it is empty (run_or_submit)
 
     @property
+    def full_resolution_edges(self) -> bool:
+        """Whether edge jobs can register an edge again at full resolution (edge_job(..., full_resolution=True))."""
+        return self._edge_gicp_config is not None
+
+    @property
     def pending(self) -> int:
         return len(self._pending)
 
@@ -90,6 +100,7 @@ class JobRunner:
         result; async / process: queue it (None), applied when :meth:`finished` yields it."""
         c = self.config
         mode = c.edge_mode
+        self.queued = False
         if mode == "sync":
             return finish(local[0](*local[1:]))
         e = self._stats.edges
@@ -119,25 +130,36 @@ class JobRunner:
                                                     initializer=lower_priority, initargs=(c.network_niceness,))
             fut = self._executor.submit(*local)
         self._pending.append((self._generation, kind, fut, finish))
+        self.queued = True
         e.max_backlog = max(e.max_backlog, len(self._pending))
         if kind == RECOVERY:
             self.recovery_pending = True
         return None
 
-    def edge_job(self, previous: Keyframe, keyframe: Keyframe, tracking: Any) -> Optional[arbitration.EdgeResult]:
+    def edge_job(self, previous: Keyframe, keyframe: Keyframe, tracking: Any,
+                 full_resolution: bool = False) -> Optional[arbitration.EdgeResult]:
         """The network's candidates for the edge previous -> keyframe, arbitrated against ``tracking``'s: run now
         (sync: the result) or queued (None). The keyframes go with their ids (and this reset's generation, which
-        restarts them), so that the network's side reuses ``previous``'s prepared cloud from the last edge."""
+        restarts them), so that the network's side reuses ``previous``'s prepared cloud from the last edge.
+        ``full_resolution``: the job also registers the edge again at full resolution from ``tracking`` (live modes:
+        not on the tracking thread), and that answer, unless it fits worse, is what the network's is arbitrated
+        against and moves the keyframe when the result is applied (:func:`.arbitration.apply_edge`)."""
         keys = ((self._generation, keyframe.kf_id), (self._generation, previous.kf_id))
         stats = self._stats  # finish() runs only for jobs of this generation, so these are still the counters
+        guess = np.asarray(tracking.transform, dtype=np.float64) if full_resolution else None
 
         def finish(out: EdgeCandidates) -> arbitration.EdgeResult:
             stats.edges.prepared_reused += int(out.prepared_reused)
-            return arbitration.arbitrate(self.config, previous, keyframe, tracking, out.candidates)
+            base = tracking
+            if full_resolution:
+                base = arbitration.judge_full_resolution(tracking, out.full_resolution, stats.edges)
+            edge = arbitration.arbitrate(self.config, previous, keyframe, base, out.candidates)
+            edge.full_resolution = base is not tracking
+            return edge
 
         return self.run_or_submit(
-            EDGE, (self.local.edge, keyframe.points, previous.points, keys, previous.fit),
-            ("edge", keyframe.points, previous.points, keys), finish)
+            EDGE, (self.local.edge, keyframe.points, previous.points, keys, previous.fit, guess),
+            ("edge", keyframe.points, previous.points, keys, guess), finish)
 
     def recovery_job(self, scan: Scan, points: np.ndarray, keyframes: Tuple[Keyframe, ...], reason: str,
                      T_pred: Optional[np.ndarray] = None,
@@ -194,7 +216,8 @@ class JobRunner:
         if self.config.edge_mode == "process" and self.remote is None:
             self.remote = ProcessNetworkJobs(self._network, self._refine_gicp_config, self._fit_config,
                                              self._recovery, niceness=self.config.network_niceness,
-                                             prepared_keyframes=self._prepared_keyframes)
+                                             prepared_keyframes=self._prepared_keyframes,
+                                             edge_gicp_config=self._edge_gicp_config)
 
     def close(self) -> None:
         """Stop the worker (pending jobs finish, their results are dropped)."""

@@ -8,6 +8,7 @@ extrinsic, ``T_odom_base = T_bl * T_lidar0_lidar * inv(T_bl)``. Memory is bounde
 from __future__ import annotations
 
 import collections
+import itertools
 import time
 from dataclasses import dataclass, field
 from typing import Deque, Optional, Tuple
@@ -70,19 +71,35 @@ class KeyframeChain:
         # The last accepted scan when it is newer than the newest keyframe: the closest reference to a scan after
         # a gap (a keyframe may be up to 10 m behind it), tried first by recovery. (scan, pose, cov, points)
         self.last_accepted: Optional[Tuple[Scan, np.ndarray, np.ndarray, np.ndarray]] = None
+        # The oldest keyframe id correct_after moved since take_moved_tail (None: none), for a sink's update
+        self._moved_from: Optional[int] = None
 
     @property
     def newest(self) -> Keyframe:
         return self.keyframes[-1]
 
-    def keyframe_pose_stack(self) -> np.ndarray:
-        """(K, 4, 4) base-frame poses of the keyframes in the history."""
-        if not self.keyframe_poses:
+    def keyframe_pose_stack(self, last: Optional[int] = None) -> np.ndarray:
+        """(K, 4, 4) base-frame poses of the keyframes in the history (``last``: the newest that many)."""
+        n = len(self.keyframe_poses) if last is None else min(max(int(last), 0), len(self.keyframe_poses))
+        if n == 0:
             return np.zeros((0, 4, 4))
-        return np.stack([p for _, p in self.keyframe_poses])
+        return np.stack([p for _, p in itertools.islice(reversed(self.keyframe_poses), n)][::-1])
 
     def newest_keyframe_pose(self) -> Optional[np.ndarray]:
         return self.keyframe_poses[-1][1].copy() if self.keyframe_poses else None
+
+    def take_moved_tail(self) -> int:
+        """How many of the newest keyframe_poses entries late corrections moved since the last call (0: none; the
+        keyframes pushed since then count too: they are newer than the moved one)."""
+        if self._moved_from is None:
+            return 0
+        n, first = 0, self._moved_from
+        self._moved_from = None
+        for i, _ in reversed(self.keyframe_poses):
+            if i < first:
+                break
+            n += 1
+        return n
 
     def trajectory(self, pose_history: int) -> Tuple[np.ndarray, np.ndarray]:
         """(stamps_ns, (N,4,4) base poses) kept; empty when the history is off (``pose_history`` 0)."""
@@ -108,8 +125,15 @@ class KeyframeChain:
             if kf.kf_id >= kf_id:
                 kf.pose = rigid(delta @ kf.pose)
         D = self.to_base(delta)
-        self.keyframe_poses = collections.deque(
-            ((i, D @ p if i >= kf_id else p) for i, p in self.keyframe_poses), maxlen=self.keyframe_poses.maxlen)
+        # From the newest back: a late edge moves the last few entries of a history of up to keyframe_history
+        # (live, one per keyframe: rebuilding the whole deque would cost O(history) each time)
+        history = self.keyframe_poses
+        j = len(history) - 1
+        while j >= 0 and history[j][0] >= kf_id:
+            history[j] = (history[j][0], D @ history[j][1])
+            j -= 1
+        if j < len(history) - 1:
+            self._moved_from = kf_id if self._moved_from is None else min(self._moved_from, kf_id)
         if motion is not None:
             motion.pose = rigid(delta @ motion.pose)
             motion.base_pose = self.to_base(motion.pose)

@@ -77,6 +77,15 @@ class KeyframeEdges:
             return False
         self.pending = None
         cand, moved = d.tracking, False
+        if self.coarse and self._runner is not None and self._runner.full_resolution_edges:
+            # The full-resolution edge goes with the network's job (its worker thread or process), not on this
+            # thread: both answers come back together and are applied late (apply). Not queued (backlog full,
+            # network down): here, as without a network.
+            self._runner.edge_job(d.previous, d.keyframe, cand, full_resolution=True)
+            if self._runner.queued:
+                return False
+            cand, moved = d.full_resolution(self._matcher, self._chain, motion, self._stats.edges)
+            return moved
         if self.coarse:
             cand, moved = d.full_resolution(self._matcher, self._chain, motion, self._stats.edges)
         if self._runner is not None:

@@ -12,10 +12,10 @@ from typing import Any, Optional, Sequence, Tuple
 import numpy as np
 
 from ..geometry import inverse, rigid
-from ..network_jobs import Candidate
+from ..network_jobs import Candidate, full_resolution_candidate
 from ..registration.base import register_pretransformed
 from ..types import FailureReason, Registration
-from .arbitration import keeps_tracked
+from .arbitration import judge_full_resolution
 from .config import OdometryConfig
 from .keyframes import Keyframe
 from .motion import Motion, prior, reject_reason
@@ -90,15 +90,5 @@ class Matcher:
         full-resolution answer replaces the tracked one unless it fits worse (by more than the score's noise between
         two answers in one basin, ~0.005): on the real seq 00 scans it moved one coarse edge 1.3 m off by 0.8 m
         towards the truth, so its correction is not bounded by a distance (counted either way)."""
-        try:
-            reg = self.tracker.register(points, kf.points, initial_guess=cand.transform, full_resolution=True)
-        except Exception:  # noqa: BLE001 - the tracked edge stands
-            LOG.exception("full-resolution keyframe edge raised")
-            reg = None
-        T = None if reg is None or not reg.success else rigid(np.asarray(reg.transform, dtype=np.float64))
-        fit = kf.fit.score(points, T) if T is not None else 0.0
-        if T is None or keeps_tracked(cand.fit, fit):
-            e.full_resolution_kept_tracked += 1
-            return cand
-        e.full_resolution += 1
-        return Candidate(cand.name, T, fit, reg)
+        full = full_resolution_candidate(self.tracker, points, kf.points, kf.fit, cand.transform)
+        return judge_full_resolution(cand, full, e)
