@@ -95,6 +95,27 @@ def test_coarse_source_tracks_and_a_full_resolution_edge_is_the_full_registratio
     assert onto_new.success and resolutions == [1.0]
 
 
+def test_registrars_that_preprocess_alike_share_their_clouds(pair):
+    """The edge job's full-resolution GICP (the tracker's config) and the network's refinement (another distance and
+    iteration count, the same voxels and neighbours) register one pair: sharing the cache, the second preprocesses
+    nothing, and each answer is the one it gives alone, bit for bit. Other voxels never share."""
+    src, ref = pair
+    T = make_transform(np.eye(3), [0.9, 0.0, 0.0])
+    refine_config = GicpConfig(max_correspondence_distance=0.5, max_iterations=30)
+    alone = GicpRegistrar(refine_config).register(src, ref, initial_guess=T, full_resolution=True)
+    edge_gicp, refine = GicpRegistrar(GicpConfig(source_resolution=1.0)), GicpRegistrar(refine_config)
+    assert edge_gicp.share_references(refine)
+    first = edge_gicp.register(src, ref, initial_guess=T, full_resolution=True)
+    np.testing.assert_array_equal(first.transform, GicpRegistrar().register(src, ref, initial_guess=T).transform)
+    built = []
+    preprocess = refine._preprocess
+    refine._preprocess = lambda points, resolution: (built.append(resolution), preprocess(points, resolution))[1]
+    second = refine.register(src, ref, initial_guess=T, full_resolution=True)
+    assert built == [] and second.timings["preprocess"] < first.timings["preprocess"]
+    np.testing.assert_array_equal(second.transform, alone.transform)
+    assert not GicpRegistrar(GicpConfig(downsampling_resolution=0.5)).share_references(refine)
+
+
 @pytest.mark.parametrize("resolution", [0.2, 0.3, -1.0])
 def test_a_source_resolution_not_coarser_than_the_reference_is_refused(resolution):
     """0 means the reference's voxels; anything else must be coarser, else it would be ignored without a word."""

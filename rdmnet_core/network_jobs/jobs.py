@@ -118,8 +118,11 @@ class NetworkJobs:
         self.network, self.refine_gicp = network, refine_gicp
         self.fit_config, self.recovery = fit_config, recovery
         self.prepared = PreparedKeyframes(prepared_keyframes)
-        # The engine's keyframe GICP (its tracker's registrar config) for full-resolution edges (:meth:`edge`)
+        # The engine's keyframe GICP (its tracker's registrar config) for full-resolution edges (:meth:`edge`); it
+        # registers the same pair as the refinement, so both build each cloud once where they preprocess alike
         self.edge_gicp = edge_gicp
+        if edge_gicp is not None and hasattr(edge_gicp, "share_references"):
+            edge_gicp.share_references(refine_gicp)
 
     def edge(self, points: np.ndarray, ref_points: np.ndarray, keys: Tuple[KeyframeKey, KeyframeKey],
              ref_fit: Optional[ReferenceFit] = None,

@@ -80,6 +80,17 @@ class GicpRegistrar:
         # full resolution as a source (a keyframe edge), which is the next reference. Two entries, bounded.
         self._cache: "OrderedDict[Tuple[Tuple[int, ...], bytes], Any]" = OrderedDict()
 
+    def share_references(self, other: "GicpRegistrar") -> bool:
+        """Use ``other``'s cache of preprocessed clouds when both preprocess alike (the same reference voxels and
+        covariance neighbours: the same clouds, bit for bit), so that two registrars of one thread that register
+        the same pair (a keyframe edge's full-resolution GICP and the refinement of the network's answer) build
+        each cloud once. Returns whether they now share it. Not for registrars used by different threads."""
+        a, b = self.config, other.config
+        if (a.downsampling_resolution, a.num_neighbors) != (b.downsampling_resolution, b.num_neighbors):
+            return False
+        self._cache = other._cache
+        return True
+
     def _preprocess(self, points: np.ndarray, resolution: float):
         """(cloud with normals and covariances, k-d tree): small_gicp.preprocess_points, with the downsampling on
         one thread (a fixed point order) and the rest on ``preprocess_threads``."""
