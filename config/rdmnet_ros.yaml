@@ -123,7 +123,8 @@ rdmnet_node:
       # resolution, from the tracked answer; it replaces the tracked edge unless it fits worse (matching.py). Measured
       # with local_map (KITTI drift %): the real seq 00 scans 0.85 against 1.11 (elevation-corrected 0.52 against
       # 0.71), simulated KITTI 06 at 10 Hz 0.077 against 0.052, VLP-16 0.38 against 0.20; the tracker keyframe
-      # needs it (its source is coarse). Live it runs after the pose is published.
+      # needs it (its source is coarse). Live it goes with the network's edge job (not on the tracking thread; without
+      # a network, after the pose is published).
       full_resolution_edges: true
       # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
       # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over

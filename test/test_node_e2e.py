@@ -7,6 +7,7 @@ pid) so that parallel test runs on the same host do not see each other.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import signal
@@ -14,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -540,6 +542,34 @@ def test_transform_message_and_inversion():
 
 
 # ---------------------------------------------------------------------------------------------------- reset, shutdown
+@contextlib.contextmanager
+def in_process_node(*overrides):
+    """An RdmnetNode in this process (parameter ``overrides``), on a DDS domain and rclpy context of its own with
+    a spinning executor, and an Observer on that domain: a namespace (node, obs, executor); a test that destroys
+    the node itself sets ``node`` to None."""
+    from rdmnet_ros.node import RdmnetNode
+
+    domain = unique_domain_id()
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    h = types.SimpleNamespace(node=None, obs=None, executor=None)
+    try:
+        h.node = RdmnetNode(context=context, parameter_overrides=list(overrides))
+        h.executor = SingleThreadedExecutor(context=context)
+        h.executor.add_node(h.node)
+        threading.Thread(target=h.executor.spin, daemon=True).start()
+        h.obs = Observer(domain)
+        yield h
+    finally:
+        if h.obs is not None:
+            h.obs.close()
+        if h.node is not None:
+            if h.executor is not None:
+                h.executor.shutdown(timeout_sec=2.0)
+            h.node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
 def test_reset_answers_during_a_long_registration_and_destroy_waits_for_the_scan(kitti09, shipped_model):
     """In-process node with the shipped network in ``edge_mode: sync``: the second scan (no velocity yet) is
     registered by the network prior-free inside the engine, a call of a second or more on a CPU. The reset service,
@@ -548,22 +578,13 @@ def test_reset_answers_during_a_long_registration_and_destroy_waits_for_the_scan
     from rclpy.parameter import Parameter
 
     from rdmnet_core.sources import open_source
-    from rdmnet_ros.node import SKIP_SHUTDOWN, WORKER_JOIN_TIMEOUT_S, RdmnetNode
+    from rdmnet_ros.node import SKIP_SHUTDOWN, WORKER_JOIN_TIMEOUT_S
 
     scans = list(open_source(kitti09))
     frames = [voxel_downsample(s.points, 0.3) for s in scans[:4]]  # what the engine's 0.3 m voxels keep anyway
     t = [s.stamp_ns for s in scans]
-    domain = unique_domain_id()
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=domain)
-    node = obs = executor = None
-    try:
-        node = RdmnetNode(context=context, parameter_overrides=[
-            Parameter("odometry.edge_mode", value="sync"), Parameter("queue_depth", value=5)])
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        threading.Thread(target=executor.spin, daemon=True).start()
-        obs = Observer(domain)
+    with in_process_node(Parameter("odometry.edge_mode", value="sync"), Parameter("queue_depth", value=5)) as h:
+        node, obs, executor = h.node, h.obs, h.executor
         obs.wait_for(lambda: obs.node.count_subscribers("/points") > 0
                      and obs.node.count_publishers("/rdmnet/odometry") > 0, 30, what="the node")
         assert obs.reset_client.wait_for_service(timeout_sec=10)
@@ -606,20 +627,12 @@ def test_reset_answers_during_a_long_registration_and_destroy_waits_for_the_scan
         started = time.monotonic()
         node.destroy_node()  # must not raise
         took = time.monotonic() - started
-        destroyed, node = node, None
+        destroyed, h.node = node, None
         assert not destroyed._worker.is_alive() and took < WORKER_JOIN_TIMEOUT_S, took
         snap = destroyed.health.snapshot()
         assert snap.errors == 0, snap.last_error
         assert snap.received == snap.processed + snap.dropped + snap.skipped_total == 6, snap
         assert snap.skipped.get(SKIP_SHUTDOWN, 0) >= 1 and snap.processed >= 4, snap
-    finally:
-        if obs is not None:
-            obs.close()
-        if node is not None:
-            if executor is not None:
-                executor.shutdown(timeout_sec=2.0)
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
 
 
 def test_keyframes_follow_late_corrections(kitti00, shipped_model):
@@ -630,21 +643,12 @@ def test_keyframes_follow_late_corrections(kitti00, shipped_model):
     from rclpy.parameter import Parameter
 
     from rdmnet_core.sources.kitti import KittiSource
-    from rdmnet_ros.node import RdmnetNode
 
     scans = list(KittiSource(kitti00(0, 20)))
     frames = [voxel_downsample(s.points, 0.3) for s in scans]
-    domain = unique_domain_id()
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=domain)
-    node = obs = executor = None
-    try:
-        node = RdmnetNode(context=context, parameter_overrides=[
-            Parameter("odometry.edge_mode", value="async"), Parameter("odometry.deskew.enabled", value=False)])
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        threading.Thread(target=executor.spin, daemon=True).start()
-        obs = Observer(domain)
+    with in_process_node(Parameter("odometry.edge_mode", value="async"),
+                         Parameter("odometry.deskew.enabled", value=False)) as h:
+        node, obs = h.node, h.obs
         obs.wait_for(lambda: obs.node.count_subscribers("/points") > 0
                      and obs.node.count_publishers("/rdmnet/keyframes") > 0, 30, what="the node")
         time.sleep(0.5)  # discovery in the other direction
@@ -659,11 +663,3 @@ def test_keyframes_follow_late_corrections(kitti00, shipped_model):
                      what="the keyframes")
         published = np.stack([msg_to_pose(p) for p in obs.keyframes[-1].poses])
         np.testing.assert_allclose(published, chain, atol=1e-9)
-    finally:
-        if obs is not None:
-            obs.close()
-        if node is not None:
-            if executor is not None:
-                executor.shutdown(timeout_sec=2.0)
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
