@@ -9,7 +9,10 @@ HDL-64E) or real scans (``python $RDMNET_SHARED/data/kitti00_keyframes_000-099/e
 
 The engine is the default configuration with its network jobs taken out (``OdometryEngine.process`` of every scan:
 preprocessing, deskewing, GICP tracking, keyframe promotion with its full-resolution edge); the network's keyframe
-edges run in their own process in the node and are measured by ``tools/bench_cpu_budget.py``. KISS-ICP 1.3.0 runs
+edges run in their own process in the node and are measured by ``tools/bench_cpu_budget.py``. ``--live``: the
+engine as the node runs it (``edge_mode: async``, ``process`` then ``run_deferred`` timed), where a keyframe's
+full-resolution edge goes with the network's edge job onto its worker (run there, after the scan's timing, the
+network's own part taken out): the tracking thread's CPU; without ``--live`` all of it is on the one thread. KISS-ICP 1.3.0 runs
 its defaults (``rdmnet_core.peers.KissIcpOdometry``, deskewing when the scans carry time) with one thread. Each
 scan goes to both, alternately, so that the load of a shared machine hits both alike. CPU seconds are the process's
 (``time.process_time``).
@@ -36,6 +39,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sequences", nargs="+")
     ap.add_argument("--scans", type=int, default=150, help="scans of each sequence (default 150)")
+    ap.add_argument("--live", action="store_true", help="edge_mode async: the tracking thread's share")
     ap.add_argument("--json", default="")
     a = ap.parse_args()
 
@@ -53,12 +57,15 @@ def main() -> int:
     torch.set_num_threads(1)
     limit_blas_threads(1)
     settings = NodeSettings()
-    odom = dataclasses.replace(settings.odometry, edge_mode="sync")
+    odom = dataclasses.replace(settings.odometry, edge_mode="async" if a.live else "sync")
     rows = []
     for seq in a.sequences:
         engine = OdometryEngine(odom, make_registrar(settings.registrar), tracker=make_tracker(settings.registrar))
         if engine._jobs is not None:  # tracking alone: a keyframe edge by the network is not tracking work
-            engine._jobs.edge = lambda *args, **kwargs: EdgeCandidates(())
+            if a.live:  # (the full-resolution edge of the job stays: it is what moved off the tracking thread)
+                engine._jobs._edge = lambda *args, **kwargs: EdgeCandidates(())
+            else:
+                engine._jobs.edge = lambda *args, **kwargs: EdgeCandidates(())
         scans = []
         for scan in open_source(seq):
             scans.append(scan)
@@ -70,7 +77,10 @@ def main() -> int:
         for scan in scans:
             c0 = time.process_time()
             engine.process(scan)
+            engine.run_deferred()  # (sync: nothing; live: submits the keyframe's edge job, its last step)
             ours_ms.append(1e3 * (time.process_time() - c0))
+            if a.live:
+                engine.drain()  # the worker's edge job, outside the timing (as on the node's other core)
             c0 = time.process_time()
             kiss.process(scan)
             kiss_ms.append(1e3 * (time.process_time() - c0))
@@ -78,7 +88,9 @@ def main() -> int:
         row = {"sequence": str(seq), "scans": len(scans), "points_median": int(np.median([len(s) for s in scans])),
                "default_tracking": ours, "kiss_icp": theirs,
                "ratio_median": ours["median_ms"] / theirs["median_ms"], "ratio_mean": ours["mean_ms"] / theirs["mean_ms"],
-               "keyframes": engine.stats["keyframes"]}
+               "keyframes": engine.stats["keyframes"], "mode": "live (edge_mode async)" if a.live else "sync",
+               "full_resolution_edges": engine.stats["edges"]["full_resolution"]}
+        engine.close()
         rows.append(row)
         print(f"{seq}: {len(scans)} scans, default tracking median {ours['median_ms']:.1f} ms (p95 "
               f"{ours['p95_ms']:.1f}, mean {ours['mean_ms']:.1f}), KISS-ICP median {theirs['median_ms']:.1f} ms "

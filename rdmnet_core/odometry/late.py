@@ -72,12 +72,17 @@ class KeyframeEdges:
         d = self.pending
         if d is None:
             return False
-        d.prepare(self._tracker if self.coarse else None)
+        offload = self.coarse and self._runner is not None and self._runner.full_resolution_edges
+        # Step one, the keyframe at full resolution as the GICP's next reference: the keyframe tracker registers
+        # the next scans onto it. The local map tracks against its map instead, and the edge job (or, not queued,
+        # the full-resolution edge below) preprocesses the keyframe itself: ~19 ms a keyframe spared on this thread.
+        if not (offload and self.config.tracker == "local_map"):
+            d.prepare(self._tracker if self.coarse else None)
         if yield_to is not None and yield_to():
             return False
         self.pending = None
         cand, moved = d.tracking, False
-        if self.coarse and self._runner is not None and self._runner.full_resolution_edges:
+        if offload:
             # The full-resolution edge goes with the network's job (its worker thread or process), not on this
             # thread: both answers come back together and are applied late (apply). Not queued (backlog full,
             # network down): here, as without a network.
