@@ -40,7 +40,7 @@ def test_still_outdoor_norlab_default_config(shared_data):
     assert all(r.converged for r in results)
     # the point budget (max_source_points) coarsens the moving scans' cloud (0.56 m here, ~12k points), but a scan
     # that moved less than the still bound is refined at the fine resolution (0.4 m, ~15.5k points): in the 15 s
-    # still engine test 1.59 cm worst against 1.98 cm with the budget's cloud
+    # still engine test 1.45 cm worst against 1.98 cm with the budget's cloud
     fine = tracker.sizes.refine_voxel_size * tracker.config.refine_source_ratio
     assert tracker.sizes.source_resolution > 1.2 * fine
     assert tracker._cached[3].size() > 1.2 * tracker._cached[1].size()

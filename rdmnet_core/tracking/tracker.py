@@ -198,7 +198,9 @@ class LocalMapTracker:
         self._cached = None  # [points array, preprocessed cloud, valid points, fine cloud or None] of the last scan
         self.fine_map: Optional[LocalMap] = None  # the fine map (refine_voxel_ratio; refine_always false: while slow)
         self._refining = False  # the last registered scan is refined (and inserted into the fine map)
-        self._slow = True  # the last scan moved less than the still bound (the first scan: no motion known)
+        # The last scan moved less than the still bound. Not the first scan: it seeds the maps as a moving one does
+        # (the still norlab robot: 1.45 cm worst that way, 1.59 cm with a seed at the fine resolution).
+        self._slow = False
 
     # -- helpers -----------------------------------------------------------------------------------------------
     def _valid(self, points) -> np.ndarray:
@@ -294,7 +296,8 @@ class LocalMapTracker:
         """The cached scan at the fine source resolution (computed once, only when the fine map needs it). The
         point budget (max_source_points) coarsens it too, except for a scan that moved less than the still bound
         (``_slow``: standing or creeping), where the refinement's resolution is the noise floor of the pose (the
-        still norlab robot: 1.98 cm worst with the budget, 1.59 cm without) and few iterations are needed."""
+        still norlab robot: 1.98 cm worst with the budget's cloud, 1.45 cm with this one) and few iterations are
+        needed."""
         import small_gicp
 
         if self._cached[3] is None:
@@ -363,7 +366,7 @@ class LocalMapTracker:
             return TrackResult(guess, False, still=self.still, reason=self.stats.last_reason)
         if self.map.empty:
             self._refining = bool(self.sizes.refine_voxel_size)  # seed the fine map
-            self._slow = True
+            self._slow = False
             self._accept(guess)
             return TrackResult(guess, True, source_points=int(cloud.size()), still=self.still,
                                reason="first scan: nothing to register to")
