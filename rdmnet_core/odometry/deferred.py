@@ -1,7 +1,9 @@
 """Deferred keyframe edges (live modes, async / process): the work a new keyframe leaves for after its pose is
 published, so that it never delays an odometry message. Two steps: the keyframe's full-resolution preprocessing as
-the tracker's next reference, then its full-resolution edge (which moves the keyframe, the later ones and the
-motion state by the refinement: centimetres; odom steps once) and the submission of its network edge."""
+the tracker's next reference (the keyframe tracker), then its full-resolution edge (which moves the keyframe, the
+later ones and the motion state by the refinement: centimetres; odom steps once) and the submission of its network
+edge. With a network the full-resolution edge goes with the network's job instead (:mod:`.late`); this module's
+step two runs when that job cannot be queued, and without a network."""
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -2,9 +2,10 @@
 and recoveries that finished on the worker (async / process, :mod:`.jobs`).
 
 sync: the network's edge is arbitrated before the keyframe's pose is published. Live, a new keyframe's edge work
-waits until its pose is out (:meth:`KeyframeEdges.run_deferred`), and the network's answer is applied when it
-finishes: a winning edge moves the keyframe and everything after it (:func:`.arbitration.apply_edge`); a recovery
-is applied only if tracking has not resumed by then (:func:`late_recovery`).
+waits until its pose is out (:meth:`KeyframeEdges.run_deferred`) and then goes to the network's job, the
+full-resolution edge included (not on the tracking thread), and the job's answer is applied when it finishes: a
+winning edge, or the full-resolution one, moves the keyframe and everything after it (:func:`.arbitration.apply_edge`);
+a recovery is applied only if tracking has not resumed by then (:func:`late_recovery`).
 """
 from __future__ import annotations
 
