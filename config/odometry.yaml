@@ -86,6 +86,7 @@ odometry:
     max_iterations: 30  # [range: >= 1]
     num_threads: 1  # one: deterministic reductions, and the 2-core target machine is shared [range: >= 1]
     map_horizon: 50  # insertions after which an unobserved voxel is dropped [range: >= 1]
+    map_clear_cycle: 10  # insertions between two passes dropping such voxels (1: exact, ~4x the cost) [range: >= 1]
     still_window: 5  # scans of the still detector (0.5 s at 10 Hz) [range: >= 2]
     still_translation: 0.0  # m over the window; 0 = still_range_ratio x median range, clamped to [1, 5] cm [range: >= 0]
     still_range_ratio: 0.005  # [range: (0, 0.1]]

@@ -12,17 +12,21 @@ import numpy as np
 
 
 class LocalMap:
-    """Voxel map in the map/odom frame; voxels not hit by the last ``horizon`` insertions are dropped."""
+    """Voxel map in the map/odom frame; voxels not hit by the last ``horizon`` insertions are dropped, by a pass over
+    the map every ``clear_cycle`` insertions (so they live horizon to horizon + clear_cycle - 1 insertions)."""
 
-    def __init__(self, voxel_size: float, horizon: int) -> None:
+    def __init__(self, voxel_size: float, horizon: int, clear_cycle: int = 10) -> None:
         import small_gicp
 
         if not voxel_size > 0:
             raise ValueError(f"LocalMap: voxel_size must be > 0, got {voxel_size!r}")
-        self.voxel_size, self.horizon = float(voxel_size), int(horizon)
-        # clear_cycle 1: the horizon is exact in insertions (deletion is a cheap pass over the hash map).
+        if int(clear_cycle) < 1:
+            raise ValueError(f"LocalMap: clear_cycle must be >= 1, got {clear_cycle!r}")
+        self.voxel_size, self.horizon, self.clear_cycle = float(voxel_size), int(horizon), int(clear_cycle)
+        # The pass walks the whole hash map: every insertion (clear_cycle 1) it cost 4x the insertion itself at
+        # highway speed (LocalMapTrackerConfig.map_clear_cycle).
         self._voxels = small_gicp.GaussianVoxelMap(self.voxel_size)
-        self._voxels.set_lru(self.horizon, 1)
+        self._voxels.set_lru(self.horizon, self.clear_cycle)
         self.insertions = 0
 
     def insert(self, cloud, pose: np.ndarray) -> None:

@@ -61,6 +61,9 @@ class LocalMapTrackerConfig:
     adaptive_window / adaptive_multiplier: model deviations kept, and the sigma multiple of the distance.
     max_correspondence_voxels: ceiling of the adaptive distance in voxels.
     map_horizon:         insertions after which an unobserved voxel is dropped (50 scans; 20 measured the same).
+    map_clear_cycle:     insertions between two passes that drop those voxels (each pass walks the whole map):
+                         10 keeps a voxel 50-59 insertions; 1 (exact) cost 13 against 3.7 ms per insertion on the
+                         simulated highway drive (mean; two maps, so ~19 ms a scan), same drift (0.285 / 0.286 %).
     still_window:        scans of the still detector (5: half a second at 10 Hz).
     still_translation:   m; 0 = still_range_ratio x median range, clamped to [0.01, 0.05].
     still_rotation_deg:  deg over the window.
@@ -95,6 +98,7 @@ class LocalMapTrackerConfig:
     max_iterations: int = 30
     num_threads: int = 1  # one: deterministic reductions, and the 2-core target machine is shared
     map_horizon: int = 50  # insertions after which an unobserved voxel is dropped
+    map_clear_cycle: int = 10  # insertions between two passes dropping such voxels (1: exact, ~4x the cost)
     still_window: int = 5  # scans of the still detector (0.5 s at 10 Hz)
     still_translation: float = 0.0  # m over the window; 0 = still_range_ratio x median range, clamped to [1, 5] cm
     still_range_ratio: float = 0.005
@@ -125,6 +129,7 @@ class LocalMapTrackerConfig:
         "max_iterations": Range(ge=1),
         "num_threads": Range(ge=1),
         "map_horizon": Range(ge=1),
+        "map_clear_cycle": Range(ge=1),
         "still_window": Range(ge=2),  # one step says nothing of still vs slow
         "still_translation": Range(ge=0),
         "still_range_ratio": Range(gt=0, le=0.1),
@@ -230,7 +235,7 @@ class LocalMapTracker:
         if c.max_source_points and not c.source_resolution:
             self.sizes = replace(self.sizes, source_resolution=self._budgeted(pts))
         v = self.sizes.voxel_size
-        self.map = LocalMap(v, c.map_horizon)
+        self.map = LocalMap(v, c.map_horizon, c.map_clear_cycle)
         self.threshold = AdaptiveThreshold(c.adaptive_window, c.adaptive_multiplier, v, v * c.max_correspondence_voxels)
         self.still_detector = StillDetector(c.still_window, self.sizes.still_translation, c.still_rotation_deg)
         LOG.info("tracking scale: median range %.2f m -> voxel %.3f m, source %.3f m, still %.3f m, min range "
@@ -423,7 +428,8 @@ class LocalMapTracker:
         self.stats.inserted += 1
         if self._refining:
             if self.fine_map is None:
-                self.fine_map = LocalMap(self.sizes.refine_voxel_size, self.config.map_horizon)
+                self.fine_map = LocalMap(self.sizes.refine_voxel_size, self.config.map_horizon,
+                                         self.config.map_clear_cycle)
             self.fine_map.insert(self._fine_cloud(), T)
         return True
 
