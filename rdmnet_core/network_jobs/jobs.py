@@ -136,18 +136,12 @@ class NetworkJobs:
         (``edge_gicp``, the engine's keyframe GICP), which the live engine leaves to this job instead of running it
         on its tracking thread (odometry.late); returned scored, for the engine to arbitrate."""
         fit = ref_fit if ref_fit is not None else ReferenceFit(ref_points, self.fit_config)
-        full = None if full_resolution_guess is None else self.full_resolution_edge(points, ref_points, fit,
-                                                                                    full_resolution_guess)
+        full = None
+        if full_resolution_guess is not None and self.edge_gicp is not None:
+            full = full_resolution_candidate(self.edge_gicp, points, ref_points, fit, full_resolution_guess)
         out = self._edge(points, ref_points, keys, fit)
         out.full_resolution = full
         return out
-
-    def full_resolution_edge(self, points: np.ndarray, ref_points: np.ndarray, fit: ReferenceFit,
-                             guess: np.ndarray) -> Optional[Candidate]:
-        """:func:`full_resolution_candidate` with ``edge_gicp`` (None without one)."""
-        if self.edge_gicp is None:
-            return None
-        return full_resolution_candidate(self.edge_gicp, points, ref_points, fit, guess)
 
     def _edge(self, points: np.ndarray, ref_points: np.ndarray, keys: Tuple[KeyframeKey, KeyframeKey],
               ref_fit: ReferenceFit) -> EdgeCandidates:

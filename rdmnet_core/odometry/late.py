@@ -86,15 +86,13 @@ class KeyframeEdges:
         if offload:
             # The full-resolution edge goes with the network's job (its worker thread or process), not on this
             # thread: both answers come back together and are applied late (apply). Not queued (backlog full,
-            # network down): here, as without a network.
+            # network down, counted there): registered here, as without a network.
             self._runner.edge_job(d.previous, d.keyframe, cand, full_resolution=True)
             if self._runner.queued:
                 return False
-            cand, moved = d.full_resolution(self._matcher, self._chain, motion, self._stats.edges)
-            return moved
         if self.coarse:
             cand, moved = d.full_resolution(self._matcher, self._chain, motion, self._stats.edges)
-        if self._runner is not None:
+        if self._runner is not None and not offload:
             self._runner.edge_job(d.previous, d.keyframe, cand)  # queued: applied when it finishes
         return moved
 

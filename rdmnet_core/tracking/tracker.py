@@ -371,7 +371,6 @@ class LocalMapTracker:
             return TrackResult(guess, False, still=self.still, reason=self.stats.last_reason)
         if self.map.empty:
             self._refining = bool(self.sizes.refine_voxel_size)  # seed the fine map
-            self._slow = False
             self._accept(guess)
             return TrackResult(guess, True, source_points=int(cloud.size()), still=self.still,
                                reason="first scan: nothing to register to")
