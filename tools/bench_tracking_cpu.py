@@ -13,9 +13,9 @@ edges run in their own process in the node and are measured by ``tools/bench_cpu
 engine as the node runs it (``edge_mode: async``, ``process`` then ``run_deferred`` timed), where a keyframe's
 full-resolution edge goes with the network's edge job onto its worker (run there, after the scan's timing, the
 network's own part taken out): the tracking thread's CPU; without ``--live`` all of it is on the one thread.
-KISS-ICP 1.3.0 runs its defaults (``rdmnet_core.peers.KissIcpOdometry``, deskewing when the scans carry time) with one thread. Each
-scan goes to both, alternately, so that the load of a shared machine hits both alike. CPU seconds are the process's
-(``time.process_time``).
+KISS-ICP 1.3.0 runs its defaults (``rdmnet_core.peers.KissIcpOdometry``, deskewing when the scans carry time) with
+one thread. Each scan goes to both, alternately, so that the load of a shared machine hits both alike. CPU seconds
+are the process's (``time.process_time``).
 """
 from __future__ import annotations
 
