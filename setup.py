@@ -45,7 +45,8 @@ setup(
         "bench": ["kiss-icp>=1.3", "genz-icp>=0.3"],
         # No extra for MAD-ICP (the third peer, `rdmnet compare --methods mad-icp`): mad-icp 0.0.10 pins
         # rosbags==0.9.23 against our rosbags>=0.11 (pip: ResolutionImpossible), and its sdist only builds with
-        # scikit-build-core<0.10 and a system Eigen 3. docs/benchmarks.md ("Installing MAD-ICP") adds it by hand.
+        # scikit-build-core<0.10 and an Eigen 3. tools/install_mad_icp.sh builds it from PyPI (Eigen from the
+        # cmeel-eigen wheel) and installs it with --no-deps; a C++ compiler is its one system requirement.
         # `rdmnet batch --ray / --ray-address`: fleet replay on a local Ray or a Ray cluster.
         "fleet": ["ray>=2.9"],
         "test": ["pytest>=7", "pyarrow>=12", "kiss-icp>=1.3", "genz-icp>=0.3", "evo>=1.30", "ray>=2.9"],

@@ -58,10 +58,13 @@ def run_method(spec: Dict[str, Any]) -> Dict[str, Any]:
         info["device"] = _device_name("cpu")
         engine = None
     elif method == "mad-icp":
-        from .peers import MadIcpConfig, MadIcpOdometry, mad_icp_version
+        from .peers import MadIcpConfig, MadIcpOdometry, kitti_beam_error_expected, mad_icp_version
 
-        step = MadIcpOdometry(MadIcpConfig(num_threads=threads)).process  # its KITTI configuration
+        # Its KITTI configuration; its beam-angle correction only where the scans carry KITTI's beam error.
+        correct = kitti_beam_error_expected(spec["source"])
+        step = MadIcpOdometry(MadIcpConfig(num_threads=threads, apply_correction=correct)).process
         info["version"] = mad_icp_version()
+        info["apply_correction"] = correct
         info["device"] = _device_name("cpu")
         engine = None
     else:

@@ -201,6 +201,21 @@ def _kitti_vertical_correction(points: np.ndarray) -> np.ndarray:
     return np.where(norm > 0, points * np.cos(a) + np.cross(axis, points) * np.sin(a), points)
 
 
+ELEVATION_CORRECTION_MARKER = "elevation_correction.txt"  # written by tools/kitti_elevation_correction.py
+
+
+def kitti_beam_error_expected(source) -> bool:
+    """Whether a recording carries the KITTI HDL-64E beam-angle error that MAD-ICP's ``kitti`` preset corrects: a
+    KITTI-layout folder (``velodyne/``) of real scans. A simulated drive (``simulation.yaml``: exact beam angles)
+    or a copy already corrected by ``tools/kitti_elevation_correction.py`` (its marker file) has no such error,
+    and a bag is not KITTI's; correcting those would tilt every scan by 0.205 deg."""
+    from pathlib import Path
+
+    folder = Path(source)
+    return ((folder / "velodyne").is_dir() and not (folder / "simulation.yaml").is_file()
+            and not (folder / ELEVATION_CORRECTION_MARKER).is_file())
+
+
 class MadIcpOdometry:
     """MAD-ICP (Ferrari et al., RA-L 2024, "MAD-ICP: It Is All About Matching Data") over a stream of :class:`Scan`:
     ``process(scan) -> 4x4`` LiDAR pose relative to the first scan.
@@ -280,5 +295,6 @@ class MadIcpOdometry:
         return int(round(float(np.median(t[last_chunk])) * 1e9))
 
 
-__all__ = ["GenZIcpConfig", "GenZIcpOdometry", "KissIcpConfig", "KissIcpOdometry", "MadIcpConfig",
-           "MadIcpOdometry", "PeerUnavailableError", "genz_icp_version", "kiss_icp_version", "mad_icp_version"]
+__all__ = ["ELEVATION_CORRECTION_MARKER", "GenZIcpConfig", "GenZIcpOdometry", "KissIcpConfig", "KissIcpOdometry",
+           "MadIcpConfig", "MadIcpOdometry", "PeerUnavailableError", "genz_icp_version", "kiss_icp_version",
+           "kitti_beam_error_expected", "mad_icp_version"]

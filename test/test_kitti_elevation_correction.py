@@ -15,7 +15,12 @@ def test_correction_raises_each_elevation_and_keeps_range_and_azimuth(kitti09, t
     before = {b.name: b.read_bytes() for b in (kitti09 / "velodyne").glob("*.bin")}
     assert tool.main([str(kitti09), str(dst), "--degrees", "0.22"]) == 0
     assert {b.name: b.read_bytes() for b in (kitti09 / "velodyne").glob("*.bin")} == before  # source untouched
-    assert sorted(p.name for p in dst.iterdir()) == sorted(p.name for p in kitti09.iterdir())
+    # The source's files plus the marker that tells MAD-ICP's kitti preset not to correct the copy again.
+    assert sorted(p.name for p in dst.iterdir()) == sorted([p.name for p in kitti09.iterdir()]
+                                                           + ["elevation_correction.txt"])
+    from rdmnet_core.peers import kitti_beam_error_expected
+
+    assert kitti_beam_error_expected(kitti09) and not kitti_beam_error_expected(dst)
     name = sorted(before)[0]
     a = np.frombuffer(before[name], np.float32).reshape(-1, 4)
     b = np.fromfile(dst / "velodyne" / name, np.float32).reshape(-1, 4)
@@ -26,3 +31,19 @@ def test_correction_raises_each_elevation_and_keeps_range_and_azimuth(kitti09, t
     np.testing.assert_allclose(rb[far], ra[far], rtol=1e-5)
     np.testing.assert_allclose(ab[far], aa[far], atol=1e-5)
     assert tool.main([str(kitti09), str(dst)]) == 2  # never overwrites
+
+
+def test_mad_icps_kitti_correction_only_where_the_scans_carry_kittis_error(kitti09, tmp_path):
+    """MAD-ICP's kitti preset raises every elevation by 0.205 deg (KITTI's beam error); `rdmnet compare` applies it
+    to real KITTI folders only: a simulated drive has exact beam angles (one written here, 2 scans), a bag is not
+    KITTI's."""
+    from rdmnet_core.peers import kitti_beam_error_expected
+    from rdmnet_core.sim.sequence import SimulationRequest, write_sequence
+
+    sim = tmp_path / "sim"
+    write_sequence(SimulationRequest(scans=2, sensor="vlp16"), sim, bag=True)
+    assert (sim / "velodyne").is_dir() and (sim / "simulation.yaml").is_file()
+    assert kitti_beam_error_expected(kitti09)
+    assert not kitti_beam_error_expected(sim)
+    bags = [p for p in sim.rglob("*") if p.suffix in (".mcap", ".db3")]
+    assert bags and not kitti_beam_error_expected(bags[0].parent)

@@ -6,9 +6,10 @@
 The KITTI HDL-64E scans carry an intrinsic-calibration error: every beam's elevation is about 0.22 deg too low,
 so flat ground comes out as a shallow cone (Deschaud, "IMLS-SLAM", ICRA 2018, which found the value; CT-ICP uses
 it as well). Each point is rotated by ``--degrees`` about the horizontal axis perpendicular to its own direction
-(its elevation grows, its azimuth and range stay). DST gets the corrected ``velodyne/*.bin`` and copies of the
-other files; SRC is only read, and an existing DST is refused. This is a benchmark input, applied to every method
-alike (docs/benchmarks.md); the product does not apply it on its own.
+(its elevation grows, its azimuth and range stay). DST gets the corrected ``velodyne/*.bin``, copies of the other
+files and a marker file, ``elevation_correction.txt``, so that peers which correct KITTI scans themselves (MAD-ICP's
+kitti preset) do not correct them twice; SRC is only read, and an existing DST is refused. This is a benchmark
+input, applied to every method alike (docs/benchmarks.md); the product does not apply it on its own.
 """
 from __future__ import annotations
 
@@ -57,6 +58,9 @@ def main(argv=None) -> int:
         cols = args.columns or (4 if raw.size % 4 == 0 else 3)
         pts = corrected(raw.reshape(-1, cols), args.degrees).astype(np.float32)
         pts.tofile(tmp / "velodyne" / b.name)
+    # The marker tells peers with their own KITTI correction (MAD-ICP's kitti preset) not to apply it again.
+    (tmp / "elevation_correction.txt").write_text(
+        f"velodyne/*.bin: elevation +{args.degrees} deg (tools/kitti_elevation_correction.py, from {args.src})\n")
     tmp.rename(args.dst)
     print(f"{len(bins)} scans corrected by {args.degrees} deg -> {args.dst}")
     return 0
