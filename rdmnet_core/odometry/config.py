@@ -48,6 +48,13 @@ class OdometryConfig:
     prior_rotation_tolerance_deg: float = 2.0
     max_acceleration: float = 10.0  # m/s^2 (~1 g)
     max_angular_acceleration_deg: float = 180.0  # deg/s^2
+    # A local-map answer rejected only by that tolerance (a turn begun harder than max_angular_acceleration_deg:
+    # a handheld sensor, a robot spinning up) is kept when the network's recovery of the scan lands within these
+    # of it: the pose is then the map's registration, not the recovery's scan-to-scan one, and no keyframe is
+    # forced (replay / sync; live, the scan waits for no recovery). A wrong GICP minimum is metres or degrees off,
+    # registration noise centimetres. 0 = off.
+    confirm_translation: float = 0.1  # m
+    confirm_rotation_deg: float = 0.5
     velocity_smoothing: float = 0.5  # prior velocity = s * previous + (1 - s) * latest pose delta; 0 = latest only
     max_speed: float = 60.0  # m/s, physical plausibility check applied even before the prior is established
     max_angular_rate_deg: float = 180.0  # deg/s
@@ -179,6 +186,8 @@ class OdometryConfig:
         "prior_rotation_tolerance_deg": Range(gt=0),
         "max_acceleration": Range(ge=0),  # 0: the tolerance does not grow with time
         "max_angular_acceleration_deg": Range(ge=0),
+        "confirm_translation": Range(ge=0),  # 0: recoveries never confirm a rejected tracked answer
+        "confirm_rotation_deg": Range(ge=0),
         "velocity_smoothing": Range(ge=0, lt=1),  # 1 would freeze the prior's velocity forever
         "max_speed": Range(gt=0),
         "max_angular_rate_deg": Range(gt=0),

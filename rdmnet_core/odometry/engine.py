@@ -256,7 +256,9 @@ class OdometryEngine:
         if gap and reason:  # degraded over a gap: one typical step of the prior, never a long extrapolation
             T_pred = self._prior(m, typical)
         if reason:
-            return self._lost(scan, points, m, kf, T_pred, dt, reason, reg, gap=bool(gap), typical=typical)
+            rejected = self._local_map.rejected if self._local_map is not None and not gap else None
+            return self._lost(scan, points, m, kf, T_pred, dt, reason, reg, gap=bool(gap), typical=typical,
+                              rejected=rejected)
         return self._accept(scan, points, m, kf, cand, dt, PoseSource.TRACKING, keep_velocity=bool(gap))
 
     def _still_start(self, points: np.ndarray, m: Motion, kf: Keyframe, T_pred: np.ndarray, dt: float) -> bool:
@@ -372,15 +374,20 @@ class OdometryEngine:
 
     # ------------------------------------------------------------------------------------------------ lost tracking
     def _lost(self, scan: Scan, points: np.ndarray, m: Motion, kf: Keyframe, T_pred: np.ndarray, dt: float,
-              reason: str, reg: Optional[Registration], gap: bool = False,
-              typical: float = 0.1) -> OdometryEstimate:
-        """Tracking failed: the lost-tracking policy (:mod:`.lost`) decides, accepted or degraded here."""
-        out = self._lost_policy.resolve(LostScan(scan, points, m, kf, T_pred, dt, reason, gap, typical), self._chain,
-                                        self._stats, self._consecutive_degraded)
+              reason: str, reg: Optional[Registration], gap: bool = False, typical: float = 0.1,
+              rejected: Optional[Candidate] = None) -> OdometryEstimate:
+        """Tracking failed: the lost-tracking policy (:mod:`.lost`) decides, accepted or degraded here.
+        ``rejected``: the local map's answer that only the prior's tolerance rejected (a recovery may confirm it)."""
+        out = self._lost_policy.resolve(LostScan(scan, points, m, kf, T_pred, dt, reason, gap, typical, rejected),
+                                        self._chain, self._stats, self._consecutive_degraded)
         if isinstance(out, Degrade):
             return self._degrade(scan, points, m, kf, T_pred, dt, reason, reg, note=out.note)
-        return self._accept(scan, points, out.motion or m, out.keyframe, out.cand, dt, out.source,
-                            message=out.message, keep_velocity=out.keep_velocity, force_keyframe=out.force_keyframe)
+        est = self._accept(scan, points, out.motion or m, out.keyframe, out.cand, dt, out.source,
+                           message=out.message, keep_velocity=out.keep_velocity, force_keyframe=out.force_keyframe)
+        if rejected is not None and out.cand is rejected:  # confirmed: into the map, as a tracked scan
+            self._local_map.confirm()
+            self._local_map.accepted(points, self._chain.newest)
+        return est
 
     def _degrade(self, scan: Scan, points: np.ndarray, m: Motion, kf: Keyframe, T_pred: np.ndarray, dt: float,
                  reason: str, reg: Optional[Registration], note: str = "") -> OdometryEstimate:

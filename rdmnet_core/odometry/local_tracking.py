@@ -29,6 +29,7 @@ from ..types import FailureReason, Registration
 from .config import OdometryConfig
 from .keyframes import Keyframe
 from .motion import Motion, reject_reason
+from .names import DegradedReason
 from .standstill import is_still_start
 
 LOG = logging.getLogger(__package__)  # the engine's one logger
@@ -48,6 +49,10 @@ class LocalMapTracking:
         self._kf_id: Optional[int] = None  # the newest keyframe the map knows
         self._kf_map_pose = np.eye(4)  # that keyframe's pose in the map frame
         self._map_pose: Optional[np.ndarray] = None  # the last registered scan's map pose (inserted if accepted)
+        # The last scan's answer when the prior's tolerance alone rejected it (and its map pose): a recovery may
+        # confirm it (lost.LostTracking.confirmed), then it is accepted as tracked.
+        self.rejected: Optional[Candidate] = None
+        self._rejected_map_pose: Optional[np.ndarray] = None
         self._still_stamp: Optional[int] = None  # the stamp of the last scan the tracker called still
         self.map_resets = 0  # seeds after the first: re-anchors, recoveries (logged)
 
@@ -95,6 +100,7 @@ class LocalMapTracking:
         res = self.tracker.register(points, initial_guess=self._map_guess(kf, raw, T_pred))
         self._still_stamp = stamp_ns if res.still else None
         self._map_pose = None
+        self.rejected = self._rejected_map_pose = None
         if res.source_points == 0 or not np.isfinite(res.pose).all():  # skipped by the tracker (counted there)
             reg = Registration(transform=rigid(inverse(kf.pose) @ T_pred), success=False,
                                failure=FailureReason.TOO_FEW_POINTS, message=f"local map: {res.reason}")
@@ -106,10 +112,18 @@ class LocalMapTracking:
             reg = Registration(transform=T_rel, success=True, num_inliers=res.inliers,
                                confidence=res.inlier_ratio, message=res.reason)
         reason = reject_reason(self.config, reg, kf.pose, T_pred, m, dt)
+        if reason == DegradedReason.PRIOR and not reject_reason(self.config, reg, kf.pose, T_pred, m, dt,
+                                                                check_prior=False):
+            self.rejected = Candidate("tracking", reg.transform, kf.fit.score(points, reg.transform), reg)
+            self._rejected_map_pose = res.pose
         if reason:
             return None, reg, reason
         self._map_pose = res.pose
         return Candidate("tracking", reg.transform, kf.fit.score(points, reg.transform), reg), reg, ""
+
+    def confirm(self) -> None:
+        """The rejected answer (``rejected``) was confirmed by a recovery and accepted: ``accepted`` inserts it."""
+        self._map_pose, self.rejected, self._rejected_map_pose = self._rejected_map_pose, None, None
 
     def accepted(self, points: np.ndarray, newest: Keyframe) -> None:
         """The scan just tracked was accepted: insert it into the map (the tracker skips still scans), and if it

@@ -15,7 +15,7 @@ from typing import Optional, Union
 
 import numpy as np
 
-from ..geometry import rigid
+from ..geometry import inverse, rigid, rotation_angle
 from ..network_jobs import Candidate
 from ..types import Scan
 from . import recovery
@@ -43,6 +43,7 @@ class LostScan:
     reason: str
     gap: bool = False
     typical: float = 0.1
+    rejected: Optional[Candidate] = None  # the tracked answer (scan -> kf) that only the prior's tolerance rejected
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,10 @@ class LostTracking:
             stats.recoveries.succeeded += 1
             heal.end_episode(rec.global_method and f"global:{rec.global_method}" or PoseSource.RECOVERY,
                              s.scan.stamp_ns)
+            confirmed = self.confirmed(s, rec)
+            if confirmed is not None:
+                stats.recoveries.confirmed_tracking += 1
+                return confirmed
             return Accept(rec.keyframe, rec.best, PoseSource.RECOVERY, message=f"{s.reason}: {rec.note}",
                           keep_velocity=s.gap, force_keyframe=recovery.anchors(s.reason, rec.keyframe, chain.newest))
         stats.recoveries.failed += 1
@@ -123,6 +128,22 @@ class LostTracking:
                               message=f"{s.reason}: {rec.note}; GICP over the gap")
         out = self.without_prior(s, stats, consecutive_degraded)
         return out if out is not None else Degrade(rec.note)
+
+    def confirmed(self, s: LostScan, rec: recovery.RecoveryResult) -> Optional[Accept]:
+        """The tracked answer the prior rejected (``s.rejected``), when the recovery ``rec`` places the scan within
+        ``confirm_translation`` / ``confirm_rotation_deg`` of it: the network, without the prior, says the sensor
+        really turned (or sped up) that much, so the map's registration stands, as tracked. None: not confirmed."""
+        c = self.config
+        if s.rejected is None or not (c.confirm_translation > 0 and c.confirm_rotation_deg > 0):
+            return None
+        tracked = s.kf.pose @ s.rejected.transform
+        dev = inverse(tracked) @ (rec.keyframe.pose @ rec.best.transform)
+        dist, angle = float(np.linalg.norm(dev[:3, 3])), float(np.degrees(rotation_angle(dev)))
+        if dist > c.confirm_translation or angle > c.confirm_rotation_deg:
+            return None
+        return Accept(s.kf, s.rejected, PoseSource.TRACKING,
+                      message=f"{s.reason}: the network's recovery ({rec.note}) confirms the tracked answer "
+                              f"({100 * dist:.1f} cm, {angle:.2f} deg apart)")
 
     def without_prior(self, s: LostScan, stats: EngineStats, consecutive_degraded: int) -> Optional[Accept]:
         """The prior is discredited (recovery.prior_discredited): it stays frozen while degraded, and a wrong

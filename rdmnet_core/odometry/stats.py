@@ -40,6 +40,7 @@ class RecoveryStats:
 
     attempted: int = 0
     succeeded: int = 0
+    confirmed_tracking: int = 0  # of the succeeded: the answer confirmed the tracked one the prior had rejected
     failed: int = 0
     stale: int = 0  # async / process: tracking came back before the answer did
     skipped_network_down: int = 0
