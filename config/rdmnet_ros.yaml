@@ -134,6 +134,14 @@ rdmnet_node:
       # needs it (its source is coarse). Live it goes with the network's edge job (not on the tracking thread; without
       # a network, after the pose is published).
       full_resolution_edges: true
+      # tracker local_map, scale of that edge GICP (registrar.icp: its downsampling, source resolution and
+      # correspondence distance, tuned on KITTI streets): times the first scan's median range over
+      # edge_reference_range (9.7 m, the median of real seq 00's first scan), at most 1 and at least edge_min_scale,
+      # as the map's own sizes follow the scene. Measured (simulated, 10 m-segment RPE, with the recovery's
+      # confirmation): the 1.6 m corridor's OS1-64 0.33 -> 0.11 %, the 7.2 m garage's HDL-64E 0.076 -> 0.062 %, the
+      # 4 m room's OS1-64 0.061 -> 0.118 %; streets (median >= 9.7 m) as before. 0 = off.
+      edge_reference_range: 9.7  # m [range: >= 0]
+      edge_min_scale: 0.25  # [range: (0, 1]]
       # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
       # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
       # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. The medians of the

@@ -136,6 +136,49 @@ def test_wrong_tracking_answer_is_rejected_at_any_dt(seq00, dt):
     assert ests[4].status == EstimateStatus.OK
 
 
+def test_recovery_confirms_a_tracked_answer_only_the_prior_rejected(seq00, network):
+    """A prior far too tight for the real car (5 cm / 0.1 deg, no growth with time) rejects almost every local-map
+    answer of the first 12 real seq 00 scans; the network's recovery lands within 0.1 m / 0.5 deg of each, so each
+    stands as tracked, and the poses are those of the default prior bit for bit (measured on 30 scans too: 28 of 28
+    confirmed, equal). Without the confirmation every rejected scan is a recovery's scan-to-scan pose and a forced
+    keyframe (measured: up to 4.8 cm off the default on 30 scans)."""
+    scans, _ = seq00
+    sel = scans[:12]
+    tight = dict(prior_translation_tolerance=0.05, prior_rotation_tolerance_deg=0.1, max_acceleration=0.0,
+                 max_angular_acceleration_deg=0.0)
+    default = OdometryEngine(OdometryConfig(), network)
+    base = run(default, sel)
+    eng = OdometryEngine(OdometryConfig(**tight), network)
+    confirmed = run(eng, sel)
+    rec = eng.stats["recoveries"]
+    assert rec["confirmed_tracking"] >= 8 and rec["confirmed_tracking"] == rec["succeeded"] - 1  # all but scan 1's
+    for e in confirmed[2:]:
+        assert e.pose_source == SRC_TRACKING and e.status == EstimateStatus.OK
+    assert sum("confirms the tracked answer" in e.message for e in confirmed) == rec["confirmed_tracking"]
+    np.testing.assert_array_equal([e.pose for e in confirmed], [e.pose for e in base])
+    assert eng.stats["keyframes"] == default.stats["keyframes"]
+    off = OdometryEngine(OdometryConfig(**tight, confirm_translation=0.0), network)
+    unconfirmed = run(off, sel)
+    assert off.stats["recoveries"]["confirmed_tracking"] == 0
+    assert sum(e.pose_source == SRC_RECOVERY for e in unconfirmed) >= 8
+    assert off.stats["keyframes"] > eng.stats["keyframes"]  # each recovery anchors what follows
+
+
+def test_recovery_does_not_confirm_a_wrong_tracked_answer(seq00, network):
+    """A wrong local-map answer (the 5th scan's moved 0.3 m / 8 deg: speed and inliers pass, only the prior's
+    5.6 deg tolerance at these 0.2 s steps rejects it) is not confirmed: the recovery places the scan elsewhere and
+    its pose is the recovery's, the right one (measured 11 cm / 0.10 deg from KITTI's pose, as the clean run's 12 cm)."""
+    scans, gt = seq00
+    sel = scans[:6]
+    eng = OdometryEngine(OdometryConfig(), network)
+    fault_local_map(eng, offset(0.3, 8.0), [4])  # (call 1 seeds the map with the first keyframe)
+    ests = run(eng, sel)
+    assert eng.stats["recoveries"]["confirmed_tracking"] == 0
+    assert ests[4].pose_source == SRC_RECOVERY and DEG_PRIOR in ests[4].message
+    rte, rre = errors(ests, gt, range(6))[4]
+    assert rte < 0.15 and rre < 0.5, (rte, rre)  # the right pose, not the faulty one
+
+
 def keyframe_edge_errors(ests, gt):
     """Translation error (m) of each edge between consecutive keyframes against ground truth."""
     kf = [i for i, e in enumerate(ests) if e.is_keyframe]

@@ -126,7 +126,7 @@ class NetworkJobs:
 
     def edge(self, points: np.ndarray, ref_points: np.ndarray, keys: Tuple[KeyframeKey, KeyframeKey],
              ref_fit: Optional[ReferenceFit] = None,
-             full_resolution_guess: Optional[np.ndarray] = None) -> EdgeCandidates:
+             full_resolution_guess: Optional[np.ndarray] = None, edge_gicp_config: Any = None) -> EdgeCandidates:
         """:meth:`candidates` of the keyframe edge ``ref_points`` (older, ``keys[1]``) -> ``points`` (newer,
         ``keys[0]``), unrotated: the network's src is the older cloud, prepared already when it was the newer one of
         the last edge; the newer cloud is prepared and kept for the next edge. A cloud ``prepare`` rejects goes to
@@ -134,8 +134,12 @@ class NetworkJobs:
 
         ``full_resolution_guess`` (scan -> reference, the tracked edge): also the edge's full-resolution GICP from it
         (``edge_gicp``, the engine's keyframe GICP), which the live engine leaves to this job instead of running it
-        on its tracking thread (odometry.late); returned scored, for the engine to arbitrate."""
+        on its tracking thread (odometry.late); returned scored, for the engine to arbitrate. ``edge_gicp_config``:
+        that GICP's settings when the engine changed them (scaled to the stream's scene); None keeps them."""
         fit = ref_fit if ref_fit is not None else ReferenceFit(ref_points, self.fit_config)
+        if edge_gicp_config is not None and self.edge_gicp is not None and edge_gicp_config != self.edge_gicp.config:
+            self.edge_gicp.reconfigure(edge_gicp_config)
+            self.edge_gicp.share_references(self.refine_gicp)  # again, where both now preprocess alike
         full = None
         if full_resolution_guess is not None and self.edge_gicp is not None:
             full = full_resolution_candidate(self.edge_gicp, points, ref_points, fit, full_resolution_guess)

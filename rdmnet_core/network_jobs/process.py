@@ -82,8 +82,8 @@ def _child_candidates(points, ref_points, rotation=None):
     return _CHILD.candidates(points, ref_points, None, rotation)
 
 
-def _child_edge(points, ref_points, keys, full_resolution_guess=None):
-    return _CHILD.edge(points, ref_points, keys, None, full_resolution_guess)
+def _child_edge(points, ref_points, keys, full_resolution_guess=None, edge_gicp_config=None):
+    return _CHILD.edge(points, ref_points, keys, None, full_resolution_guess, edge_gicp_config)
 
 
 _CHILD_GLOBAL: Dict[Tuple[str, ...], Any] = {}  # the child's global registration, per methods, built at first use

@@ -88,6 +88,14 @@ class OdometryConfig:
     # needs it (its source is coarse). Live it goes with the network's edge job (not on the tracking thread; without
     # a network, after the pose is published).
     full_resolution_edges: bool = True
+    # tracker local_map, scale of that edge GICP (registrar.icp: its downsampling, source resolution and
+    # correspondence distance, tuned on KITTI streets): times the first scan's median range over
+    # edge_reference_range (9.7 m, the median of real seq 00's first scan), at most 1 and at least edge_min_scale,
+    # as the map's own sizes follow the scene. Measured (simulated, 10 m-segment RPE, with the recovery's
+    # confirmation): the 1.6 m corridor's OS1-64 0.33 -> 0.11 %, the 7.2 m garage's HDL-64E 0.076 -> 0.062 %, the
+    # 4 m room's OS1-64 0.061 -> 0.118 %; streets (median >= 9.7 m) as before. 0 = off.
+    edge_reference_range: float = 9.7  # m
+    edge_min_scale: float = 0.25
     # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
     # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
     # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. The medians of the
@@ -186,6 +194,8 @@ class OdometryConfig:
         "prior_rotation_tolerance_deg": Range(gt=0),
         "max_acceleration": Range(ge=0),  # 0: the tolerance does not grow with time
         "max_angular_acceleration_deg": Range(ge=0),
+        "edge_reference_range": Range(ge=0),  # 0: the edge GICP keeps registrar.icp's sizes
+        "edge_min_scale": Range(gt=0, le=1),
         "confirm_translation": Range(ge=0),  # 0: recoveries never confirm a rejected tracked answer
         "confirm_rotation_deg": Range(ge=0),
         "velocity_smoothing": Range(ge=0, lt=1),  # 1 would freeze the prior's velocity forever

@@ -11,6 +11,7 @@ from ..deskew import DeskewStats, sweep_timing
 from ..fit import FitConfig
 from ..geometry import adjoint, inverse, rigid
 from ..network_jobs import Candidate
+from ..tracking.scale import tracker_scale
 from ..types import EstimateStatus, OdometryEstimate, Registration, Scan
 from . import recovery
 from .config import OdometryConfig, parse_extrinsic
@@ -67,6 +68,7 @@ class OdometryEngine:
         self._healing = Healing(c, self._network)  # the healing store and the lost stretches (healing)
         # tracker local_map: the scan-to-local-map step replaces the keyframe GICP of _track (local_tracking)
         self._local_map = LocalMapTracking(c) if c.tracker == "local_map" else None
+        self._edge_icp_base = getattr(self._tracker, "config", None)  # the keyframe GICP before any scaling
         # tracker keyframe: its sizes from the scene's range, and its still state (standstill)
         self._keyframe = KeyframeTracking(c, self._tracker) if c.tracker == "keyframe" else None
         T_bl = parse_extrinsic(c.extrinsic_base_lidar) if extrinsic_base_lidar is None \
@@ -164,6 +166,8 @@ class OdometryEngine:
             scan, timing = self._sweeps.deskew(raw, m, scan.stamp_ns, timing)
         if m is None and self._keyframe is not None:
             self._keyframe.derive(scan.points)  # the first scan sets the scale of the stream
+        if m is None and self._local_map is not None:
+            self._scale_edge_gicp(scan.points)
         points, reason = self._preprocess(scan)
         if reason:
             return self._skip(scan, reason, f"{len(scan)} raw points")
@@ -260,6 +264,29 @@ class OdometryEngine:
             return self._lost(scan, points, m, kf, T_pred, dt, reason, reg, gap=bool(gap), typical=typical,
                               rejected=rejected)
         return self._accept(scan, points, m, kf, cand, dt, PoseSource.TRACKING, keep_velocity=bool(gap))
+
+    def _scale_edge_gicp(self, raw: np.ndarray) -> None:
+        """tracker local_map: the keyframe GICP (full-resolution edges; GICP over gaps) sized to this stream's scene
+        from its first scan (``edge_reference_range``); the tracker's own settings are the base."""
+        c, base = self.config, self._edge_icp_base
+        if base is None or not hasattr(self._tracker, "reconfigure"):
+            return
+        lm = c.local_map
+        r = np.linalg.norm(np.asarray(raw, dtype=np.float64)[:, :3], axis=1)
+        keep = np.isfinite(r) & (r >= lm.min_range) & ((r <= lm.max_range) if lm.max_range else True)
+        if keep.sum() < lm.min_points:
+            return  # too few points to say (the scan is skipped): the next first scan decides
+        s = tracker_scale(float(np.median(r[keep])), c.edge_reference_range, c.edge_min_scale)
+        cfg = base if s >= 1.0 else dataclasses.replace(
+            base, downsampling_resolution=base.downsampling_resolution * s,
+            source_resolution=base.source_resolution * s,
+            max_correspondence_distance=base.max_correspondence_distance * s)
+        if cfg != self._tracker.config:
+            LOG.info("keyframe GICP scale %.3f: downsampling %.3f m, correspondence %.3f m", s,
+                     cfg.downsampling_resolution, cfg.max_correspondence_distance)
+        self._tracker.reconfigure(cfg)
+        if self._runner is not None:
+            self._runner.set_edge_gicp_config(cfg)
 
     def _still_start(self, points: np.ndarray, m: Motion, kf: Keyframe, T_pred: np.ndarray, dt: float) -> bool:
         """The second scan (no velocity yet): the tracker from no motion says the sensor stands still

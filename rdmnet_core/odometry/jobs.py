@@ -85,6 +85,12 @@ class JobRunner:
         self.recovery_pending = False
         self._draining = False  # the backlog was full: edges wait until it is empty (run_or_submit)
 
+    def set_edge_gicp_config(self, config: Any) -> None:
+        """The keyframe GICP settings of the full-resolution edges from now on (the engine scales them to a new
+        stream's scene); they go with each edge job, so the network's process follows too."""
+        if self._edge_gicp_config is not None:
+            self._edge_gicp_config = config
+
     @property
     def full_resolution_edges(self) -> bool:
         """Whether edge jobs can register an edge again at full resolution (edge_job(..., full_resolution=True))."""
@@ -157,9 +163,10 @@ class JobRunner:
             edge.full_resolution = base is not tracking
             return edge
 
+        gicp = self._edge_gicp_config if full_resolution else None
         return self.run_or_submit(
-            EDGE, (self.local.edge, keyframe.points, previous.points, keys, previous.fit, guess),
-            ("edge", keyframe.points, previous.points, keys, guess), finish)
+            EDGE, (self.local.edge, keyframe.points, previous.points, keys, previous.fit, guess, gicp),
+            ("edge", keyframe.points, previous.points, keys, guess, gicp), finish)
 
     def recovery_job(self, scan: Scan, points: np.ndarray, keyframes: Tuple[Keyframe, ...], reason: str,
                      T_pred: Optional[np.ndarray] = None,

@@ -59,10 +59,10 @@ class KeyframeTracking:
     def _set_tracker(self, cfg: Optional[GicpConfig]) -> None:
         if cfg is None or self._tracker.config is cfg:
             return
-        self._tracker.config = cfg
-        cache = getattr(self._tracker, "_cache", None)
-        if cache is not None:
-            cache.clear()  # keyed by content only: clouds preprocessed at the other resolution
+        if hasattr(self._tracker, "reconfigure"):
+            self._tracker.reconfigure(cfg)  # its cache, keyed by content only, held the other resolution's clouds
+        else:
+            self._tracker.config = cfg
 
     def derive(self, raw_points: np.ndarray) -> None:
         """Scale and still bounds from the first scan of a stream (deskewed, before the voxel filter)."""

@@ -80,6 +80,14 @@ class GicpRegistrar:
         # full resolution as a source (a keyframe edge), which is the next reference. Two entries, bounded.
         self._cache: "OrderedDict[Tuple[Tuple[int, ...], bytes], Any]" = OrderedDict()
 
+    def reconfigure(self, config: GicpConfig) -> None:
+        """New settings (validated as by the constructor; the engine scales them to a stream's scene). The cached
+        clouds, made at the old ones, are dropped, and a cache shared with another registrar is no longer shared."""
+        if config == self.config:
+            return
+        fresh = GicpRegistrar(config)
+        self.config, self._cache = fresh.config, fresh._cache
+
     def share_references(self, other: "GicpRegistrar") -> bool:
         """Use ``other``'s cache of preprocessed clouds when both preprocess alike (the same reference voxels and
         covariance neighbours: the same clouds, bit for bit), so that two registrars of one thread that register
