@@ -134,25 +134,20 @@ rdmnet_node:
       # needs it (its source is coarse). Live it goes with the network's edge job (not on the tracking thread; without
       # a network, after the pose is published).
       full_resolution_edges: true
-      # tracker local_map, scale of that edge GICP (registrar.icp: its downsampling, source resolution and
-      # correspondence distance, tuned on KITTI streets): times the first scan's median range over
-      # edge_reference_range (9.7 m, the median of real seq 00's first scan), at most 1 and at least edge_min_scale,
-      # as the map's own sizes follow the scene. Measured (simulated, 10 m-segment RPE, with the recovery's
-      # confirmation): the 1.6 m corridor's OS1-64 0.33 -> 0.11 %, the 7.2 m garage's HDL-64E 0.076 -> 0.062 %, the
-      # 4 m room's OS1-64 0.061 -> 0.118 %; streets (median >= 9.7 m) as before. 0 = off.
-      edge_reference_range: 9.7  # m [range: >= 0]
-      edge_min_scale: 0.25  # [range: (0, 1]]
-      # tracker keyframe, scale (issue #31): voxel_size and the tracker's GICP sizes (registrar.icp downsampling and
-      # source resolution, correspondence distance), tuned on KITTI streets, times the first scan's median range over
-      # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. The medians of the
-      # real KITTI seq 00 scans span 6.5-9.8 m, so 6 m leaves every street as it was (a reference of 10 m, 0.97 x on
-      # seq 00's first scan, already moved its drift 0.84 -> 0.86 %, every-5th 1.27 -> 1.30 %, sim kitti-06 10 Hz
-      # 0.08 -> 0.10 %; 15 m: 1.08 / 1.35 / 0.10 %). Indoors the sizes want to shrink faster than the range (measured,
-      # issue #31, 150-scan simulated scenes, 10 m-segment drift): the 4 m room (VLP-16 / OS1-64) 0.88 / 0.92 % at
-      # 0.68 x, 0.34 / 0.21 % at 0.46 x (this rule), 0.36-0.84 / 0.08-0.23 % anywhere in 0.2-0.5 x; hence the square, 0.46 x
-      # there. The floor: the 1.6 m corridor's VLP-16 drifts 2.2 % at 0.15 x and 1.9 % at 0.2 x (the correspondence
-      # distance, 1 m x scale, near the 0.14 m it moves per scan), 0.40 / 0.21 % at 0.25 x (0.66 / 0.19 % at 0.27 x).
-      # The garage (median 7.2 m, like a street) is not scaled. 0 = off.
+      # Scale (issue #31): GICP sizes tuned on KITTI streets (registrar.icp downsampling and source resolution,
+      # correspondence distance; with tracker keyframe also voxel_size) times the first scan's median range over
+      # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. tracker keyframe: its
+      # tracking GICP; tracker local_map: the GICP of its full-resolution keyframe edges (the map's own sizes follow
+      # the range already). The medians of the real KITTI seq 00 scans span 6.5-9.8 m, so 6 m leaves every street as
+      # it was (keyframe tracker, a reference of 10 m, 0.97 x on seq 00's first scan, already moved its drift 0.84 ->
+      # 0.86 %, every-5th 1.27 -> 1.30 %, sim kitti-06 10 Hz 0.08 -> 0.10 %; 15 m: 1.08 / 1.35 / 0.10 %; the local
+      # map's edges on seq 00: 0.85 % at 1 x, 0.89 at 0.82 x, 1.01 at 0.67 x). Indoors the sizes want to shrink
+      # faster than the range (measured, issue #31, 150-scan simulated scenes, 10 m-segment drift, keyframe tracker):
+      # the 4 m room (VLP-16 / OS1-64) 0.88 / 0.92 % at 0.68 x, 0.34 / 0.21 % at 0.46 x (this rule), 0.36-0.84 /
+      # 0.08-0.23 % anywhere in 0.2-0.5 x; hence the square, 0.46 x there. The floor: the 1.6 m corridor's VLP-16
+      # drifts 2.2 % at 0.15 x and 1.9 % at 0.2 x (the correspondence distance, 1 m x scale, near the 0.14 m it moves
+      # per scan), 0.40 / 0.21 % at 0.25 x (0.66 / 0.19 % at 0.27 x); the local map's edges there at 0.25 x: OS1-64
+      # 0.33 -> 0.11 %. The garage (median 7.2 m, like a street) is not scaled. 0 = off.
       scale_reference_range: 6.0  # m [range: >= 0]
       scale_exponent: 2.0  # [range: [1, 4]]
       min_scale: 0.25  # [range: (0, 1]]

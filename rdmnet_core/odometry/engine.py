@@ -267,7 +267,8 @@ class OdometryEngine:
 
     def _scale_edge_gicp(self, raw: np.ndarray) -> None:
         """tracker local_map: the keyframe GICP (full-resolution edges; GICP over gaps) sized to this stream's scene
-        from its first scan (``edge_reference_range``); the tracker's own settings are the base."""
+        from its first scan, by the keyframe tracker's rule (``scale_reference_range``, ``scale_exponent``,
+        ``min_scale``); the tracker's own settings are the base."""
         c, base = self.config, self._edge_icp_base
         if base is None or not hasattr(self._tracker, "reconfigure"):
             return
@@ -276,7 +277,7 @@ class OdometryEngine:
         keep = np.isfinite(r) & (r >= lm.min_range) & ((r <= lm.max_range) if lm.max_range else True)
         if keep.sum() < lm.min_points:
             return  # too few points to say (the scan is skipped): the next first scan decides
-        s = tracker_scale(float(np.median(r[keep])), c.edge_reference_range, c.edge_min_scale)
+        s = tracker_scale(float(np.median(r[keep])), c.scale_reference_range, c.min_scale, c.scale_exponent)
         cfg = base if s >= 1.0 else dataclasses.replace(
             base, downsampling_resolution=base.downsampling_resolution * s,
             source_resolution=base.source_resolution * s,
