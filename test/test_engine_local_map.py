@@ -102,6 +102,14 @@ def test_reanchor_starts_a_new_map(kitti09, kitti00):
     assert trans < 0.3 and rot < 0.5, (trans, rot)  # ~14 m tracked on the new map
 
 
+def test_keyframe_gicp_keeps_its_street_sizes_on_a_street(kitti09):
+    """Real KITTI 09 (median range 9.1 m): the local map's keyframe GICP keeps registrar.icp's sizes (the scale rule
+    leaves every street of median >= 6 m as it is; on real seq 00 smaller sizes only raised the drift)."""
+    eng = _engine("local_map")
+    _run(eng, list(open_source(kitti09))[:2])
+    assert eng._tracker.config == RegistrarConfig(kind="icp").icp
+
+
 def test_tracker_setting_is_checked():
     with pytest.raises(ValueError, match="tracker"):
         OdometryConfig(tracker="kiss")

@@ -108,6 +108,15 @@ def test_indoor_pair_registers(shared_data, tracker):
     assert est[1].status == EstimateStatus.OK and eng.stats["registered"] == 1
     if tracker == "keyframe":
         assert eng._keyframe.scale < 0.75
+    else:  # the local map's keyframe GICP (full-resolution edges) follows the scene by the same rule
+        r = np.linalg.norm(base[0][:, :3].astype(np.float64), axis=1)
+        s = max((np.median(r[r >= 0.3]) / 6.0) ** 2, 0.25)
+        icp = RegistrarConfig().icp
+        assert 0.25 <= s < 0.6  # median range 3.8-4 m
+        c = eng._tracker.config
+        assert c.downsampling_resolution == pytest.approx(icp.downsampling_resolution * s)
+        assert c.max_correspondence_distance == pytest.approx(icp.max_correspondence_distance * s)
+        assert c.source_resolution == pytest.approx(icp.source_resolution * s)
 
 
 def test_still_settings_are_checked():
