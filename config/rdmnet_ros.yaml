@@ -57,10 +57,12 @@ rdmnet_node:
       # A local-map answer rejected only by that tolerance (a turn begun harder than max_angular_acceleration_deg:
       # a handheld sensor, a robot spinning up) is kept when the network's recovery of the scan lands within these
       # of it: the pose is then the map's registration, not the recovery's scan-to-scan one, and no keyframe is
-      # forced (replay / sync; live, the scan waits for no recovery). A wrong GICP minimum is metres or degrees off,
-      # registration noise centimetres. 0 = off.
-      confirm_translation: 0.1  # m [range: >= 0]
-      confirm_rotation_deg: 0.5  # [range: >= 0]
+      # forced (replay / sync; live, the scan waits for no recovery). Right answers agreed within 2.5 cm / 0.09 deg
+      # (real seq 00 under a far too tight prior, the simulated indoor turns); at a real seq 00 turn after a 0.8 s
+      # gap a tracked answer 8.9 cm / 0.18 deg from the network's ended 0.30 m / 1.1 deg off once its keyframe edge
+      # was registered again (the recovery's: 5 cm / 0.38 deg). 0 = off.
+      confirm_translation: 0.05  # m [range: >= 0]
+      confirm_rotation_deg: 0.25  # [range: >= 0]
       velocity_smoothing: 0.5  # prior velocity = s * previous + (1 - s) * latest pose delta; 0 = latest only [range: [0, 1)]
       max_speed: 60.0  # m/s, physical plausibility check applied even before the prior is established [range: > 0]
       max_angular_rate_deg: 180.0  # deg/s [range: > 0]

@@ -138,7 +138,7 @@ def test_wrong_tracking_answer_is_rejected_at_any_dt(seq00, dt):
 
 def test_recovery_confirms_a_tracked_answer_only_the_prior_rejected(seq00, network):
     """A prior far too tight for the real car (5 cm / 0.1 deg, no growth with time) rejects almost every local-map
-    answer of the first 12 real seq 00 scans; the network's recovery lands within 0.1 m / 0.5 deg of each, so each
+    answer of the first 12 real seq 00 scans; the network's recovery lands within 5 cm / 0.25 deg of each, so each
     stands as tracked, and the poses are those of the default prior bit for bit (measured on 30 scans too: 28 of 28
     confirmed, equal). Without the confirmation every rejected scan is a recovery's scan-to-scan pose and a forced
     keyframe (measured: up to 4.8 cm off the default on 30 scans)."""

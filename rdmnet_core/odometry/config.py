@@ -51,10 +51,12 @@ class OdometryConfig:
     # A local-map answer rejected only by that tolerance (a turn begun harder than max_angular_acceleration_deg:
     # a handheld sensor, a robot spinning up) is kept when the network's recovery of the scan lands within these
     # of it: the pose is then the map's registration, not the recovery's scan-to-scan one, and no keyframe is
-    # forced (replay / sync; live, the scan waits for no recovery). A wrong GICP minimum is metres or degrees off,
-    # registration noise centimetres. 0 = off.
-    confirm_translation: float = 0.1  # m
-    confirm_rotation_deg: float = 0.5
+    # forced (replay / sync; live, the scan waits for no recovery). Right answers agreed within 2.5 cm / 0.09 deg
+    # (real seq 00 under a far too tight prior, the simulated indoor turns); at a real seq 00 turn after a 0.8 s
+    # gap a tracked answer 8.9 cm / 0.18 deg from the network's ended 0.30 m / 1.1 deg off once its keyframe edge
+    # was registered again (the recovery's: 5 cm / 0.38 deg). 0 = off.
+    confirm_translation: float = 0.05  # m
+    confirm_rotation_deg: float = 0.25
     velocity_smoothing: float = 0.5  # prior velocity = s * previous + (1 - s) * latest pose delta; 0 = latest only
     max_speed: float = 60.0  # m/s, physical plausibility check applied even before the prior is established
     max_angular_rate_deg: float = 180.0  # deg/s
