@@ -53,7 +53,8 @@ def test_engine_stats_is_plain_data_in_the_documented_shape(kitti09):
                                 "corrections_applied", "max_backlog", "full_resolution",
                                 "full_resolution_kept_tracked", "skipped_network_down", "prepared_reused",
                                 "lag_median_s", "lag_max_s"]
-    assert list(s["recoveries"]) == ["attempted", "succeeded", "failed", "stale", "skipped_network_down"]
+    assert list(s["recoveries"]) == ["attempted", "succeeded", "confirmed_tracking", "failed", "stale",
+                                     "skipped_network_down"]
     assert s["skipped"] == {"stamp_not_increasing": 1} and s["skipped_total"] == 1
     assert s["processed"] == len(scans) and s["pose_sources"]["init"] == 1
     assert s["network"] == {"mode": "none", "state": "none"}

@@ -170,21 +170,28 @@ def test_report_finds_the_checkout_it_runs_in_not_its_install(copy_root, tmp_pat
     assert cli_main(["report", "--check", "--repo", str(copy_root)]) == 0
 
 
-def test_headline_has_every_peer_and_says_which_are_not_run():
+def test_headline_has_every_peer_and_says_which_are_not_run(tmp_path):
     """The README's headline: the default, the engine with GICP, KISS-ICP and GenZ-ICP from engine_v3_compare.json
-    on all seven sequences; MAD-ICP from mad_icp_compare.json on the two real ones, and "not yet run" (not a
-    vanished column) on the simulated ones it has no row for."""
+    and MAD-ICP from mad_icp_compare.json, on all nine sequences; a sequence MAD-ICP has no row for says "not yet
+    run" (not a vanished column)."""
     lines = render("headline", REPO / RESULTS)
     header = next(line for line in lines if line.startswith("| sequence"))
     for title in ("default", "engine + GICP", "KISS-ICP", "GenZ-ICP", "MAD-ICP"):
         assert f"| {title} drift % (deg/100 m) |" in header
     rows = [line for line in lines if line.startswith("| ") and not line.startswith("| sequence")]
     assert len(rows) == 9  # five simulated, the two real and the same two with KITTI's elevation correction
-    assert all(line.split(" | ")[5] == "not yet run" for line in rows if line.startswith(("| sim ", "| the same")))
+    assert not [line for line in rows if "not yet run" in line]  # MAD-ICP on every sequence
     real = next(line for line in rows if line.startswith("| real KITTI 00, every 5th scan"))
-    # The 9 m real log: the default is the bold lowest (1.26 %), the four peers are lost.
+    # The 9 m real log: the default is the bold lowest (1.27 %), the four peers are lost.
     cells = real.split(" | ")[1:6]
     assert cells[0].startswith("**1.") and all(c.endswith("(lost)") for c in cells[1:]), cells
+    # Without MAD-ICP's simulated rows, those cells say so.
+    shutil.copytree(REPO / RESULTS, tmp_path / "results")
+    mad = json.loads((tmp_path / "results" / "mad_icp_compare.json").read_text())
+    mad["rows"] = [r for r in mad["rows"] if r["sequence"].startswith("real00")]
+    (tmp_path / "results" / "mad_icp_compare.json").write_text(json.dumps(mad))
+    rows = [line for line in render("headline", tmp_path / "results") if line.startswith("| sim ")]
+    assert len(rows) == 5 and all(line.split(" | ")[5] == "not yet run" for line in rows)
 
 
 def test_recorded_commands_rerun_from_a_checkout(monkeypatch, tmp_path):
