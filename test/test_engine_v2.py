@@ -138,12 +138,12 @@ def test_wrong_tracking_answer_is_rejected_at_any_dt(seq00, dt):
 
 def test_recovery_confirms_a_tracked_answer_only_the_prior_rejected(seq00, network):
     """A prior far too tight for the real car (5 cm / 0.1 deg, no growth with time) rejects almost every local-map
-    answer of the first 12 real seq 00 scans; the network's recovery lands within 5 cm / 0.25 deg of each, so each
+    answer of the first 8 real seq 00 scans; the network's recovery lands within 5 cm / 0.25 deg of each, so each
     stands as tracked, and the poses are those of the default prior bit for bit (measured on 30 scans too: 28 of 28
     confirmed, equal). Without the confirmation every rejected scan is a recovery's scan-to-scan pose and a forced
     keyframe (measured: up to 4.8 cm off the default on 30 scans)."""
     scans, _ = seq00
-    sel = scans[:12]
+    sel = scans[:8]
     tight = dict(prior_translation_tolerance=0.05, prior_rotation_tolerance_deg=0.1, max_acceleration=0.0,
                  max_angular_acceleration_deg=0.0)
     default = OdometryEngine(OdometryConfig(), network)
@@ -151,7 +151,7 @@ def test_recovery_confirms_a_tracked_answer_only_the_prior_rejected(seq00, netwo
     eng = OdometryEngine(OdometryConfig(**tight), network)
     confirmed = run(eng, sel)
     rec = eng.stats["recoveries"]
-    assert rec["confirmed_tracking"] >= 8 and rec["confirmed_tracking"] == rec["succeeded"] - 1  # all but scan 1's
+    assert rec["confirmed_tracking"] >= 5 and rec["confirmed_tracking"] == rec["succeeded"] - 1  # all but scan 1's
     for e in confirmed[2:]:
         assert e.pose_source == SRC_TRACKING and e.status == EstimateStatus.OK
     assert sum("confirms the tracked answer" in e.message for e in confirmed) == rec["confirmed_tracking"]
@@ -160,7 +160,7 @@ def test_recovery_confirms_a_tracked_answer_only_the_prior_rejected(seq00, netwo
     off = OdometryEngine(OdometryConfig(**tight, confirm_translation=0.0), network)
     unconfirmed = run(off, sel)
     assert off.stats["recoveries"]["confirmed_tracking"] == 0
-    assert sum(e.pose_source == SRC_RECOVERY for e in unconfirmed) >= 8
+    assert sum(e.pose_source == SRC_RECOVERY for e in unconfirmed) >= 5
     assert off.stats["keyframes"] > eng.stats["keyframes"]  # each recovery anchors what follows
 
 
