@@ -145,7 +145,8 @@ def mad_icp_version() -> Optional[str]:
 
 
 MAD_ICP_INSTALL = ("MAD-ICP is not installed: it builds from source (C++, Eigen 3, OpenMP) and pins dependencies "
-                   "that conflict with this package (rosbags==0.9.23); see docs/benchmarks.md, 'Installing MAD-ICP'")
+                   "that conflict with this package (rosbags==0.9.23); tools/install_mad_icp.sh builds it from PyPI "
+                   "(docs/benchmarks.md, 'Installing MAD-ICP')")
 
 
 @dataclass

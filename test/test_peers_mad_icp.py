@@ -1,7 +1,7 @@
 """The MAD-ICP peer (rdmnet_core.peers.MadIcpOdometry) on real KITTI frames.
 
 MAD-ICP is not part of any install of this package (it builds from C++ source and pins rosbags==0.9.23 against our
-rosbags>=0.11; docs/benchmarks.md says how to add it by hand), so this file skips where ``mad_icp`` is absent.
+rosbags>=0.11; tools/install_mad_icp.sh adds it, docs/benchmarks.md), so this file skips where ``mad_icp`` is absent.
 """
 import numpy as np
 import pytest

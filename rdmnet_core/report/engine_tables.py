@@ -66,8 +66,8 @@ def render_engine_v3_compare(results: Path) -> List[str]:
 
 
 # The README's headline: the default against every peer named by the issue. A peer with no row in the file gets
-# "not yet run" in its cell (MAD-ICP, a hand build, is run on the real sequences only), so a missing benchmark is
-# visible, not omitted.
+# "not yet run" in its cell (MAD-ICP is an opt-in build, tools/install_mad_icp.sh, run on its own), so a missing
+# benchmark is visible, not omitted.
 HEADLINE_METHODS = (("rdmnet", "default"), ("icp", "engine + GICP"), ("kiss-icp", "KISS-ICP"),
                     ("genz-icp", "GenZ-ICP"), ("mad-icp", "MAD-ICP"))
 
