@@ -11,7 +11,7 @@ from ..deskew import DeskewStats, sweep_timing
 from ..fit import FitConfig
 from ..geometry import adjoint, inverse, rigid
 from ..network_jobs import Candidate
-from ..tracking.scale import tracker_scale
+from ..tracking.scale import median_range, scaled_gicp_config, tracker_scale
 from ..types import EstimateStatus, OdometryEstimate, Registration, Scan
 from . import recovery
 from .config import OdometryConfig, parse_extrinsic
@@ -273,15 +273,11 @@ class OdometryEngine:
         if base is None or not hasattr(self._tracker, "reconfigure"):
             return
         lm = c.local_map
-        r = np.linalg.norm(np.asarray(raw, dtype=np.float64)[:, :3], axis=1)
-        keep = np.isfinite(r) & (r >= lm.min_range) & ((r <= lm.max_range) if lm.max_range else True)
-        if keep.sum() < lm.min_points:
+        median = median_range(raw, lm.min_range, lm.max_range, lm.min_points)
+        if median is None:
             return  # too few points to say (the scan is skipped): the next first scan decides
-        s = tracker_scale(float(np.median(r[keep])), c.scale_reference_range, c.min_scale, c.scale_exponent)
-        cfg = base if s >= 1.0 else dataclasses.replace(
-            base, downsampling_resolution=base.downsampling_resolution * s,
-            source_resolution=base.source_resolution * s,
-            max_correspondence_distance=base.max_correspondence_distance * s)
+        s = tracker_scale(median, c.scale_reference_range, c.min_scale, c.scale_exponent)
+        cfg = scaled_gicp_config(base, s)
         if cfg != self._tracker.config:
             LOG.info("keyframe GICP scale %.3f: downsampling %.3f m, correspondence %.3f m", s,
                      cfg.downsampling_resolution, cfg.max_correspondence_distance)

@@ -112,8 +112,7 @@ class LocalMapTracking:
             reg = Registration(transform=T_rel, success=True, num_inliers=res.inliers,
                                confidence=res.inlier_ratio, message=res.reason)
         reason = reject_reason(self.config, reg, kf.pose, T_pred, m, dt)
-        if reason == DegradedReason.PRIOR and not reject_reason(self.config, reg, kf.pose, T_pred, m, dt,
-                                                                check_prior=False):
+        if reason == DegradedReason.PRIOR:  # the last of reject_reason's checks: every other one passed
             self.rejected = Candidate("tracking", reg.transform, kf.fit.score(points, reg.transform), reg)
             self._rejected_map_pose = res.pose
         if reason:

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..network_jobs import Candidate
 from ..registration.gicp import GicpConfig
-from ..tracking import StillDetector, StillState, tracker_scale
+from ..tracking import StillDetector, StillState, median_range, scaled_gicp_config, tracker_scale
 from .config import OdometryConfig
 from .keyframes import Keyframe
 
@@ -68,22 +68,15 @@ class KeyframeTracking:
         """Scale and still bounds from the first scan of a stream (deskewed, before the voxel filter)."""
         c = self.config
         self.reset()
-        r = np.linalg.norm(np.asarray(raw_points, dtype=np.float64)[:, :3], axis=1)
-        keep = np.isfinite(r) & (r > 0) & (r >= c.min_range)  # (0, 0, 0): an invalid beam, not a range
-        if c.max_range > 0:
-            keep &= r <= c.max_range
-        if keep.sum() < c.min_points:
+        median = median_range(raw_points, c.min_range, c.max_range, c.min_points)
+        if median is None:
             return  # the engine skips this scan as too small; the next first scan derives them
-        self.median_range = median = float(np.median(r[keep]))
+        self.median_range = median
         self.scale = s = tracker_scale(median, c.scale_reference_range, c.min_scale, c.scale_exponent)
         if s < 1.0:
             self.preprocess_config = dataclasses.replace(c, voxel_size=c.voxel_size * s)
             if self._base_icp is not None:
-                b = self._base_icp
-                self._set_tracker(dataclasses.replace(
-                    b, downsampling_resolution=b.downsampling_resolution * s,
-                    source_resolution=b.source_resolution * s,
-                    max_correspondence_distance=b.max_correspondence_distance * s))
+                self._set_tracker(scaled_gicp_config(self._base_icp, s))
             LOG.info("keyframe tracker scale %.3f (median range %.2f m): voxel %.3f m", s, median,
                      self.preprocess_config.voxel_size)
         if c.still_window:

@@ -7,7 +7,8 @@ maximum range; the maximum is one stray return (the indoor pair reaches 77 m thr
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Optional
 
 import numpy as np
 
@@ -77,4 +78,26 @@ def tracker_scale(median_range: float, reference_range: float, min_scale: float,
     return float(np.clip(min(median_range / reference_range, 1.0) ** exponent, min_scale, 1.0))
 
 
-__all__ = ["ScanScale", "DerivedSizes", "derive_sizes", "tracker_scale"]
+def median_range(points: np.ndarray, min_range: float, max_range: float, min_points: int) -> Optional[float]:
+    """Median range [m] of the valid points of a raw scan (N, >=3): finite, not (0, 0, 0) (an invalid beam, not a
+    range), at least ``min_range`` and, when ``max_range`` > 0, at most it. None when fewer than ``min_points``."""
+    r = np.linalg.norm(np.asarray(points, dtype=np.float64)[:, :3], axis=1)
+    keep = np.isfinite(r) & (r > 0) & (r >= min_range)
+    if max_range > 0:
+        keep &= r <= max_range
+    if keep.sum() < min_points:
+        return None
+    return float(np.median(r[keep]))
+
+
+def scaled_gicp_config(base, scale: float):
+    """A GICP config (``registrar.icp``, sizes tuned on KITTI streets) with its metric sizes times ``scale``:
+    downsampling and source resolution, correspondence distance. ``base`` itself at scale 1."""
+    if scale >= 1.0:
+        return base
+    return replace(base, downsampling_resolution=base.downsampling_resolution * scale,
+                   source_resolution=base.source_resolution * scale,
+                   max_correspondence_distance=base.max_correspondence_distance * scale)
+
+
+__all__ = ["ScanScale", "DerivedSizes", "derive_sizes", "median_range", "scaled_gicp_config", "tracker_scale"]
