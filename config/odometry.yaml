@@ -113,6 +113,15 @@ odometry:
   # needs it (its source is coarse). Live it goes with the network's edge job (not on the tracking thread; without
   # a network, after the pose is published).
   full_resolution_edges: true
+  # tracker local_map: the full-resolution edges only in scenes of at least this tracking scale (the first scan's,
+  # by the rule below; 1 = street-sized, a median range of scale_reference_range or more; 0 = everywhere). In
+  # smaller scenes the local map holds the whole scene and its chain of scan-to-map poses is the better edge.
+  # Against the exact poses of the simulated room, per keyframe edge (median rotation error, worst translation):
+  # OS1-64 tracked 0.015 deg / 0.40 cm, full resolution 0.035 deg / 1.7 cm; VLP-16 0.057 / 1.2 against 0.109 /
+  # 3.7. 10 m-segment RPE without (with) them: room VLP-16 0.11 (0.36) %, OS1-64 0.03 (0.10) %, corridor VLP-16
+  # 0.35 (0.44) %, OS1-64 0.04 (0.11) %. The real seq 00 scans (scale 1) keep them: 0.85 % with, 1.24 % without
+  # (0.97 % with the two answers averaged).
+  full_resolution_min_scale: 1.0  # [range: [0, 1]]
   # Scale (issue #31): GICP sizes tuned on KITTI streets (registrar.icp downsampling and source resolution,
   # correspondence distance; with tracker keyframe also voxel_size) times the first scan's median range over
   # scale_reference_range, to the power scale_exponent, at most 1 and at least min_scale. tracker keyframe: its

@@ -81,6 +81,7 @@ class OdometryEngine:
         self._matcher = Matcher(c, self._tracker, use_initial_guess=c.prior_mode == "auto")
         self._lost_policy = LostTracking(c, self._matcher, self._runner, self._healing)
         self._edges = KeyframeEdges(c, self._runner, self._matcher, self._tracker, coarse)
+        self._full_resolution = coarse  # local_map: per stream, by its scale (_scale_edge_gicp)
         var_t, var_r = c.sigma_translation**2, np.radians(c.sigma_rotation_deg) ** 2
         self._nominal_cov = np.diag([var_t] * 3 + [var_r] * 3)
         self.reset()
@@ -278,12 +279,15 @@ class OdometryEngine:
             return  # too few points to say (the scan is skipped): the next first scan decides
         s = tracker_scale(median, c.scale_reference_range, c.min_scale, c.scale_exponent)
         cfg = scaled_gicp_config(base, s)
-        if cfg != self._tracker.config:
-            LOG.info("keyframe GICP scale %.3f: downsampling %.3f m, correspondence %.3f m", s,
-                     cfg.downsampling_resolution, cfg.max_correspondence_distance)
+        full = self._full_resolution and s >= c.full_resolution_min_scale
+        if cfg != self._tracker.config or full != self._edges.coarse:
+            LOG.info("keyframe GICP scale %.3f: downsampling %.3f m, correspondence %.3f m; full-resolution "
+                     "edges %s", s, cfg.downsampling_resolution, cfg.max_correspondence_distance,
+                     "on" if full else f"off (scale below {c.full_resolution_min_scale:g})")
         self._tracker.reconfigure(cfg)
+        self._edges.coarse = full
         if self._runner is not None:
-            self._runner.set_edge_gicp_config(cfg)
+            self._runner.set_edge_gicp_config(cfg, enabled=full)
 
     def _still_start(self, points: np.ndarray, m: Motion, kf: Keyframe, T_pred: np.ndarray, dt: float) -> bool:
         """The second scan (no velocity yet): the tracker from no motion says the sensor stands still
