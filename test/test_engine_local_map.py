@@ -117,39 +117,43 @@ def test_tracker_setting_is_checked():
     OdometryConfig(network_every_scan=True)  # the registrar registers every scan: no tracker, nothing to refuse
 
 
+def _sim_room(folder, scans):
+    """A simulated 4 m room patrol (VLP-16, seed 1) of ``scans`` scans written to ``folder``, read back."""
+    from rdmnet_core import cli
+
+    assert cli.main(["simulate", "--scene", "room", "--sensor", "vlp16", "--scans", str(scans), "--seed", "1",
+                     "--no-bag", "--no-progress", "--output", str(folder)]) == 0
+    return list(open_source(folder))
+
+
+def _full_resolution_edges(engine):
+    """Keyframe edges registered again at full resolution (replacing the tracked one or not)."""
+    e = engine.stats["edges"]
+    return e["full_resolution"] + e["full_resolution_kept_tracked"]
+
+
 def test_full_resolution_edges_only_in_street_sized_scenes(tmp_path):
     """A simulated 4 m room (VLP-16, median range ~4 m, tracking scale 0.46): its keyframe edges stay the local
     map's chain, none is registered again at full resolution (full_resolution_min_scale 1: measured in the room's
     150-scan patrol, RPE 0.11 % against 0.36 % with them); with the setting at 0 they are."""
-    from rdmnet_core import cli
-
-    room = tmp_path / "room"
-    assert cli.main(["simulate", "--scene", "room", "--sensor", "vlp16", "--scans", "40", "--seed", "1",
-                     "--no-bag", "--no-progress", "--output", str(room)]) == 0
-    scans = list(open_source(room))
+    scans = _sim_room(tmp_path / "room", 40)
     counts = {}
     for min_scale in (1.0, 0.0):
         eng = OdometryEngine(OdometryConfig(full_resolution_min_scale=min_scale),
                              make_registrar(RegistrarConfig(kind="icp")))
         _run(eng, scans)
-        e = eng.stats["edges"]
         assert eng.stats["keyframes"] >= 4  # the patrol's turns (measured: 5 keyframes in 40 scans)
-        counts[min_scale] = e["full_resolution"] + e["full_resolution_kept_tracked"]
+        counts[min_scale] = _full_resolution_edges(eng)
     assert counts[1.0] == 0 and counts[0.0] >= 2, counts
 
 
 def test_full_resolution_edges_come_back_on_a_street_after_a_room(tmp_path, kitti00):
     """The default engine: a room stream (no full-resolution edges), then reset, then real KITTI 00 scans (scale 1):
     every tracked keyframe edge of the street is registered again at full resolution."""
-    from rdmnet_core import cli
-
-    room = tmp_path / "room"
-    assert cli.main(["simulate", "--scene", "room", "--sensor", "vlp16", "--scans", "25", "--seed", "1",
-                     "--no-bag", "--no-progress", "--output", str(room)]) == 0
     eng = _engine("local_map")
-    _run(eng, list(open_source(room)))
-    assert eng.stats["edges"]["full_resolution"] + eng.stats["edges"]["full_resolution_kept_tracked"] == 0
+    _run(eng, _sim_room(tmp_path / "room", 25))
+    assert _full_resolution_edges(eng) == 0
     eng.reset()
     _run(eng, list(open_source(kitti00(0, 12))))
-    e, kf = eng.stats["edges"], eng.stats["keyframes"]
-    assert kf >= 2 and e["full_resolution"] + e["full_resolution_kept_tracked"] == kf - 1, (e, kf)
+    kf = eng.stats["keyframes"]
+    assert kf >= 2 and _full_resolution_edges(eng) == kf - 1, (eng.stats["edges"], kf)

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rdmnet_core.peers import ELEVATION_CORRECTION_MARKER
+
 
 def corrected(points: np.ndarray, degrees: float) -> np.ndarray:
     """``points`` (N, >=3; extra columns kept) with each xyz rotated up by ``degrees`` in its own vertical plane."""
@@ -59,7 +61,7 @@ def main(argv=None) -> int:
         pts = corrected(raw.reshape(-1, cols), args.degrees).astype(np.float32)
         pts.tofile(tmp / "velodyne" / b.name)
     # The marker tells peers with their own KITTI correction (MAD-ICP's kitti preset) not to apply it again.
-    (tmp / "elevation_correction.txt").write_text(
+    (tmp / ELEVATION_CORRECTION_MARKER).write_text(
         f"velodyne/*.bin: elevation +{args.degrees} deg (tools/kitti_elevation_correction.py, from {args.src})\n")
     tmp.rename(args.dst)
     print(f"{len(bins)} scans corrected by {args.degrees} deg -> {args.dst}")

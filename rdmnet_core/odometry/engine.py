@@ -285,9 +285,9 @@ class OdometryEngine:
                      "edges %s", s, cfg.downsampling_resolution, cfg.max_correspondence_distance,
                      "on" if full else f"off (scale below {c.full_resolution_min_scale:g})")
         self._tracker.reconfigure(cfg)
-        self._edges.coarse = full
+        self._edges.coarse = full  # the one switch: the runner registers full-resolution edges only when asked
         if self._runner is not None:
-            self._runner.set_edge_gicp_config(cfg, enabled=full)
+            self._runner.set_edge_gicp_config(cfg)
 
     def _still_start(self, points: np.ndarray, m: Motion, kf: Keyframe, T_pred: np.ndarray, dt: float) -> bool:
         """The second scan (no velocity yet): the tracker from no motion says the sensor stands still

@@ -64,7 +64,6 @@ class JobRunner:
         # (edge_job(..., full_resolution=True); None: none can be).
         self._prepared_keyframes = prepared_keyframes
         self._edge_gicp_config = edge_gicp_config
-        self._full_resolution_on = True  # set_edge_gicp_config: off in a scene below full_resolution_min_scale
         self.local = NetworkJobs(network, GicpRegistrar(refine_gicp_config), fit_config, self._recovery,
                                  prepared_keyframes,
                                  None if edge_gicp_config is None else GicpRegistrar(edge_gicp_config))
@@ -86,18 +85,16 @@ class JobRunner:
         self.recovery_pending = False
         self._draining = False  # the backlog was full: edges wait until it is empty (run_or_submit)
 
-    def set_edge_gicp_config(self, config: Any, enabled: bool = True) -> None:
+    def set_edge_gicp_config(self, config: Any) -> None:
         """The keyframe GICP settings of the full-resolution edges from now on (the engine scales them to a new
-        stream's scene, and switches them off in small ones: ``enabled``); they go with each edge job, so the
-        network's process follows too. A runner made without them stays without."""
+        stream's scene); they go with each edge job, so the network's process follows too."""
         if self._edge_gicp_config is not None:
             self._edge_gicp_config = config
-            self._full_resolution_on = bool(enabled)
 
     @property
     def full_resolution_edges(self) -> bool:
         """Whether edge jobs can register an edge again at full resolution (edge_job(..., full_resolution=True))."""
-        return self._edge_gicp_config is not None and self._full_resolution_on
+        return self._edge_gicp_config is not None
 
     @property
     def pending(self) -> int:

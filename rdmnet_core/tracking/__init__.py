@@ -7,5 +7,5 @@ from .still import StillDetector, StillState, mean_pose
 from .tracker import LocalMapTracker, LocalMapTrackerConfig, TrackerStats, TrackResult
 
 __all__ = ["AdaptiveThreshold", "model_deviation", "LocalMap", "DerivedSizes", "ScanScale", "derive_sizes",
-           "median_range", "scaled_gicp_config", "tracker_scale", "StillDetector", "StillState", "mean_pose", "LocalMapTracker", "LocalMapTrackerConfig",
-           "TrackerStats", "TrackResult"]
+           "median_range", "scaled_gicp_config", "tracker_scale", "StillDetector", "StillState", "mean_pose",
+           "LocalMapTracker", "LocalMapTrackerConfig", "TrackerStats", "TrackResult"]
