@@ -8,10 +8,15 @@ at the same wall time. In the live node that spinning core is the one the networ
 
 Only OpenBLAS is limited: torch (the network) keeps its own thread settings (``torch.set_num_threads``), and
 small_gicp its ``num_threads`` options. The limit holds for the whole process from the call on.
+
+:func:`on_one_cpu` is for libraries that offer no thread setting at all (KISS-Matcher's bundled TBB and OpenMP).
 """
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+from typing import Iterator
 
 LOG = logging.getLogger(__name__)
 
@@ -33,4 +38,28 @@ def limit_blas_threads(threads: int) -> int:
     return len(pools.lib_controllers)
 
 
-__all__ = ["limit_blas_threads"]
+@contextlib.contextmanager
+def on_one_cpu() -> Iterator[bool]:
+    """Run the body with the calling thread's CPU affinity narrowed to one CPU of its mask, then restore the mask;
+    yields whether it could (Linux: yes; elsewhere the body runs as it is).
+
+    Why: TBB and OpenMP size a thread's pool from that thread's affinity mask when they are first used (TBB once
+    per process), and a library whose parallel reductions run on several workers gives answers that depend on how
+    the scheduler split the work. KISS-Matcher is one (no thread option): on one real KITTI turn pair under load, 2
+    of 50 answers differed (other inliers, 28 cm), and 0 of 50 within this context. Use it around the library's
+    import and every call, so that its pools are made while the mask holds one CPU."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield False
+        return
+    saved = os.sched_getaffinity(0)  # pid 0: the calling thread (Linux)
+    if len(saved) <= 1:
+        yield True
+        return
+    os.sched_setaffinity(0, {min(saved)})
+    try:
+        yield True
+    finally:
+        os.sched_setaffinity(0, saved)
+
+
+__all__ = ["limit_blas_threads", "on_one_cpu"]

@@ -6,6 +6,8 @@ with its source turned about z by 150 / 180 deg: an honest construction for a ro
 the network's hypotheses over the whole circle. Pairs without overlap: seq 00 scans 90 m apart, a seq 09 scan
 against a seq 00 one.
 """
+import os
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -139,3 +141,43 @@ def test_config_ranges_and_names():
         from_dict(GlobalRegistrationConfig, {"verification": {"max_correction_deg": float("nan")}})
     cfg = from_dict(GlobalRegistrationConfig, {"methods": ["network"], "kiss_matcher": {"voxel_size": 0.3}})
     assert cfg.methods == ("network",) and cfg.kiss_matcher.voxel_size == 0.3
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs CPU affinity and two CPUs")
+def test_kiss_matcher_runs_on_one_cpu_and_the_mask_comes_back(turn, monkeypatch):
+    """KISS-Matcher's TBB/OpenMP answers depend on the scheduling when they run on several CPUs (a replay with GICP
+    of the hard suite's VLP-16 drive: 0.22 % drift in one run, 77 % in another), so every call runs with the
+    calling thread on one CPU (KissMatcherConfig.deterministic); the thread's own mask is restored afterwards. The
+    real matcher runs; the wrapper only records the mask it ran under."""
+    import kiss_matcher as km
+
+    seen = []
+    estimate = km.KISSMatcher.estimate
+
+    def recording(self, *args):
+        seen.append(os.sched_getaffinity(0))
+        return estimate(self, *args)
+
+    monkeypatch.setattr(km.KISSMatcher, "estimate", recording)
+    before = os.sched_getaffinity(0)
+    res = global_register(_scan(turn, 10), _scan(turn, 1), KISS_ONLY)
+    assert res.valid and seen and all(len(mask) == 1 and mask <= before for mask in seen), seen
+    assert os.sched_getaffinity(0) == before
+    free = GlobalRegistrationConfig(methods=("kiss_matcher",), kiss_matcher=KissMatcherConfig(deterministic=False))
+    seen.clear()
+    global_register(_scan(turn, 10), _scan(turn, 1), free)
+    assert seen == [before]
+
+
+def test_on_one_cpu_restores_the_mask_after_an_error():
+    from rdmnet_core.threads import on_one_cpu
+
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    with pytest.raises(RuntimeError):
+        with on_one_cpu() as narrowed:
+            if before is not None and len(before) > 1:
+                assert narrowed and len(os.sched_getaffinity(0)) == 1
+            raise RuntimeError("inside")
+    if before is not None:
+        assert os.sched_getaffinity(0) == before

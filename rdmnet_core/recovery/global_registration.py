@@ -18,6 +18,7 @@ Two methods, tried in ``methods`` order until one answer passes the verification
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from ..config_io import Range, check_ranges
 from ..geometry import rigid
+from ..threads import on_one_cpu
 from .verification import VerificationConfig, Verdict, VerifiedReference, Verifier, judge
 
 LOG = logging.getLogger(__name__)
@@ -52,6 +54,11 @@ class KissMatcherConfig:
     # Its final (translation-consistent) inliers below which the answer is not even verified: right answers on
     # real seq 00 had 12-112, those of pairs without overlap 0-13 (the verification, not this, tells them apart).
     min_inliers: int = 5
+    # One CPU (rdmnet_core.threads.on_one_cpu): the same answer on every run of a replay, whatever the load. Its
+    # bundled TBB and OpenMP otherwise use every CPU and their answers vary with the scheduling (a replay of the
+    # hard suite's VLP-16 drive with GICP: 0.22 % drift in one run, 77 % in another). Its pools are made at its first
+    # use in a process, so the first registration's setting holds for the process.
+    deterministic: bool = True
 
     RANGES: ClassVar[Dict[str, Range]] = {"voxel_size": Range(gt=0.05, le=5.0), "min_inliers": Range(ge=3)}
 
@@ -156,7 +163,8 @@ class GlobalRegistration:
                                      RecoverySettings(v.max_correction_m, v.max_correction_deg, v.min_fit))
         if "kiss_matcher" in self.config.methods:
             try:
-                import kiss_matcher  # noqa: F401
+                with self._kiss_cpus():  # its OpenMP reads the affinity mask when it loads
+                    import kiss_matcher  # noqa: F401
             except ImportError as exc:
                 raise ImportError("global registration method 'kiss_matcher' needs the kiss-matcher package "
                                   "(pip install kiss-matcher)") from exc
@@ -208,13 +216,18 @@ class GlobalRegistration:
         out.cost_s = time.process_time() - t0
         return out
 
+    def _kiss_cpus(self):
+        """The CPUs KISS-Matcher may use (KissMatcherConfig.deterministic)."""
+        return on_one_cpu() if self.config.kiss_matcher.deterministic else contextlib.nullcontext()
+
     def _kiss(self, src: np.ndarray, ref: VerifiedReference) -> List[GlobalAttempt]:
         import kiss_matcher as km
 
         k = self.config.kiss_matcher
-        matcher = km.KISSMatcher(km.KISSMatcherConfig(voxel_size=k.voxel_size))
-        sol = matcher.estimate(src.astype(np.float32), ref.points.astype(np.float32))
-        inliers = int(matcher.get_num_final_inliers())
+        with self._kiss_cpus():
+            matcher = km.KISSMatcher(km.KISSMatcherConfig(voxel_size=k.voxel_size))
+            sol = matcher.estimate(src.astype(np.float32), ref.points.astype(np.float32))
+            inliers = int(matcher.get_num_final_inliers())
         T = np.eye(4)
         T[:3, :3] = np.asarray(sol.rotation, np.float64)
         T[:3, 3] = np.asarray(sol.translation, np.float64).reshape(3)
