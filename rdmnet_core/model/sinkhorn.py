@@ -12,13 +12,14 @@ logsumexp, so the valid entries agree with the uncropped computation up to float
 masked entries are -1e12 as in the official output. `crop=False` runs the official full-size computation.
 
 `method="exp"` (default) runs the same iteration u <- log mu - LSE_j(S + v), v <- log nu - LSE_i(S + u) in the exp
-domain: with K = exp(S + u + v) it is a <- mu / (K b), b <- nu / (K^T a), two batched mat-vecs instead of two
-full-matrix exps per iteration. The first iteration is done in the log domain (then every entry of K is <= 1) and
-u += log a, v += log b is absorbed into K every `absorb_every` iterations, so a and b stay near 1 and cannot over-
-or underflow. Same iterates in exact arithmetic; in float32 the valid log scores differ from the log-domain ones by
-~1e-6 (test_heads_golden checks both against the official output). ~7x faster on CPU. `method="log"` is the
-official log-domain computation, kept for reference checks: with `crop=False` as well it is bit-identical to the
-official output (what `rdmnet_core.model.kpconv.set_exact_arithmetic` selects).
+domain: with K = exp(S + u + v) it is a <- mu / (K b), b <- nu / (K^T a), two mat-vecs (products with K summed
+along one dimension) instead of two full-matrix exps per iteration. The first iteration is done in the log domain
+(then every entry of K is <= 1) and u += log a, v += log b is absorbed into K every `absorb_every` iterations, so
+a and b stay near 1 and cannot over- or underflow. Same iterates in exact arithmetic; in float32 the valid log
+scores differ from the log-domain ones by ~1e-6 (test_heads_golden checks both against the official output). ~7x
+faster on CPU. `method="log"` is the official log-domain computation, kept for reference checks: with
+`crop=False` as well it is bit-identical to the official output (what
+`rdmnet_core.model.kpconv.set_exact_arithmetic` selects).
 
 Early stop (`tolerance`, exp path only, issue #32): most patches converge long before `num_iterations` (on the
 KITTI 09 pair 10/14 with the shipped model, 50 iterations: the 64-point bucket's patches need 11-50, mean 25, the
@@ -140,12 +141,16 @@ class LearnableLogOptimalTransport(nn.Module):
         the clamp."""
         tiny = scores.new_full((1, 1, 1), torch.finfo(scores.dtype).tiny)
         kernel = torch.exp(scores + u.unsqueeze(2) + v.unsqueeze(1))  # padded entries: exp(-1e12) = 0
-        kernel_t = kernel.transpose(1, 2)
-        a, b = torch.ones_like(mu), torch.ones_like(nu)  # a = 1: block start = the absorbed plan
-        for _ in range(steps):  # tiny + K b in one baddbmm: padded rows have mu = 0 and K b = 0 -> a = 0
+        a = torch.ones_like(mu)  # a = 1: block start = the absorbed plan
+        b_row, nu_row = torch.ones_like(nu).transpose(1, 2), nu.transpose(1, 2)  # (B, 1, N): b along K's rows
+        # K b and K^T a as products summed along a dimension, not batched mat-vecs: a (B, 65, 65) float64 batch
+        # ran 2.6x faster so on this CPU (the K^T one was a strided, transposed GEMV), the same values to ~1e-15.
+        # Padded rows have mu = 0 and K b = 0 -> a = 0 (tiny keeps 0 / 0 out).
+        for _ in range(steps):
             a_prev = a
-            a = mu / torch.baddbmm(tiny, kernel, b)
-            b = nu / torch.baddbmm(tiny, kernel_t, a)
+            a = mu / (torch.mul(kernel, b_row).sum(2, keepdim=True) + tiny)
+            b_row = nu_row / (torch.mul(kernel, a).sum(1, keepdim=True) + tiny)
+        b = b_row.transpose(1, 2)
         error = None
         if measure:
             error = torch.where(mu > 0, (a_prev / a - 1.0).abs(), torch.zeros_like(a)).amax(dim=(1, 2))
