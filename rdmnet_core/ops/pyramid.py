@@ -26,8 +26,9 @@ class PyramidError(ValueError):
 
 
 class Pyramid:
-    """The stacked per-stage arrays. `points`, `lengths`, `neighbors`, `subsampling` are plain lists;
-    `upsampling` is computed on first access when the pyramid came from `build_pyramid` (and then cached).
+    """The stacked per-stage arrays. `points` and `lengths` are plain lists; `neighbors` and `subsampling` too,
+    except in a `stack_pyramids` pyramid, which restacks them from its two clouds on first access; `upsampling` is
+    computed on first access when the pyramid came from `build_pyramid` (and then cached).
 
     Why lazy: the network reads only column 0 of the upsampling tables (nearest-neighbour upsampling in the
     decoder, stages 2..4) and never the stage-1 table, yet the full tables are the most expensive searches of the
@@ -41,8 +42,9 @@ class Pyramid:
                  upsampling_searches: Optional[List[Tuple[float, int]]] = None, backend: Optional[str] = None):
         self.points: List[torch.Tensor] = points if points is not None else []  # (N_i, 3) float32
         self.lengths: List[torch.Tensor] = lengths if lengths is not None else []  # (2,) int64 [N_ref, N_src]
-        self.neighbors: List[torch.Tensor] = neighbors if neighbors is not None else []  # (N_i, W), sentinel N_i
-        self.subsampling: List[torch.Tensor] = subsampling if subsampling is not None else []  # sentinel N_i
+        self._neighbors: List[torch.Tensor] = neighbors if neighbors is not None else []  # (N_i, W), sentinel N_i
+        self._subsampling: List[torch.Tensor] = subsampling if subsampling is not None else []  # sentinel N_i
+        self._tables_of: Optional[Tuple["Pyramid", "Pyramid"]] = None  # (ref, src) still to restack (stack_pyramids)
         # (radius, limit) of each upsampling table still to compute; None once `_upsampling` is a full list.
         self._up_searches = upsampling_searches if upsampling is None else None
         self._upsampling: List[torch.Tensor] = upsampling if upsampling is not None else []
@@ -52,6 +54,34 @@ class Pyramid:
     @property
     def num_stages(self) -> int:
         return len(self.points)
+
+    @property
+    def neighbors(self) -> List[torch.Tensor]:
+        """num_stages x (N_i, W) int64: stage-i queries in stage-i supports, sentinel N_i (the encoder's tables)."""
+        self._restack_tables()
+        return self._neighbors
+
+    @property
+    def subsampling(self) -> List[torch.Tensor]:
+        """num_stages-1 x (N_(i+1), W) int64: stage-(i+1) queries in stage-i supports, sentinel N_i."""
+        self._restack_tables()
+        return self._subsampling
+
+    def _restack_tables(self) -> None:
+        """The pair's neighbour and subsampling tables from its two clouds' (a `stack_pyramids` pyramid), on first
+        access: only the encoder reads them, and a pair of clouds encoded on their own (a per-cloud encoder) never
+        runs it on the pair (9 of the 90 ms of a KITTI edge's cross-cloud part went into restacking them)."""
+        if self._tables_of is None:
+            return
+        ref, src = self._tables_of
+        self._tables_of = None
+        n_ref = [int(n[0]) for n in ref.lengths]
+        n_src = [int(n[0]) for n in src.lengths]
+        n_all = [a + b for a, b in zip(n_ref, n_src)]
+        self._neighbors = [_restack(ref.neighbors[i], src.neighbors[i], n_ref[i], n_src[i], n_all[i])
+                           for i in range(ref.num_stages)]
+        self._subsampling = [_restack(ref.subsampling[i], src.subsampling[i], n_ref[i], n_src[i], n_all[i])
+                             for i in range(ref.num_stages - 1)]
 
     @property
     def upsampling(self) -> List[torch.Tensor]:
@@ -183,9 +213,7 @@ def stack_pyramids(ref: Pyramid, src: Pyramid) -> Pyramid:
     for i in range(ref.num_stages):
         pyr.points.append(torch.cat([ref.points[i], src.points[i]], 0))
         pyr.lengths.append(torch.cat([ref.lengths[i], src.lengths[i]], 0))
-        pyr.neighbors.append(_restack(ref.neighbors[i], src.neighbors[i], n_ref[i], n_src[i], n_all[i]))
-    for i in range(ref.num_stages - 1):
-        pyr.subsampling.append(_restack(ref.subsampling[i], src.subsampling[i], n_ref[i], n_src[i], n_all[i]))
+    pyr._tables_of = (ref, src)  # neighbours and subsampling: restacked on first access (Pyramid._restack_tables)
     if pyr._up_searches is not None:
         for stage in sorted(set(ref._nearest) & set(src._nearest)):
             a, b = ref._nearest[stage], src._nearest[stage]
