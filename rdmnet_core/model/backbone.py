@@ -94,9 +94,14 @@ class Decoder(nn.Module):
         # the full tables.
         up = pyramid.nearest_upsampling if hasattr(pyramid, "nearest_upsampling") else (
             lambda i: pyramid.upsampling[i])
-        x4 = self.decoder4(torch.cat([nearest_upsample(feats_s5, up(3)), enc_feats[3]], dim=1))
-        x3 = self.decoder3(torch.cat([nearest_upsample(x4, up(2)), enc_feats[2]], dim=1))
-        x2 = self.decoder2(torch.cat([nearest_upsample(x3, up(1)), enc_feats[1]], dim=1))
+        if self.decoder4.norm.exact:  # the official order: upsample, concatenate, then the Linear
+            x4 = self.decoder4(torch.cat([nearest_upsample(feats_s5, up(3)), enc_feats[3]], dim=1))
+            x3 = self.decoder3(torch.cat([nearest_upsample(x4, up(2)), enc_feats[2]], dim=1))
+            x2 = self.decoder2(torch.cat([nearest_upsample(x3, up(1)), enc_feats[1]], dim=1))
+            return [x4, x3, x2]
+        x4 = self.decoder4.forward_upsampled(feats_s5, enc_feats[3], up(3))
+        x3 = self.decoder3.forward_upsampled(x4, enc_feats[2], up(2))
+        x2 = self.decoder2.forward_upsampled(x3, enc_feats[1], up(1))
         return [x4, x3, x2]
 
     def forward(self, enc_feats: Sequence[torch.Tensor], feats_s5: torch.Tensor, pyramid) -> torch.Tensor:
