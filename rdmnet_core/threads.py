@@ -55,7 +55,12 @@ def on_one_cpu() -> Iterator[bool]:
     if len(saved) <= 1:
         yield True
         return
-    os.sched_setaffinity(0, {min(saved)})
+    try:
+        os.sched_setaffinity(0, {min(saved)})
+    except OSError as exc:  # a sandbox that forbids it: the body runs as it is
+        LOG.debug("on_one_cpu: cannot narrow the CPU affinity (%s)", exc)
+        yield False
+        return
     try:
         yield True
     finally:

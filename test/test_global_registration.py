@@ -181,3 +181,20 @@ def test_on_one_cpu_restores_the_mask_after_an_error():
             raise RuntimeError("inside")
     if before is not None:
         assert os.sched_getaffinity(0) == before
+
+
+def test_on_one_cpu_runs_the_body_where_the_affinity_cannot_be_set(monkeypatch):
+    """A sandbox may refuse sched_setaffinity (EPERM): the body then runs on the CPUs it has, not an error."""
+    from rdmnet_core import threads
+
+    if not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("needs CPU affinity and two CPUs")
+
+    def refuse(pid, mask):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(threads.os, "sched_setaffinity", refuse)
+    ran = []
+    with threads.on_one_cpu() as narrowed:
+        ran.append(narrowed)
+    assert ran == [False]
