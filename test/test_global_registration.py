@@ -143,8 +143,11 @@ def test_config_ranges_and_names():
     assert cfg.methods == ("network",) and cfg.kiss_matcher.voxel_size == 0.3
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
-                    reason="needs CPU affinity and two CPUs")
+TWO_CPUS = pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                              reason="needs CPU affinity and two CPUs")
+
+
+@TWO_CPUS
 def test_kiss_matcher_runs_on_one_cpu_and_the_mask_comes_back(turn, monkeypatch):
     """KISS-Matcher's TBB/OpenMP answers depend on the scheduling when they run on several CPUs (a replay with GICP
     of the hard suite's VLP-16 drive: 0.22 % drift in one run, 77 % in another), so every call runs with the
@@ -183,12 +186,10 @@ def test_on_one_cpu_restores_the_mask_after_an_error():
         assert os.sched_getaffinity(0) == before
 
 
+@TWO_CPUS
 def test_on_one_cpu_runs_the_body_where_the_affinity_cannot_be_set(monkeypatch):
     """A sandbox may refuse sched_setaffinity (EPERM): the body then runs on the CPUs it has, not an error."""
     from rdmnet_core import threads
-
-    if not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2:
-        pytest.skip("needs CPU affinity and two CPUs")
 
     def refuse(pid, mask):
         raise PermissionError(1, "Operation not permitted")

@@ -75,9 +75,7 @@ class Pyramid:
             return
         ref, src = self._tables_of
         self._tables_of = None
-        n_ref = [int(n[0]) for n in ref.lengths]
-        n_src = [int(n[0]) for n in src.lengths]
-        n_all = [a + b for a, b in zip(n_ref, n_src)]
+        n_ref, n_src, n_all = _stage_counts(ref, src)
         self._neighbors = [_restack(ref.neighbors[i], src.neighbors[i], n_ref[i], n_src[i], n_all[i])
                            for i in range(ref.num_stages)]
         self._subsampling = [_restack(ref.subsampling[i], src.subsampling[i], n_ref[i], n_src[i], n_all[i])
@@ -191,6 +189,13 @@ def _restack(ref: torch.Tensor, src: torch.Tensor, n_ref: int, n_src: int, senti
     return out
 
 
+def _stage_counts(ref: Pyramid, src: Pyramid) -> Tuple[List[int], List[int], List[int]]:
+    """Points per stage of two one-cloud pyramids and of their stack: (ref's, src's, the sums)."""
+    n_ref = [int(n[0]) for n in ref.lengths]
+    n_src = [int(n[0]) for n in src.lengths]
+    return n_ref, n_src, [a + b for a, b in zip(n_ref, n_src)]
+
+
 def stack_pyramids(ref: Pyramid, src: Pyramid) -> Pyramid:
     """The pair pyramid [ref; src] of two one-cloud pyramids (`build_cloud_pyramid`, same settings), identical
     to `build_pyramid(ref_points, src_points)`. The inputs are not modified (a cached keyframe pyramid can be
@@ -203,9 +208,7 @@ def stack_pyramids(ref: Pyramid, src: Pyramid) -> Pyramid:
         raise PyramidError(f"ref has {ref.num_stages} stages, src {src.num_stages}")
     if ref._up_searches != src._up_searches:
         raise PyramidError("ref and src pyramids were built with different radii or neighbour limits")
-    n_ref = [int(n[0]) for n in ref.lengths]
-    n_src = [int(n[0]) for n in src.lengths]
-    n_all = [a + b for a, b in zip(n_ref, n_src)]
+    n_ref, n_src, n_all = _stage_counts(ref, src)
     pyr = Pyramid(upsampling_searches=list(ref._up_searches) if ref._up_searches is not None else None,
                   upsampling=None if ref._up_searches is not None else [
                       _restack(a, b, n_ref[i + 1], n_src[i + 1], n_all[i + 1])
