@@ -126,7 +126,7 @@ rdmnet_node:
         update_map_while_still: false  # insert still scans anyway
         min_points: 100  # valid points below which a scan is skipped (counted, logged) [range: >= 3]
         min_range_ratio: 0.1  # x median range: a robot's own body within ~2 m [range: [0, 0.5]]
-        refine_voxel_ratio: 0.2  # fine map voxel / voxel; 0 = no refinement [range: [0, 1]]
+        refine_voxel_ratio: 0.15  # fine map voxel / voxel; 0 = no refinement [range: [0, 1]]
         refine_source_ratio: 0.5  # fine source resolution / fine voxel [range: (0, 1]]
         refine_always: true  # refine every scan (false: only while the sensor is slow)
       # A new keyframe's tracked edge is registered again by GICP of the scan against the previous keyframe at full

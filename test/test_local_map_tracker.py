@@ -82,8 +82,9 @@ def test_kitti00_drift_against_ground_truth(kitti00):
     assert m["end_pose_error"]["trans_m"] < 2.5
     assert not any(r.still for r in results)  # a car at ~8 m/s is never still
     assert 2.5 < tracker.sizes.voxel_size < 3.5  # derived from the street's 9.7 m median range
-    # every scan refined on the fine map (0.2 x the 3.1 m voxels)
-    assert tracker.stats.refined >= len(results) - 2 and tracker.fine_map.voxel_size == 0.2 * tracker.sizes.voxel_size
+    # every scan refined on the fine map (0.15 x the 3.1 m voxels)
+    assert tracker.stats.refined >= len(results) - 2
+    assert tracker.fine_map.voxel_size == pytest.approx(0.15 * tracker.sizes.voxel_size)
     assert tracker.stats.dropped_points == 0  # the derived 0.97 m min range drops nothing of a street
     assert sum(r.converged for r in results) >= len(results) - 2
 

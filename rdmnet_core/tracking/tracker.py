@@ -106,7 +106,7 @@ class LocalMapTrackerConfig:
     update_map_while_still: bool = False  # insert still scans anyway
     min_points: int = 100  # valid points below which a scan is skipped (counted, logged)
     min_range_ratio: float = 0.1  # x median range: a robot's own body within ~2 m
-    refine_voxel_ratio: float = 0.2  # fine map voxel / voxel; 0 = no refinement
+    refine_voxel_ratio: float = 0.15  # fine map voxel / voxel; 0 = no refinement
     refine_source_ratio: float = 0.5  # fine source resolution / fine voxel
     refine_always: bool = True  # refine every scan (false: only while the sensor is slow)
 
