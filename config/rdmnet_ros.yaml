@@ -106,7 +106,7 @@ rdmnet_node:
         min_voxel_size: 0.05  # m, clamp of the derived voxel [range: > 0]
         max_voxel_size: 4.0  # m [range: > 0]
         source_resolution: 0.0  # m, voxel grid of each registered scan; 0 = voxel x source_voxel_ratio [range: >= 0]
-        source_voxel_ratio: 0.1  # the refinement's resolution (refine 0.2 x 0.5): one cloud for both steps [range: (0, 1]]
+        source_voxel_ratio: 0.1  # >= the refinement's resolution (0.15 x 0.5): one cloud for both steps [range: (0, 1]]
         num_neighbors: 20  # points per covariance [range: >= 3]
         max_source_points: 12000  # the derived source resolution grows until the first scan keeps this many [range: >= 0]
         min_range: 0.3  # m, nearer points dropped (and min_range_ratio x median range) [range: >= 0]

@@ -29,7 +29,8 @@ def test_still_outdoor_norlab_default_config(shared_data):
     tracker = LocalMapTracker()  # defaults: body, voxels and refinement all derived from the scan
     results = _track(tracker, clouds)
     trans, rot = _max_offsets(results)
-    # measured 1.42 cm, 0.048 deg; the coarse 4 m voxels alone 3.6 cm (refine_voxel_ratio 0)
+    # measured 1.59 cm, 0.050 deg (with fine voxels of 0.2 x: 1.42 cm); the coarse 4 m voxels alone 3.6 cm
+    # (refine_voxel_ratio 0)
     assert trans < 0.02 and rot < 0.2, (trans, rot)
     # the robot's body (~10 % of the points, within ~2 m) is dropped by the derived min range (0.1 x 20.6 m)
     assert 1.8 < tracker.sizes.min_range < 2.5
@@ -59,7 +60,7 @@ def test_still_indoor_repeated_with_noise_default_config(shared_data):
     tracker = LocalMapTracker()
     results = _track(tracker, clouds)
     trans, rot = _max_offsets(results)
-    assert trans < 0.0025 and rot < 0.05, (trans, rot)  # measured 0.09 cm, 0.008 deg (unrefined 0.32 cm, 0.024)
+    assert trans < 0.0025 and rot < 0.05, (trans, rot)  # measured 0.10 cm, 0.011 deg (unrefined 0.32 cm, 0.024)
     assert tracker.still and sum(r.still for r in results) >= 20 - tracker.config.still_window
     # scale-adaptive: the indoor map is far finer than the street's (~3 m)
     assert tracker.sizes.voxel_size < 1.5 and tracker.sizes.still_translation < 0.03

@@ -72,11 +72,12 @@ def test_engine_stands_still_for_15_s(shared_data, which, tracker):
     est = [eng.process(s).estimate for s in src]
     trans, rot = _max_offset(est)
     # measured: keyframe norlab 1.51 cm / 0.044 deg (the recording itself jitters ~1 cm), indoor 0.22 cm /
-    # 0.014 deg (0.38 cm / 0.033 deg at the linear rule's 0.67 x); local_map norlab 1.45 cm / 0.050 deg (1.98 cm
-    # when still scans were refined at the coarser resolution of the source point budget), indoor 0.18 / 0.007
+    # 0.014 deg (0.38 cm / 0.033 deg at the linear rule's 0.67 x); local_map norlab 1.79 cm / 0.051 deg (1.45 cm
+    # with fine map voxels of 0.2 x, before b0a843c; 1.98 cm when still scans were refined at the coarser resolution
+    # of the source point budget), indoor 0.10 / 0.006 (0.18 / 0.007 with 0.2 x)
     assert trans < 0.02 and rot < 0.2, (trans, rot)
     if tracker == "local_map" and which == "norlab":
-        assert trans < 0.017, trans  # 0.25 cm above the measured: the budget's cloud (1.98 cm) fails it
+        assert trans < 0.019, trans  # 0.1 cm above the measured: a regression to the budget's cloud (1.98 cm) fails it
     s = eng.stats
     assert s["keyframes"] == 1 and sum(e.is_keyframe for e in est) == 1
     assert s["recoveries"]["attempted"] == 0 and s["degraded"] == 0 and s["keyframe_resets"] == 0

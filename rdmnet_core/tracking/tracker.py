@@ -48,7 +48,7 @@ class LocalMapTrackerConfig:
     voxel_range_ratio:   0.32: 3.1 m on KITTI, 1.2 m in the 3.8 m-median indoor pair (KITTI drift: 2.9 m 0.91 %,
                          3.0 m 0.76 %, 3.1 m 0.79 %, 3.5 m 0.86 %: sensitive on this short stretch).
     source_resolution:   m, voxel grid of the registered scan; 0 = voxel_size x source_voxel_ratio (0.1: 0.31 m
-                         on KITTI, the refinement's own resolution, so one cloud per scan serves both steps; 1/6,
+                         on KITTI, at least the refinement's resolution, so one cloud per scan serves both steps; 1/6,
                          0.5 m, and a separate fine cloud: the same drift on the simulated KITTI 06 and garage
                          drives at 51 against 41 ms a real KITTI scan on one thread).
     num_neighbors:       points per covariance of the source (20: 0.76 % vs 0.83 % drift with 10 on KITTI).
@@ -72,7 +72,12 @@ class LocalMapTrackerConfig:
     min_range_ratio:     points nearer than this x the first scan's median range are dropped too (0.1: 2.1 m on
                          the norlab robot, whose body reaches ~2 m; 1 m on KITTI, 0.4 m in a 4 m room).
     refine_voxel_ratio:  fine map voxel / voxel_size (0: off; module docstring): the coarse 4 m voxels' Gaussians
-                         hold the still norlab robot 2.6-3.6 cm off; refined with 0.2 (0.8 m) 1.4 cm, 0.25 1.7 cm.
+                         hold the still norlab robot 2.6-3.6 cm off; refined with 0.2 (0.8 m) 1.4 cm, 0.25 1.7 cm,
+                         0.15 1.6 cm. 0.15 (0.2 before b0a843c): 10 m RPE of the simulated indoor scenes 0.03-0.17 %
+                         against 0.03-0.35 % with 0.2 (garage HDL-64E 0.062 against 0.076, corridor VLP-16 0.167
+                         against 0.345), real KITTI 09 five frames 3.6 against 4.2 cm end error, streets the same
+                         within noise, at 10-19 % more CPU a dense 64-beam scan (a map of ~1.6x the voxels); 0.12
+                         worse on the VLP-16 scenes (docs/engine.md, "Which tracker").
     refine_source_ratio: fine source resolution / fine voxel (0.5; 1.0 halves the refinement's cost but raises the
                          simulated VLP-16 garage's 10 m RPE from 0.20 to 0.56 %).
     refine_always:       refine every scan (true), or only while the coarse step is under one fine voxel. Measured
@@ -86,7 +91,7 @@ class LocalMapTrackerConfig:
     min_voxel_size: float = 0.05  # m, clamp of the derived voxel
     max_voxel_size: float = 4.0  # m
     source_resolution: float = 0.0  # m, voxel grid of each registered scan; 0 = voxel x source_voxel_ratio
-    source_voxel_ratio: float = 0.1  # the refinement's resolution (refine 0.2 x 0.5): one cloud for both steps
+    source_voxel_ratio: float = 0.1  # >= the refinement's resolution (0.15 x 0.5): one cloud for both steps
     num_neighbors: int = 20  # points per covariance
     max_source_points: int = 12000  # the derived source resolution grows until the first scan keeps this many
     min_range: float = 0.3  # m, nearer points dropped (and min_range_ratio x median range)
